@@ -1,0 +1,1 @@
+"""exotwin planning service: a thin shell over :mod:`twin` and :mod:`patients`."""

@@ -1,0 +1,1 @@
+"""Settings, database and security plumbing of the planning service."""

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The test command of the README (and of CI): installs what the tests need, then runs
+# lint and the whole suite (SQLite and the local PostgreSQL, real chromium, real rclpy).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/bootstrap.sh "test,ros"
+if ! command -v chromium >/dev/null 2>&1; then
+    echo "exotwin: installing Debian's chromium for the browser tests" >&2
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null
+fi
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+.venv/bin/ruff check .
+.venv/bin/ruff format --check .
+exec .venv/bin/python -m pytest "$@"

@@ -1,0 +1,56 @@
+"""exotwin's twin: closed-chain URDF in, constraint-consistent reduced 1-DoF dynamics out."""
+
+from .contact import ContactModel, ElasticObject, FreeMotion, IsometricHold
+from .device import DeviceGeometry, device_files, write_device
+from .dynamics import ReducedDynamics, State, ThetaTerms
+from .exceptions import (
+    ClosureFailed,
+    FrameNotFound,
+    JointNotFound,
+    SimulationDiverged,
+    SpecError,
+    TwinError,
+)
+from .friction import CrankFriction
+from .mechanism import CLOSURE_TOLERANCE, Kinematics, Mechanism
+from .passive import DoubleExponentialPassive, ExponentialPassive, PassiveJoint
+from .profiles import ProfileSequence, RampHoldRelease, TorqueProfile
+from .simulate import MAX_STEPS, Trajectory, simulate
+from .spec import ClosureSpec, Loop
+from .tabulated import OutOfTable, TabulatedDynamics
+
+__all__ = [
+    "CLOSURE_TOLERANCE",
+    "MAX_STEPS",
+    "ClosureFailed",
+    "ClosureSpec",
+    "ContactModel",
+    "CrankFriction",
+    "DeviceGeometry",
+    "DoubleExponentialPassive",
+    "ElasticObject",
+    "ExponentialPassive",
+    "FrameNotFound",
+    "FreeMotion",
+    "IsometricHold",
+    "JointNotFound",
+    "Kinematics",
+    "Loop",
+    "Mechanism",
+    "OutOfTable",
+    "PassiveJoint",
+    "ProfileSequence",
+    "RampHoldRelease",
+    "ReducedDynamics",
+    "SimulationDiverged",
+    "SpecError",
+    "State",
+    "TabulatedDynamics",
+    "ThetaTerms",
+    "TorqueProfile",
+    "Trajectory",
+    "TwinError",
+    "device_files",
+    "simulate",
+    "write_device",
+]

@@ -1,0 +1,166 @@
+"""Fingertip contact models: what the environment does to the fingertip.
+
+Every model is penetration based: a depth δ(p) ≥ 0 of the fingertip p into an obstacle
+and its gradient ∇δ (a unit vector). The normal force magnitude is
+F = max(0, k δ + c δ̇) while δ > 0, and the force the fingertip exerts on the obstacle is
+f_tip = F ∇δ; it enters the reduced equation as τ_ext = (J_ce B)ᵀ f_tip = F dδ/dθ
+(paper eq. 21).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .exceptions import SpecError
+
+__all__ = ["ContactModel", "ElasticObject", "FreeMotion", "IsometricHold"]
+
+
+def _check(name: str, value: float, positive: bool = False) -> None:
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        raise SpecError(
+            f"contact {name} must be finite and {'> 0' if positive else '≥ 0'}, got {value!r}"
+        )
+
+
+class ContactModel:
+    """Base class of penetration-based contacts.
+
+    Attributes:
+        stiffness: k [N/m].
+        damping: c [N·s/m].
+    """
+
+    stiffness: float = 0.0
+    damping: float = 0.0
+
+    def bind(self, mechanism) -> ContactModel:
+        """Resolve anything that depends on the mechanism (default: nothing)."""
+        return self
+
+    def penetration(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth δ [m] (…,) and unit gradient ∇δ (…, 3) at fingertip positions (…, 3) [m]."""
+        raise NotImplementedError
+
+    def force_magnitude(self, depth, depth_rate):
+        """Normal force F [N] from depth δ [m] and its rate δ̇ [m/s] (scalar or arrays)."""
+        depth = np.asarray(depth, dtype=float)
+        force = self.stiffness * depth + self.damping * np.asarray(depth_rate, dtype=float)
+        return np.where(depth > 0.0, np.maximum(force, 0.0), 0.0)
+
+
+@dataclass(frozen=True)
+class FreeMotion(ContactModel):
+    """No contact: the fingertip moves freely (f_tip = 0)."""
+
+    def penetration(self, position):
+        position = np.asarray(position, dtype=float)
+        return np.full(position.shape[:-1], -1.0), np.zeros(position.shape)
+
+
+@dataclass(frozen=True)
+class ElasticObject(ContactModel):
+    """An elastic cylinder (axis +y, the joint axes) that the fingertip presses into.
+
+    Attributes:
+        center: Cylinder axis position (x, z) in the model frame [m].
+        radius: Cylinder radius [m].
+        stiffness: k [N/m].
+        damping: c [N·s/m].
+    """
+
+    center: tuple[float, float] = (0.08, -0.03)
+    radius: float = 0.02
+    stiffness: float = 2000.0
+    damping: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check("radius", self.radius, positive=True)
+        _check("stiffness", self.stiffness)
+        _check("damping", self.damping)
+
+    @classmethod
+    def touching_at(
+        cls, mechanism, crank_angle: float, radius: float, stiffness: float, damping: float = 2.0
+    ) -> ElasticObject:
+        """An object whose surface the fingertip reaches at ``crank_angle`` [rad].
+
+        The centre lies along the fingertip's direction of motion at that angle, one radius
+        [m] beyond the fingertip.
+        """
+        q = mechanism.close(crank_angle)
+        tip = mechanism.frame_position(q, mechanism.contact_frame)
+        motion = mechanism.frame_jacobian(q, mechanism.contact_frame) @ mechanism.motion_direction(
+            q
+        )
+        direction = motion / np.linalg.norm(motion)
+        center = tip + radius * direction
+        return cls((float(center[0]), float(center[2])), radius, stiffness, damping)
+
+    def penetration(self, position):
+        position = np.asarray(position, dtype=float)
+        offset = np.stack(
+            [
+                position[..., 0] - self.center[0],
+                np.zeros(position.shape[:-1]),
+                position[..., 2] - self.center[1],
+            ],
+            axis=-1,
+        )
+        distance = np.sqrt((offset**2).sum(axis=-1))
+        outward = offset / np.maximum(distance, 1e-12)[..., None]
+        return self.radius - distance, -outward
+
+
+@dataclass(frozen=True)
+class IsometricHold(ContactModel):
+    """A stiff wall that stops the fingertip where it is at ``crank_angle``.
+
+    The wall is normal to the fingertip's direction of motion at that crank angle, so the
+    finger is held (nearly) isometric once it gets there.
+
+    Attributes:
+        crank_angle: Crank angle at which the fingertip meets the wall [rad].
+        stiffness: k [N/m].
+        damping: c [N·s/m].
+        point: Wall point (the fingertip at ``crank_angle``) [m]; set by :meth:`bind`.
+        normal: Unit wall normal along the fingertip motion; set by :meth:`bind`.
+    """
+
+    crank_angle: float = 1.0
+    stiffness: float = 5000.0
+    damping: float = 5.0
+    point: tuple[float, float, float] | None = None
+    normal: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.crank_angle):
+            raise SpecError(f"isometric crank_angle must be finite, got {self.crank_angle!r}")
+        _check("stiffness", self.stiffness, positive=True)
+        _check("damping", self.damping)
+
+    def bind(self, mechanism) -> IsometricHold:
+        q = mechanism.close(self.crank_angle)
+        tip = mechanism.frame_position(q, mechanism.contact_frame)
+        motion = mechanism.frame_jacobian(q, mechanism.contact_frame) @ mechanism.motion_direction(
+            q
+        )
+        normal = motion / np.linalg.norm(motion)
+        return IsometricHold(
+            self.crank_angle,
+            self.stiffness,
+            self.damping,
+            tuple(tip.tolist()),
+            tuple(normal.tolist()),
+        )
+
+    def penetration(self, position):
+        if self.point is None or self.normal is None:
+            raise SpecError("IsometricHold must be bound to a mechanism (ReducedDynamics does it)")
+        position = np.asarray(position, dtype=float)
+        normal = np.asarray(self.normal)
+        depth = (position - np.asarray(self.point)) @ normal
+        return depth, np.broadcast_to(normal, position.shape).copy()

@@ -1,0 +1,322 @@
+"""Reduced 1-DoF dynamics of a closed chain: I_eff(θ) θ̈ = τ_m − τ_fric − τ_ext − τ_pass − proj.
+
+The constrained multibody dynamics M q̈ + h = τ + Aᵀλ, A q̇ = 0 are projected on the null
+space of A with q̇ = B θ̇ and q̈ = B θ̈ + (dB/dθ) θ̇² (paper §V). dB/dθ is exact (from
+A (dB/dθ) = −Ȧ(q, B) B), so the projection term proj = Bᵀ[M (dB/dθ) θ̇² + h(q, Bθ̇)]
+splits into Γ(θ) θ̇² + G(θ) with Γ = ½ dI_eff/dθ (the Lagrangian identity the tests check).
+The loop multipliers λ (the cuff forces on the patient's phalanges) are recovered from the
+KKT equation once θ̈ is known.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .contact import ContactModel, FreeMotion
+from .exceptions import JointNotFound, SpecError
+from .friction import CrankFriction
+from .mechanism import Mechanism
+from .passive import PassiveJoint
+
+__all__ = ["ReducedDynamics", "State", "ThetaTerms"]
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+#: Largest crank step [rad] over which the previous solution warm-starts the closure.
+_PREDICTOR_REACH = 0.05
+
+
+@dataclass(frozen=True)
+class ThetaTerms:
+    """Every quantity of the reduced model that depends on the crank angle alone.
+
+    Attributes:
+        theta: Crank angle [rad].
+        q: Closed configuration (nq,).
+        closure_residual: Largest loop gap [m].
+        constraint_jacobian: A(q) (3·n_loops, nv) [m/rad].
+        motion_direction: B (nv,).
+        motion_direction_derivative: dB/dθ (nv,) [1/rad].
+        mass_matrix: M(q) (nv, nv) [kg·m², kg·m, kg].
+        effective_inertia: I_eff = Bᵀ M B [kg·m²].
+        velocity_coefficient: Γ with proj = Γ θ̇² + G [kg·m²/rad].
+        gravity_torque: G = Bᵀ g(q) [N·m].
+        fingertip_position: Contact frame origin (3,) [m] (zeros without a contact frame).
+        fingertip_lever: J_ce B, fingertip velocity per crank velocity (3,) [m/rad].
+        human_angles: Human joint angles (n_h,) [rad].
+        human_directions: B at the human joints (n_h,).
+    """
+
+    theta: float
+    q: np.ndarray
+    closure_residual: float
+    constraint_jacobian: np.ndarray
+    motion_direction: np.ndarray
+    motion_direction_derivative: np.ndarray
+    mass_matrix: np.ndarray
+    effective_inertia: float
+    velocity_coefficient: float
+    gravity_torque: float
+    fingertip_position: np.ndarray
+    fingertip_lever: np.ndarray
+    human_angles: np.ndarray
+    human_directions: np.ndarray
+
+    @property
+    def mechanical_advantage(self) -> float:
+        """|J_ce B|⁻¹: fingertip force per crank torque [N/(N·m) = 1/m]."""
+        return 1.0 / float(np.linalg.norm(self.fingertip_lever))
+
+
+@dataclass(frozen=True)
+class State:
+    """The reduced model evaluated at one (θ, θ̇, τ_m).
+
+    Attributes:
+        terms: The θ-only terms.
+        crank_velocity: θ̇ [rad/s].
+        crank_acceleration: θ̈ [rad/s²].
+        motor_torque: τ_m [N·m].
+        friction_torque: τ_fric [N·m].
+        passive_torque: τ_pass = Σ B_i τ_i [N·m].
+        passive_joint_torques: Resisting torque at each human joint τ_i (n_h,) [N·m].
+        external_torque: τ_ext = (J_ce B)ᵀ f_tip [N·m].
+        fingertip_force: Force the fingertip exerts on the environment (3,) [N].
+        cuff_forces: Force the linkage exerts on the finger at each loop's frame_b
+            (n_loops, 3) [N] (−λ from the KKT equation).
+        kkt_residual: ‖Aᵀλ − (M q̈ + h − τ)‖, consistency of the multipliers [N·m].
+    """
+
+    terms: ThetaTerms
+    crank_velocity: float
+    crank_acceleration: float
+    motor_torque: float
+    friction_torque: float
+    passive_torque: float
+    passive_joint_torques: np.ndarray
+    external_torque: float
+    fingertip_force: np.ndarray
+    cuff_forces: np.ndarray
+    kkt_residual: float
+
+    @property
+    def q(self) -> np.ndarray:
+        """Closed configuration (nq,)."""
+        return self.terms.q
+
+    @property
+    def joint_velocities(self) -> np.ndarray:
+        """q̇ = B θ̇ (nv,) [rad/s]."""
+        return self.terms.motion_direction * self.crank_velocity
+
+    @property
+    def closure_residual(self) -> float:
+        """Largest loop gap [m]."""
+        return self.terms.closure_residual
+
+    @property
+    def effective_inertia(self) -> float:
+        """I_eff [kg·m²]."""
+        return self.terms.effective_inertia
+
+
+class ReducedDynamics:
+    """Constraint-consistent reduced dynamics of a one-DoF closed chain.
+
+    Args:
+        mechanism: The closed-chain mechanism.
+        gravity: Gravity in the model frame [m/s²] (the hand's orientation changes it).
+        friction: Crank friction (none if omitted).
+        passive: Passive torque models of human joints (none if omitted).
+        contact: Fingertip contact (free motion if omitted).
+
+    Without friction, passive or contact terms the model is rigid bodies plus gravity only.
+    """
+
+    def __init__(
+        self,
+        mechanism: Mechanism,
+        gravity: Sequence[float] = (0.0, 0.0, -9.81),
+        friction: CrankFriction | None = None,
+        passive: Sequence[PassiveJoint] = (),
+        contact: ContactModel | None = None,
+    ):
+        gravity = np.asarray(gravity, dtype=float)
+        if gravity.shape != (3,) or not np.all(np.isfinite(gravity)):
+            raise SpecError(f"gravity must be 3 finite numbers in m/s², got {gravity!r}")
+        self.mechanism = mechanism
+        self.gravity = gravity
+        self.model = pin.Model(mechanism.model)
+        self.model.gravity.linear = gravity
+        self.data = self.model.createData()
+        self.friction = friction or CrankFriction()
+        self.passive = tuple(passive)
+        human = mechanism.human_joints
+        for model in self.passive:
+            if model.joint not in human:
+                raise JointNotFound(model.joint, human)
+        self._passive_slots = [human.index(model.joint) for model in self.passive]
+        self.contact = (contact or FreeMotion()).bind(mechanism)
+        self._has_contact = not isinstance(self.contact, FreeMotion)
+        if self._has_contact and mechanism.contact_frame_id is None:
+            raise SpecError("a contact model needs 'contact_frame' in the closure spec")
+        self._contact_id = mechanism.contact_frame_id
+        self._human_v = np.array(mechanism.human_joint_indices, dtype=int)
+        self._human_q = np.array(
+            [self.model.joints[self.model.getJointId(n)].idx_q for n in human], dtype=int
+        )
+        self._theta_v = mechanism.independent_index
+        self._lower = np.tril_indices(self.model.nv, -1)
+        self._last: ThetaTerms | None = None
+
+    # ------------------------------------------------------------------ θ-only terms
+    def theta_terms(self, theta: float, q_guess: np.ndarray | None = None) -> ThetaTerms:
+        """Close the chain at θ [rad] and evaluate every θ-only term.
+
+        Warm-started from the previous call with the second-order predictor
+        q + B Δθ + ½ (dB/dθ) Δθ², unless ``q_guess`` is given.
+        """
+        mech, model, data = self.mechanism, self.model, self.data
+        theta = float(theta)
+        if q_guess is None and self._last is not None:
+            step = theta - self._last.theta
+            if abs(step) <= _PREDICTOR_REACH:
+                tangent = step * (
+                    self._last.motion_direction
+                    + 0.5 * step * self._last.motion_direction_derivative
+                )
+                q_guess = pin.integrate(model, self._last.q, tangent)
+            # farther away: the mechanism's continuation table keeps us on the reference branch
+        kin = mech.kinematics(theta, q_guess)
+        q, B, dB = kin.q, kin.motion_direction, kin.motion_direction_derivative
+        M = pin.crba(model, data, q).copy()
+        M[self._lower] = M.T[self._lower]  # CRBA fills the upper triangle
+        inertia = float(B @ M @ B)
+        gravity_vector = pin.computeGeneralizedGravity(model, data, q)
+        gravity_torque = float(B @ gravity_vector)
+        velocity_coefficient = float(B @ (pin.rnea(model, data, q, B, dB) - gravity_vector))
+        if self._contact_id is not None:
+            pin.computeJointJacobians(model, data, q)
+            pin.updateFramePlacements(model, data)
+            tip = data.oMf[self._contact_id].translation.copy()
+            lever = pin.getFrameJacobian(model, data, self._contact_id, _LWA)[:3] @ B
+        else:
+            tip, lever = np.zeros(3), np.zeros(3)
+        terms = ThetaTerms(
+            theta=theta,
+            q=q,
+            closure_residual=kin.closure_residual,
+            constraint_jacobian=kin.constraint_jacobian,
+            motion_direction=B,
+            motion_direction_derivative=dB,
+            mass_matrix=M,
+            effective_inertia=inertia,
+            velocity_coefficient=velocity_coefficient,
+            gravity_torque=gravity_torque,
+            fingertip_position=tip,
+            fingertip_lever=lever,
+            human_angles=q[self._human_q],
+            human_directions=B[self._human_v],
+        )
+        self._last = terms
+        return terms
+
+    # ------------------------------------------------------------------ generalized forces
+    def _load_torques(self, terms: ThetaTerms, theta_dot: float):
+        """(τ_fric, τ_pass, per-joint τ_i, τ_ext, f_tip) at this state."""
+        friction = float(self.friction.torque(float(theta_dot)))
+        joint_torques = np.zeros(len(terms.human_angles))
+        for slot, model in zip(self._passive_slots, self.passive, strict=True):
+            direction = terms.human_directions[slot]
+            joint_torques[slot] += float(
+                model.torque(terms.human_angles[slot], direction * theta_dot)
+            )
+        passive = float(terms.human_directions @ joint_torques) if len(joint_torques) else 0.0
+        if self._has_contact:
+            depth, gradient = self.contact.penetration(terms.fingertip_position)
+            depth_rate = float(gradient @ terms.fingertip_lever) * theta_dot
+            force = float(self.contact.force_magnitude(float(depth), depth_rate))
+            fingertip_force = force * gradient
+            external = float(terms.fingertip_lever @ fingertip_force)
+        else:
+            fingertip_force, external = np.zeros(3), 0.0
+        return friction, passive, joint_torques, external, fingertip_force
+
+    def acceleration_from_terms(
+        self, terms: ThetaTerms, theta_dot: float, motor_torque: float
+    ) -> float:
+        """θ̈ [rad/s²] from precomputed θ-only terms (paper eq. 18)."""
+        friction, passive, _, external, _ = self._load_torques(terms, theta_dot)
+        projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
+        return (motor_torque - friction - external - passive - projection) / terms.effective_inertia
+
+    def acceleration(self, theta: float, theta_dot: float, motor_torque: float) -> float:
+        """Crank acceleration θ̈ [rad/s²] at θ [rad], θ̇ [rad/s], motor torque τ_m [N·m]."""
+        return self.acceleration_from_terms(self.theta_terms(theta), theta_dot, motor_torque)
+
+    def evaluate(self, theta: float, theta_dot: float, motor_torque: float) -> State:
+        """Everything at one state, cuff forces (loop multipliers) included."""
+        return self.state_from_terms(self.theta_terms(theta), theta_dot, motor_torque)
+
+    def state_from_terms(self, terms: ThetaTerms, theta_dot: float, motor_torque: float) -> State:
+        """Full :class:`State` from precomputed θ-only terms."""
+        friction, passive, joint_torques, external, fingertip_force = self._load_torques(
+            terms, theta_dot
+        )
+        projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
+        theta_ddot = (
+            motor_torque - friction - external - passive - projection
+        ) / terms.effective_inertia
+        B, dB = terms.motion_direction, terms.motion_direction_derivative
+        generalized = np.zeros(self.model.nv)
+        generalized[self._theta_v] = motor_torque - friction
+        if len(self._human_v):
+            generalized[self._human_v] -= joint_torques
+        if self._has_contact:
+            pin.computeJointJacobians(self.model, self.data, terms.q)
+            pin.updateFramePlacements(self.model, self.data)
+            jac = pin.getFrameJacobian(self.model, self.data, self._contact_id, _LWA)[:3]
+            generalized -= jac.T @ fingertip_force
+        q_ddot = B * theta_ddot + dB * theta_dot * theta_dot
+        rhs = pin.rnea(self.model, self.data, terms.q, B * theta_dot, q_ddot) - generalized
+        multipliers, *_ = np.linalg.lstsq(terms.constraint_jacobian.T, rhs, rcond=None)
+        kkt_residual = float(np.linalg.norm(terms.constraint_jacobian.T @ multipliers - rhs))
+        return State(
+            terms=terms,
+            crank_velocity=float(theta_dot),
+            crank_acceleration=float(theta_ddot),
+            motor_torque=float(motor_torque),
+            friction_torque=friction,
+            passive_torque=passive,
+            passive_joint_torques=joint_torques,
+            external_torque=external,
+            fingertip_force=fingertip_force,
+            cuff_forces=-multipliers.reshape(-1, 3),
+            kkt_residual=kkt_residual,
+        )
+
+    # ------------------------------------------------------------------ energy
+    def energy(self, theta: float, theta_dot: float) -> tuple[float, float]:
+        """(kinetic ½ I_eff θ̇², potential) [J] at θ [rad], θ̇ [rad/s]."""
+        terms = self.theta_terms(theta)
+        kinetic = 0.5 * terms.effective_inertia * theta_dot * theta_dot
+        potential = float(pin.computePotentialEnergy(self.model, self.data, terms.q))
+        return kinetic, potential
+
+    def tabulate(self, theta_range: tuple[float, float] | None = None, points: int = 1025):
+        """Tabulate every θ-only term once (see :class:`~twin.tabulated.TabulatedDynamics`)."""
+        from .tabulated import TabulatedDynamics
+
+        return TabulatedDynamics(self, theta_range=theta_range, points=points)
+
+    def reset(self) -> None:
+        """Forget the warm start (the next closure starts from the reference branch)."""
+        self._last = None
+
+    @property
+    def has_contact(self) -> bool:
+        """Whether a fingertip contact model is active."""
+        return self._has_contact

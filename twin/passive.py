@@ -1,0 +1,170 @@
+"""Passive (elastic + viscous) torques of the patient's finger joints.
+
+Two forms are provided, both returning the *resisting* joint torque (positive opposes
+flexion) that enters the reduced equation as τ_pass = Σ_i B_i τ_i (paper eq. 20):
+
+* :class:`ExponentialPassive`, the paper's form τ = k (e^{α q} − 1) + d q̇;
+* :class:`DoubleExponentialPassive`, the double-exponential fits of Kuo & Deshpande type
+  (design.md §4), M(θ) = A (e^{−B(θ−E)} − 1) − C (e^{D(θ−F)} − 1). With the published
+  index-finger parameters, M > 0 below the rest angle (it pulls an extended finger into
+  flexion) and M < 0 above it, so the resisting torque is −M.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .exceptions import SpecError
+
+__all__ = ["DoubleExponentialPassive", "ExponentialPassive", "PassiveJoint"]
+
+_DEG = math.pi / 180.0
+
+
+def _check_finite(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            raise SpecError(f"{owner} {name} must be a finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ExponentialPassive:
+    """Paper eq. 20: τ = k (e^{α q} − 1) + d q̇.
+
+    Attributes:
+        joint: Human joint name (e.g. ``"mcp"``).
+        stiffness: k [N·m].
+        alpha: α [1/rad].
+        damping: d [N·m·s/rad].
+    """
+
+    joint: str
+    stiffness: float
+    alpha: float
+    damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite("passive", stiffness=self.stiffness, alpha=self.alpha, damping=self.damping)
+
+    def elastic_torque(self, angle):
+        """Resisting elastic torque [N·m] at joint angle q [rad] (scalar or array)."""
+        return self.stiffness * (np.exp(self.alpha * np.asarray(angle)) - 1.0)
+
+    def torque(self, angle, angular_velocity):
+        """Resisting torque [N·m] at q [rad], q̇ [rad/s]."""
+        return self.elastic_torque(angle) + self.damping * np.asarray(angular_velocity)
+
+    def stiffness_at(self, angle: float) -> float:
+        """dτ/dq [N·m/rad] at q [rad]."""
+        return float(self.stiffness * self.alpha * math.exp(self.alpha * angle))
+
+    def rest_angle(self) -> float:
+        """Angle of zero elastic torque [rad]."""
+        return 0.0
+
+
+@dataclass(frozen=True)
+class DoubleExponentialPassive:
+    """Double-exponential passive moment, SI parameters.
+
+    M(q) = A (e^{−B (q − E)} − 1) − C (e^{D (q − F)} − 1); resisting torque −M(q) + d q̇.
+
+    Attributes:
+        joint: Human joint name.
+        A: Extension-side amplitude [N·m].
+        B: Extension-side rate [1/rad].
+        C: Flexion-side amplitude [N·m].
+        D: Flexion-side rate [1/rad].
+        E: Extension-side offset angle [rad].
+        F: Flexion-side offset angle [rad].
+        damping: d [N·m·s/rad].
+    """
+
+    joint: str
+    A: float
+    B: float
+    C: float
+    D: float
+    E: float
+    F: float
+    damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_finite(
+            "passive",
+            A=self.A,
+            B=self.B,
+            C=self.C,
+            D=self.D,
+            E=self.E,
+            F=self.F,
+            damping=self.damping,
+        )
+
+    @classmethod
+    def from_published(
+        cls,
+        joint: str,
+        A_Nmm: float,
+        B_per_deg: float,
+        C_Nmm: float,
+        D_per_deg: float,
+        E_deg: float,
+        F_deg: float,
+        damping: float = 0.0,
+    ) -> DoubleExponentialPassive:
+        """Build from the published units (θ in degrees, moment in N·mm).
+
+        Args:
+            joint: Human joint name.
+            A_Nmm: A [N·mm].
+            B_per_deg: B [1/deg].
+            C_Nmm: C [N·mm].
+            D_per_deg: D [1/deg].
+            E_deg: E [deg].
+            F_deg: F [deg].
+            damping: d [N·m·s/rad].
+        """
+        return cls(
+            joint,
+            A=A_Nmm * 1e-3,
+            B=B_per_deg / _DEG,
+            C=C_Nmm * 1e-3,
+            D=D_per_deg / _DEG,
+            E=E_deg * _DEG,
+            F=F_deg * _DEG,
+            damping=damping,
+        )
+
+    def moment(self, angle):
+        """Published-sign passive moment M(q) [N·m] (positive pulls toward flexion)."""
+        q = np.asarray(angle)
+        return self.A * (np.exp(-self.B * (q - self.E)) - 1.0) - self.C * (
+            np.exp(self.D * (q - self.F)) - 1.0
+        )
+
+    def elastic_torque(self, angle):
+        """Resisting elastic torque −M(q) [N·m] at q [rad]."""
+        return -self.moment(angle)
+
+    def torque(self, angle, angular_velocity):
+        """Resisting torque [N·m] at q [rad], q̇ [rad/s]."""
+        return self.elastic_torque(angle) + self.damping * np.asarray(angular_velocity)
+
+    def stiffness_at(self, angle: float) -> float:
+        """dτ/dq [N·m/rad] of the resisting torque at q [rad]."""
+        return float(
+            self.A * self.B * math.exp(-self.B * (angle - self.E))
+            + self.C * self.D * math.exp(self.D * (angle - self.F))
+        )
+
+    def rest_angle(self) -> float:
+        """Angle of zero passive moment [rad] (searched in [−90°, 180°])."""
+        return float(brentq(lambda q: float(self.moment(q)), -math.pi / 2, math.pi))
+
+
+PassiveJoint = ExponentialPassive | DoubleExponentialPassive

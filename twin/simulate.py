@@ -1,0 +1,485 @@
+"""Time integration of the reduced model and the trajectory it returns.
+
+Three pipelines share one :func:`simulate` entry point:
+
+* ``mode="direct"``: classic RK4 on (θ, θ̇); every stage closes the chain (Gauss-Newton,
+  warm start + second-order predictor) and evaluates the model with the exact dB/dθ.
+* ``mode="tabulated"``: the same RK4 on the interpolated θ-only terms
+  (:class:`~twin.tabulated.TabulatedDynamics`); outputs are computed vectorised afterwards.
+* ``mode="paper"``: the seed paper's pipeline for side-by-side comparison: bounded TRF
+  closure (scipy), B by least squares, Ḃ by a backward difference in time, semi-implicit
+  Euler.
+
+When the crank would leave its reachable range (end stop), the run ends there and the
+trajectory says why in :attr:`Trajectory.termination` rather than raising.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .dynamics import ReducedDynamics
+from .exceptions import ClosureFailed, SimulationDiverged, SpecError
+from .tabulated import OutOfTable, TabulatedDynamics
+
+__all__ = ["MAX_STEPS", "Trajectory", "simulate"]
+
+#: Upper bound on the number of integration steps of one run.
+MAX_STEPS = 2_000_000
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class Trajectory:
+    """A simulated run; every array has one row per step, t = 0 included.
+
+    Attributes:
+        time: [s].
+        crank_angle: θ [rad].
+        crank_velocity: θ̇ [rad/s].
+        crank_acceleration: θ̈ [rad/s²].
+        motor_torque: τ_m [N·m].
+        q: Closed configurations (steps, nq).
+        fingertip_force: Force the fingertip exerts on the environment (steps, 3) [N].
+        cuff_forces: Force of the linkage on the finger per loop (steps, n_loops, 3) [N]
+            (NaN in ``mode="paper"``, which does not recover multipliers).
+        closure_residual: Largest loop gap per step [m].
+        joint_names: Names of the joints in q order.
+        loop_names: Names of the loops in cuff-force order.
+        human_joints: Names of the human joints.
+        mode: Pipeline that produced it.
+        dt: Step [s].
+        termination: Why the run ended early (``None`` when it ran to the end).
+    """
+
+    time: np.ndarray
+    crank_angle: np.ndarray
+    crank_velocity: np.ndarray
+    crank_acceleration: np.ndarray
+    motor_torque: np.ndarray
+    q: np.ndarray
+    fingertip_force: np.ndarray
+    cuff_forces: np.ndarray
+    closure_residual: np.ndarray
+    joint_names: list[str]
+    loop_names: list[str]
+    human_joints: list[str]
+    mode: str
+    dt: float
+    termination: str | None = None
+    _joint_columns: dict[str, int] = field(default_factory=dict, repr=False)
+
+    @property
+    def fingertip_force_norm(self) -> np.ndarray:
+        """|f_tip| per step [N]."""
+        return np.linalg.norm(self.fingertip_force, axis=1)
+
+    @property
+    def cuff_force_norms(self) -> np.ndarray:
+        """|cuff force| per step and loop (steps, n_loops) [N]."""
+        return np.linalg.norm(self.cuff_forces, axis=2)
+
+    @property
+    def joint_angles(self) -> dict[str, np.ndarray]:
+        """Angle of every joint over time [rad] (joints with nq = 1 read straight from q)."""
+        return {name: self.q[:, column] for name, column in self._joint_columns.items()}
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Flat named columns with units in the names (what CSV and JSON hold)."""
+        out: dict[str, np.ndarray] = {
+            "time_s": self.time,
+            "crank_angle_rad": self.crank_angle,
+            "crank_velocity_rad_s": self.crank_velocity,
+            "crank_acceleration_rad_s2": self.crank_acceleration,
+            "motor_torque_Nm": self.motor_torque,
+        }
+        for name in self.human_joints:
+            out[f"{name}_angle_rad"] = self.joint_angles[name]
+        out["fingertip_force_x_N"] = self.fingertip_force[:, 0]
+        out["fingertip_force_z_N"] = self.fingertip_force[:, 2]
+        out["fingertip_force_N"] = self.fingertip_force_norm
+        for index, name in enumerate(self.loop_names):
+            out[f"{name}_cuff_force_N"] = self.cuff_force_norms[:, index]
+        out["closure_residual_m"] = self.closure_residual
+        return out
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write :meth:`columns` as CSV (SI units in the header)."""
+        path = Path(path)
+        columns = self.columns()
+        with path.open("w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(columns)
+            writer.writerows(np.column_stack(list(columns.values())).tolist())
+        return path
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary: metadata plus :meth:`columns` as lists."""
+        return {
+            "mode": self.mode,
+            "dt_s": self.dt,
+            "termination": self.termination,
+            "joint_names": self.joint_names,
+            "loop_names": self.loop_names,
+            "columns": {key: value.tolist() for key, value in self.columns().items()},
+        }
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """JSON text of :meth:`to_dict`, also written to ``path`` if given."""
+        text = json.dumps(self.to_dict())
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+
+def _validate(duration: float, dt: float, theta0: float, theta_dot0: float) -> int:
+    for name, value in (
+        ("duration", duration),
+        ("dt", dt),
+        ("theta0", theta0),
+        ("theta_dot0", theta_dot0),
+    ):
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            raise SpecError(f"{name} must be a finite number, got {value!r}")
+    if duration <= 0:
+        raise SpecError(f"duration must be > 0 s, got {duration!r}")
+    if not 0 < dt <= 0.05:
+        raise SpecError(f"dt must be in (0, 0.05] s, got {dt!r}")
+    steps = round(duration / dt)
+    if steps > MAX_STEPS:
+        raise SpecError(
+            f"{steps} steps exceed the limit of {MAX_STEPS}; raise dt or shorten the run"
+        )
+    return max(steps, 1)
+
+
+def _end_stop_message(theta: float, time: float, reachable: tuple[float, float]) -> str:
+    end = "flexion" if theta > 0.5 * (reachable[0] + reachable[1]) else "extension"
+    return (
+        f"crank reached its {end} end stop (reachable range [{reachable[0]:.3f}, "
+        f"{reachable[1]:.3f}] rad) at t = {time:.3f} s"
+    )
+
+
+def simulate(
+    dynamics: ReducedDynamics | TabulatedDynamics,
+    profile: Callable[[float], float],
+    duration: float,
+    dt: float = 1e-3,
+    theta0: float = 0.0,
+    theta_dot0: float = 0.0,
+    mode: str | None = None,
+    progress: Progress | None = None,
+) -> Trajectory:
+    """Integrate the reduced model under a motor-torque profile.
+
+    Args:
+        dynamics: The direct model, or a tabulated one (implies ``mode="tabulated"``).
+        profile: Motor torque [N·m] as a function of time [s] (e.g. RampHoldRelease);
+            profiles with ``sample`` are evaluated vectorised.
+        duration: Simulated time [s].
+        dt: Step [s].
+        theta0: Initial crank angle [rad].
+        theta_dot0: Initial crank velocity [rad/s].
+        mode: ``"direct"`` (default for a direct model), ``"tabulated"`` or ``"paper"``.
+        progress: Called as ``progress(done_steps, total_steps)`` about every 1 %.
+
+    Returns:
+        The trajectory (shorter than ``duration`` if an end stop was reached).
+
+    Raises:
+        SpecError: Bad arguments.
+        ClosureFailed: ``theta0`` outside the reachable range.
+        SimulationDiverged: A non-finite state appeared.
+    """
+    steps = _validate(duration, dt, theta0, theta_dot0)
+    if isinstance(dynamics, TabulatedDynamics):
+        if mode not in (None, "tabulated"):
+            raise SpecError(f"a tabulated model only runs mode='tabulated', not {mode!r}")
+        table, mode = dynamics, "tabulated"
+    else:
+        mode = mode or "direct"
+        table = None
+    if mode == "tabulated" and table is None:
+        table = dynamics.tabulate()  # type: ignore[union-attr]
+    mechanism = (table.dynamics if table is not None else dynamics).mechanism
+    reachable = mechanism.reachable_range()
+    if not reachable[0] <= theta0 <= reachable[1]:
+        raise ClosureFailed(
+            theta0, math.nan, reachable, "initial crank angle outside the reachable range"
+        )
+    times = np.arange(steps + 1) * dt
+    if hasattr(profile, "sample"):
+        torque_full = profile.sample(times)
+        torque_half = profile.sample(times[:-1] + 0.5 * dt)
+    else:
+        torque_full = np.array([profile(float(t)) for t in times])
+        torque_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
+    if not (np.all(np.isfinite(torque_full)) and np.all(np.isfinite(torque_half))):
+        raise SpecError("the torque profile returned a non-finite value")
+    if mode == "tabulated":
+        return _run_tabulated(table, times, torque_full, torque_half, theta0, theta_dot0, progress)
+    if mode == "direct":
+        return _run_direct(dynamics, times, torque_full, torque_half, theta0, theta_dot0, progress)
+    if mode == "paper":
+        return _run_paper(dynamics, times, torque_full, theta0, theta_dot0, progress)
+    raise SpecError(f"unknown mode {mode!r}; modes: ['direct', 'tabulated', 'paper']")
+
+
+def _reporter(progress: Progress | None, total: int):
+    if progress is None:
+        return None
+    every = max(1, total // 100)
+
+    def report(done: int) -> None:
+        if done % every == 0 or done == total:
+            progress(done, total)
+
+    return report
+
+
+def _joint_columns(mechanism) -> dict[str, int]:
+    return {
+        name: mechanism.model.joints[mechanism.model.getJointId(name)].idx_q
+        for name in mechanism.joint_names
+        if mechanism.model.joints[mechanism.model.getJointId(name)].nq == 1
+    }
+
+
+def _trajectory(mechanism, mode, dt, termination, **arrays) -> Trajectory:
+    return Trajectory(
+        joint_names=list(mechanism.joint_names),
+        loop_names=list(mechanism.loop_names),
+        human_joints=list(mechanism.human_joints),
+        mode=mode,
+        dt=dt,
+        termination=termination,
+        _joint_columns=_joint_columns(mechanism),
+        **arrays,
+    )
+
+
+def _run_tabulated(table, times, torque_full, torque_half, theta, theta_dot, progress):
+    steps = len(times) - 1
+    dt = float(times[1] - times[0])
+    half = 0.5 * dt
+    accel = table._acceleration  # the bound hot-path function
+    thetas = [theta]
+    velocities = [theta_dot]
+    report = _reporter(progress, steps)
+    termination = None
+    tau_full = torque_full.tolist()
+    tau_half = torque_half.tolist()
+    try:
+        for n in range(steps):
+            tau0, tau_mid, tau1 = tau_full[n], tau_half[n], tau_full[n + 1]
+            a1 = accel(theta, theta_dot, tau0)
+            v2 = theta_dot + half * a1
+            a2 = accel(theta + half * theta_dot, v2, tau_mid)
+            v3 = theta_dot + half * a2
+            a3 = accel(theta + half * v2, v3, tau_mid)
+            v4 = theta_dot + dt * a3
+            a4 = accel(theta + dt * v3, v4, tau1)
+            theta += dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
+            theta_dot += dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+            if not (math.isfinite(theta) and math.isfinite(theta_dot)):
+                raise SimulationDiverged(times[n + 1], "non-finite crank state")
+            thetas.append(theta)
+            velocities.append(theta_dot)
+            if report is not None:
+                report(n + 1)
+    except OutOfTable as error:
+        termination = _end_stop_message(error.theta, times[len(thetas) - 1], table.theta_range)
+    count = len(thetas)
+    theta_arr = np.array(thetas)
+    if termination is None:
+        low, high = table.theta_range
+        if theta_arr[-1] < low or theta_arr[-1] > high:
+            count -= 1
+            termination = _end_stop_message(theta_arr[-1], times[count], table.theta_range)
+            theta_arr = theta_arr[:count]
+    velocity_arr = np.array(velocities[:count])
+    motor = torque_full[:count]
+    acceleration = table.acceleration_array(theta_arr, velocity_arr, motor)
+    q = table.configuration(theta_arr)
+    mechanism = table.mechanism
+    # the interpolated q is checked against Φ at ~200 evenly spaced steps (and interpolated
+    # between them); tests check every step
+    checked = np.unique(np.linspace(0, count - 1, min(count, 200)).astype(int))
+    residual = np.array([mechanism.closure_residual(q[i]) for i in checked])
+    return _trajectory(
+        mechanism,
+        "tabulated",
+        dt,
+        termination,
+        time=times[:count],
+        crank_angle=theta_arr,
+        crank_velocity=velocity_arr,
+        crank_acceleration=acceleration,
+        motor_torque=motor,
+        q=q,
+        fingertip_force=table.fingertip_force(theta_arr, velocity_arr),
+        cuff_forces=table.cuff_forces(theta_arr, velocity_arr, acceleration, motor),
+        closure_residual=np.interp(np.arange(count), checked, residual),
+    )
+
+
+def _run_direct(dyn: ReducedDynamics, times, torque_full, torque_half, theta, theta_dot, progress):
+    steps = len(times) - 1
+    dt = float(times[1] - times[0])
+    half = 0.5 * dt
+    accel = dyn.acceleration
+    dyn.reset()
+    states = [dyn.evaluate(theta, theta_dot, float(torque_full[0]))]
+    report = _reporter(progress, steps)
+    termination = None
+    for n in range(steps):
+        tau_mid, tau1 = float(torque_half[n]), float(torque_full[n + 1])
+        try:
+            a1 = states[-1].crank_acceleration
+            v2 = theta_dot + half * a1
+            a2 = accel(theta + half * theta_dot, v2, tau_mid)
+            v3 = theta_dot + half * a2
+            a3 = accel(theta + half * v2, v3, tau_mid)
+            v4 = theta_dot + dt * a3
+            a4 = accel(theta + dt * v3, v4, tau1)
+            theta_next = theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
+            theta_dot_next = theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+            if not (math.isfinite(theta_next) and math.isfinite(theta_dot_next)):
+                raise SimulationDiverged(times[n + 1], "non-finite crank state")
+            state = dyn.evaluate(theta_next, theta_dot_next, tau1)
+        except ClosureFailed as error:
+            termination = _end_stop_message(error.theta, times[n], dyn.mechanism.reachable_range())
+            break
+        theta, theta_dot = theta_next, theta_dot_next
+        states.append(state)
+        if report is not None:
+            report(n + 1)
+    return _pack_states(dyn, states, times, "direct", dt, termination)
+
+
+def _pack_states(dyn, states, times, mode, dt, termination) -> Trajectory:
+    count = len(states)
+    return _trajectory(
+        dyn.mechanism,
+        mode,
+        dt,
+        termination,
+        time=times[:count],
+        crank_angle=np.array([s.terms.theta for s in states]),
+        crank_velocity=np.array([s.crank_velocity for s in states]),
+        crank_acceleration=np.array([s.crank_acceleration for s in states]),
+        motor_torque=np.array([s.motor_torque for s in states]),
+        q=np.array([s.terms.q for s in states]),
+        fingertip_force=np.array([s.fingertip_force for s in states]),
+        cuff_forces=np.array([s.cuff_forces for s in states]),
+        closure_residual=np.array([s.closure_residual for s in states]),
+    )
+
+
+def _run_paper(dyn: ReducedDynamics, times, torque_full, theta, theta_dot, progress):
+    """The seed paper's pipeline (§VI): TRF closure, FD Ḃ in time, semi-implicit Euler."""
+    mech, model, data = dyn.mechanism, dyn.model, dyn.data
+    steps = len(times) - 1
+    dt = float(times[1] - times[0])
+    report = _reporter(progress, steps)
+    q = mech.close(theta, method="trf")
+    previous_direction = None
+    rows = []
+    termination = None
+    for n in range(steps + 1):
+        tau = float(torque_full[n])
+        try:
+            q = mech.close(theta, q, method="trf")
+        except ClosureFailed as error:
+            termination = _end_stop_message(error.theta, times[n], mech.reachable_range())
+            break
+        jac = mech.constraint_jacobian(q)
+        direction = np.zeros(model.nv)
+        direction[mech.independent_index] = 1.0
+        direction[mech.dependent_indices] = np.linalg.lstsq(
+            jac[:, mech.dependent_indices], -jac[:, mech.independent_index], rcond=None
+        )[0]
+        direction_rate = (
+            np.zeros(model.nv)
+            if previous_direction is None
+            else (direction - previous_direction) / dt
+        )
+        previous_direction = direction
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        velocity = direction * theta_dot
+        bias = pin.rnea(model, data, q, velocity, np.zeros(model.nv))
+        inertia = float(direction @ M @ direction)
+        projection = float(direction @ (M @ direction_rate * theta_dot + bias))
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        if mech.contact_frame_id is not None:
+            tip = data.oMf[mech.contact_frame_id].translation.copy()
+            lever = (
+                pin.getFrameJacobian(
+                    model, data, mech.contact_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+                )[:3]
+                @ direction
+            )
+        else:
+            tip, lever = np.zeros(3), np.zeros(3)
+        friction = float(dyn.friction.torque(float(theta_dot)))
+        passive = 0.0
+        human = mech.human_joint_indices
+        for slot, passive_model in zip(dyn._passive_slots, dyn.passive, strict=True):
+            v_index = human[slot]
+            passive += direction[v_index] * float(
+                passive_model.torque(q[dyn._human_q[slot]], direction[v_index] * theta_dot)
+            )
+        fingertip_force = np.zeros(3)
+        if dyn.has_contact:
+            depth, gradient = dyn.contact.penetration(tip)
+            rate = float(gradient @ lever) * theta_dot
+            fingertip_force = float(dyn.contact.force_magnitude(float(depth), rate)) * gradient
+        external = float(lever @ fingertip_force)
+        theta_ddot = (tau - friction - external - passive - projection) / inertia
+        rows.append(
+            (
+                times[n],
+                theta,
+                theta_dot,
+                theta_ddot,
+                tau,
+                q.copy(),
+                fingertip_force,
+                mech.closure_residual(q),
+            )
+        )
+        theta_dot = theta_dot + dt * theta_ddot
+        theta = theta + dt * theta_dot
+        if report is not None and n < steps:
+            report(n + 1)
+    count = len(rows)
+    return _trajectory(
+        mech,
+        "paper",
+        dt,
+        termination,
+        time=np.array([r[0] for r in rows]),
+        crank_angle=np.array([r[1] for r in rows]),
+        crank_velocity=np.array([r[2] for r in rows]),
+        crank_acceleration=np.array([r[3] for r in rows]),
+        motor_torque=np.array([r[4] for r in rows]),
+        q=np.array([r[5] for r in rows]),
+        fingertip_force=np.array([r[6] for r in rows]),
+        cuff_forces=np.full((count, mech.n_loops, 3), np.nan),
+        closure_residual=np.array([r[7] for r in rows]),
+    )
