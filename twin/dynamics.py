@@ -225,7 +225,7 @@ class ReducedDynamics:
         return terms
 
     # ------------------------------------------------------------------ generalized forces
-    def _load_torques(self, terms: ThetaTerms, theta_dot: float):
+    def _load_torques(self, terms: ThetaTerms, theta_dot: float, contact_active=None):
         """(τ_fric, τ_pass, per-joint τ_i, τ_ext, f_tip) at this state."""
         friction = float(self.friction.torque(float(theta_dot)))
         joint_torques = np.zeros(len(terms.human_angles))
@@ -238,7 +238,12 @@ class ReducedDynamics:
         if self._has_contact:
             depth, gradient = self.contact.penetration(terms.fingertip_position)
             depth_rate = float(gradient @ terms.fingertip_lever) * theta_dot
-            force = float(self.contact.force_magnitude(float(depth), depth_rate))
+            if contact_active is None:
+                force = float(self.contact.force_magnitude(float(depth), depth_rate))
+            elif contact_active:
+                force = self.contact.stiffness * float(depth) + self.contact.damping * depth_rate
+            else:
+                force = 0.0
             fingertip_force = force * gradient
             external = float(terms.fingertip_lever @ fingertip_force)
         else:
@@ -246,16 +251,32 @@ class ReducedDynamics:
         return friction, passive, joint_torques, external, fingertip_force
 
     def acceleration_from_terms(
-        self, terms: ThetaTerms, theta_dot: float, motor_torque: float
+        self,
+        terms: ThetaTerms,
+        theta_dot: float,
+        motor_torque: float,
+        contact_active: bool | None = None,
     ) -> float:
         """θ̈ [rad/s²] from precomputed θ-only terms (paper eq. 18)."""
-        friction, passive, _, external, _ = self._load_torques(terms, theta_dot)
+        friction, passive, _, external, _ = self._load_torques(terms, theta_dot, contact_active)
         projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
         return (motor_torque - friction - external - passive - projection) / terms.effective_inertia
 
-    def acceleration(self, theta: float, theta_dot: float, motor_torque: float) -> float:
-        """Crank acceleration θ̈ [rad/s²] at θ [rad], θ̇ [rad/s], motor torque τ_m [N·m]."""
-        return self.acceleration_from_terms(self.theta_terms(theta), theta_dot, motor_torque)
+    def acceleration(
+        self,
+        theta: float,
+        theta_dot: float,
+        motor_torque: float,
+        contact_active: bool | None = None,
+    ) -> float:
+        """Crank acceleration θ̈ [rad/s²] at θ [rad], θ̇ [rad/s], motor torque τ_m [N·m].
+
+        ``contact_active`` forces the contact regime (used by the integrator on either side
+        of a contact event); ``None`` decides from the state.
+        """
+        return self.acceleration_from_terms(
+            self.theta_terms(theta), theta_dot, motor_torque, contact_active
+        )
 
     def evaluate(self, theta: float, theta_dot: float, motor_torque: float) -> State:
         """Everything at one state, cuff forces (loop multipliers) included."""
@@ -297,6 +318,17 @@ class ReducedDynamics:
             cuff_forces=-multipliers.reshape(-1, 3),
             kkt_residual=kkt_residual,
         )
+
+    def contact_gap(self, theta: float, theta_dot: float) -> float:
+        """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""
+        if not self._has_contact:
+            return -1.0
+        terms = self.theta_terms(theta)
+        depth, gradient = self.contact.penetration(terms.fingertip_position)
+        rate = float(gradient @ terms.fingertip_lever) * theta_dot
+        if self.contact.stiffness <= 0.0:
+            return float(depth)
+        return float(min(depth, depth + self.contact.damping / self.contact.stiffness * rate))
 
     # ------------------------------------------------------------------ energy
     def energy(self, theta: float, theta_dot: float) -> tuple[float, float]:

@@ -28,6 +28,7 @@ import pinocchio as pin
 
 from .dynamics import ReducedDynamics
 from .exceptions import ClosureFailed, SimulationDiverged, SpecError
+from .integrator import integrate_rk4
 from .tabulated import OutOfTable, TabulatedDynamics
 
 __all__ = ["MAX_STEPS", "Trajectory", "simulate"]
@@ -229,12 +230,19 @@ def simulate(
         torque_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
     if not (np.all(np.isfinite(torque_full)) and np.all(np.isfinite(torque_half))):
         raise SpecError("the torque profile returned a non-finite value")
-    if mode == "tabulated":
-        return _run_tabulated(table, times, torque_full, torque_half, theta0, theta_dot0, progress)
-    if mode == "direct":
-        return _run_direct(dynamics, times, torque_full, torque_half, theta0, theta_dot0, progress)
-    if mode == "paper":
-        return _run_paper(dynamics, times, torque_full, theta0, theta_dot0, progress)
+    try:
+        if mode == "tabulated":
+            return _run_tabulated(
+                table, profile, times, torque_full, torque_half, theta0, theta_dot0, progress
+            )
+        if mode == "direct":
+            return _run_direct(
+                dynamics, profile, times, torque_full, torque_half, theta0, theta_dot0, progress
+            )
+        if mode == "paper":
+            return _run_paper(dynamics, times, torque_full, theta0, theta_dot0, progress)
+    except FloatingPointError as error:
+        raise SimulationDiverged(float("nan"), str(error)) from error
     raise SpecError(f"unknown mode {mode!r}; modes: ['direct', 'tabulated', 'paper']")
 
 
@@ -271,46 +279,40 @@ def _trajectory(mechanism, mode, dt, termination, **arrays) -> Trajectory:
     )
 
 
-def _run_tabulated(table, times, torque_full, torque_half, theta, theta_dot, progress):
+def _breakpoints(profile) -> list[float]:
+    return list(profile.breakpoints()) if hasattr(profile, "breakpoints") else []
+
+
+def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta_dot, progress):
     steps = len(times) - 1
     dt = float(times[1] - times[0])
-    half = 0.5 * dt
     accel = table._acceleration  # the bound hot-path function
-    thetas = [theta]
-    velocities = [theta_dot]
-    report = _reporter(progress, steps)
+
+    def first_stage(th: float, thd: float, tau: float) -> tuple[float, None]:
+        return accel(th, thd, tau), None
+
+    result = integrate_rk4(
+        accel,
+        first_stage,
+        profile,
+        times,
+        torque_full,
+        torque_half,
+        theta,
+        theta_dot,
+        _breakpoints(profile),
+        table.contact_gap if table.dynamics.has_contact else None,
+        (OutOfTable,),
+        _reporter(progress, steps),
+    )
     termination = None
-    tau_full = torque_full.tolist()
-    tau_half = torque_half.tolist()
-    try:
-        for n in range(steps):
-            tau0, tau_mid, tau1 = tau_full[n], tau_half[n], tau_full[n + 1]
-            a1 = accel(theta, theta_dot, tau0)
-            v2 = theta_dot + half * a1
-            a2 = accel(theta + half * theta_dot, v2, tau_mid)
-            v3 = theta_dot + half * a2
-            a3 = accel(theta + half * v2, v3, tau_mid)
-            v4 = theta_dot + dt * a3
-            a4 = accel(theta + dt * v3, v4, tau1)
-            theta += dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
-            theta_dot += dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            if not (math.isfinite(theta) and math.isfinite(theta_dot)):
-                raise SimulationDiverged(times[n + 1], "non-finite crank state")
-            thetas.append(theta)
-            velocities.append(theta_dot)
-            if report is not None:
-                report(n + 1)
-    except OutOfTable as error:
-        termination = _end_stop_message(error.theta, times[len(thetas) - 1], table.theta_range)
-    count = len(thetas)
-    theta_arr = np.array(thetas)
-    if termination is None:
-        low, high = table.theta_range
-        if theta_arr[-1] < low or theta_arr[-1] > high:
-            count -= 1
-            termination = _end_stop_message(theta_arr[-1], times[count], table.theta_range)
-            theta_arr = theta_arr[:count]
-    velocity_arr = np.array(velocities[:count])
+    if result.stopped_by is not None:
+        termination = _end_stop_message(
+            result.stopped_by.theta, times[len(result.crank_angle) - 1], table.theta_range
+        )
+    count = len(result.crank_angle)
+    theta_arr = np.array(result.crank_angle)
+    velocity_arr = np.array(result.crank_velocity)
     motor = torque_full[:count]
     acceleration = table.acceleration_array(theta_arr, velocity_arr, motor)
     q = table.configuration(theta_arr)
@@ -336,38 +338,40 @@ def _run_tabulated(table, times, torque_full, torque_half, theta, theta_dot, pro
     )
 
 
-def _run_direct(dyn: ReducedDynamics, times, torque_full, torque_half, theta, theta_dot, progress):
+def _run_direct(
+    dyn: ReducedDynamics, profile, times, torque_full, torque_half, theta, theta_dot, progress
+):
     steps = len(times) - 1
-    dt = float(times[1] - times[0])
-    half = 0.5 * dt
-    accel = dyn.acceleration
     dyn.reset()
-    states = [dyn.evaluate(theta, theta_dot, float(torque_full[0]))]
-    report = _reporter(progress, steps)
+
+    def first_stage(th: float, thd: float, tau: float):
+        state = dyn.evaluate(th, thd, tau)
+        return state.crank_acceleration, state
+
+    result = integrate_rk4(
+        dyn.acceleration,
+        first_stage,
+        profile,
+        times,
+        torque_full,
+        torque_half,
+        theta,
+        theta_dot,
+        _breakpoints(profile),
+        dyn.contact_gap if dyn.has_contact else None,
+        (ClosureFailed,),
+        _reporter(progress, steps),
+    )
     termination = None
-    for n in range(steps):
-        tau_mid, tau1 = float(torque_half[n]), float(torque_full[n + 1])
-        try:
-            a1 = states[-1].crank_acceleration
-            v2 = theta_dot + half * a1
-            a2 = accel(theta + half * theta_dot, v2, tau_mid)
-            v3 = theta_dot + half * a2
-            a3 = accel(theta + half * v2, v3, tau_mid)
-            v4 = theta_dot + dt * a3
-            a4 = accel(theta + dt * v3, v4, tau1)
-            theta_next = theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
-            theta_dot_next = theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            if not (math.isfinite(theta_next) and math.isfinite(theta_dot_next)):
-                raise SimulationDiverged(times[n + 1], "non-finite crank state")
-            state = dyn.evaluate(theta_next, theta_dot_next, tau1)
-        except ClosureFailed as error:
-            termination = _end_stop_message(error.theta, times[n], dyn.mechanism.reachable_range())
-            break
-        theta, theta_dot = theta_next, theta_dot_next
-        states.append(state)
-        if report is not None:
-            report(n + 1)
-    return _pack_states(dyn, states, times, "direct", dt, termination)
+    if result.stopped_by is not None:
+        termination = _end_stop_message(
+            result.stopped_by.theta,
+            times[len(result.crank_angle) - 1],
+            dyn.mechanism.reachable_range(),
+        )
+    return _pack_states(
+        dyn, result.payloads, times, "direct", float(times[1] - times[0]), termination
+    )
 
 
 def _pack_states(dyn, states, times, mode, dt, termination) -> Trajectory:

@@ -163,7 +163,9 @@ class TabulatedDynamics:
         tanh = math.tanh
         theta_range = self.theta_range
 
-        def acceleration(theta: float, theta_dot: float, motor_torque: float) -> float:
+        def acceleration(
+            theta: float, theta_dot: float, motor_torque: float, contact_active: bool | None = None
+        ) -> float:
             index = int((theta - low) * inverse_step)
             if index < 0 or index > last:
                 if not low - 1e-12 <= theta <= high + 1e-12:
@@ -181,24 +183,48 @@ class TabulatedDynamics:
                 + s * (c[13] + s * (c[14] + s * c[15]))
                 + (c[16] + s * (c[17] + s * (c[18] + s * c[19]))) * theta_dot
             )
-            if with_contact:
+            if with_contact and contact_active is not False:
                 depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
-                if depth > 0.0:
+                if depth > 0.0 or contact_active:
                     slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
                     force = stiffness * depth + damping_c * slope * theta_dot
-                    if force > 0.0:
+                    if force > 0.0 or contact_active:
                         load += force * slope
             return (motor_torque - load) / (c[0] + s * (c[1] + s * (c[2] + s * c[3])))
 
         return acceleration
 
-    def acceleration(self, theta: float, theta_dot: float, motor_torque: float) -> float:
+    def contact_gap(self, theta: float, theta_dot: float) -> float:
+        """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""
+        if self._rhs_channels <= 5:
+            return -1.0
+        low = self.theta_range[0]
+        index = min(max(int((theta - low) / self._step), 0), len(self._rhs_table) - 1)
+        s = theta - (low + index * self._step)
+        c = self._rhs_table[index]
+        depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
+        slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
+        contact = self.dynamics.contact
+        if contact.stiffness <= 0.0:
+            return depth
+        return min(depth, depth + contact.damping / contact.stiffness * slope * theta_dot)
+
+    def acceleration(
+        self,
+        theta: float,
+        theta_dot: float,
+        motor_torque: float,
+        contact_active: bool | None = None,
+    ) -> float:
         """Crank acceleration θ̈ [rad/s²] at θ [rad], θ̇ [rad/s], τ_m [N·m] (interpolated).
+
+        ``contact_active`` forces the contact regime (the integrator does so on either side
+        of a contact event); ``None`` decides from the state.
 
         Raises:
             OutOfTable: θ outside the tabulated range.
         """
-        return self._acceleration(theta, theta_dot, motor_torque)
+        return self._acceleration(theta, theta_dot, motor_torque, contact_active)
 
     # ------------------------------------------------------------------ vectorised outputs
     def rhs_channels(self, theta: np.ndarray) -> np.ndarray:

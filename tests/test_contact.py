@@ -1,0 +1,55 @@
+"""Fingertip contact models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from twin import ElasticObject, FreeMotion, IsometricHold, ReducedDynamics, SpecError
+
+
+def test_elastic_object_depth_and_normal():
+    obj = ElasticObject(center=(0.1, 0.0), radius=0.02, stiffness=1000.0, damping=0.0)
+    depth, gradient = obj.penetration(np.array([0.085, 0.0, 0.0]))
+    assert float(depth) == pytest.approx(0.005)
+    assert np.allclose(gradient, [1.0, 0.0, 0.0])  # the fingertip pushes the object away (+x)
+    assert float(obj.force_magnitude(depth, 0.0)) == pytest.approx(5.0)
+    assert float(obj.force_magnitude(-0.001, -1.0)) == 0.0
+    # damping can reduce, never reverse, the force (no sticking)
+    damped = ElasticObject(center=(0.1, 0.0), radius=0.02, stiffness=1000.0, damping=1.0)
+    assert float(damped.force_magnitude(0.001, -10.0)) == 0.0
+    assert float(damped.force_magnitude(0.001, 1.0)) == pytest.approx(2.0)
+
+
+def test_touching_at_puts_the_surface_at_the_fingertip(nominal_mechanism):
+    obj = ElasticObject.touching_at(nominal_mechanism, 1.0, radius=0.015, stiffness=2000.0)
+    q = nominal_mechanism.close(1.0)
+    tip = nominal_mechanism.frame_position(q, "fingertip")
+    depth, _ = obj.penetration(tip)
+    assert abs(float(depth)) < 1e-12
+
+
+def test_isometric_hold_stops_the_finger_near_its_angle(nominal_mechanism):
+    dyn = ReducedDynamics(
+        nominal_mechanism, contact=IsometricHold(0.8, stiffness=20000.0, damping=20.0)
+    )
+    from twin import RampHoldRelease, simulate
+
+    run = simulate(dyn.tabulate(), RampHoldRelease(0.3, 0.3, 0.5, 0.2), duration=1.0)
+    hold = run.time > 0.5
+    assert run.crank_angle.max() < 0.8 + 0.05
+    assert run.fingertip_force_norm[hold & (run.time < 0.8)].min() > 1.0
+
+
+def test_free_motion_never_touches():
+    depth, gradient = FreeMotion().penetration(np.zeros((4, 3)))
+    assert np.all(depth < 0) and not gradient.any()
+
+
+def test_bad_contact_parameters_are_refused():
+    with pytest.raises(SpecError, match="radius"):
+        ElasticObject(radius=0.0)
+    with pytest.raises(SpecError, match="stiffness"):
+        IsometricHold(0.5, stiffness=-1.0)
+    with pytest.raises(SpecError, match="bound"):
+        IsometricHold(0.5).penetration(np.zeros(3))
