@@ -47,6 +47,10 @@ class ContactModel:
 
     def force_magnitude(self, depth, depth_rate):
         """Normal force F [N] from depth δ [m] and its rate δ̇ [m/s] (scalar or arrays)."""
+        if isinstance(depth, float) and isinstance(depth_rate, float):
+            if depth <= 0.0:
+                return 0.0
+            return max(self.stiffness * depth + self.damping * depth_rate, 0.0)
         depth = np.asarray(depth, dtype=float)
         force = self.stiffness * depth + self.damping * np.asarray(depth_rate, dtype=float)
         return np.where(depth > 0.0, np.maximum(force, 0.0), 0.0)
@@ -101,6 +105,11 @@ class ElasticObject(ContactModel):
         return cls((float(center[0]), float(center[2])), radius, stiffness, damping)
 
     def penetration(self, position):
+        if isinstance(position, np.ndarray) and position.shape == (3,):  # scalar fast path
+            dx, dz = position[0] - self.center[0], position[2] - self.center[1]
+            distance = math.hypot(dx, dz)
+            scale = -1.0 / max(distance, 1e-12)
+            return self.radius - distance, np.array([dx * scale, 0.0, dz * scale])
         position = np.asarray(position, dtype=float)
         offset = np.stack(
             [

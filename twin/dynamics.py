@@ -181,6 +181,8 @@ class ReducedDynamics:
         """
         mech, model, data = self.mechanism, self.model, self.data
         theta = float(theta)
+        if q_guess is None and self._last is not None and self._last.theta == theta:
+            return self._last  # same crank angle again (e.g. output state after a stage)
         if q_guess is None and self._last is not None:
             step = theta - self._last.theta
             if abs(step) <= _PREDICTOR_REACH:

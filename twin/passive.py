@@ -142,6 +142,10 @@ class DoubleExponentialPassive:
 
     def moment(self, angle):
         """Published-sign passive moment M(q) [N·m] (positive pulls toward flexion)."""
+        if isinstance(angle, float):
+            return self.A * (math.exp(-self.B * (angle - self.E)) - 1.0) - self.C * (
+                math.exp(self.D * (angle - self.F)) - 1.0
+            )
         q = np.asarray(angle)
         return self.A * (np.exp(-self.B * (q - self.E)) - 1.0) - self.C * (
             np.exp(self.D * (q - self.F)) - 1.0
@@ -153,6 +157,8 @@ class DoubleExponentialPassive:
 
     def torque(self, angle, angular_velocity):
         """Resisting torque [N·m] at q [rad], q̇ [rad/s]."""
+        if isinstance(angle, float) and isinstance(angular_velocity, float):
+            return -self.moment(angle) + self.damping * angular_velocity
         return self.elastic_torque(angle) + self.damping * np.asarray(angular_velocity)
 
     def stiffness_at(self, angle: float) -> float:

@@ -1,0 +1,248 @@
+"""Benchmarks of the twin against the seed paper's pipeline, side by side in one run.
+
+Prints (as Markdown tables):
+1. the paper's Fig. 6: mean wall time per step and its per-section breakdown, for our
+   direct pipeline, our tabulated pipeline and the paper's (``mode="paper"``: bounded TRF
+   closure, least-squares B, finite-difference Ḃ, semi-implicit Euler), with ratios;
+2. the paper's Δt sweep {0.1, 0.5, 1, 2} ms: θ error against a converged reference;
+3. the tabulated twin: table build time and a 10 s plan at 1 kHz.
+
+Run: ``.venv/bin/python bench/bench_twin.py`` (about two minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from twin import (
+    CrankFriction,
+    DoubleExponentialPassive,
+    ElasticObject,
+    Mechanism,
+    ProfileSequence,
+    RampHoldRelease,
+    ReducedDynamics,
+    simulate,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+PROFILE = RampHoldRelease(peak_torque=0.3, ramp_up=0.5, hold=1.5, ramp_down=0.5)
+DURATION = 3.0
+
+
+def scenario() -> ReducedDynamics:
+    """The paper's excitation: ramp–hold–release into an elastic object, passive finger."""
+    mech = Mechanism.from_urdf(REPO / "urdf" / "exo_finger.urdf")
+    return ReducedDynamics(
+        mech,
+        friction=CrankFriction(viscous=1e-3),
+        passive=[
+            DoubleExponentialPassive.from_published(
+                "mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68, 5e-3
+            ),
+            DoubleExponentialPassive.from_published(
+                "pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31, 5e-3
+            ),
+        ],
+        contact=ElasticObject.touching_at(mech, 1.0, radius=0.02, stiffness=2500.0, damping=2.0),
+    )
+
+
+def per_call(function: Callable[[int], object], count: int, repeat: int = 3) -> float:
+    """Best-of-``repeat`` mean wall time of ``function(i)`` over ``count`` calls [s]."""
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for i in range(count):
+            function(i)
+        best = min(best, (time.perf_counter() - start) / count)
+    return best
+
+
+def wall_per_step(run: Callable[[], object], steps: int, repeat: int = 3) -> float:
+    return min(_timed(run) for _ in range(repeat)) / steps
+
+
+def _timed(run: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    run()
+    return time.perf_counter() - start
+
+
+def breakdown(dyn: ReducedDynamics) -> list[tuple[str, float, float]]:
+    """Per-section mean cost per step [s] of ours (4 RK4 stages) and the paper's (1 stage)."""
+    mech, model, data = dyn.mechanism, dyn.model, dyn.data
+    reference = simulate(dyn.tabulate(), PROFILE, DURATION, 1e-3)
+    thetas = reference.crank_angle
+    configurations = reference.q
+    n = len(thetas) - 1
+    rows = []
+
+    # closure: ours from the second-order predictor, the paper's TRF warm-started
+    directions = [mech.motion_direction(q) for q in configurations]
+    derivatives = [
+        mech.motion_direction_derivative(q, B)
+        for q, B in zip(configurations, directions, strict=True)
+    ]
+
+    def ours_closure(i: int) -> None:
+        step = thetas[i + 1] - thetas[i]
+        guess = pin.integrate(
+            model, configurations[i], step * (directions[i] + 0.5 * step * derivatives[i])
+        )
+        mech._newton(thetas[i + 1], guess, 1e-10)
+
+    def paper_closure(i: int) -> None:
+        mech.close(thetas[i + 1], configurations[i], method="trf")
+
+    jacobians = [mech.constraint_jacobian(q) for q in configurations]
+
+    def ours_direction(i: int) -> None:
+        mech.motion_direction(configurations[i], jacobians[i])
+
+    def paper_direction(i: int) -> None:
+        jac = mech.constraint_jacobian(configurations[i])
+        np.linalg.lstsq(jac[:, mech.dependent_indices], -jac[:, mech.independent_index], rcond=None)
+
+    def ours_derivative(i: int) -> None:
+        mech.motion_direction_derivative(configurations[i], directions[i], jacobians[i])
+
+    def paper_derivative(i: int) -> None:
+        (directions[i + 1] - directions[i]) / 1e-3
+
+    def rigid_body(i: int) -> None:
+        q, B = configurations[i], directions[i]
+        pin.crba(model, data, q)
+        pin.rnea(model, data, q, B, derivatives[i])
+        pin.computeGeneralizedGravity(model, data, q)
+
+    sample = min(n, 1500)
+    stages = 4  # classic RK4
+    for name, ours, paper in (
+        ("loop closure Φ(q)=0", ours_closure, paper_closure),
+        ("B(q) (least squares)", ours_direction, paper_direction),
+        ("Ḃ: exact dB/dθ vs finite difference", ours_derivative, paper_derivative),
+        ("CRBA + RNEA + gravity", rigid_body, rigid_body),
+    ):
+        rows.append(
+            (
+                name,
+                stages * per_call(ours, sample),
+                per_call(paper, min(sample, 400) if paper is paper_closure else sample),
+            )
+        )
+    return rows
+
+
+def rms_relative(run, reference, stride: int) -> float:
+    ref = reference.crank_angle[::stride][: len(run.crank_angle)]
+    return float(np.sqrt(np.mean((run.crank_angle - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--quick", action="store_true", help="skip the slow Δt = 0.1 ms direct/paper runs"
+    )
+    args = parser.parse_args()
+    dyn = scenario()
+    table = dyn.tabulate()
+    steps = int(DURATION / 1e-3)
+    print(
+        f"# exotwin twin benchmark — {platform.processor() or platform.machine()}, Python {platform.python_version()}, Pinocchio {pin.__version__}"
+    )
+    print(
+        f"scenario: ramp–hold–release {PROFILE.peak_torque} N·m ({PROFILE.ramp_up}/{PROFILE.hold}/{PROFILE.ramp_down} s) into an elastic object (2.5 N/mm), healthy passive MCP/PIP, {DURATION} s at Δt = 1 ms\n"
+    )
+
+    # 1. per-step cost (Fig. 6)
+    paper_step = wall_per_step(
+        lambda: simulate(dyn, PROFILE, DURATION, 1e-3, mode="paper"), steps, repeat=1
+    )
+    direct_step = wall_per_step(
+        lambda: simulate(dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=2
+    )
+    tabulated_step = wall_per_step(
+        lambda: simulate(table, PROFILE, DURATION, 1e-3), steps, repeat=5
+    )
+    paper_run = simulate(dyn, PROFILE, DURATION, 1e-3, mode="paper")
+    direct_run = simulate(dyn, PROFILE, DURATION, 1e-3, mode="direct")
+    print("## Mean wall time per step (paper Fig. 6), Δt = 1 ms\n")
+    print("| pipeline | per step | vs paper | max closure residual |")
+    print("|---|---:|---:|---:|")
+    print(
+        f"| paper (TRF closure, FD Ḃ, semi-implicit Euler) | {paper_step * 1e6:8.1f} µs | 1.0× | {paper_run.closure_residual.max():.1e} m |"
+    )
+    print(
+        f"| ours, direct (Gauss-Newton, exact Ḃ, RK4 = 4 closures/step) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+    )
+    tab_residual = max(
+        dyn.mechanism.closure_residual(q) for q in simulate(table, PROFILE, DURATION, 1e-3).q
+    )
+    print(
+        f"| ours, tabulated (RK4 on interpolated θ-terms) | {tabulated_step * 1e6:8.1f} µs | {paper_step / tabulated_step:.0f}× | {tab_residual:.1e} m |"
+    )
+    print()
+    print("### Per-section breakdown (mean per step)\n")
+    print("| section | ours direct (×4 stages) | paper (×1) |")
+    print("|---|---:|---:|")
+    for name, ours, paper in breakdown(dyn):
+        print(f"| {name} | {ours * 1e6:8.1f} µs | {paper * 1e6:8.1f} µs |")
+    print()
+
+    # 2. Δt sweep
+    reference = simulate(table, PROFILE, DURATION, 1e-5)
+    dts = [1e-4, 5e-4, 1e-3, 2e-3]
+    print(
+        "## Δt sweep: relative RMS error of θ against a converged reference (tabulated RK4, Δt = 0.01 ms)\n"
+    )
+    print("| Δt | ours, tabulated | ours, direct | paper pipeline | paper vs its own 0.1 ms |")
+    print("|---:|---:|---:|---:|---:|")
+    paper_runs = {}
+    for dt in dts:
+        stride = round(dt / 1e-5)
+        tab_error = rms_relative(simulate(table, PROFILE, DURATION, dt), reference, stride)
+        if args.quick and dt < 5e-4:
+            direct_error, paper_runs[dt] = float("nan"), None
+        else:
+            direct_error = rms_relative(simulate(dyn, PROFILE, DURATION, dt), reference, stride)
+            paper_runs[dt] = simulate(dyn, PROFILE, DURATION, dt, mode="paper")
+        paper_error = (
+            rms_relative(paper_runs[dt], reference, stride)
+            if paper_runs[dt] is not None
+            else float("nan")
+        )
+        own = paper_runs.get(1e-4)
+        own_error = (
+            rms_relative(paper_runs[dt], own, round(dt / 1e-4))
+            if own is not None and paper_runs[dt] is not None and dt > 1e-4
+            else float("nan")
+        )
+        print(
+            f"| {dt * 1e3:.1f} ms | {tab_error * 100:.2e} % | {direct_error * 100:.2e} % | {paper_error * 100:.2e} % | {own_error * 100:.2e} % |"
+        )
+    print()
+
+    # 3. tabulated planning speed
+    build = min(_timed(lambda: dyn.tabulate()) for _ in range(2))
+    plan = ProfileSequence([RampHoldRelease(0.3, 0.5, 1.5, 0.5, rest=0.5)], repetitions=4)
+    times = [_timed(lambda: simulate(table, plan, 10.0, 1e-3)) for _ in range(7)]
+    print("## Tabulated twin (design.md §3)\n")
+    print("| what | wall time |")
+    print("|---|---:|")
+    print(f"| build the table (1025 crank angles) | {build * 1e3:.0f} ms |")
+    print(
+        f"| 10 s plan at 1 kHz (10 001 steps, all outputs) | median {statistics.median(times) * 1e3:.0f} ms, best {min(times) * 1e3:.0f} ms |"
+    )
+
+
+if __name__ == "__main__":
+    main()
