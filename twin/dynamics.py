@@ -305,7 +305,7 @@ class ReducedDynamics:
             generalized -= jac.T @ fingertip_force
         q_ddot = B * theta_ddot + dB * theta_dot * theta_dot
         rhs = pin.rnea(self.model, self.data, terms.q, B * theta_dot, q_ddot) - generalized
-        multipliers, *_ = np.linalg.lstsq(terms.constraint_jacobian.T, rhs, rcond=None)
+        multipliers = self.mechanism.loop_multipliers(terms.constraint_jacobian, rhs)
         kkt_residual = float(np.linalg.norm(terms.constraint_jacobian.T @ multipliers - rhs))
         return State(
             terms=terms,

@@ -112,6 +112,7 @@ class Mechanism:
             and model.upperPositionLimit[j.idx_q] > model.lowerPositionLimit[j.idx_q]
         ]
         self.n_loops = len(self._pairs)
+        self._zero_velocity = np.zeros(model.nv)
         self._sweep: tuple[np.ndarray, np.ndarray] | None = None
         self._reachable: tuple[float, float] | None = None
 
@@ -385,15 +386,47 @@ class Mechanism:
         direction[self.dependent_indices] = self._solve_dependent(jac, -jac[:, self._theta_v])
         return direction
 
+    def constraint_drift(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Ȧ(q, v) v: the loop gaps' second time derivative at zero joint acceleration.
+
+        Computed as the difference of the frames' classical accelerations with q̈ = 0, which
+        is exactly J̇ v per frame (cheaper than forming Ȧ), (3·n_loops,) [m/s²].
+        """
+        model, data = self.model, self.data
+        pin.forwardKinematics(model, data, q, v, self._zero_velocity)
+        drift = np.empty(3 * self.n_loops)
+        for i, (a, b) in enumerate(self._pairs):
+            drift[3 * i : 3 * i + 3] = (
+                pin.getFrameClassicalAcceleration(model, data, a, _LWA).linear
+                - pin.getFrameClassicalAcceleration(model, data, b, _LWA).linear
+            )
+        return drift
+
     def motion_direction_derivative(
         self, q: np.ndarray, direction: np.ndarray, jacobian: np.ndarray | None = None
     ) -> np.ndarray:
         """dB/dθ from A (dB/dθ) = −Ȧ(q, B) B (exact; no finite difference), (nv,) [1/rad]."""
         jac = self.constraint_jacobian(q) if jacobian is None else jacobian
-        jac_dot = self.constraint_jacobian_time_variation(q, direction)
         derivative = np.zeros(self.model.nv)
-        derivative[self.dependent_indices] = self._solve_dependent(jac, -jac_dot @ direction)
+        derivative[self.dependent_indices] = self._solve_dependent(
+            jac, -self.constraint_drift(q, direction)
+        )
         return derivative
+
+    def loop_multipliers(self, jacobian: np.ndarray, generalized_force: np.ndarray) -> np.ndarray:
+        """Minimum-norm λ with Aᵀ λ = f, for f in the range of Aᵀ (i.e. Bᵀ f = 0).
+
+        Only the dependent rows are solved, A_depᵀ λ = f_dep, as λ = A_dep N⁻¹ f_dep with
+        the same normal matrix N = A_depᵀ A_dep as the closure; the crank row then holds
+        because Bᵀ f = 0. (3·n_loops,).
+        """
+        jac_dep = jacobian[:, self.dependent_indices]
+        factor, info = lapack.dpotrf(jac_dep.T @ jac_dep)
+        if info == 0:
+            solution, info = lapack.dpotrs(factor, generalized_force[self.dependent_indices])
+            if info == 0:
+                return jac_dep @ solution
+        return np.linalg.lstsq(jacobian.T, generalized_force, rcond=None)[0]
 
     def kinematics(self, theta: float, q_guess: np.ndarray | None = None) -> Kinematics:
         """Close the chain at θ and return q, A, B and dB/dθ together (one closure)."""
