@@ -15,9 +15,10 @@ from collections.abc import Sequence
 __all__ = ["build_parser", "main"]
 
 _COMMAND_MODULES: tuple[str, ...] = (
-    "twin.cli",
+    "app.cli_simulate",
     "app.cli_patients",
     "app.cli_ros",
+    "app.cli_serve",
 )
 
 

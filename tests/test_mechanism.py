@@ -131,3 +131,18 @@ def test_joint_angles_are_named(nominal_mechanism):
     angles = nominal_mechanism.joint_angles(nominal_mechanism.close(1.0))
     assert list(angles) == nominal_mechanism.joint_names
     assert 0.5 < angles["mcp"] < 1.2 and angles["crank"] == 1.0
+
+
+def test_warm_start_from_the_range_end_stays_on_the_branch():
+    from twin import DeviceGeometry
+
+    # a small hand whose range ends near a dead point of the linkage (cond(A_red) → ∞)
+    small = DeviceGeometry.nominal().fitted(0.265 * 0.165, 0.143 * 0.165, 0.097 * 0.165)
+    mech = Mechanism.from_device(small)
+    low, high = mech.reachable_range()
+    assert low > -0.45  # the dead point ends the range before the crank stop
+    q_end = mech.close(low)
+    assert np.linalg.cond(mech.constraint_jacobian(q_end)[:, mech.dependent_indices]) <= 1e3
+    for target in (low + 0.057, 0.3, high):
+        q = mech.close(target, q_end)
+        assert np.abs(q - mech.close(target)).max() < 1e-9

@@ -22,10 +22,13 @@ from scipy.linalg import lapack
 from .exceptions import ClosureFailed, FrameNotFound, JointNotFound, SpecError
 from .spec import ClosureSpec
 
-__all__ = ["CLOSURE_TOLERANCE", "Kinematics", "Mechanism"]
+__all__ = ["CLOSURE_TOLERANCE", "MAX_CONDITION", "Kinematics", "Mechanism"]
 
 #: Acceptance threshold on the largest loop gap ‖p_a − p_b‖ [m].
 CLOSURE_TOLERANCE = 1e-10
+#: Largest cond(A_red) inside the reachable range: beyond it the chain is close to a dead
+#: point (B and the transmitted forces blow up), so the range ends there.
+MAX_CONDITION = 1e3
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _SWEEP_STEP = 0.02  # rad, continuation step of the reachable-range sweep
@@ -368,7 +371,7 @@ class Mechanism:
         if q_guess is None:
             q_guess = self._branch_guess(theta)
         if method == "newton":
-            q, residual, _ = self._newton(theta, q_guess, tolerance)
+            q, residual = self._continue_from(theta, np.asarray(q_guess, dtype=float), tolerance)
         elif method == "trf":
             q, residual = self._trf(theta, q_guess)
             if residual > max(tolerance, 1e-5):
@@ -377,6 +380,28 @@ class Mechanism:
             raise ValueError(f"unknown closure method {method!r}; methods: ['newton', 'trf']")
         self._check_limits(theta, q, residual)
         return q
+
+    def _continue_from(
+        self, theta: float, q_guess: np.ndarray, tolerance: float
+    ) -> tuple[np.ndarray, float]:
+        """Newton from a guess, by continuation along B when the guess is far in θ.
+
+        A plain Newton solve from a configuration several hundredths of a radian away can
+        converge to another assembly branch; stepping at most one sweep step at a time with
+        the tangent predictor q + B Δθ keeps the guess's branch.
+        """
+        start = self.crank_angle(q_guess)
+        span = theta - start
+        steps = max(1, math.ceil(abs(span) / _SWEEP_STEP - 1e-9))
+        q = q_guess
+        residual = math.inf
+        for k in range(1, steps + 1):
+            target = start + span * k / steps
+            if steps > 1 or abs(span) > 1e-12:
+                tangent = self.motion_direction(q) * (span / steps)
+                q = pin.integrate(self.model, q, tangent)
+            q, residual, _ = self._newton(target, q, tolerance)
+        return q, residual
 
     def motion_direction(self, q: np.ndarray, jacobian: np.ndarray | None = None) -> np.ndarray:
         """B(q) = dq/dθ: the admissible velocity direction with A B = 0 and B_θ = 1, (nv,)."""
@@ -463,38 +488,43 @@ class Mechanism:
         return list(self._pairs)
 
     # ------------------------------------------------------------------ reachable range
+    def _admissible(self, theta: float, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closed, within limits and well conditioned at θ, or :class:`ClosureFailed`."""
+        q, residual, jac = self._newton(theta, guess, CLOSURE_TOLERANCE, 20)
+        self._check_limits(theta, q, residual)
+        condition = np.linalg.cond(jac[:, self.dependent_indices])
+        if not condition <= MAX_CONDITION:
+            raise ClosureFailed(
+                theta,
+                residual,
+                None,
+                f"near a singular configuration (cond(A_red) = {condition:.3g})",
+            )
+        return q, jac
+
     def _sweep_direction(self, q0: np.ndarray, theta0: float, sign: float, limit: float):
         thetas, configurations = [], []
         theta, q = theta0, q0
-        previous_direction = None
+        direction = self.motion_direction(q0)
         while abs(theta - theta0) < limit:
             target = theta + sign * _SWEEP_STEP
             try:
-                guess = (
-                    q
-                    if previous_direction is None
-                    else pin.integrate(self.model, q, sign * _SWEEP_STEP * previous_direction)
-                )
-                q_next, residual, jac = self._newton(target, guess, CLOSURE_TOLERANCE, 20)
-                self._check_limits(target, q_next, residual)
-                direction = self.motion_direction(q_next, jac)
-                if not np.all(np.isfinite(direction)) or np.abs(direction).max() > 1e3:
-                    raise ClosureFailed(target, residual, None, "singular configuration")
+                guess = pin.integrate(self.model, q, sign * _SWEEP_STEP * direction)
+                q_next, jac = self._admissible(target, guess)
             except ClosureFailed:
                 # bisect the boundary between theta (good) and target (bad)
                 good, bad = theta, target
                 while abs(bad - good) > 1e-6:
                     middle = 0.5 * (good + bad)
                     try:
-                        q_mid, residual, jac = self._newton(middle, q, CLOSURE_TOLERANCE, 20)
-                        self._check_limits(middle, q_mid, residual)
-                        good, q = middle, q_mid
+                        q, _ = self._admissible(middle, q)
+                        good = middle
                     except ClosureFailed:
                         bad = middle
                 return thetas, configurations, good
             thetas.append(target)
             configurations.append(q_next)
-            theta, q, previous_direction = target, q_next, direction
+            theta, q, direction = target, q_next, self.motion_direction(q_next, jac)
         return thetas, configurations, theta
 
     def _build_sweep(self) -> None:
@@ -519,8 +549,9 @@ class Mechanism:
         """Crank interval [rad] reachable on the reference pose's assembly branch.
 
         Found by continuation from the reference pose in both directions until closure fails,
-        a joint reaches its URDF limit or the chain becomes singular (boundary bisected to
-        1e-6 rad); at most one crank turn each way.
+        a joint reaches its URDF limit or the chain nears a singularity (cond(A_red) above
+        :data:`MAX_CONDITION`); boundaries bisected to 1e-6 rad; at most one crank turn each
+        way.
         """
         if self._reachable is None:
             self._build_sweep()
@@ -539,10 +570,5 @@ class Mechanism:
         return configurations[index]
 
     def sample(self, thetas: Sequence[float]) -> np.ndarray:
-        """Closed configurations at increasing crank angles by continuation, (len, nq)."""
-        out = []
-        q = None
-        for theta in thetas:
-            q = self.close(theta, q)
-            out.append(q)
-        return np.array(out)
+        """Closed configurations on the reference branch at the given crank angles, (len, nq)."""
+        return np.array([self.close(theta) for theta in thetas])
