@@ -142,7 +142,7 @@ def test_warm_start_from_the_range_end_stays_on_the_branch():
     low, high = mech.reachable_range()
     assert low > -0.45  # the dead point ends the range before the crank stop
     q_end = mech.close(low)
-    assert np.linalg.cond(mech.constraint_jacobian(q_end)[:, mech.dependent_indices]) <= 1e3
+    assert np.linalg.cond(mech.constraint_jacobian(q_end)[:, mech.dependent_indices]) <= 500
     for target in (low + 0.057, 0.3, high):
         q = mech.close(target, q_end)
         assert np.abs(q - mech.close(target)).max() < 1e-9

@@ -81,3 +81,16 @@ def test_table_range_must_be_reachable(loaded):
         dyn.tabulate(theta_range=(-1.0, 1.0))
     with pytest.raises(SpecError, match="at least 8"):
         dyn.tabulate(points=4)
+
+
+def test_tabulating_a_range_that_ends_near_a_dead_point():
+    from twin import DeviceGeometry, Mechanism
+
+    # Buchholz proportions for a 185 mm hand: the range ends near a linkage dead point,
+    # where the predictor must not carry the table onto another branch
+    mech = Mechanism.from_device(DeviceGeometry.nominal().fitted(0.049, 0.026455, 0.017945))
+    table = ReducedDynamics(mech).tabulate()
+    assert table.theta_range == mech.reachable_range()
+    assert table.closure_residual_max <= 1e-10
+    q = table.configuration(table.grid)
+    assert np.abs(q - mech.sample(table.grid)).max() < 1e-9

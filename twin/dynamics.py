@@ -17,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from .contact import ContactModel, FreeMotion
-from .exceptions import JointNotFound, SpecError
+from .exceptions import ClosureFailed, JointNotFound, SpecError
 from .friction import CrankFriction
 from .mechanism import Mechanism
 from .passive import PassiveJoint
@@ -183,6 +183,7 @@ class ReducedDynamics:
         theta = float(theta)
         if q_guess is None and self._last is not None and self._last.theta == theta:
             return self._last  # same crank angle again (e.g. output state after a stage)
+        predicted = None
         if q_guess is None and self._last is not None:
             step = theta - self._last.theta
             if abs(step) <= _PREDICTOR_REACH:
@@ -190,9 +191,20 @@ class ReducedDynamics:
                     self._last.motion_direction
                     + 0.5 * step * self._last.motion_direction_derivative
                 )
-                q_guess = pin.integrate(model, self._last.q, tangent)
-            # farther away: the mechanism's continuation table keeps us on the reference branch
-        kin = mech.kinematics(theta, q_guess)
+                if np.abs(tangent).max() <= _PREDICTOR_REACH:
+                    predicted = pin.integrate(model, self._last.q, tangent)
+            # otherwise the mechanism's continuation table keeps us on the reference branch
+        kin = None
+        if predicted is not None:
+            try:
+                kin = mech.kinematics(theta, predicted)
+            except ClosureFailed:
+                kin = None
+            # a solve that wandered far from its prediction may have changed branch
+            if kin is not None and np.abs(kin.q - predicted).max() > _PREDICTOR_REACH:
+                kin = None
+        if kin is None:
+            kin = mech.kinematics(theta, q_guess)
         q, B, dB = kin.q, kin.motion_direction, kin.motion_direction_derivative
         M = pin.crba(model, data, q).copy()
         M[self._lower] = M.T[self._lower]  # CRBA fills the upper triangle

@@ -28,7 +28,7 @@ __all__ = ["CLOSURE_TOLERANCE", "MAX_CONDITION", "Kinematics", "Mechanism"]
 CLOSURE_TOLERANCE = 1e-10
 #: Largest cond(A_red) inside the reachable range: beyond it the chain is close to a dead
 #: point (B and the transmitted forces blow up), so the range ends there.
-MAX_CONDITION = 1e3
+MAX_CONDITION = 500.0
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _SWEEP_STEP = 0.02  # rad, continuation step of the reachable-range sweep
