@@ -22,6 +22,7 @@ from app.core.security import (
     constant_time_equal,
     hash_token,
 )
+from app.core.writes import begin_write
 from app.models import AuthSession, User
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "CurrentAuth",
     "CurrentSuperuser",
     "CurrentUser",
+    "OptionalAuth",
     "SessionDep",
     "SettingsDep",
     "as_utc",
@@ -37,6 +39,7 @@ __all__ = [
     "get_current_superuser",
     "get_current_user",
     "get_db",
+    "get_optional_auth",
     "get_settings_dep",
 ]
 
@@ -59,7 +62,7 @@ def client_ip(request: Request) -> str:
 
 def get_db(request: Request) -> Generator[Session, None, None]:
     """One SQLModel session per request on the app's engine."""
-    with Session(request.app.state.engine) as session:
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
         yield session
 
 
@@ -113,7 +116,10 @@ def get_current_auth(
     if row is None:
         raise _unauthorized("Session not found or signed out")
     if as_utc(row.expires_at) <= datetime.now(UTC):
-        session.delete(row)
+        begin_write(session)
+        stale = session.get(AuthSession, row.id)
+        if stale is not None:
+            session.delete(stale)
         session.commit()
         raise _unauthorized("Session expired; sign in again")
     user = session.get(User, row.user_id)
@@ -126,10 +132,27 @@ def get_current_auth(
                 status_code=status.HTTP_403_FORBIDDEN,
                 detail=f"Missing or wrong {CSRF_HEADER} header for a cookie-authenticated write",
             )
+    session.commit()  # end the read transaction: later writes start fresh (no stale snapshot)
     return AuthContext(user, row, via_cookie)
 
 
 CurrentAuth = Annotated[AuthContext, Depends(get_current_auth)]
+
+
+def get_optional_auth(
+    request: Request,
+    session: SessionDep,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    cookie: Annotated[str | None, Depends(_cookie)],
+) -> AuthContext | None:
+    """Like :func:`get_current_auth` but ``None`` instead of 401/403 (for status checks)."""
+    try:
+        return get_current_auth(request, session, bearer, cookie)
+    except HTTPException:
+        return None
+
+
+OptionalAuth = Annotated[AuthContext | None, Depends(get_optional_auth)]
 
 
 def get_current_user(auth: CurrentAuth) -> User:

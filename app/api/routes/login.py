@@ -18,7 +18,14 @@ from fastapi.security import OAuth2PasswordRequestForm
 from sqlmodel import Session, delete, select
 
 from app import audit
-from app.api.deps import CurrentAuth, SessionDep, SettingsDep, as_utc, client_ip
+from app.api.deps import (
+    CurrentAuth,
+    OptionalAuth,
+    SessionDep,
+    SettingsDep,
+    as_utc,
+    client_ip,
+)
 from app.core.config import Settings
 from app.core.security import (
     SESSION_COOKIE,
@@ -29,7 +36,17 @@ from app.core.security import (
     new_token,
     verify_password,
 )
-from app.models import AuthSession, LoginRequest, Message, SessionInfo, Token, User, UserPublic
+from app.core.writes import begin_write
+from app.models import (
+    AuthSession,
+    LoginRequest,
+    Message,
+    SessionInfo,
+    SessionStatus,
+    Token,
+    User,
+    UserPublic,
+)
 
 __all__ = ["authenticate", "router"]
 
@@ -74,8 +91,10 @@ def authenticate(
         )
     limiter.reset(username, ip)
     if needs_rehash(user.hashed_password):
+        begin_write(session)
         user.hashed_password = hash_password(password)
         session.add(user)
+        session.commit()
     return user
 
 
@@ -83,6 +102,7 @@ def _open_session(
     request: Request, response: Response, session: Session, settings: Settings, user: User
 ) -> Token:
     now = datetime.now(UTC)
+    begin_write(session)
     session.exec(
         delete(AuthSession).where(AuthSession.user_id == user.id, AuthSession.expires_at < now)
     )
@@ -145,9 +165,25 @@ def read_session(auth: CurrentAuth) -> SessionInfo:
     )
 
 
+@router.get("/login/status")
+def read_status(auth: OptionalAuth) -> SessionStatus:
+    """Whether the caller is signed in (always 200: the page asks before showing a form)."""
+    if auth is None:
+        return SessionStatus(signed_in=False)
+    return SessionStatus(
+        signed_in=True,
+        session=SessionInfo(
+            user=UserPublic.model_validate(auth.user, from_attributes=True),
+            csrf_token=auth.auth_session.csrf_token,
+            expires_at=as_utc(auth.auth_session.expires_at),
+        ),
+    )
+
+
 @router.post("/logout", responses={401: {"description": "Not signed in"}})
 def logout(auth: CurrentAuth, request: Request, response: Response, session: SessionDep) -> Message:
     """End the current session (token and cookie stop working)."""
+    begin_write(session)
     row = session.get(AuthSession, auth.auth_session.id)
     if row is not None:
         session.delete(row)

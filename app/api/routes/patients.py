@@ -11,6 +11,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from sqlmodel import Session
 
 from app import audit
 from app.api.deps import CurrentUser, SessionDep
@@ -111,6 +112,35 @@ def read_patient_history(
     versions = store.patient_history(request.app.state.engine, patient_id)
     audit.record(session, request, user, "patient.history", patient_id=patient_id)
     return versions
+
+
+def _show_range(request: Request, patient_id: str, user: Any) -> dict[str, Any]:
+    viewer = request.app.state.viewer
+    if viewer is None or not viewer.running:
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail="the 3D view is not running (EXOTWIN_VIEWER_ENABLED=false)",
+        )
+    engine = request.app.state.engine
+    patient = store.get_patient(engine, patient_id)
+    with Session(engine, expire_on_commit=False) as session:
+        audit.record(session, request, user, "patient.view", patient_id=patient.id)
+    scene = request.app.state.planner.range_scene(
+        patient, f"patient {patient.code} v{patient.version} · fitted device, range within ROM"
+    )
+    viewer.show(scene)
+    return {"url": viewer.url, "scene_version": viewer.scene_version, "frames": len(scene.time_s)}
+
+
+@router.post(
+    "/{patient_id}/view",
+    responses={**_RESP, 409: {"description": "3D view not running"}},
+)
+async def show_patient_in_viewer(
+    request: Request, user: CurrentUser, patient_id: str = PatientId
+) -> dict[str, Any]:
+    """Show the patient-fitted mechanism in the 3D view, sweeping its range within the ROM."""
+    return await request.app.state.planner.run(_show_range, request, patient_id, user)
 
 
 @router.patch(

@@ -13,6 +13,7 @@ from sqlalchemy import update
 from sqlmodel import func, select
 
 from app.api.deps import CurrentUser, SessionDep
+from app.core.writes import begin_write
 from app.models import (
     LIMITS,
     Message,
@@ -116,6 +117,7 @@ def read_plans(
 def create_plan(body: PlanCreate, user: CurrentUser, session: SessionDep) -> PlanPublic:
     """Store a new plan (version 1)."""
     _check_duration(body.segments, body.repetitions)
+    begin_write(session)
     plan = Plan(
         name=body.name,
         segments=[s.model_dump() for s in body.segments],
@@ -144,6 +146,7 @@ def update_plan(
     body: PlanUpdate, _: CurrentUser, session: SessionDep, plan_id: int = PlanId
 ) -> PlanPublic:
     """Edit a plan; ``version`` must be the stored one, the result gets version + 1."""
+    begin_write(session)
     plan = get_plan_or_404(session, plan_id)
     if body.version != plan.version:
         raise HTTPException(
@@ -197,9 +200,11 @@ def update_plan(
 @router.delete("/{plan_id}", responses=_RESP)
 def delete_plan(_: CurrentUser, session: SessionDep, plan_id: int = PlanId) -> Message:
     """Delete a plan and its simulations."""
+    begin_write(session)
     plan = get_plan_or_404(session, plan_id)
     for sim in session.exec(select(Simulation).where(Simulation.plan_id == plan_id)).all():
         session.delete(sim)
+    session.flush()  # simulations first: they reference the plan
     session.delete(plan)
     session.commit()
     return Message(message=f"plan {plan_id} deleted")

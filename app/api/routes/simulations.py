@@ -15,6 +15,7 @@ from sqlmodel import Session, func, select
 from app import audit
 from app.api.deps import CurrentUser, SessionDep
 from app.api.routes.plans import plan_duration_s
+from app.core.writes import begin_write
 from app.models import (
     LIMITS,
     Plan,
@@ -25,6 +26,7 @@ from app.models import (
     SimulationSummary,
     User,
 )
+from app.planning import TwinInputError
 from app.report import csv_text, report_png
 from patients import store
 from twin import TwinError
@@ -100,6 +102,8 @@ def _run_simulation(request: Request, body: SimulationCreate, user: User) -> Sim
             body.output_points,
             body.initial_crank_angle_deg,
         )
+    except TwinInputError as exc:
+        raise _field_error(exc.field, str(exc)) from exc
     except TwinError as exc:
         raise HTTPException(
             status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -112,7 +116,8 @@ def _run_simulation(request: Request, body: SimulationCreate, user: User) -> Sim
                 }
             ],
         ) from exc
-    with Session(engine) as session:
+    with Session(engine, expire_on_commit=False) as session:
+        begin_write(session)
         sim = Simulation(
             patient_id=patient.id,
             patient_version=patient.version,
@@ -136,8 +141,7 @@ def _run_simulation(request: Request, body: SimulationCreate, user: User) -> Sim
             detail=f"patient v{patient.version}, plan {body.plan_id} v{plan_version}",
             commit=False,
         )
-        session.commit()
-        session.refresh(sim)
+        session.commit()  # attributes stay loaded (expire_on_commit=False): no re-read
         return _public(sim)
 
 
@@ -274,7 +278,10 @@ async def download_report(request: Request, user: CurrentUser, sim_id: int = Sim
 def _show(request: Request, sim_id: int, user: User) -> dict[str, Any]:
     viewer = request.app.state.viewer
     if viewer is None or not viewer.running:
-        raise HTTPException(status_code=503, detail="the 3D view is not running")
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail="the 3D view is not running (EXOTWIN_VIEWER_ENABLED=false)",
+        )
     engine = request.app.state.engine
     with Session(engine) as session:
         sim = _get_or_404(session, sim_id)
@@ -292,7 +299,7 @@ def _show(request: Request, sim_id: int, user: User) -> dict[str, Any]:
 
 @router.post(
     "/{sim_id}/view",
-    responses={**_RESP, 503: {"description": "3D view not running"}},
+    responses={**_RESP, 409: {"description": "3D view not running"}},
 )
 async def show_in_viewer(
     request: Request, user: CurrentUser, sim_id: int = SimId

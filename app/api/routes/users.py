@@ -7,6 +7,7 @@ from sqlmodel import Session, func, select
 
 from app.api.deps import CurrentSuperuser, CurrentUser, SessionDep
 from app.core.security import hash_password
+from app.core.writes import begin_write
 from app.models import User, UserCreate, UserPublic, UsersPublic, UserUpdate
 
 __all__ = ["create_user", "router"]
@@ -20,6 +21,7 @@ def create_user(session: Session, user_in: UserCreate) -> User:
     Raises:
         ValueError: when the username is taken.
     """
+    begin_write(session)
     if session.exec(select(User).where(User.username == user_in.username)).first():
         raise ValueError(f"username {user_in.username!r} already exists")
     user = User.model_validate(user_in, update={"hashed_password": hash_password(user_in.password)})
@@ -38,6 +40,7 @@ def read_user_me(user: CurrentUser) -> UserPublic:
 @router.patch("/me", responses={401: {"description": "Not signed in"}})
 def update_user_me(body: UserUpdate, user: CurrentUser, session: SessionDep) -> UserPublic:
     """Change your full name and/or password."""
+    begin_write(session)
     if body.full_name is not None:
         user.full_name = body.full_name
     if body.password is not None:

@@ -1,0 +1,185 @@
+"""The planning service: ``create_app()`` builds the FastAPI app (API, page, 3D view).
+
+* API under ``/api/v1`` (OpenAPI docs at ``/docs``), every patient, plan and simulation
+  endpoint behind sign-in.
+* The page at ``/`` (``static/``), plotly.js served from the installed ``plotly`` package
+  at ``/vendor/plotly.min.js`` (no CDN).
+* The lifespan applies the Alembic migrations, opens the engine, starts the simulation
+  thread pool and the viser 3D view, and stops them again.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib import resources
+from pathlib import Path
+
+import anyio
+from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.api.routes import analysis, login, patients, plans, simulations, users, utils
+from app.core.config import REPO_ROOT, Settings, get_settings
+from app.core.security import LoginRateLimiter
+from app.planning import Planner
+from patients.errors import (
+    DeviceFitError,
+    DuplicatePatientCode,
+    InvalidDocument,
+    PatientNotFound,
+    VersionConflict,
+)
+
+__all__ = ["API_PREFIX", "STATIC_DIR", "api_router", "create_app", "plotly_js_path"]
+
+log = logging.getLogger("exotwin.app")
+
+API_PREFIX = "/api/v1"
+_DOCS_PATHS = frozenset({"/docs", "/redoc", "/docs/oauth2-redirect"})
+_DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+    "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+    "img-src 'self' data: https://fastapi.tiangolo.com; frame-ancestors 'none'"
+)
+STATIC_DIR = REPO_ROOT / "static"
+
+api_router = APIRouter()
+api_router.include_router(login.router)
+api_router.include_router(users.router)
+api_router.include_router(patients.router)
+api_router.include_router(plans.router)
+api_router.include_router(simulations.router)
+api_router.include_router(analysis.router)
+api_router.include_router(utils.router)
+
+
+def plotly_js_path() -> Path:
+    """The ``plotly.min.js`` bundled in the installed ``plotly`` Python package."""
+    return Path(str(resources.files("plotly") / "package_data" / "plotly.min.js"))
+
+
+def _error(status: int, detail: object) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"detail": detail})
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(PatientNotFound)
+    async def _not_found(_: Request, exc: PatientNotFound) -> JSONResponse:
+        return _error(404, str(exc))
+
+    @app.exception_handler(VersionConflict)
+    async def _conflict(_: Request, exc: VersionConflict) -> JSONResponse:
+        return _error(
+            409,
+            {
+                "message": str(exc),
+                "expected_version": exc.expected_version,
+                "current_version": exc.current_version,
+            },
+        )
+
+    @app.exception_handler(DuplicatePatientCode)
+    async def _dup(_: Request, exc: DuplicatePatientCode) -> JSONResponse:
+        return _error(409, str(exc))
+
+    @app.exception_handler(InvalidDocument)
+    async def _invalid(_: Request, exc: InvalidDocument) -> JSONResponse:
+        return _error(422, [{"loc": ["body"], "msg": str(exc), "type": "invalid_document"}])
+
+    @app.exception_handler(DeviceFitError)
+    async def _fit(_: Request, exc: DeviceFitError) -> JSONResponse:
+        return _error(422, [{"loc": ["body", "patient_id"], "msg": str(exc), "type": "device_fit"}])
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app.
+
+    Args:
+        settings: configuration; ``None`` reads ``EXOTWIN_*`` environment variables.
+
+    Returns:
+        The FastAPI application (use it as a context manager / under uvicorn so the
+        lifespan runs).
+    """
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from app.core.db import make_engine, run_migrations
+        from app.viewer import Viewer
+
+        url = settings.resolved_database_url()
+        if settings.migrate_on_startup:
+            await anyio.to_thread.run_sync(run_migrations, url)
+        app.state.engine = make_engine(url)
+        app.state.planner = Planner(settings)
+        app.state.viewer = None
+        if settings.viewer_enabled:
+            viewer = Viewer(settings.viewer_host, settings.viewer_port)
+            try:
+                await anyio.to_thread.run_sync(viewer.start)
+                app.state.viewer = viewer
+                log.info("3D view on %s", viewer.url)
+            except OSError as exc:  # pragma: no cover - no free port
+                log.warning("3D view not started: %s", exc)
+        try:
+            yield
+        finally:
+            if app.state.viewer is not None:
+                await anyio.to_thread.run_sync(app.state.viewer.stop)
+            await anyio.to_thread.run_sync(app.state.planner.close)
+            app.state.engine.dispose()
+
+    app = FastAPI(
+        title="exotwin planning service",
+        version="0.1.0",
+        description=(
+            "Plan exoskeleton sessions on a patient-fitted digital twin. Degrees and mm at "
+            "this API; SI inside the twin. The spasticity prior is a planning prior, not "
+            "clinical truth."
+        ),
+        openapi_url=f"{API_PREFIX}/openapi.json",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.login_limiter = LoginRateLimiter(
+        settings.login_max_attempts, settings.login_window_seconds
+    )
+    app.state.viewer = None
+    _install_error_handlers(app)
+    app.include_router(api_router, prefix=API_PREFIX)
+
+    @app.middleware("http")
+    async def _security_headers(request: Request, call_next):  # type: ignore[no-untyped-def]
+        response: Response = await call_next(request)
+        viewer = getattr(request.app.state, "viewer", None)
+        frame = viewer.url if viewer is not None and viewer.running else "'none'"
+        if request.url.path in _DOCS_PATHS:
+            policy = _DOCS_CSP  # FastAPI's Swagger UI / ReDoc load their assets from a CDN
+        else:
+            policy = (
+                "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+                f"img-src 'self' data: blob:; frame-src {frame}; frame-ancestors 'none'; "
+                "object-src 'none'; base-uri 'none'; form-action 'self'"
+            )
+        response.headers.setdefault("Content-Security-Policy", policy)
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        response.headers.setdefault("Referrer-Policy", "no-referrer")
+        response.headers.setdefault("X-Frame-Options", "DENY")
+        if request.url.path.startswith(API_PREFIX):
+            response.headers.setdefault("Cache-Control", "no-store")
+        return response
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+    @app.get("/vendor/plotly.min.js", include_in_schema=False)
+    def plotly_js() -> FileResponse:
+        return FileResponse(plotly_js_path(), media_type="text/javascript")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

@@ -1,0 +1,255 @@
+"""The 3D view: a viser server beside the app, animating a simulated trajectory.
+
+The mechanism is drawn from Pinocchio frame positions as line segments (each joint to
+its parent joint, each frame to its joint), so any URDF + closure spec works; the human
+finger is drawn in skin colour, the device in blue, the fingertip force as a red arrow
+(``force_arrow_m_per_n`` metres per newton). Geometry is in metres, z up (dorsal), the
+finger in the x–z plane. The server binds ``Settings.viewer_host`` (127.0.0.1), the share
+button is off, and nothing is fetched from the network.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Viewer", "ViewerScene", "mechanism_segments"]
+
+_FINGER_RGB = (230, 160, 120)
+_DEVICE_RGB = (40, 90, 200)
+_FORCE_RGB = (220, 30, 30)
+
+
+def mechanism_segments(
+    model: Any, q_frames: np.ndarray, human_joints: Sequence[str] = ()
+) -> tuple[np.ndarray, np.ndarray]:
+    """Line segments of a Pinocchio model at each configuration.
+
+    Args:
+        model: ``pinocchio.Model``.
+        q_frames: configurations, shape (n, nq), rad.
+        human_joints: joint names whose subtree is the patient's finger.
+
+    Returns:
+        ``(segments, colors)``: segment end points per configuration, m, shape
+        (n, m, 2, 3), and per-point colours, uint8, shape (m, 2, 3).
+    """
+    import pinocchio as pin
+
+    data = model.createData()
+    names = list(model.names)
+    human_ids = {names.index(j) for j in human_joints if j in names}
+
+    def is_human(jid: int) -> bool:
+        while jid > 0:
+            if jid in human_ids:
+                return True
+            jid = model.parents[jid]
+        return False
+
+    pairs: list[tuple[str, int, int]] = []  # (kind, a, b): joint-joint or frame-joint
+    colors: list[tuple[int, int, int]] = []
+    for jid in range(1, model.njoints):
+        pairs.append(("jj", model.parents[jid], jid))
+        colors.append(_FINGER_RGB if is_human(jid) else _DEVICE_RGB)
+    for fid, frame in enumerate(model.frames):
+        if (
+            frame.type in (pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT)
+            and frame.parentJoint > 0
+        ):
+            pairs.append(("fj", fid, frame.parentJoint))
+            colors.append(_FINGER_RGB if is_human(frame.parentJoint) else _DEVICE_RGB)
+    segs = np.zeros((len(q_frames), len(pairs), 2, 3))
+    for k, q in enumerate(q_frames):
+        pin.forwardKinematics(model, data, np.asarray(q, dtype=float))
+        pin.updateFramePlacements(model, data)
+        for i, (kind, a, b) in enumerate(pairs):
+            pa = data.oMi[a].translation if kind == "jj" else data.oMf[a].translation
+            segs[k, i, 0] = pa
+            segs[k, i, 1] = data.oMi[b].translation
+    col = np.repeat(np.asarray(colors, dtype=np.uint8)[:, None, :], 2, axis=1)
+    return segs, col
+
+
+@dataclass
+class ViewerScene:
+    """What the viewer animates.
+
+    Attributes:
+        label: caption (patient / plan).
+        time_s: sample times, s, shape (n,).
+        segments: mechanism line segments per sample, m, shape (n, m, 2, 3).
+        colors: segment colours, uint8, shape (m, 2, 3).
+        fingertip_m: fingertip position per sample, m, shape (n, 3).
+        fingertip_force_n: fingertip force per sample, N, shape (n, 3).
+    """
+
+    label: str
+    time_s: np.ndarray
+    segments: np.ndarray
+    colors: np.ndarray
+    fingertip_m: np.ndarray
+    fingertip_force_n: np.ndarray
+
+
+class Viewer:
+    """A viser server with one animated mechanism.
+
+    Args:
+        host: bind address (keep 127.0.0.1).
+        port: first port tried; viser moves to the next free one.
+        force_arrow_m_per_n: arrow length per newton of fingertip force, m/N.
+    """
+
+    def __init__(
+        self, host: str = "127.0.0.1", port: int = 8081, force_arrow_m_per_n: float = 0.004
+    ):
+        self.host = host
+        self.requested_port = port
+        self.force_arrow_m_per_n = force_arrow_m_per_n
+        self._server: Any = None
+        self._scene: ViewerScene | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._new_scene = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._handles: dict[str, Any] = {}
+        self.scene_version = 0
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the viser server and the animation thread."""
+        import viser
+
+        server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        server.gui.configure_theme(show_share_button=False, show_logo=False, dark_mode=False)
+        server.scene.set_up_direction("+z")
+        server.initial_camera.position = (0.035, -0.2, 0.02)
+        server.initial_camera.look_at = (0.03, 0.0, 0.0)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        server.scene.add_grid(
+            "/grid", width=0.3, height=0.3, cell_size=0.01, plane="xz", position=(0.03, 0.01, 0.0)
+        )
+        self._label = server.gui.add_markdown("**exotwin** — run a simulation to see it here")
+        self._playing = server.gui.add_checkbox("Play", initial_value=True)
+        self._time = server.gui.add_slider(
+            "Time (s)", min=0.0, max=1.0, step=0.01, initial_value=0.0
+        )
+        self._server = server
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._animate, name="exotwin-viewer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop animation and the server."""
+        self._stop.set()
+        self._new_scene.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._server is not None:
+            with contextlib.suppress(Exception):
+                self._server.stop()
+            self._server = None
+
+    @property
+    def running(self) -> bool:
+        """Whether the viser server is up."""
+        return self._server is not None
+
+    @property
+    def port(self) -> int | None:
+        """Actual port of the viser server (``None`` when stopped)."""
+        return int(self._server.get_port()) if self._server is not None else None
+
+    @property
+    def url(self) -> str | None:
+        """URL of the viewer page (``None`` when stopped)."""
+        return f"http://{self.host}:{self.port}" if self._server is not None else None
+
+    def client_count(self) -> int:
+        """Browsers currently connected to the viewer."""
+        return len(self._server.get_clients()) if self._server is not None else 0
+
+    # -- content --------------------------------------------------------------------------
+    def show(self, scene: ViewerScene) -> None:
+        """Replace the animated scene (thread-safe)."""
+        with self._lock:
+            self._scene = scene
+            self.scene_version += 1
+        self._new_scene.set()
+
+    def _install(self, scene: ViewerScene) -> None:
+        server = self._server
+        for handle in self._handles.values():
+            with contextlib.suppress(Exception):
+                handle.remove()
+        self._handles = {
+            "mech": server.scene.add_line_segments(
+                "/mechanism", scene.segments[0], scene.colors, thickness=0.0025
+            ),
+            "tip": server.scene.add_icosphere(
+                "/fingertip", radius=0.003, color=_FORCE_RGB, position=tuple(scene.fingertip_m[0])
+            ),
+            "force": server.scene.add_arrows(
+                "/fingertip_force",
+                self._arrow(scene, 0),
+                _FORCE_RGB,
+                shaft_radius=0.0012,
+                head_radius=0.003,
+                head_length=0.006,
+            ),
+        }
+        scale_mm_per_n = self.force_arrow_m_per_n * 1000.0
+        self._label.content = (
+            f"**{scene.label}** — red arrow: fingertip force ({scale_mm_per_n:.0f} mm/N)"
+        )
+        self._time.max = float(max(scene.time_s[-1], 0.01))
+
+    def _arrow(self, scene: ViewerScene, k: int) -> np.ndarray:
+        start = scene.fingertip_m[k]
+        end = start + scene.fingertip_force_n[k] * self.force_arrow_m_per_n
+        if np.linalg.norm(end - start) < 1e-5:
+            end = start + np.array([0.0, 0.0, 1e-5])
+        return np.array([[start, end]], dtype=np.float32)
+
+    def _animate(self) -> None:
+        scene: ViewerScene | None = None
+        k = 0
+        period = 1.0 / 30.0
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            if self._new_scene.is_set():
+                self._new_scene.clear()
+                with self._lock:
+                    scene = self._scene
+                if scene is not None and self._server is not None:
+                    try:
+                        self._install(scene)
+                    except Exception:  # pragma: no cover - viewer is best effort
+                        scene = None
+                    k = 0
+                    t0 = time.monotonic()
+            if scene is None or len(scene.time_s) < 2 or self.client_count() == 0:
+                self._new_scene.wait(0.2)  # nothing to animate, or nobody watching
+                continue
+            if self._playing.value:
+                elapsed = (time.monotonic() - t0) % (float(scene.time_s[-1]) + 0.5)
+                k = int(min(np.searchsorted(scene.time_s, elapsed), len(scene.time_s) - 1))
+                self._time.value = float(scene.time_s[k])
+            else:
+                k = int(min(np.searchsorted(scene.time_s, self._time.value), len(scene.time_s) - 1))
+                t0 = time.monotonic() - float(scene.time_s[k])
+            try:
+                self._handles["mech"].points = scene.segments[k].astype(np.float32)
+                self._handles["tip"].position = tuple(scene.fingertip_m[k])
+                self._handles["force"].points = self._arrow(scene, k)
+            except Exception:  # pragma: no cover - a handle removed mid-update
+                pass
+            time.sleep(period)

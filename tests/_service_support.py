@@ -1,0 +1,156 @@
+"""Shared fixtures of the planning-service tests (imported by tests/test_api_*.py and
+tests/test_browser_*.py): a real app on a temporary SQLite database, users, sign-in, and a
+live uvicorn server on a free loopback port.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+from fastapi.testclient import TestClient
+from sqlmodel import Session
+
+from app.api.routes.users import create_user
+from app.core.config import Settings
+from app.main import create_app
+from app.models import UserCreate
+
+__all__ = [
+    "ADMIN",
+    "PASSWORD",
+    "PATIENT",
+    "PLAN",
+    "USER",
+    "LiveServer",
+    "add_users",
+    "free_port",
+    "http_login",
+    "login_headers",
+    "make_settings",
+]
+
+ADMIN = "alice"
+USER = "bob"
+PASSWORD = "correct horse battery"
+#: A plausible patient (index finger, right hand, hand length 185 mm).
+PATIENT: dict[str, Any] = {
+    "code": "P001",
+    "side": "right",
+    "finger": "index",
+    "hand_length_mm": 185,
+}
+#: A gentle 10 s plan: 0.05 N·m peak, free motion.
+PLAN: dict[str, Any] = {
+    "name": "gentle",
+    "segments": [
+        {"peak_torque_nm": 0.05, "ramp_up_s": 2.0, "hold_s": 3.0, "ramp_down_s": 2.0, "rest_s": 3.0}
+    ],
+    "repetitions": 1,
+    "contact": {"kind": "free"},
+}
+
+
+def make_settings(tmp_path: Path, **overrides: Any) -> Settings:
+    """Settings on a fresh SQLite file in ``tmp_path`` (3D view off unless asked)."""
+    values: dict[str, Any] = {"data_dir": tmp_path, "viewer_enabled": False}
+    values.update(overrides)
+    return Settings(**values)
+
+
+def add_users(app: Any) -> None:
+    """Create ``alice`` (superuser) and ``bob`` (clinician)."""
+    with Session(app.state.engine) as session:
+        create_user(session, UserCreate(username=ADMIN, password=PASSWORD, is_superuser=True))
+        create_user(session, UserCreate(username=USER, password=PASSWORD, full_name="Bob B."))
+
+
+def login_headers(client: Any, username: str = ADMIN) -> dict[str, str]:
+    """Sign in with the JSON endpoint; bearer header for later requests."""
+    response = client.post("/api/v1/login", json={"username": username, "password": PASSWORD})
+    assert response.status_code == 200, response.text
+    client.cookies.clear()  # use the bearer token only (cookie auth is tested on its own)
+    return {"Authorization": f"Bearer {response.json()['access_token']}"}
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class LiveServer:
+    """The app under uvicorn on 127.0.0.1 in a background thread."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.app = create_app(settings)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        config = uvicorn.Config(
+            self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.server.started:
+                break
+            if not self.thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.05)
+        else:
+            raise RuntimeError("uvicorn did not start within 60 s")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    """Fresh settings per test (SQLite in tmp_path, 3 sign-in attempts, no 3D view)."""
+    return make_settings(tmp_path, login_max_attempts=3)
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    """A TestClient with the lifespan run (migrations applied) and two users."""
+    app = create_app(settings)
+    with TestClient(app) as test_client:
+        add_users(app)
+        yield test_client
+
+
+@pytest.fixture
+def auth(client: TestClient) -> dict[str, str]:
+    """Bearer header of ``alice``."""
+    return login_headers(client)
+
+
+@pytest.fixture
+def live_server(tmp_path: Path) -> Iterator[LiveServer]:
+    """uvicorn on a free loopback port with users created."""
+    with LiveServer(make_settings(tmp_path)) as server:
+        add_users(server.app)
+        yield server
+
+
+def http_login(base_url: str, username: str = ADMIN) -> dict[str, str]:
+    """Bearer header from a live server."""
+    response = httpx.post(
+        f"{base_url}/api/v1/login", json={"username": username, "password": PASSWORD}
+    )
+    response.raise_for_status()
+    return {"Authorization": f"Bearer {response.json()['access_token']}"}

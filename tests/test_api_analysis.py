@@ -1,0 +1,200 @@
+"""The analysis API on a real SQLite database: identify → new measured version, inverse
+plan → simulate, uncertainty bands; sign-in and 422s naming the field and range."""
+
+from __future__ import annotations
+
+import math
+
+import _service_support as support
+import pytest
+from _service_support import PATIENT
+
+from app.planning import fit_patient
+from patients.model import PatientPublic
+from twin import CrankFriction, ProfileSequence, RampHoldRelease, ReducedDynamics, simulate
+from twin.identify import _scaled, synthetic_dataset
+from twin.inverse import rest_crank_angle
+
+client, auth, settings = support.client, support.auth, support.settings
+
+API = "/api/v1"
+EXCITATION = ProfileSequence(
+    [
+        RampHoldRelease(0.08, 1.0, 1.0, 1.0, rest=1.0),
+        RampHoldRelease(-0.06, 1.0, 1.0, 1.0, rest=1.0),
+        RampHoldRelease(0.04, 0.5, 1.0, 0.5, rest=1.0),
+    ]
+)
+TRUTH = {"mcp": (2.0, 10.0), "pip": (1.5, 5.0), "dip": (1.5, 5.0)}  # scale, shift (deg)
+
+
+def _patient(client, auth) -> dict:
+    r = client.post(f"{API}/patients/", json=PATIENT, headers=auth)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _session_csv(patient: dict, seed: int = 0, degrees: bool = False) -> str:
+    """A session of this patient's fitted device, simulated with known stiffness + noise."""
+    fitted = fit_patient(PatientPublic.model_validate(patient))
+    truth = [_scaled(m, TRUTH[m.joint][0], math.radians(TRUTH[m.joint][1])) for m in fitted.passive]
+    dyn = ReducedDynamics(
+        fitted.mechanism, friction=CrankFriction(2e-3, 4e-3, 0.05), passive=truth
+    )
+    low, high = fitted.mechanism.reachable_range()
+    table = dyn.tabulate((low + 0.01, high - 0.01))
+    run = simulate(table, EXCITATION, EXCITATION.duration, theta0=rest_crank_angle(table))
+    assert run.termination is None
+    dataset = synthetic_dataset(run, seed=seed)
+    text = dataset.to_csv_text()
+    if degrees:
+        lines = text.splitlines()
+        rows = [line.split(",") for line in lines[1:]]
+        text = "\n".join(
+            [lines[0]]
+            + [f"{r[0]},{math.degrees(float(r[1])):.6f},{r[2]}" for r in rows]
+        )
+    return text
+
+
+def test_every_analysis_endpoint_needs_sign_in(client):
+    assert client.post(f"{API}/patients/x/identify", files={"file": ("a.csv", "")}).status_code == 401  # noqa: E501
+    assert client.post(f"{API}/plans/inverse", json={}).status_code == 401
+    assert client.post(f"{API}/simulations/uncertainty", json={}).status_code == 401
+
+
+def test_identify_stores_a_new_measured_version_with_provenance(client, auth):
+    patient = _patient(client, auth)
+    csv_text = _session_csv(patient)
+    files = {"file": ("session-2026-12-12.csv", csv_text, "text/csv")}
+    r = client.post(f"{API}/patients/{patient['id']}/identify", files=files, headers=auth)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["stored"] is True and body["patient"]["version"] == 2
+    ident = body["identification"]
+    values = {p["name"]: p for p in ident["parameters"]}
+    mcp = values["scale_mcp"]
+    assert mcp["joint_low"] <= 2.0 <= mcp["joint_high"]
+    assert abs(math.degrees(values["shift_mcp"]["value"]) - 10.0) < 2.0
+    fits = body["passive_fits"]
+    assert fits["mcp"]["form"] == "double_exponential"
+    assert fits["mcp"]["a_nmm"] == pytest.approx(1.01 * mcp["value"], rel=1e-6)
+    assert body["report_png_base64"].startswith("iVBORw0KGgo")  # PNG
+    stored = client.get(f"{API}/patients/{patient['id']}", headers=auth).json()
+    assert stored["version"] == 2 and stored["passive"]["mcp"] == fits["mcp"]
+    note = stored["change_note"]
+    assert note.startswith("identified (measured) from session-2026-12-12.csv sha256:")
+    assert ident["dataset"]["sha256"][:16] in note and "friction b=" in note
+    history = client.get(f"{API}/patients/{patient['id']}/history", headers=auth).json()
+    assert [v["version"] for v in history] == [1, 2] and history[0]["passive"]["mcp"] is None
+    audit = client.get(f"{API}/utils/audit?patient_id={patient['id']}", headers=auth).json()
+    assert "patient.identify" in {entry["action"] for entry in audit}
+
+    # a preview does not store; the uncertainty can then use the identified covariance
+    files = {"file": ("again.csv", _session_csv(patient, seed=1), "text/csv")}
+    r = client.post(
+        f"{API}/patients/{patient['id']}/identify",
+        files=files,
+        data={"store": "false"},
+        headers=auth,
+    )
+    assert r.status_code == 200 and r.json()["stored"] is False
+    assert client.get(f"{API}/patients/{patient['id']}", headers=auth).json()["version"] == 2
+    body = {
+        "patient_id": patient["id"],
+        "segments": [{"peak_torque_nm": 0.04, "ramp_up_s": 0.5, "hold_s": 1.0, "ramp_down_s": 0.5}],
+        "samples": 100,
+        "source": "identified",
+    }
+    r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
+    assert r.status_code == 200, r.text
+    assert r.json()["samples"] == 100 and r.json()["source"] == "identified"
+
+
+def test_identify_refuses_bad_datasets_naming_why(client, auth):
+    patient = _patient(client, auth)
+    url = f"{API}/patients/{patient['id']}/identify"
+    files = {"file": ("deg.csv", _session_csv(patient, degrees=True), "text/csv")}
+    r = client.post(url, files=files, headers=auth)
+    assert r.status_code == 422
+    detail = r.json()["detail"][0]
+    assert detail["loc"] == ["body", "file"] and detail["type"] == "dataset_units"
+    assert "convert degrees to radians" in detail["msg"]
+    r = client.post(url, files={"file": ("x.csv", "time_s,angle\n0,1\n")}, headers=auth)
+    assert r.status_code == 422 and "lacks column" in r.json()["detail"][0]["msg"]
+    r = client.post(url, files={"file": ("x.csv", "a")}, data={"confidence": "2"}, headers=auth)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "confidence"
+    assert client.get(f"{API}/patients/{patient['id']}", headers=auth).json()["version"] == 1
+
+
+def test_inverse_plan_reaches_the_target_in_the_service_simulation(client, auth):
+    patient = _patient(client, auth)
+    body = {
+        "patient_id": patient["id"],
+        "target": {"kind": "joint_angle", "joint": "mcp", "angle_deg": 55.0},
+    }
+    r = client.post(f"{API}/plans/inverse", json=body, headers=auth)
+    assert r.status_code == 200, r.text
+    plan = r.json()
+    assert abs(plan["achieved"] - 55.0) <= 1.0 and plan["achieved_unit"] == "deg"
+    assert plan["peaks"]["crank_speed_deg_s"] <= 90.0 and plan["compute_ms"] < 5000
+    # save it and run the ordinary simulation: the MCP gets there
+    r = client.post(f"{API}/plans/", json=plan["plan"], headers=auth)
+    assert r.status_code == 201, r.text
+    sim = client.post(
+        f"{API}/simulations/",
+        json={"patient_id": patient["id"], "plan_id": r.json()["id"]},
+        headers=auth,
+    ).json()
+    assert abs(sim["result"]["joint_ranges_deg"]["mcp"]["max"] - 55.0) <= 1.0
+    assert not [w for w in sim["warnings"] if w["code"] != "end_stop"]
+
+
+def test_inverse_plan_infeasible_and_out_of_range(client, auth):
+    patient = _patient(client, auth)
+    body = {
+        "patient_id": patient["id"],
+        "target": {"kind": "joint_angle", "joint": "mcp", "angle_deg": 95.0},
+    }
+    r = client.post(f"{API}/plans/inverse", json=body, headers=auth)
+    assert r.status_code == 422
+    detail = r.json()["detail"][0]
+    assert detail["type"] == "infeasible" and detail["ctx"]["binding"] == "rom:mcp"
+    assert detail["ctx"]["limit"] == 90.0 and "outside the patient's passive ROM" in detail["msg"]
+    body["target"]["angle_deg"] = 200.0
+    r = client.post(f"{API}/plans/inverse", json=body, headers=auth)
+    assert r.status_code == 422
+    detail = r.json()["detail"][0]
+    assert detail["loc"][-1] == "angle_deg" and "130" in detail["msg"]
+
+
+def test_uncertainty_bands_and_exceedance(client, auth):
+    patient = _patient(client, auth)
+    body = {
+        "patient_id": patient["id"],
+        "segments": [{"peak_torque_nm": 0.05, "ramp_up_s": 1.0, "hold_s": 1.5, "ramp_down_s": 1.0}],
+        "samples": 500,
+    }
+    r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    n = len(out["time_s"])
+    assert out["samples"] == 500 and 100 <= n <= 200
+    mcp = out["joint_angles_deg"]["mcp"]
+    assert len(mcp["p5"]) == n and all(
+        a <= b <= c for a, b, c in zip(mcp["p5"], mcp["p50"], mcp["p95"], strict=True)
+    )
+    assert max(mcp["p95"]) - max(mcp["p5"]) > 1.0  # the spread shows
+    fam = out["force_angle_map"]
+    assert len(fam["crank_angle_deg"]) == len(fam["cuff_force_n"]["p50"]) == 40
+    for name in ("max_fingertip_force", "max_cuff_force", "max_crank_speed", "rom:mcp", "any"):
+        item = out["exceedance"][name]
+        assert 0.0 <= item["probability"] <= 1.0
+        assert item["interval"][0] <= item["probability"] <= item["interval"][1]
+    assert out["exceedance"]["max_crank_speed"]["unit"] == "deg/s"
+    body["samples"] = 5
+    r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "samples"
+    body.update(samples=500, plan_id=1)
+    r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
+    assert r.status_code == 422 and "not both" in r.json()["detail"][0]["msg"]
