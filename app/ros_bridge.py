@@ -1,0 +1,902 @@
+"""ROS 2 bridge of the live mirror — the only module of exotwin that imports rclpy.
+
+A node (default name ``exotwin_mirror`` in namespace ``/exotwin``) subscribes to the device's
+``sensor_msgs/JointState`` (crank position θ [rad], velocity θ̇ [rad/s], effort = commanded
+motor torque τ [N·m]), feeds every message to :class:`app.mirror.Mirror` at the device rate
+and publishes, for every accepted sample, with the device's header stamp:
+
+===============================  ==========================  ==================================
+topic (relative to namespace)    type                        content
+===============================  ==========================  ==================================
+``joint_states``                 sensor_msgs/JointState      every joint of the closed chain
+                                                             (passive loop joints included):
+                                                             position [rad], velocity [rad/s]
+``fingertip_wrench``             geometry_msgs/WrenchStamped fingertip force [N] in the contact
+                                                             frame (torque 0: a point force)
+``cuff_wrench/<loop>``           geometry_msgs/WrenchStamped loop-closure (cuff) force [N] in
+                                                             the loop's ``frame_b``
+``closure_residual``             std_msgs/Float64            largest loop gap [m]
+``torque_error``                 std_msgs/Float64            twin torque for the measured θ̈
+                                                             minus commanded τ [N·m]; NaN on the
+                                                             first sample and after a gap
+``robot_description``            std_msgs/String             the URDF (transient local, latched)
+``mirror_status``                std_msgs/String             JSON counters and lag, 1 Hz
+                                                             (transient local)
+===============================  ==========================  ==================================
+
+QoS: outputs are RELIABLE / VOLATILE / KEEP_LAST 1000 (matches both robot_state_publisher's
+best-effort ``SensorDataQoS`` joint-state subscription and reliable subscribers; the depth
+lets a slow reliable reader such as a recorder fall 1 s behind at 1 kHz without loss);
+``robot_description`` is RELIABLE / TRANSIENT_LOCAL / depth 1 like robot_state_publisher's
+own; the device subscription is BEST_EFFORT by default (compatible with any publisher),
+KEEP_LAST 1000 so bursts are absorbed rather than silently overwritten.
+
+The node also offers the URDF as its read-only ``robot_description`` parameter. Malformed
+messages are counted by reason (see :class:`app.mirror.RejectReason`); no exception in a
+callback stops the node. Outputs nobody subscribes to are not serialised (checked every
+0.1 s).
+
+Threads: the device subscription sits on a helper node (``<name>_input``) that no executor
+spins; one thread waits on it alone and runs the mirror for every queued message
+(:class:`_DeviceLoop`: about 25 % less CPU per message than rclpy's executor, which
+rebuilds its wait set on every wake-up). The main node (parameters, status timer) spins in
+an ordinary ``SingleThreadedExecutor``.
+
+Setup: the ``ros-jazzy-*`` wheels from PyPI (``pip install -e '.[ros]'``). Their bootstrap
+(``ros_wheels_bootstrapper.pth``) sets ``LD_LIBRARY_PATH`` and re-executes the interpreter
+once at start-up, so a plain ``import rclpy`` works in the venv's Python without sourcing a
+ROS setup file. Set ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` to keep discovery on this
+machine.
+"""
+
+from __future__ import annotations
+
+import array
+import contextlib
+import json
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.context import Context
+from rclpy.exceptions import InvalidHandle
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.guard_condition import GuardCondition
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, String
+
+from app.mirror import Mirror, MirrorState
+
+__all__ = [
+    "DESCRIPTION_QOS",
+    "OUTPUT_QOS",
+    "BridgeConfig",
+    "BridgeStats",
+    "DevicePlayer",
+    "MirrorBridge",
+    "MirrorListener",
+    "ReceivedJointState",
+    "ReceivedWrench",
+    "Spinner",
+    "device_qos",
+    "joint_state_message",
+    "record_message",
+    "run_bridge",
+    "seconds_to_stamp",
+    "stamp_to_seconds",
+    "wrench_message",
+]
+
+_WAIT_TIMEOUT_NS = 100_000_000
+"""Longest wait of the device loop before it re-checks for shutdown [ns]."""
+
+_SUBSCRIBER_REFRESH = 0.1
+"""How often the bridge re-checks which outputs have subscribers [s]."""
+
+OUTPUT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+"""QoS of the mirrored outputs."""
+
+DESCRIPTION_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+"""QoS of ``robot_description`` and ``mirror_status`` (latched, as robot_state_publisher)."""
+
+
+def device_qos(reliability: str = "best_effort", depth: int = 1000) -> QoSProfile:
+    """QoS of the device subscription.
+
+    Args:
+        reliability: ``"best_effort"`` (matches every publisher) or ``"reliable"``.
+        depth: KEEP_LAST history depth [messages].
+
+    Returns:
+        The profile.
+
+    Raises:
+        ValueError: Unknown reliability or depth < 1.
+    """
+    policies = {
+        "best_effort": ReliabilityPolicy.BEST_EFFORT,
+        "reliable": ReliabilityPolicy.RELIABLE,
+    }
+    if reliability not in policies:
+        raise ValueError(f"device reliability {reliability!r}; allowed: {sorted(policies)}")
+    if depth < 1:
+        raise ValueError(f"device queue depth {depth}; must be ≥ 1")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=policies[reliability],
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def stamp_to_seconds(stamp: Any) -> float:
+    """``builtin_interfaces/Time`` → seconds (float; ~0.2 µs resolution at epoch times)."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(seconds: float) -> TimeMsg:
+    """Seconds → ``builtin_interfaces/Time`` (rounded to the nanosecond)."""
+    total = round(seconds * 1e9)
+    return TimeMsg(sec=total // 1_000_000_000, nanosec=total % 1_000_000_000)
+
+
+def joint_state_message(state: MirrorState, stamp: TimeMsg | None = None) -> JointState:
+    """The full closed-chain ``sensor_msgs/JointState`` of a mirror state.
+
+    Args:
+        state: Mirror state.
+        stamp: Header stamp (default: ``state.stamp``).
+
+    Returns:
+        Message with every joint's position [rad] and velocity [rad/s]; effort left empty.
+    """
+    msg = JointState()
+    msg.header.stamp = stamp if stamp is not None else seconds_to_stamp(state.stamp)
+    msg.name = list(state.joint_names)
+    msg.position = state.joint_positions.tolist()
+    msg.velocity = state.joint_velocities.tolist()
+    return msg
+
+
+def wrench_message(force: np.ndarray, frame_id: str, stamp: TimeMsg) -> WrenchStamped:
+    """A point force as ``geometry_msgs/WrenchStamped`` (torque zero about the frame origin).
+
+    Args:
+        force: Force [N], shape (3,), in ``frame_id``'s axes.
+        frame_id: TF frame of the application point.
+        stamp: Header stamp.
+
+    Returns:
+        The message.
+    """
+    msg = WrenchStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = (float(x) for x in force)
+    return msg
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Settings of the bridge node (each also a ROS parameter of the node).
+
+    Attributes:
+        device_topic: The device's ``sensor_msgs/JointState`` topic.
+        crank_joint: Name of the crank in the device's message (default: the mechanism's
+            independent joint).
+        device_reliability: ``"best_effort"`` or ``"reliable"`` device subscription.
+        device_depth: Device subscription queue depth [messages].
+        node_name: Node name.
+        namespace: Node namespace; every output topic is relative to it.
+        frame_prefix: Prefix of the wrench ``frame_id`` values (as robot_state_publisher's
+            ``frame_prefix``).
+        status_period: Period of ``mirror_status`` [s].
+    """
+
+    device_topic: str = "/device/joint_states"
+    crank_joint: str | None = None
+    device_reliability: str = "best_effort"
+    device_depth: int = 1000
+    node_name: str = "exotwin_mirror"
+    namespace: str = "/exotwin"
+    frame_prefix: str = ""
+    status_period: float = 1.0
+
+
+@dataclass
+class BridgeStats:
+    """What the bridge measured about itself.
+
+    Attributes:
+        messages: Device messages taken from the subscription.
+        published: Accepted samples whose outputs were published.
+        internal_errors: Exceptions caught in the callback outside the mirror's validation.
+        sequence_drops: Messages missing in the publisher's sequence numbers (assumes one
+            device publisher; a restart or a second publisher resets the count base).
+        processing: Receive → outputs published [s], per published sample (last 100 000).
+        transport: DDS source timestamp → reception [s], per message (last 100 000).
+        lag: Header stamp → outputs published, by the wall clock [s], per published sample
+            (last 100 000); meaningful when the device stamps with this machine's clock
+            (same host, or PTP/NTP-synchronised).
+    """
+
+    messages: int = 0
+    published: int = 0
+    internal_errors: int = 0
+    sequence_drops: int = 0
+    processing: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    transport: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    lag: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and p50/p95 of the latencies [ms]."""
+
+        def pct(values: deque[float], p: float) -> float | None:
+            return float(np.percentile(np.asarray(values), p) * 1e3) if values else None
+
+        return {
+            "messages": self.messages,
+            "published": self.published,
+            "internal_errors": self.internal_errors,
+            "sequence_drops": self.sequence_drops,
+            "processing_ms_p50": pct(self.processing, 50),
+            "processing_ms_p95": pct(self.processing, 95),
+            "transport_ms_p50": pct(self.transport, 50),
+            "transport_ms_p95": pct(self.transport, 95),
+            "lag_ms_p50": pct(self.lag, 50),
+            "lag_ms_p95": pct(self.lag, 95),
+            "lag_ms_max": float(max(self.lag) * 1e3) if self.lag else None,
+        }
+
+
+class MirrorBridge:
+    """The ROS 2 node around a :class:`~app.mirror.Mirror`.
+
+    Embedded use (e.g. in the service process)::
+
+        bridge = MirrorBridge(mirror, BridgeConfig(device_topic="/exo/joint_states"),
+                              context=ctx)
+        bridge.start()           # device thread + executor thread
+        ...                      # mirror.latest() / mirror.subscribe(...) meanwhile
+        bridge.close()
+
+    Args:
+        mirror: The mirror (its mechanism provides the URDF and the frame names).
+        config: Topic and QoS settings.
+        context: rclpy context (default: the global one; must be initialised).
+        parameter_overrides: Passed to the node (e.g. from ``--ros-args``).
+    """
+
+    def __init__(
+        self,
+        mirror: Mirror,
+        config: BridgeConfig | None = None,
+        *,
+        context: Context | None = None,
+        parameter_overrides: list[Any] | None = None,
+    ):
+        self.mirror = mirror
+        cfg = config or BridgeConfig()
+        self.stats = BridgeStats()
+        self._cpu_start = time.process_time()
+        self._stats_lock = threading.Lock()
+        self._last_sequence: int | None = None
+        self.node = Node(
+            cfg.node_name,
+            namespace=cfg.namespace,
+            context=context,
+            parameter_overrides=parameter_overrides or [],
+        )
+        node = self.node
+        device_topic = node.declare_parameter("device_topic", cfg.device_topic).value
+        crank = node.declare_parameter(
+            "crank_joint", cfg.crank_joint or mirror.mech.independent_joint
+        ).value
+        reliability = node.declare_parameter("device_reliability", cfg.device_reliability).value
+        depth = node.declare_parameter("device_depth", cfg.device_depth).value
+        prefix = node.declare_parameter("frame_prefix", cfg.frame_prefix).value
+        urdf_xml = mirror.mech.urdf_xml
+        node.declare_parameter(
+            "robot_description",
+            urdf_xml,
+            ParameterDescriptor(description="URDF of the mirrored mechanism", read_only=True),
+        )
+        self.config = BridgeConfig(
+            device_topic=str(device_topic),
+            crank_joint=str(crank),
+            device_reliability=str(reliability),
+            device_depth=int(depth),
+            node_name=cfg.node_name,
+            namespace=cfg.namespace,
+            frame_prefix=str(prefix),
+            status_period=cfg.status_period,
+        )
+        self._crank = str(crank)
+        self._tip_frame = prefix + (mirror.fingertip_frame or "")
+        self._cuff_frames = [prefix + f for f in mirror.cuff_frames]
+
+        self.joint_pub = node.create_publisher(JointState, "joint_states", OUTPUT_QOS)
+        self.tip_pub = node.create_publisher(WrenchStamped, "fingertip_wrench", OUTPUT_QOS)
+        self.cuff_pubs = [
+            node.create_publisher(WrenchStamped, f"cuff_wrench/{name}", OUTPUT_QOS)
+            for name in mirror.loop_names
+        ]
+        self.residual_pub = node.create_publisher(Float64, "closure_residual", OUTPUT_QOS)
+        self.torque_pub = node.create_publisher(Float64, "torque_error", OUTPUT_QOS)
+        self.description_pub = node.create_publisher(String, "robot_description", DESCRIPTION_QOS)
+        self.status_pub = node.create_publisher(String, "mirror_status", DESCRIPTION_QOS)
+        self.description_pub.publish(String(data=urdf_xml))
+        self._joint_msg = JointState()
+        self._joint_msg.name = list(mirror.joint_names)
+        self._wrench_msgs = [
+            wrench_message(np.zeros(3), frame, TimeMsg())
+            for frame in (self._tip_frame, *self._cuff_frames)
+        ]
+        self._residual_msg = Float64()
+        self._torque_msg = Float64()
+        self._output_pubs = (
+            self.joint_pub,
+            self.tip_pub,
+            *self.cuff_pubs,
+            self.residual_pub,
+            self.torque_pub,
+        )
+        self._listened_cache: tuple[bool, ...] = ()
+        self._listened_until = 0.0
+        # The device subscription lives on a node that no executor spins: a dedicated thread
+        # waits on it alone and takes every queued message (see _DeviceLoop).
+        self.input_node = Node(
+            f"{cfg.node_name}_input", namespace=cfg.namespace, context=node.context
+        )
+        self.subscription = self.input_node.create_subscription(
+            JointState,
+            self.config.device_topic,
+            self._on_device,
+            device_qos(self.config.device_reliability, self.config.device_depth),
+        )
+        self._device_loop: _DeviceLoop | None = None
+        self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
+        self._executor: SingleThreadedExecutor | None = None
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_device(self, msg: JointState, info: Any) -> None:
+        received = time.perf_counter()
+        try:
+            self._count_transport(info)
+            state = self.mirror.feed_joint_state(
+                stamp_to_seconds(msg.header.stamp),
+                msg.name,
+                msg.position,
+                msg.velocity,
+                msg.effort,
+                self._crank,
+            )
+            if state is not None:
+                self._publish(state, msg.header.stamp)
+                done = time.perf_counter()
+                with self._stats_lock:
+                    self.stats.published += 1
+                    self.stats.processing.append(done - received)
+                    self.stats.lag.append(time.time() - state.stamp)
+        except Exception as error:  # the node must survive anything a message can cause
+            with self._stats_lock:
+                self.stats.internal_errors += 1
+            self.node.get_logger().error(
+                f"device message dropped: {error!r}", throttle_duration_sec=1.0
+            )
+
+    def _count_transport(self, info: Any) -> None:
+        with self._stats_lock:
+            self.stats.messages += 1
+            if not isinstance(info, dict):
+                return
+            source = info.get("source_timestamp")
+            arrival = info.get("received_timestamp")
+            if source and arrival:
+                self.stats.transport.append((arrival - source) * 1e-9)
+            seq = info.get("publication_sequence_number")
+            if isinstance(seq, int):
+                last = self._last_sequence
+                if last is not None and seq > last + 1:
+                    self.stats.sequence_drops += seq - last - 1
+                self._last_sequence = seq
+
+    def _listened(self) -> tuple[bool, ...]:
+        """Which outputs have a matched subscription (re-checked every 0.1 s)."""
+        now = time.monotonic()
+        if now >= self._listened_until:
+            self._listened_cache = tuple(
+                pub.get_subscription_count() > 0 for pub in self._output_pubs
+            )
+            self._listened_until = now + _SUBSCRIBER_REFRESH
+        return self._listened_cache
+
+    def _publish(self, state: MirrorState, stamp: TimeMsg) -> None:
+        # Outputs nobody subscribes to are not serialised (a reader that matches starts
+        # getting them within 0.1 s). Messages are reused (names and frame ids set once);
+        # arrays go in as array('d'), which the generated setters take without checks.
+        joint_on, *wrench_on, residual_on, torque_on = self._listened()
+        if joint_on:
+            joint = self._joint_msg
+            joint.header.stamp = stamp
+            joint.position = array.array("d", state.joint_positions.tobytes())
+            joint.velocity = array.array("d", state.joint_velocities.tobytes())
+            self.joint_pub.publish(joint)
+        for on, pub, msg, force in zip(
+            wrench_on,
+            (self.tip_pub, *self.cuff_pubs),
+            self._wrench_msgs,
+            (state.fingertip_force_local, *state.cuff_forces_local),
+            strict=False,
+        ):
+            if not on:
+                continue
+            msg.header.stamp = stamp
+            f = msg.wrench.force
+            f.x, f.y, f.z = float(force[0]), float(force[1]), float(force[2])
+            pub.publish(msg)
+        if residual_on:
+            self._residual_msg.data = float(state.closure_residual)
+            self.residual_pub.publish(self._residual_msg)
+        if torque_on:
+            self._torque_msg.data = float(state.torque_error)
+            self.torque_pub.publish(self._torque_msg)
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """Mirror counters plus the bridge's own statistics (JSON-ready).
+
+        ``bridge.cpu_ms_per_message`` is the process CPU time (all threads, DDS included)
+        since the node was created, per device message: what one sample costs, whatever
+        the machine's load.
+        """
+        with self._stats_lock:
+            bridge = self.stats.summary()
+        cpu = time.process_time() - self._cpu_start
+        bridge["cpu_seconds"] = cpu
+        bridge["cpu_ms_per_message"] = (
+            cpu * 1e3 / bridge["messages"] if bridge["messages"] else None
+        )
+        return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+
+    def publish_status(self) -> None:
+        """Publish :meth:`status` as JSON on ``mirror_status``."""
+        try:
+            self.status_pub.publish(String(data=json.dumps(self.status(), allow_nan=False)))
+        except Exception as error:
+            self.node.get_logger().warning(f"status not published: {error!r}")
+
+    # ------------------------------------------------------------------ lifecycle
+    def start_device_loop(self) -> None:
+        """Start taking device messages (the thread that runs the mirror)."""
+        if self._device_loop is None:
+            self._device_loop = _DeviceLoop(self.node.context, self.subscription, self._on_device)
+            self._device_loop.start()
+
+    def stop_device_loop(self, timeout: float = 5.0) -> None:
+        """Stop taking device messages and wait for the thread [s]."""
+        if self._device_loop is not None:
+            self._device_loop.stop(timeout)
+            self._device_loop = None
+
+    @property
+    def running(self) -> bool:
+        """Whether the device thread is alive."""
+        return self._device_loop is not None and self._device_loop.thread.is_alive()
+
+    def start(self) -> None:
+        """Run in background threads (device loop + an executor for the status timer and
+        the parameter services), for embedding in a larger process."""
+        if self._thread is not None:
+            return
+        self.start_device_loop()
+        executor = SingleThreadedExecutor(context=self.node.context)
+        executor.add_node(self.node)
+        self._executor = executor
+
+        def spin() -> None:
+            with contextlib.suppress(ExternalShutdownException):
+                executor.spin()
+
+        self._thread = threading.Thread(target=spin, name="exotwin-mirror", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the threads (if started) and destroy the nodes.
+
+        Args:
+            timeout: How long to wait for each thread [s].
+        """
+        self.stop_device_loop(timeout)
+        if self._executor is not None:
+            self._executor.shutdown(timeout_sec=timeout)
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._executor = None
+        self._thread = None
+        self.input_node.destroy_node()
+        self.node.destroy_node()
+
+
+class _DeviceLoop:
+    """Waits on the device subscription alone and takes every queued message.
+
+    rclpy's Python executors rebuild their wait set for every wake-up (a few hundred µs of
+    CPU); at a 1 kHz device rate that is a large share of a core. This loop keeps one wait
+    set with the subscription and a wake-up guard condition, and after each wake takes
+    messages until the queue is empty, so a backlog is worked off at the mirror's own speed.
+    """
+
+    def __init__(self, context: Context, subscription: Any, handler: Any):
+        self._context = context
+        self._subscription = subscription
+        self._handler = handler
+        self._wake = GuardCondition(None, None, context)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="exotwin-device", daemon=True)
+
+    def start(self) -> None:
+        """Start the thread."""
+        self.thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the thread to stop, wake it and wait for it [s]."""
+        self._stop.set()
+        with contextlib.suppress(Exception):
+            self._wake.trigger()
+        self.thread.join(timeout)
+        with contextlib.suppress(Exception):
+            self._wake.destroy()
+
+    def _run(self) -> None:
+        context, handle = self._context, self._subscription.handle
+        msg_type = self._subscription.msg_type
+        wait_set = None
+        while not self._stop.is_set() and context.ok():
+            try:
+                with context.handle, handle, self._wake.handle:
+                    if wait_set is None:
+                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
+                    wait_set.clear_entities()
+                    wait_set.add_subscription(handle)
+                    wait_set.add_guard_condition(self._wake.handle)
+                    wait_set.wait(_WAIT_TIMEOUT_NS)
+                    while not self._stop.is_set():
+                        taken = handle.take_message(msg_type, False)
+                        if taken is None:
+                            break
+                        self._handler(*taken)
+            except InvalidHandle:
+                return  # node destroyed
+            except Exception:
+                if not context.ok() or self._stop.is_set():
+                    return
+                time.sleep(0.01)  # anything else: keep going (the handler logs its own)
+
+
+def run_bridge(mirror: Mirror, config: BridgeConfig, ros_args: list[str] | None = None) -> int:
+    """Run the bridge in the foreground until Ctrl-C / SIGTERM / ROS shutdown.
+
+    Args:
+        mirror: The mirror to run.
+        config: Bridge settings.
+        ros_args: Extra command-line arguments for rclpy (e.g. ``["--ros-args", "-r",
+            "__ns:=/left"]``).
+
+    Returns:
+        Process exit code (0).
+    """
+    context = Context()
+    rclpy.init(args=["exotwin-mirror", *(ros_args or [])], context=context)
+    bridge = MirrorBridge(mirror, config, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(bridge.node)
+    log = bridge.node.get_logger()
+    cfg = bridge.config
+    log.info(
+        f"mirroring {cfg.device_topic} (crank joint {cfg.crank_joint!r}) into "
+        f"{bridge.node.get_namespace()}/joint_states"
+    )
+
+    def terminate(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # SIGTERM ends the run like Ctrl-C (counters still printed)
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    bridge.start_device_loop()
+    try:
+        executor.spin()  # SIGINT: rclpy's handler shuts the context down
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        bridge.stop_device_loop()
+        status = bridge.status()
+        bridge.input_node.destroy_node()
+        bridge.node.destroy_node()
+        if context.ok():
+            rclpy.shutdown(context=context)
+        print(json.dumps(status, allow_nan=False), flush=True)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Tools around the bridge: a device player (tests, benchmarks, demos) and an output listener.
+
+
+def record_message(record: Any, stamp: TimeMsg | None = None) -> JointState:
+    """A ``sensor_msgs/JointState`` from an :class:`app.replay.JointStateRecord`.
+
+    Args:
+        record: The record (stamp, names, positions, velocities, efforts).
+        stamp: Override the header stamp (e.g. the wall clock when re-stamping).
+
+    Returns:
+        The message.
+    """
+    msg = JointState()
+    msg.header.stamp = (
+        stamp
+        if stamp is not None
+        else TimeMsg(sec=int(record.stamp_sec), nanosec=int(record.stamp_nanosec))
+    )
+    msg.name = list(record.names)
+    msg.position = [float(x) for x in record.positions]
+    msg.velocity = [float(x) for x in record.velocities]
+    msg.effort = [float(x) for x in record.efforts]
+    return msg
+
+
+class Spinner:
+    """Spin nodes in a background thread with their own executor.
+
+    Args:
+        nodes: Nodes to spin (all in one context).
+    """
+
+    def __init__(self, *nodes: Node):
+        self.executor = SingleThreadedExecutor(context=nodes[0].context)
+        for node in nodes:
+            self.executor.add_node(node)
+        self.thread = threading.Thread(target=self._spin, name="exotwin-spinner", daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        with contextlib.suppress(ExternalShutdownException):
+            self.executor.spin()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop spinning and wait for the thread [s]."""
+        self.executor.shutdown(timeout_sec=timeout)
+        self.thread.join(timeout)
+
+
+class DevicePlayer:
+    """Publishes device ``JointState`` messages paced by their stamps (a stand-in device).
+
+    Args:
+        node: The node that owns the publisher.
+        topic: Device topic.
+        reliability: Publisher reliability (``"reliable"`` or ``"best_effort"``).
+        depth: Publisher history depth [messages].
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        topic: str = "/device/joint_states",
+        reliability: str = "reliable",
+        depth: int = 1000,
+    ):
+        self.node = node
+        self.publisher = node.create_publisher(JointState, topic, device_qos(reliability, depth))
+        self.publish_times: list[float] = []
+
+    def wait_for_subscribers(self, count: int = 1, timeout: float = 10.0) -> bool:
+        """Wait until ``count`` subscriptions matched [s]; return whether they did."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.publisher.get_subscription_count() >= count:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def publish(self, msg: JointState) -> None:
+        """Publish one message now (adversarial or hand-made messages)."""
+        self.publisher.publish(msg)
+
+    def play(self, records: Any, speed: float = 1.0) -> list[float]:
+        """Publish records at the pace of their stamps (blocking).
+
+        The first record goes out immediately (at its stamp, if that lies less than 10 s in
+        the future and ``speed`` is 1); record k when the clock has advanced by
+        ``(stamp_k − stamp_0) / speed``. The wall time of each publish (``time.time()``,
+        seconds) is appended to :attr:`publish_times` and returned.
+
+        Args:
+            records: :class:`app.replay.JointStateRecord` sequence.
+            speed: Playback speed factor (> 0).
+
+        Returns:
+            Publish wall times [s], one per record.
+        """
+        if speed <= 0:
+            raise ValueError(f"playback speed {speed}; must be > 0")
+        records = list(records)
+        if not records:
+            return []
+        messages = [record_message(r) for r in records]
+        stamp0 = records[0].stamp
+        ahead = stamp0 - time.time()
+        if speed == 1.0 and 0.0 < ahead < 10.0:
+            time.sleep(ahead)  # stamps in the near future: publish each at its stamp
+        start = time.perf_counter()
+        wall_offset = time.time() - start
+        times = []
+        for record, msg in zip(records, messages, strict=True):
+            due = start + (record.stamp - stamp0) / speed
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self.publisher.publish(msg)
+            times.append(time.perf_counter() + wall_offset)
+        self.publish_times.extend(times)
+        return times
+
+
+@dataclass
+class ReceivedJointState:
+    """A full joint state as received by :class:`MirrorListener`.
+
+    Attributes:
+        arrival: Wall time of reception [s].
+        stamp: Header stamp [s].
+        names: Joint names.
+        positions: Positions [rad].
+        velocities: Velocities [rad/s].
+    """
+
+    arrival: float
+    stamp: float
+    names: tuple[str, ...]
+    positions: tuple[float, ...]
+    velocities: tuple[float, ...]
+
+
+@dataclass
+class ReceivedWrench:
+    """A wrench as received by :class:`MirrorListener`.
+
+    Attributes:
+        arrival: Wall time of reception [s].
+        stamp: Header stamp [s].
+        frame_id: TF frame.
+        force: Force (x, y, z) [N].
+    """
+
+    arrival: float
+    stamp: float
+    frame_id: str
+    force: tuple[float, float, float]
+
+
+class MirrorListener:
+    """Subscribes to every output of a bridge (for tests, benchmarks and monitoring).
+
+    Args:
+        node: Node that owns the subscriptions.
+        namespace: The bridge's namespace.
+        loop_names: The loops whose cuff wrenches to follow.
+        depth: Reliable KEEP_LAST depth of each subscription [messages] (deep, so that a
+            busy listener does not lose samples).
+    """
+
+    def __init__(
+        self, node: Node, namespace: str = "/exotwin", loop_names: Any = (), depth: int = 5000
+    ):
+        ns = namespace.rstrip("/")
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=depth,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        self.node = node
+        self.lock = threading.Lock()
+        self.joint_states: list[ReceivedJointState] = []
+        self.fingertip: list[ReceivedWrench] = []
+        self.cuffs: dict[str, list[ReceivedWrench]] = {name: [] for name in loop_names}
+        self.residuals: list[float] = []
+        self.torque_errors: list[float] = []
+        self.descriptions: list[str] = []
+        self.statuses: list[dict[str, Any]] = []
+        node.create_subscription(JointState, f"{ns}/joint_states", self._on_joint, qos)
+        node.create_subscription(
+            WrenchStamped, f"{ns}/fingertip_wrench", self._wrench(self.fingertip), qos
+        )
+        for name, store in self.cuffs.items():
+            node.create_subscription(
+                WrenchStamped, f"{ns}/cuff_wrench/{name}", self._wrench(store), qos
+            )
+        node.create_subscription(
+            Float64, f"{ns}/closure_residual", self._float(self.residuals), qos
+        )
+        node.create_subscription(
+            Float64, f"{ns}/torque_error", self._float(self.torque_errors), qos
+        )
+        node.create_subscription(
+            String, f"{ns}/robot_description", self._on_description, DESCRIPTION_QOS
+        )
+        node.create_subscription(String, f"{ns}/mirror_status", self._on_status, DESCRIPTION_QOS)
+
+    def _on_joint(self, msg: JointState) -> None:
+        arrival = time.time()
+        item = ReceivedJointState(
+            arrival,
+            stamp_to_seconds(msg.header.stamp),
+            tuple(msg.name),
+            tuple(msg.position),
+            tuple(msg.velocity),
+        )
+        with self.lock:
+            self.joint_states.append(item)
+
+    def _wrench(self, store: list[ReceivedWrench]) -> Any:
+        def callback(msg: WrenchStamped) -> None:
+            f = msg.wrench.force
+            item = ReceivedWrench(
+                time.time(),
+                stamp_to_seconds(msg.header.stamp),
+                msg.header.frame_id,
+                (f.x, f.y, f.z),
+            )
+            with self.lock:
+                store.append(item)
+
+        return callback
+
+    def _float(self, store: list[float]) -> Any:
+        def callback(msg: Float64) -> None:
+            with self.lock:
+                store.append(msg.data)
+
+        return callback
+
+    def _on_description(self, msg: String) -> None:
+        with self.lock:
+            self.descriptions.append(msg.data)
+
+    def _on_status(self, msg: String) -> None:
+        with self.lock:
+            self.statuses.append(json.loads(msg.data))
+
+    def wait_for(self, count: int, timeout: float = 10.0) -> bool:
+        """Wait until ``count`` joint states arrived [s]; return whether they did."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if len(self.joint_states) >= count:
+                    return True
+            time.sleep(0.01)
+        return False

@@ -1,0 +1,285 @@
+"""The mirror core (app/mirror.py): validation, closed-chain reconstruction, torque error.
+
+Real Pinocchio on the committed nominal device; the oracle is the twin called directly
+(``mech.close`` + ``dyn.evaluate`` + the secant of ``dyn.acceleration``), never the mirror.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from app.mirror import DeviceSample, Mirror, MirrorConfig, RejectReason, sample_from_joint_state
+from twin import Mechanism, ReducedDynamics
+
+URDF = Path(__file__).resolve().parents[1] / "urdf" / "exo_finger.urdf"
+
+
+@pytest.fixture(scope="module")
+def offline() -> tuple[Mechanism, ReducedDynamics]:
+    """An independent twin instance: the oracle."""
+    mech = Mechanism.from_urdf(URDF)
+    return mech, ReducedDynamics(mech)
+
+
+@pytest.fixture
+def mirror() -> Mirror:
+    mech = Mechanism.from_urdf(URDF)
+    return Mirror(mech, ReducedDynamics(mech))
+
+
+def ramp(n: int = 200, start: float = -0.3, stop: float = 1.6, t0: float = 50.0):
+    """A crank ramp at 1 kHz with a slowly varying velocity and torque."""
+    stamps = t0 + 1e-3 * np.arange(n)
+    angles = np.linspace(start, stop, n)
+    velocities = 1.5 + 0.5 * np.sin(np.linspace(0, 3, n))
+    torques = 0.02 * np.cos(np.linspace(0, 4, n))
+    return [
+        DeviceSample(float(t), float(a), float(v), float(tau))
+        for t, a, v, tau in zip(stamps, angles, velocities, torques, strict=True)
+    ]
+
+
+def local_force(mech: Mechanism, q: np.ndarray, frame: str, force: np.ndarray) -> np.ndarray:
+    data = mech.model.createData()
+    pin.framesForwardKinematics(mech.model, data, q)
+    return data.oMf[mech.model.getFrameId(frame)].rotation.T @ force
+
+
+def test_ramp_is_closed_and_matches_the_twin(mirror, offline):
+    mech, dyn = offline
+    samples = ramp()
+    states = [mirror.feed(s) for s in samples]
+    assert all(s is not None for s in states)
+    assert mirror.counters().accepted == len(samples)
+    assert mirror.counters().rejected_total == 0
+    previous = None
+    for sample, state in zip(samples, states, strict=True):
+        # the published joint vector, rebuilt into q, closes the chain
+        q_from_positions = np.array(
+            [state.joint_positions[state.joint_names.index(n)] for n in mech.joint_names]
+        )
+        assert mech.closure_residual(q_from_positions) <= 1e-9
+        assert state.closure_residual <= 1e-9
+        q = mech.close(sample.crank_angle)
+        np.testing.assert_allclose(state.joint_positions, q, atol=1e-9)
+        st = dyn.evaluate(sample.crank_angle, sample.crank_velocity, sample.motor_torque)
+        np.testing.assert_allclose(
+            state.joint_velocities, mech.motion_direction(q) * sample.crank_velocity, atol=1e-8
+        )
+        np.testing.assert_allclose(state.cuff_forces, st.cuff_forces, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(state.fingertip_force, st.fingertip_force, atol=1e-9)
+        for k, loop in enumerate(mech.spec.loops):
+            np.testing.assert_allclose(
+                state.cuff_forces_local[k],
+                local_force(mech, q, loop.frame_b, st.cuff_forces[k]),
+                rtol=1e-6,
+                atol=1e-9,
+            )
+        # torque error: oracle is the secant of the twin's θ̈(τ), not the inertia formula
+        if previous is None:
+            assert math.isnan(state.torque_error)
+        else:
+            measured = (sample.crank_velocity - previous.crank_velocity) / (
+                sample.stamp - previous.stamp
+            )
+            tau = sample.motor_torque
+            a0 = dyn.acceleration(sample.crank_angle, sample.crank_velocity, tau)
+            a1 = dyn.acceleration(sample.crank_angle, sample.crank_velocity, tau + 1.0)
+            needed = tau + (measured - a0) / (a1 - a0)
+            assert state.crank_acceleration == pytest.approx(measured, rel=1e-9)
+            assert state.predicted_torque == pytest.approx(needed, rel=1e-6, abs=1e-9)
+            assert state.torque_error == pytest.approx(needed - tau, rel=1e-6, abs=1e-9)
+        previous = sample
+    assert mirror.latest() is states[-1]
+    assert set(states[-1].to_dict()["joints"]) == set(mech.joint_names)
+
+
+def test_every_joint_is_in_the_state(mirror, offline):
+    mech, _ = offline
+    state = mirror.feed(DeviceSample(1.0, 0.4, 0.0, 0.0))
+    assert state is not None
+    assert state.joint_names == tuple(mech.joint_names)
+    assert {"mcp", "pip", "dip", "crank", "coupler1_joint"} <= set(state.joint_names)
+    assert state.loop_names == ("loop1", "loop2", "loop3")
+    assert state.cuff_frames == ("loop1_b", "loop2_b", "loop3_b")
+    assert state.fingertip_frame == "fingertip"
+
+
+def _good(stamp: float, angle: float = 0.5) -> DeviceSample:
+    return DeviceSample(stamp, angle, 0.1, 0.01)
+
+
+@pytest.mark.parametrize(
+    ("sample", "reason"),
+    [
+        (DeviceSample(10.002, math.nan, 0.1, 0.01), RejectReason.NON_FINITE),
+        (DeviceSample(10.002, 0.5, math.inf, 0.01), RejectReason.NON_FINITE),
+        (DeviceSample(10.002, 0.5, 0.1, -math.inf), RejectReason.NON_FINITE),
+        (DeviceSample(math.nan, 0.5, 0.1, 0.01), RejectReason.NON_FINITE),
+        (DeviceSample(10.002, 2.5, 0.1, 0.01), RejectReason.OUT_OF_RANGE),
+        (DeviceSample(10.002, -1.0, 0.1, 0.01), RejectReason.OUT_OF_RANGE),
+        (DeviceSample(10.002, 0.5, 80.0, 0.01), RejectReason.OUT_OF_RANGE),
+        (DeviceSample(10.002, 0.5, 0.1, 20.0), RejectReason.OUT_OF_RANGE),
+        (DeviceSample(9.0, 0.5, 0.1, 0.01), RejectReason.OUT_OF_ORDER),
+        (DeviceSample(10.001, 0.5, 0.1, 0.01), RejectReason.DUPLICATE_STAMP),
+        (DeviceSample(10.00101, 0.5, 0.1, 0.01), RejectReason.BURST),
+    ],
+)
+def test_bad_samples_are_rejected_and_never_reach_the_twin(mirror, sample, reason):
+    first = mirror.feed(_good(10.001))
+    assert first is not None
+    assert mirror.feed(sample) is None
+    counters = mirror.counters()
+    assert counters.rejected == {reason.value: 1}
+    assert mirror.last_rejection is not None and mirror.last_rejection.reason is reason
+    assert mirror.latest() is first  # nothing of the bad sample leaked into the state
+    after = mirror.feed(_good(10.003, 0.52))
+    assert after is not None  # and the mirror goes on
+    assert mirror.counters().accepted == 2
+
+
+def test_out_of_range_names_the_range(mirror):
+    assert mirror.feed(DeviceSample(1.0, 3.0, 0.0, 0.0)) is None
+    lo, hi = mirror.mech.reachable_range()
+    assert f"[{lo:.4f}, {hi:.4f}]" in str(mirror.last_rejection)
+
+
+@pytest.mark.parametrize(
+    ("fields", "reason"),
+    [
+        ((["crank"], [0.5], [0.1], [0.0]), None),
+        ((["mcp"], [0.5], [0.1], [0.0]), RejectReason.MISSING_JOINT),
+        ((["crank"], [0.5], [], [0.0]), RejectReason.MISSING_FIELD),
+        ((["crank"], [0.5], [0.1], []), RejectReason.MISSING_FIELD),
+        ((["crank", "x"], [0.5], [0.1, 0.0], [0.0, 0.0]), RejectReason.MALFORMED),
+        ((["crank", "x"], [0.5, 0.0], [0.1], [0.0, 0.0]), RejectReason.MALFORMED),
+        ((["crank", "crank"], [0.5, 0.6], [0.1, 0.1], [0.0, 0.0]), RejectReason.MALFORMED),
+        ((["x"] * 300, [0.0] * 300, [], []), RejectReason.MALFORMED),
+        ((["crank"], [math.nan], [0.1], [0.0]), RejectReason.NON_FINITE),
+        ((["crank"], ["0.5"], [0.1], [0.0]), None),
+        ((["crank"], [object()], [0.1], [0.0]), RejectReason.MALFORMED),
+    ],
+)
+def test_joint_state_fields(mirror, fields, reason):
+    names, positions, velocities, efforts = fields
+    state = mirror.feed_joint_state(5.0, names, positions, velocities, efforts)
+    if reason is None:
+        assert state is not None
+        assert mirror.counters().accepted == 1
+    else:
+        assert state is None
+        assert mirror.counters().rejected == {reason.value: 1}
+
+
+def test_missing_stamp_and_other_crank_name(mirror):
+    assert mirror.feed_joint_state(0.0, ["crank"], [0.5], [0.1], [0.0]) is None
+    assert mirror.counters().rejected == {"missing_stamp": 1}
+    state = mirror.feed_joint_state(
+        1.0, ["motor", "aux"], [0.5, 9.0], [0.1, 0.0], [0.01, 0.0], crank_joint="motor"
+    )
+    assert state is not None and state.crank_angle == 0.5 and state.motor_torque == 0.01
+
+
+def test_sample_extraction_picks_the_crank():
+    sample = sample_from_joint_state(
+        2.5, ["a", "crank"], [1.0, 0.25], [0.0, -0.5], [0.0, 0.03], "crank"
+    )
+    assert sample == DeviceSample(2.5, 0.25, -0.5, 0.03)
+
+
+def test_gap_restarts_the_acceleration_estimate(mirror):
+    assert mirror.feed(_good(1.000)) is not None
+    second = mirror.feed(DeviceSample(1.001, 0.501, 0.2, 0.01))
+    assert second is not None and second.crank_acceleration == pytest.approx(100.0)
+    late = mirror.feed(DeviceSample(1.5, 0.6, 0.3, 0.01))
+    assert late is not None and late.gap_before
+    assert math.isnan(late.crank_acceleration) and math.isnan(late.torque_error)
+    assert mirror.counters().gaps == 1
+    assert mirror.counters().rejected_total == 0
+
+
+def test_subscribers_get_states_and_rejections_and_cannot_break_it(mirror):
+    got, rejected = [], []
+    unsubscribe = mirror.subscribe(got.append, rejected.append)
+
+    def broken(_state):
+        raise RuntimeError("subscriber bug")
+
+    mirror.subscribe(broken)
+    assert mirror.feed(_good(1.0)) is not None
+    assert mirror.feed(_good(0.5)) is None
+    assert len(got) == 1 and got[0].stamp == 1.0
+    assert len(rejected) == 1 and rejected[0].reason is RejectReason.OUT_OF_ORDER
+    assert mirror.counters().callback_errors == 1
+    unsubscribe()
+    assert mirror.feed(_good(1.01)) is not None
+    assert len(got) == 1
+
+
+def test_latest_is_safe_to_read_while_feeding(mirror):
+    samples = ramp(150)
+    seen = []
+    stop = threading.Event()
+
+    def reader():
+        while not stop.is_set():
+            state = mirror.latest()
+            if state is not None:
+                seen.append(state.stamp)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    for s in samples:
+        mirror.feed(s)
+    stop.set()
+    thread.join()
+    assert mirror.counters().accepted == len(samples)
+    assert seen == sorted(seen)
+
+
+def test_reset_and_limits():
+    mech = Mechanism.from_urdf(URDF)
+    strict = Mirror(mech, ReducedDynamics(mech), MirrorConfig(max_torque=0.01, min_interval=1e-3))
+    assert strict.feed(DeviceSample(1.0, 0.5, 0.0, 0.02)) is None
+    assert strict.feed(DeviceSample(1.0, 0.5, 0.0, 0.005)) is not None
+    assert strict.feed(DeviceSample(1.0005, 0.5, 0.0, 0.005)) is None
+    assert strict.counters().rejected == {"out_of_range": 1, "burst": 1}
+    strict.reset()
+    assert strict.latest() is None and strict.counters().received == 0
+    assert strict.feed(DeviceSample(0.5, 0.5, 0.0, 0.0)) is not None  # history forgotten
+
+
+def test_jumps_stay_on_the_assembly_branch(mirror, offline):
+    mech, _ = offline
+    lo, hi = mech.reachable_range()
+    jumps = ((1.0, lo + 0.05), (1.5, hi - 0.05), (2.0, lo + 0.25), (2.001, lo + 0.251), (3.0, 1.2))
+    for stamp, angle in jumps:
+        state = mirror.feed(DeviceSample(stamp, angle, 0.0, 0.0))
+        assert state is not None
+        np.testing.assert_allclose(state.joint_positions, mech.close(angle), atol=1e-9)
+    assert mirror.counters().gaps == 3
+
+
+def test_two_feeders_are_serialised(mirror):
+    samples = ramp(200)
+    accepted = []
+    mirror.subscribe(lambda state: accepted.append(state.stamp))
+    threads = [
+        threading.Thread(target=lambda part=part: [mirror.feed(s) for s in part])
+        for part in (samples[0::2], samples[1::2])
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    counters = mirror.counters()
+    assert counters.received == 200 and counters.accepted + counters.rejected_total == 200
+    assert set(counters.rejected) <= {"out_of_order"}
+    assert accepted == sorted(accepted) and len(accepted) == counters.accepted
+    assert mirror.latest().closure_residual <= 1e-9
