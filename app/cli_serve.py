@@ -65,11 +65,26 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if _user_count(url) == 0:
         print("exotwin: no users yet — create the first one (in another terminal):")
-        print("    exotwin users add YOUR_NAME --superuser")
+        print(f"    {_command_name()} users add YOUR_NAME --superuser")
     print(f"exotwin: planning page on http://{args.host}:{args.port}/  (API docs: /docs)")
     settings = settings.model_copy(update={"migrate_on_startup": False})
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0
+
+
+def _command_name() -> str:
+    """How the user can call ``exotwin`` again: bare if it is on PATH, else its path."""
+    import shutil
+    from pathlib import Path
+
+    launched = Path(sys.argv[0]).resolve()
+    on_path = shutil.which("exotwin")
+    if launched.name == "exotwin" and (on_path is None or Path(on_path).resolve() != launched):
+        try:
+            return str(launched.relative_to(Path.cwd()))
+        except ValueError:
+            return str(launched)
+    return "exotwin"
 
 
 def _read_password(args: argparse.Namespace) -> str:
