@@ -58,7 +58,7 @@ function showIdentification(data) {
      ${ident.dataset.samples} samples from ${ident.dataset.source}.</p>
      <table class="id-table"><thead><tr><th>parameter</th><th>value</th><th>${Math.round(ident.confidence * 100)} % interval</th><th>unit</th></tr></thead><tbody>${rows}</tbody></table>
      ${ident.warnings.length ? `<p class="error">${ident.warnings.join("<br>")}</p>` : ""}
-     <img id="id-report" alt="fit report: measured vs predicted torque, residuals" src="data:image/png;base64,${data.report_png_base64}">`;
+     <img id="id-report" style="max-width:100%" alt="fit report: measured vs predicted torque, residuals" src="data:image/png;base64,${data.report_png_base64}">`;
 }
 
 // ---------------------------------------------------------------- inverse planning

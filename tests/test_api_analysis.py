@@ -38,9 +38,7 @@ def _session_csv(patient: dict, seed: int = 0, degrees: bool = False) -> str:
     """A session of this patient's fitted device, simulated with known stiffness + noise."""
     fitted = fit_patient(PatientPublic.model_validate(patient))
     truth = [_scaled(m, TRUTH[m.joint][0], math.radians(TRUTH[m.joint][1])) for m in fitted.passive]
-    dyn = ReducedDynamics(
-        fitted.mechanism, friction=CrankFriction(2e-3, 4e-3, 0.05), passive=truth
-    )
+    dyn = ReducedDynamics(fitted.mechanism, friction=CrankFriction(2e-3, 4e-3, 0.05), passive=truth)
     low, high = fitted.mechanism.reachable_range()
     table = dyn.tabulate((low + 0.01, high - 0.01))
     run = simulate(table, EXCITATION, EXCITATION.duration, theta0=rest_crank_angle(table))
@@ -51,14 +49,15 @@ def _session_csv(patient: dict, seed: int = 0, degrees: bool = False) -> str:
         lines = text.splitlines()
         rows = [line.split(",") for line in lines[1:]]
         text = "\n".join(
-            [lines[0]]
-            + [f"{r[0]},{math.degrees(float(r[1])):.6f},{r[2]}" for r in rows]
+            [lines[0]] + [f"{r[0]},{math.degrees(float(r[1])):.6f},{r[2]}" for r in rows]
         )
     return text
 
 
 def test_every_analysis_endpoint_needs_sign_in(client):
-    assert client.post(f"{API}/patients/x/identify", files={"file": ("a.csv", "")}).status_code == 401  # noqa: E501
+    assert (
+        client.post(f"{API}/patients/x/identify", files={"file": ("a.csv", "")}).status_code == 401
+    )
     assert client.post(f"{API}/plans/inverse", json={}).status_code == 401
     assert client.post(f"{API}/simulations/uncertainty", json={}).status_code == 401
 
@@ -111,6 +110,40 @@ def test_identify_stores_a_new_measured_version_with_provenance(client, auth):
     assert r.json()["samples"] == 100 and r.json()["source"] == "identified"
 
 
+def test_identify_accepts_a_zipped_rosbag2_session(client, auth, tmp_path):
+    import io
+    import zipfile
+
+    from app.replay import session_from_trajectory, write_joint_states
+    from twin.identify import MeasuredDataset
+
+    patient = _patient(client, auth)
+    dataset = MeasuredDataset.from_csv(_session_csv(patient, seed=2).encode())
+    run = type("Run", (), {})()
+    run.time, run.crank_angle, run.motor_torque = (
+        dataset.time,
+        dataset.crank_angle,
+        dataset.motor_torque,
+    )
+    run.crank_velocity = dataset.crank_angle * 0.0
+    bag = write_joint_states(tmp_path / "session_bag", session_from_trajectory(run, 1.0e9))
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for path in bag.rglob("*"):
+            archive.write(path, path.relative_to(tmp_path))
+    files = {"file": ("session_bag.zip", buffer.getvalue(), "application/zip")}
+    r = client.post(f"{API}/patients/{patient['id']}/identify", files=files, headers=auth)
+    assert r.status_code == 200, r.text
+    ident = r.json()["identification"]
+    assert ident["dataset"]["source"] == "session_bag.zip:/device/joint_states"
+    assert ident["dataset"]["samples"] == len(dataset)
+    values = {p["name"]: p for p in ident["parameters"]}
+    assert values["scale_mcp"]["joint_low"] <= 2.0 <= values["scale_mcp"]["joint_high"]
+    bad = {"file": ("x.zip", b"not a zip", "application/zip")}
+    r = client.post(f"{API}/patients/{patient['id']}/identify", files=bad, headers=auth)
+    assert r.status_code == 422 and "not a zip" in r.json()["detail"][0]["msg"]
+
+
 def test_identify_refuses_bad_datasets_naming_why(client, auth):
     patient = _patient(client, auth)
     url = f"{API}/patients/{patient['id']}/identify"
@@ -120,8 +153,16 @@ def test_identify_refuses_bad_datasets_naming_why(client, auth):
     detail = r.json()["detail"][0]
     assert detail["loc"] == ["body", "file"] and detail["type"] == "dataset_units"
     assert "convert degrees to radians" in detail["msg"]
+    files = {"file": ("ok.csv", _session_csv(patient), "text/csv")}
+    r = client.post(url, files=files, data={"groups": "per_joint"}, headers=auth)
+    assert r.status_code == 422
+    detail = r.json()["detail"][0]
+    assert detail["type"] == "dataset_not_identifiable" and "pip" in detail["msg"]
     r = client.post(url, files={"file": ("x.csv", "time_s,angle\n0,1\n")}, headers=auth)
     assert r.status_code == 422 and "lacks column" in r.json()["detail"][0]["msg"]
+    stale = {"expected_version": "7"}
+    r = client.post(url, files={"file": ("x.csv", "a")}, data=stale, headers=auth)
+    assert r.status_code == 409 and r.json()["detail"]["current_version"] == 1
     r = client.post(url, files={"file": ("x.csv", "a")}, data={"confidence": "2"}, headers=auth)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "confidence"
     assert client.get(f"{API}/patients/{patient['id']}", headers=auth).json()["version"] == 1
@@ -198,3 +239,55 @@ def test_uncertainty_bands_and_exceedance(client, auth):
     body.update(samples=500, plan_id=1)
     r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
     assert r.status_code == 422 and "not both" in r.json()["detail"][0]["msg"]
+
+
+@pytest.mark.browser
+def test_page_section_identify_inverse_uncertainty(tmp_path):
+    """Section 5 of the page in Debian's chromium: fit, plan backwards, bands, odds."""
+    import shutil
+
+    import httpx
+
+    if shutil.which("/usr/bin/chromium") is None:  # pragma: no cover
+        pytest.skip("Debian's chromium is not installed")
+    from playwright.sync_api import expect, sync_playwright
+
+    expect.set_options(timeout=60_000)
+    with support.LiveServer(support.make_settings(tmp_path)) as live:
+        support.add_users(live.app)
+        headers = support.http_login(live.url)
+        patient = httpx.post(f"{live.url}{API}/patients/", json=PATIENT, headers=headers).json()
+        (tmp_path / "session.csv").write_text(_session_csv(patient))
+        page_errors: list[str] = []
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path="/usr/bin/chromium", args=["--headless", "--no-sandbox"]
+            )
+            pg = browser.new_page(viewport={"width": 1400, "height": 2400})
+            pg.on("pageerror", lambda e: page_errors.append(str(e)))
+            pg.goto(live.url)
+            pg.fill("#username", "alice")
+            pg.fill("#password", support.PASSWORD)
+            pg.click("#login-btn")
+            pg.select_option("#patient-select", patient["id"])
+            expect(pg.locator("#patient-info")).to_contain_text("version 1")
+            pg.set_input_files("#id-file", str(tmp_path / "session.csv"))
+            pg.click("#id-btn")
+            expect(pg.locator("#id-result")).to_contain_text("Stored as version 2")
+            expect(pg.locator("#id-result")).to_contain_text("scale_mcp")
+            expect(pg.locator("#patient-info")).to_contain_text("version 2")
+            pg.fill("#inv-angle", "60")
+            pg.click("#inv-btn")
+            expect(pg.locator("#inv-result")).to_contain_text("reaches")
+            pg.click("#inv-use")  # the found plan goes into the plan editor
+            pg.fill("#inv-angle", "95")
+            pg.click("#inv-btn")
+            expect(pg.locator("#inv-error")).to_contain_text("binding limit: rom:mcp")
+            pg.click("#unc-btn")
+            expect(pg.locator("#unc-table")).to_contain_text("500 samples")
+            expect(pg.locator("#unc-table")).to_contain_text("max_cuff_force")
+            traces = pg.evaluate("document.getElementById('plot-unc-joints').data.length")
+            bands = pg.evaluate("document.getElementById('plot-unc-force').data[1].y.length")
+            browser.close()
+    assert traces == 9 and bands == 40
+    assert page_errors == []

@@ -1,9 +1,9 @@
 """Beyond the paper: identify a patient from data, plan backwards from a goal, uncertainty.
 
 * ``POST /patients/{id}/identify`` — upload a measured session (CSV, format of
-  :mod:`twin.identify`); the fitted passive stiffness is stored as a new version of the
-  patient profile (measured fits per joint) with the dataset's provenance in the change
-  note; ``store=false`` only previews the fit.
+  :mod:`twin.identify`, or a zipped rosbag2 recording); the fitted passive stiffness is
+  stored as a new version of the patient profile (measured fits per joint) with the
+  dataset's provenance in the change note; ``store=false`` only previews the fit.
 * ``POST /plans/inverse`` — the ramp–hold–release plan that reaches a joint flexion or
   holds a fingertip force within the patient's limits, or 422 ``infeasible`` naming the
   binding limit with numbers.
@@ -50,12 +50,20 @@ router = APIRouter(tags=["analysis"])
 #: Largest upload accepted by the identification endpoint, bytes.
 MAX_UPLOAD_BYTES = 20_000_000
 #: Largest samples × steps of one uncertainty request.
-MAX_SAMPLE_STEPS = 12_000_000
+MAX_SAMPLE_STEPS = 6_000_000  # θ and θ̇ of every sample and step: ≈ 100 MB
 _IDENTIFIED_CACHE = 32
-_identified: OrderedDict[tuple[str, int], Any] = OrderedDict()
 _identified_lock = threading.Lock()
 
 _AUTH = {401: {"description": "Not signed in"}}
+
+
+def _identified(request: Request) -> OrderedDict[tuple[str, int], Any]:
+    """Identifications stored by this app, by (patient id, version) (newest last)."""
+    with _identified_lock:
+        cache = getattr(request.app.state, "analysis_identified", None)
+        if cache is None:
+            cache = request.app.state.analysis_identified = OrderedDict()
+        return cache
 
 
 def _unprocessable(field: list[str], msg: str, kind: str = "value_error", **ctx: Any):
@@ -116,6 +124,60 @@ def _provenance(result: Any, user: User) -> str:
     return note[:500]
 
 
+def _dataset_from_upload(raw: bytes, filename: str):
+    """A :class:`twin.identify.MeasuredDataset` from an uploaded CSV or zipped rosbag2 bag.
+
+    A ``.zip`` holds one rosbag2 directory (``metadata.yaml`` + the MCAP/SQLite3 file, as
+    ``ros2 bag record`` writes it); its only JointState topic is read with
+    :func:`app.replay.read_joint_states` (position = crank angle, effort = motor torque).
+    """
+    from twin.identify import DatasetError, MeasuredDataset
+
+    if not filename.lower().endswith(".zip"):
+        return MeasuredDataset.from_csv(raw, filename)
+    import hashlib
+    import io
+    import tempfile
+    import zipfile
+    from pathlib import Path as FilePath
+
+    from app.replay import BagError, read_joint_states
+
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(raw))
+    except zipfile.BadZipFile as exc:
+        raise DatasetError("missing_column", f"{filename} is not a zip archive: {exc}") from None
+    with archive, tempfile.TemporaryDirectory(prefix="exotwin-bag-") as tmp:
+        root = FilePath(tmp).resolve()
+        total = 0
+        for info in archive.infolist():
+            target = (root / info.filename).resolve()
+            total += info.file_size
+            if not target.is_relative_to(root) or total > 4 * MAX_UPLOAD_BYTES:
+                raise DatasetError("missing_column", f"{filename}: unsafe or oversized archive")
+        archive.extractall(root)
+        metadata = sorted(root.rglob("metadata.yaml"))
+        if len(metadata) != 1:
+            raise DatasetError(
+                "missing_column",
+                f"{filename} must hold exactly one rosbag2 directory (metadata.yaml), found "
+                f"{len(metadata)}",
+            )
+        try:
+            topic, records = read_joint_states(metadata[0].parent)
+        except BagError as exc:
+            raise DatasetError("missing_column", f"{filename}: {exc}") from None
+    dataset = MeasuredDataset.from_joint_states(records, source=f"{filename}:{topic}")
+    return MeasuredDataset(
+        dataset.time,
+        dataset.crank_angle,
+        dataset.motor_torque,
+        None,
+        dataset.source,
+        hashlib.sha256(raw).hexdigest(),
+    )
+
+
 def _run_identify(
     request: Request,
     user: User,
@@ -128,7 +190,7 @@ def _run_identify(
     save: bool,
     expected_version: int | None,
 ) -> dict[str, Any]:
-    from twin.identify import DEFAULT_GROUPS, DatasetError, MeasuredDataset, identify
+    from twin.identify import DEFAULT_GROUPS, DatasetError, identify
 
     engine = request.app.state.engine
     patient = store.get_patient(engine, patient_id)
@@ -148,17 +210,17 @@ def _run_identify(
         dict(DEFAULT_GROUPS) if groups == "default" else {j: j for j in ("mcp", "pip", "dip")}
     )
     try:
-        dataset = MeasuredDataset.from_csv(raw, filename)
-        with fitted.lock:
+        dataset = _dataset_from_upload(raw, filename)
+        with fitted.lock:  # building the table uses the mechanism's Pinocchio data
             table, _ = planner.tabulated(fitted, {"kind": "free"})
-            result = identify(
-                table,
-                dataset,
-                passive=fitted.passive,
-                groups=grouping,
-                fit_friction=fit_friction,
-                confidence=confidence,
-            )
+        result = identify(  # interpolants only: no lock needed
+            table,
+            dataset,
+            passive=fitted.passive,
+            groups=grouping,
+            fit_friction=fit_friction,
+            confidence=confidence,
+        )
     except DatasetError as exc:
         raise _unprocessable(
             ["body", "file"],
@@ -190,10 +252,11 @@ def _run_identify(
             changed_by=user.username,
             change_note=_provenance(result, user),
         )
+        cache = _identified(request)
         with _identified_lock:
-            _identified[(stored.id, stored.version)] = result
-            while len(_identified) > _IDENTIFIED_CACHE:
-                _identified.popitem(last=False)
+            cache[(stored.id, stored.version)] = result
+            while len(cache) > _IDENTIFIED_CACHE:
+                cache.popitem(last=False)
     with Session(engine) as session:
         audit.record(
             session,
@@ -228,7 +291,10 @@ async def identify_patient(
     user: CurrentUser,
     file: Annotated[
         UploadFile,
-        File(description="CSV: time_s, crank_angle_rad, motor_torque_Nm[, fingertip_force_N]"),
+        File(
+            description="CSV (time_s, crank_angle_rad, motor_torque_Nm[, fingertip_force_N]) "
+            "or a .zip of one rosbag2 directory with a JointState topic"
+        ),
     ],
     patient_id: str = Path(min_length=1, max_length=64),
     groups: Annotated[Literal["default", "per_joint"], Form()] = "default",
@@ -478,53 +544,53 @@ def _run_uncertainty(request: Request, body: UncertaintyRequest, user: User) -> 
     planner = request.app.state.planner
     fitted = planner.fitted(patient)
     limits = _limits(patient, fitted)
-    with fitted.lock:
+    with fitted.lock:  # building the table uses the mechanism's Pinocchio data
         table, _ = planner.tabulated(fitted, contact)
-        passive = None
-        if body.source == "identified":
-            with _identified_lock:
-                result = _identified.get((patient.id, patient.version))
-            if result is None:
-                raise _unprocessable(
-                    ["body", "source"],
-                    f"no identification of patient version {patient.version} on this server: "
-                    "run POST /patients/{id}/identify first, or use source=prior",
-                )
-            params, passive = identified_samples(table, result, body.samples, body.seed)
-        else:
-            spread = PriorSpread(
-                stiffness_log_sd=math.log1p(body.stiffness_sd_pct / 100.0),
-                rest_shift_sd=body.rest_shift_sd_deg / DEG,
-                friction_rel_sd=body.friction_sd_pct / 100.0,
-            )
-            params = prior_samples(table, body.samples, spread, body.seed)
-        theta0 = None
-        if body.initial_crank_angle_deg is not None:
-            theta0 = body.initial_crank_angle_deg / DEG
-            low, high = table.theta_range
-            if not low <= theta0 <= high:
-                raise _unprocessable(
-                    ["body", "initial_crank_angle_deg"],
-                    f"{body.initial_crank_angle_deg:g}° is outside the fitted device's crank "
-                    f"range {low * DEG:.1f}° to {high * DEG:.1f}°",
-                    ge=low * DEG,
-                    le=high * DEG,
-                )
-        try:
-            result = run_uncertainty(
-                table,
-                profile,
-                params,
-                limits,
-                duration,
-                theta0,
-                output_points=body.output_points,
-                passive=passive,
-            )
-        except TwinError as exc:
+    # the batch reads the table's interpolants only: no lock needed
+    passive = None
+    if body.source == "identified":
+        cache = _identified(request)
+        with _identified_lock:
+            result = cache.get((patient.id, patient.version))
+        if result is None:
             raise _unprocessable(
-                ["body", "plan_id"], f"the twin cannot run this plan: {exc}"
-            ) from exc
+                ["body", "source"],
+                f"no identification of patient version {patient.version} on this server: "
+                "run POST /patients/{id}/identify first, or use source=prior",
+            )
+        params, passive = identified_samples(table, result, body.samples, body.seed)
+    else:
+        spread = PriorSpread(
+            stiffness_log_sd=math.log1p(body.stiffness_sd_pct / 100.0),
+            rest_shift_sd=body.rest_shift_sd_deg / DEG,
+            friction_rel_sd=body.friction_sd_pct / 100.0,
+        )
+        params = prior_samples(table, body.samples, spread, body.seed)
+    theta0 = None
+    if body.initial_crank_angle_deg is not None:
+        theta0 = body.initial_crank_angle_deg / DEG
+        low, high = table.theta_range
+        if not low <= theta0 <= high:
+            raise _unprocessable(
+                ["body", "initial_crank_angle_deg"],
+                f"{body.initial_crank_angle_deg:g}° is outside the fitted device's crank "
+                f"range {low * DEG:.1f}° to {high * DEG:.1f}°",
+                ge=low * DEG,
+                le=high * DEG,
+            )
+    try:
+        result = run_uncertainty(
+            table,
+            profile,
+            params,
+            limits,
+            duration,
+            theta0,
+            output_points=body.output_points,
+            passive=passive,
+        )
+    except TwinError as exc:
+        raise _unprocessable(["body", "plan_id"], f"the twin cannot run this plan: {exc}") from exc
     with Session(engine) as session:
         audit.record(
             session,
