@@ -45,6 +45,12 @@ class ContactModel:
         """Depth δ [m] (…,) and unit gradient ∇δ (…, 3) at fingertip positions (…, 3) [m]."""
         raise NotImplementedError
 
+    def gap(self, depth: float, depth_rate: float) -> float:
+        """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the force acts iff g > 0 (scalars)."""
+        if self.stiffness <= 0.0:
+            return float(depth)
+        return float(min(depth, depth + self.damping / self.stiffness * depth_rate))
+
     def force_magnitude(self, depth, depth_rate):
         """Normal force F [N] from depth δ [m] and its rate δ̇ [m/s] (scalar or arrays)."""
         if isinstance(depth, float) and isinstance(depth_rate, float):

@@ -339,10 +339,7 @@ class ReducedDynamics:
             return -1.0
         terms = self.theta_terms(theta)
         depth, gradient = self.contact.penetration(terms.fingertip_position)
-        rate = float(gradient @ terms.fingertip_lever) * theta_dot
-        if self.contact.stiffness <= 0.0:
-            return float(depth)
-        return float(min(depth, depth + self.contact.damping / self.contact.stiffness * rate))
+        return self.contact.gap(float(depth), float(gradient @ terms.fingertip_lever) * theta_dot)
 
     # ------------------------------------------------------------------ energy
     def energy(self, theta: float, theta_dot: float) -> tuple[float, float]:

@@ -204,10 +204,7 @@ class TabulatedDynamics:
         c = self._rhs_table[index]
         depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
         slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
-        contact = self.dynamics.contact
-        if contact.stiffness <= 0.0:
-            return depth
-        return min(depth, depth + contact.damping / contact.stiffness * slope * theta_dot)
+        return self.dynamics.contact.gap(depth, slope * theta_dot)
 
     def acceleration(
         self,
