@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .dynamics import ReducedDynamics
+from .dynamics import ReducedDynamics, ThetaTerms
 from .exceptions import ClosureFailed, SimulationDiverged, SpecError
 from .integrator import integrate_rk4
 from .tabulated import OutOfTable, TabulatedDynamics
@@ -440,20 +440,24 @@ def _run_paper(dyn: ReducedDynamics, times, torque_full, theta, theta_dot, progr
             )
         else:
             tip, lever = np.zeros(3), np.zeros(3)
-        friction = float(dyn.friction.torque(float(theta_dot)))
-        passive = 0.0
-        human = mech.human_joint_indices
-        for slot, passive_model in zip(dyn._passive_slots, dyn.passive, strict=True):
-            v_index = human[slot]
-            passive += direction[v_index] * float(
-                passive_model.torque(q[dyn._human_q[slot]], direction[v_index] * theta_dot)
-            )
-        fingertip_force = np.zeros(3)
-        if dyn.has_contact:
-            depth, gradient = dyn.contact.penetration(tip)
-            rate = float(gradient @ lever) * theta_dot
-            fingertip_force = float(dyn.contact.force_magnitude(float(depth), rate)) * gradient
-        external = float(lever @ fingertip_force)
+        # the loads are the twin's own (same friction, passive and contact models)
+        terms = ThetaTerms(
+            theta=theta,
+            q=q,
+            closure_residual=math.nan,
+            constraint_jacobian=jac,
+            motion_direction=direction,
+            motion_direction_derivative=direction_rate,
+            mass_matrix=M,
+            effective_inertia=inertia,
+            velocity_coefficient=math.nan,
+            gravity_torque=math.nan,
+            fingertip_position=tip,
+            fingertip_lever=lever,
+            human_angles=q[dyn._human_q],
+            human_directions=direction[mech.human_joint_indices],
+        )
+        friction, passive, _, external, fingertip_force = dyn._load_torques(terms, theta_dot)
         theta_ddot = (tau - friction - external - passive - projection) / inertia
         rows.append(
             (
