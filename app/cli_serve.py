@@ -68,7 +68,23 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"    {_command_name()} users add YOUR_NAME --superuser")
     print(f"exotwin: planning page on http://{args.host}:{args.port}/  (API docs: /docs)")
     settings = settings.model_copy(update={"migrate_on_startup": False})
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    app = create_app(settings)
+
+    class _Server(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            live = getattr(app.state, "live", None)
+            if live is not None:
+                live.begin_shutdown()  # end the live feeds (SSE): uvicorn waits for them
+            super().handle_exit(sig, frame)
+
+    config = uvicorn.Config(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=5,  # and cancel whatever still runs after 5 s
+    )
+    _Server(config).run()
     return 0
 
 

@@ -1,11 +1,12 @@
 """The planning service: ``create_app()`` builds the FastAPI app (API, page, 3D view).
 
-* API under ``/api/v1`` (OpenAPI docs at ``/docs``), every patient, plan and simulation
-  endpoint behind sign-in.
+* API under ``/api/v1`` (OpenAPI docs at ``/docs``, Swagger UI served locally by
+  :mod:`app.docs`), every patient, plan and simulation endpoint behind sign-in.
 * The page at ``/`` (``static/``), plotly.js served from the installed ``plotly`` package
   at ``/vendor/plotly.min.js`` (no CDN).
 * The lifespan applies the Alembic migrations, opens the engine, starts the simulation
-  thread pool and the viser 3D view, and stops them again.
+  thread pool, the viser 3D view and the live-session manager (:mod:`app.live`; one live
+  mirror source per server), and stops them again.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from app.api.routes import analysis, login, patients, plans, simulations, users, utils
+from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.security import LoginRateLimiter
+from app.docs import DOCS_CSP, DOCS_PATHS, install_offline_docs
 from app.planning import Planner
 from patients.errors import (
     DeviceFitError,
@@ -38,12 +40,6 @@ __all__ = ["API_PREFIX", "STATIC_DIR", "api_router", "create_app", "plotly_js_pa
 log = logging.getLogger("exotwin.app")
 
 API_PREFIX = "/api/v1"
-_DOCS_PATHS = frozenset({"/docs", "/redoc", "/docs/oauth2-redirect"})
-_DOCS_CSP = (
-    "default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
-    "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
-    "img-src 'self' data: https://fastapi.tiangolo.com; frame-ancestors 'none'"
-)
 STATIC_DIR = REPO_ROOT / "static"
 
 api_router = APIRouter()
@@ -53,6 +49,7 @@ api_router.include_router(patients.router)
 api_router.include_router(plans.router)
 api_router.include_router(simulations.router)
 api_router.include_router(analysis.router)
+api_router.include_router(mirror.router)
 api_router.include_router(utils.router)
 
 
@@ -125,9 +122,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 log.info("3D view on %s", viewer.url)
             except OSError as exc:  # pragma: no cover - no free port
                 log.warning("3D view not started: %s", exc)
+        from app.live import LiveManager
+
+        app.state.live = LiveManager(app.state.viewer)
         try:
             yield
         finally:
+            await anyio.to_thread.run_sync(app.state.live.close)  # live threads joined
             if app.state.viewer is not None:
                 await anyio.to_thread.run_sync(app.state.viewer.stop)
             await anyio.to_thread.run_sync(app.state.planner.close)
@@ -142,8 +143,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "clinical truth."
         ),
         openapi_url=f"{API_PREFIX}/openapi.json",
+        docs_url=None,  # served offline by app.docs (no CDN)
+        redoc_url=None,
         lifespan=lifespan,
     )
+    install_offline_docs(app, f"{API_PREFIX}/openapi.json")
     app.state.settings = settings
     app.state.login_limiter = LoginRateLimiter(
         settings.login_max_attempts, settings.login_window_seconds
@@ -157,8 +161,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response: Response = await call_next(request)
         viewer = getattr(request.app.state, "viewer", None)
         frame = viewer.url if viewer is not None and viewer.running else "'none'"
-        if request.url.path in _DOCS_PATHS:
-            policy = _DOCS_CSP  # FastAPI's Swagger UI / ReDoc load their assets from a CDN
+        if request.url.path in DOCS_PATHS:
+            policy = DOCS_CSP  # Swagger UI from this server only (app.docs)
         else:
             policy = (
                 "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "

@@ -187,8 +187,12 @@ def _bag_path(path: str | Path) -> Path:
         raise BagError(f"bag {path} not found")
     if path.is_file() and path.suffix == ".mcap" and (path.parent / "metadata.yaml").is_file():
         return path.parent
+    if path.is_file() and path.suffix in (".mcap", ".db3"):
+        return path  # a bare storage file (e.g. uploaded): rosbags reads its own summary
     if path.is_file():
-        raise BagError(f"{path} is not a rosbag2 directory (expected a folder with metadata.yaml)")
+        raise BagError(
+            f"{path} is not a rosbag2 bag (expected a folder with metadata.yaml, or a .mcap file)"
+        )
     return path
 
 

@@ -13,13 +13,16 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Viewer", "ViewerScene", "mechanism_segments"]
+__all__ = ["LIVE_RATE_HZ", "LiveFeed", "Viewer", "ViewerScene", "mechanism_segments"]
+
+LIVE_RATE_HZ = 40.0
+"""Frame rate of the 3D view while it follows a live device [Hz]."""
 
 _FINGER_RGB = (230, 160, 120)
 _DEVICE_RGB = (40, 90, 200)
@@ -98,6 +101,27 @@ class ViewerScene:
     fingertip_force_n: np.ndarray
 
 
+@dataclass
+class LiveFeed:
+    """A live device for the viewer to follow (see :meth:`Viewer.show_live`).
+
+    Attributes:
+        label: caption (patient / source).
+        model: ``pinocchio.Model`` of the mirrored mechanism (only read: the viewer keeps
+            its own ``Data``).
+        human_joints: joint names whose subtree is the patient's finger.
+        fingertip_frame: contact frame name (``None``: no force arrow).
+        latest: returns ``(stamp [s], q, fingertip force [N] in world axes)`` of the newest
+            mirrored state, or ``None`` before the first one; called at the view's frame rate.
+    """
+
+    label: str
+    model: Any
+    human_joints: tuple[str, ...]
+    fingertip_frame: str | None
+    latest: Callable[[], tuple[float, np.ndarray, np.ndarray] | None]
+
+
 class Viewer:
     """A viser server with one animated mechanism.
 
@@ -121,6 +145,9 @@ class Viewer:
         self._thread: threading.Thread | None = None
         self._handles: dict[str, Any] = {}
         self.scene_version = 0
+        self._live: LiveFeed | None = None
+        self.live_frames = 0
+        """Frames drawn from the live device since the last :meth:`show_live`."""
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -185,6 +212,86 @@ class Viewer:
             self.scene_version += 1
         self._new_scene.set()
 
+    def show_live(self, feed: LiveFeed) -> None:
+        """Follow a live device (thread-safe): the closed chain and the fingertip-force
+        arrow are redrawn from ``feed.latest()`` at :data:`LIVE_RATE_HZ` while a browser
+        watches; :meth:`clear_live` returns to the last simulated scene."""
+        with self._lock:
+            self._live = feed
+            self.live_frames = 0
+            self.scene_version += 1
+        self._new_scene.set()
+
+    def clear_live(self) -> None:
+        """Stop following the live device (thread-safe)."""
+        with self._lock:
+            if self._live is None:
+                return
+            self._live = None
+            self.scene_version += 1
+        self._new_scene.set()
+
+    @property
+    def live(self) -> bool:
+        """Whether the view follows a live device."""
+        return self._live is not None
+
+    def _live_loop(self, feed: LiveFeed) -> None:
+        """Draw ``feed`` until it is cleared or replaced (runs in the animation thread)."""
+        import pinocchio as pin
+
+        model = feed.model
+        data = model.createData()
+        tip_id = model.getFrameId(feed.fingertip_frame) if feed.fingertip_frame else None
+        period = 1.0 / LIVE_RATE_HZ
+        installed = False
+        last_stamp: float | None = None
+        deadline = time.monotonic()
+        while not self._stop.is_set() and self._live is feed:
+            deadline += period
+            entry = feed.latest() if self.client_count() > 0 else None
+            if entry is not None and entry[0] != last_stamp:
+                stamp, q, force = entry
+                q = np.asarray(q, dtype=float)
+                segs, colors = mechanism_segments(model, q[None], feed.human_joints)
+                pin.framesForwardKinematics(model, data, q)
+                tip = (
+                    np.asarray(data.oMf[tip_id].translation, dtype=float)
+                    if tip_id is not None
+                    else np.zeros(3)
+                )
+                force = np.asarray(force, dtype=float).reshape(3)
+                try:
+                    if not installed:
+                        self._time.value = 0.0  # inside the one-frame slider range below
+                        self._install(
+                            ViewerScene(
+                                label=f"{feed.label} (live)",
+                                time_s=np.zeros(1),
+                                segments=segs,
+                                colors=colors,
+                                fingertip_m=tip[None],
+                                fingertip_force_n=force[None],
+                            )
+                        )
+                        installed = True
+                    else:
+                        self._handles["mech"].points = segs[0].astype(np.float32)
+                        self._handles["tip"].position = tuple(tip)
+                        scene = ViewerScene("", np.zeros(1), segs, colors, tip[None], force[None])
+                        self._handles["force"].points = self._arrow(scene, 0)
+                    self.live_frames += 1
+                    last_stamp = stamp
+                except Exception:  # pragma: no cover - viewer is best effort
+                    pass
+            delay = deadline - time.monotonic()
+            if delay < -period:  # fell behind: skip the missed frames
+                deadline = time.monotonic()
+            if self._new_scene.wait(max(delay, 0.0)):
+                self._new_scene.clear()  # a simulated scene shown meanwhile waits for the end
+                if self._live is not feed:
+                    return
+
     def _install(self, scene: ViewerScene) -> None:
         server = self._server
         for handle in self._handles.values():
@@ -225,6 +332,18 @@ class Viewer:
         period = 1.0 / 30.0
         t0 = time.monotonic()
         while not self._stop.is_set():
+            live = self._live
+            if live is not None and self._server is not None:
+                self._new_scene.clear()
+                self._live_loop(live)
+                scene = None  # reinstall the simulated scene after live mode
+                if self._scene is None:
+                    for handle in self._handles.values():
+                        with contextlib.suppress(Exception):
+                            handle.remove()
+                    self._handles = {}
+                self._new_scene.set()
+                continue
             if self._new_scene.is_set():
                 self._new_scene.clear()
                 with self._lock:

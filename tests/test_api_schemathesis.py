@@ -76,6 +76,8 @@ def test_no_server_errors(operation, server):
         case = data.draw(operation.as_strategy())
         # signing out must not end the session the other operations share
         own = http_login(live.url, "bob") if operation.label.endswith("/logout") else headers
+        if operation.label.endswith("/mirror/live/stream"):
+            case.query = {**(case.query or {}), "max_s": 1}  # the feed streams until max_s
         response = case.call(base_url=live.url, headers=own, timeout=120)
         SEEN.setdefault(operation.label, set()).add(response.status_code)
         case.validate_response(response, checks=[not_a_server_error])

@@ -29,15 +29,25 @@ def read_limits() -> dict[str, float]:
 
 @router.get("/viewer", responses={401: {"description": "Not signed in"}})
 def read_viewer(request: Request, _: CurrentUser) -> dict[str, Any]:
-    """Status of the viser 3D view: URL to embed, connected browsers, scene version."""
+    """Status of the viser 3D view: URL to embed, connected browsers, scene version, and
+    whether it follows a live session (frames drawn from it so far)."""
     viewer = request.app.state.viewer
     if viewer is None or not viewer.running:
-        return {"enabled": False, "url": None, "clients": 0, "scene_version": 0}
+        return {
+            "enabled": False,
+            "url": None,
+            "clients": 0,
+            "scene_version": 0,
+            "live": False,
+            "live_frames": 0,
+        }
     return {
         "enabled": True,
         "url": viewer.url,
         "clients": viewer.client_count(),
         "scene_version": viewer.scene_version,
+        "live": viewer.live,  # following a live session (app.live)
+        "live_frames": viewer.live_frames,
     }
 
 

@@ -1,0 +1,538 @@
+"""Live mirroring in the app: start/stop a live source, the display-rate feed, recorded sessions.
+
+* ``POST /mirror/live/replay`` (multipart: ``patient_id``, ``file`` = a rosbag2 ``.mcap``,
+  optional ``simulation_id``, ``speed``, ``topic``, ``crank_joint``): replay a recorded
+  session *as live* — played at real time through the mirror, as the ROS bridge would feed
+  it, so a clinic can rehearse without the device.
+* ``POST /mirror/live/ros`` (JSON): the ROS 2 bridge on the device's topic; 503 with the
+  reason when the ``ros`` extra cannot be imported.
+* ``POST /mirror/live/stop``, ``GET /mirror/live`` (status, counters, ROS availability).
+* ``GET /mirror/live/stream``: server-sent events at display rate (``rate_hz``, default
+  50 Hz): ``session`` (once per session, with the planned overlay), ``state`` (the newest
+  mirrored state when a new one exists — device-rate states are decimated, never queued),
+  ``status`` (2 Hz: counters, source timing).
+* ``POST /mirror/replay`` (multipart): the ``exotwin replay`` comparison of an uploaded bag
+  (RMSE, time shift, timing, forces) with decimated measured/predicted series.
+
+One live session per server (409 while one runs); every mirror gets its own fitted
+``Mechanism`` / ``ReducedDynamics`` built off the event loop. Units at this API: deg,
+deg/s, N, N·m, s (``closure_residual_m`` in m, latencies in ms).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import AsyncIterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import anyio
+from fastapi import APIRouter, Depends, File, Form, HTTPException, Query, Request, UploadFile
+from fastapi import status as http
+from fastapi.responses import StreamingResponse
+from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, Field
+from sqlmodel import Session
+
+from app import audit
+from app.api.deps import AuthContext, CurrentUser, as_utc, get_current_auth
+from app.core.security import SESSION_COOKIE
+from app.live import (
+    LiveBusy,
+    LiveError,
+    LiveManager,
+    LiveSession,
+    Overlay,
+    ReplaySource,
+    RosSource,
+    RosUnavailable,
+    ros_available,
+)
+from app.models import AuthSession, Plan, Simulation, User
+from patients import store
+
+__all__ = [
+    "DEFAULT_RATE_HZ",
+    "MAX_BAG_BYTES",
+    "MAX_LIVE_DURATION_S",
+    "MAX_RECORDED_DURATION_S",
+    "RosStart",
+    "router",
+]
+
+router = APIRouter(prefix="/mirror", tags=["mirror"])
+
+MAX_BAG_BYTES = 32_000_000
+"""Largest accepted upload [bytes] (≈ 4 min of a 1 kHz device)."""
+MAX_LIVE_DURATION_S = 3600.0
+"""Longest recording replayed as live [s]."""
+MAX_RECORDED_DURATION_S = 120.0
+"""Longest recording compared offline [s] (the prediction runs the full twin)."""
+DEFAULT_RATE_HZ = 50.0
+"""Default display rate of the feed [Hz]."""
+_STATUS_PERIOD_S = 0.5
+_AUTH_RECHECK_S = 15.0
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_CHUNK = 1 << 20
+
+_bearer = HTTPBearer(auto_error=False, description="Token from POST /api/v1/login.")
+_cookie = APIKeyCookie(name=SESSION_COOKIE, auto_error=False, description="Session cookie.")
+_RESP: dict[int | str, dict[str, Any]] = {
+    401: {"description": "Not signed in"},
+    404: {"description": "No such patient or simulation"},
+    409: {"description": "A live session is running (one per server)"},
+    422: {"description": "Bad upload or field (the field and allowed range are named)"},
+}
+
+
+class RosStart(BaseModel):
+    """Start the ROS 2 bridge as the live source for a patient."""
+
+    patient_id: str = Field(min_length=1, max_length=64, description="Patient id.")
+    simulation_id: int | None = Field(
+        default=None, ge=1, le=2**62, description="Stored simulation drawn as the plan."
+    )
+    device_topic: str = Field(
+        default="/device/joint_states",
+        min_length=2,
+        max_length=200,
+        pattern=r"^/[A-Za-z0-9_/]+$",
+        description="The device's sensor_msgs/JointState topic.",
+    )
+    crank_joint: str | None = Field(
+        default=None,
+        max_length=100,
+        pattern=r"^[A-Za-z0-9_]+$",
+        description="Crank name in the device's message (default: the spec's).",
+    )
+    reliability: Literal["best_effort", "reliable"] = "best_effort"
+
+
+def _field(field: str, msg: str, **ctx: Any) -> HTTPException:
+    return HTTPException(
+        status_code=http.HTTP_422_UNPROCESSABLE_CONTENT,
+        detail=[{"loc": ["body", field], "msg": msg, "type": "value_error", "ctx": ctx}],
+    )
+
+
+def _manager(request: Request) -> LiveManager:
+    return request.app.state.live
+
+
+def stream_auth(
+    request: Request,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    cookie: Annotated[str | None, Depends(_cookie)],
+) -> AuthContext:
+    """Authenticate like every endpoint, on a short-lived database session (the stream
+    must not hold a connection for its lifetime)."""
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
+        return get_current_auth(request, session, bearer, cookie)
+
+
+StreamAuth = Annotated[AuthContext, Depends(stream_auth)]
+
+
+def _still_signed_in(engine: Any, auth_session_id: int) -> bool:
+    with Session(engine) as session:
+        row = session.get(AuthSession, auth_session_id)
+        return row is not None and as_utc(row.expires_at) > datetime.now(UTC)
+
+
+# ---------------------------------------------------------------------------------- uploads
+async def _save_upload(file: UploadFile) -> tuple[Path, Path]:
+    """Write the upload to a private temp folder; 422 unless it is an MCAP ≤ the limit.
+
+    Returns:
+        ``(folder, file)``; the caller removes the folder.
+    """
+    folder = Path(tempfile.mkdtemp(prefix="exotwin-bag-"))
+    target = folder / "session.mcap"
+    size = 0
+    try:
+        with target.open("wb") as out:
+            while chunk := await file.read(_CHUNK):
+                size += len(chunk)
+                if size > MAX_BAG_BYTES:
+                    raise _field(
+                        "file",
+                        f"the file is larger than {MAX_BAG_BYTES} bytes (allowed ≤ "
+                        f"{MAX_BAG_BYTES // 1_000_000} MB)",
+                        le=MAX_BAG_BYTES,
+                    )
+                out.write(chunk)
+        with target.open("rb") as inp:
+            head = inp.read(len(_MCAP_MAGIC))
+        if head != _MCAP_MAGIC:
+            raise _field(
+                "file",
+                "not an MCAP file (a rosbag2 recorded with `ros2 bag record -s mcap`: upload "
+                "the .mcap inside the bag folder)",
+            )
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return folder, target
+
+
+def _read_records(path: Path, topic: str | None) -> tuple[str, list[Any]]:
+    """The device messages of an uploaded bag; 422 naming ``file`` or ``topic``."""
+    from app.replay import BagError, read_joint_states
+
+    def clean(error: Exception) -> str:  # no server paths in answers
+        return str(error).replace(str(path), "the uploaded file")
+
+    try:
+        found, records = read_joint_states(path, topic)
+    except BagError as error:
+        field = "topic" if topic is not None and "topic" in str(error) else "file"
+        raise _field(field, clean(error)) from error
+    except Exception as error:  # a corrupt MCAP: rosbags raises its own errors
+        raise _field("file", f"cannot read the bag: {clean(error)}") from error
+    if not records:
+        raise _field("file", f"the bag has no messages on {found!r}")
+    return found, records
+
+
+def _duration(records: list[Any]) -> float:
+    ns = [r.stamp_sec * 1_000_000_000 + r.stamp_nanosec for r in records]
+    return (max(ns) - min(ns)) * 1e-9
+
+
+# ---------------------------------------------------------------------------------- mirrors
+def _overlay(engine: Any, simulation_id: int | None, patient_id: str) -> tuple[Overlay | None, Any]:
+    """The planned trajectory of a stored simulation of this patient, and its plan contact."""
+    if simulation_id is None:
+        return None, {"kind": "free"}
+    with Session(engine) as session:
+        sim = session.get(Simulation, simulation_id)
+        if sim is None:
+            raise HTTPException(404, detail=f"simulation {simulation_id} does not exist")
+        if sim.patient_id != patient_id:
+            raise _field(
+                "simulation_id",
+                f"simulation {simulation_id} belongs to another patient; choose one of "
+                f"patient {patient_id}",
+            )
+        plan = session.get(Plan, sim.plan_id)
+        contact = plan.contact if plan is not None else {"kind": "free"}
+        s = sim.result["series"]
+        keys = (
+            "time_s",
+            "crank_angle_deg",
+            "joint_angles_deg",
+            "fingertip_force_n",
+            "cuff_force_n",
+            "motor_torque_nm",
+        )
+        series = {k: s[k] for k in keys if k in s}
+        return Overlay(simulation_id=sim.id or 0, plan_id=sim.plan_id, series=series), contact
+
+
+def _build_session(
+    request: Request,
+    session_id: int,
+    patient_id: str,
+    simulation_id: int | None,
+    source: Any,
+    user: User,
+) -> LiveSession:
+    """Fit a private copy of the patient's device and wrap it in a mirror (blocking)."""
+    from app.mirror import Mirror
+    from app.planning import contact_from_api, fit_patient
+    from twin import ReducedDynamics
+
+    engine = request.app.state.engine
+    patient = store.get_patient(engine, patient_id)  # 404 via PatientNotFound
+    overlay, contact = _overlay(engine, simulation_id, patient_id)
+    fitted = fit_patient(patient)  # uncached: this mirror's Pinocchio data are its own
+    mech = fitted.mechanism
+    dyn = ReducedDynamics(
+        mech,
+        friction=fitted.friction,
+        passive=fitted.passive,
+        contact=contact_from_api(contact, mech),
+    )
+    with Session(engine) as db:
+        audit.record(
+            db,
+            request,
+            user,
+            f"mirror.{source.kind}",
+            patient_id=patient.id,
+            detail=f"live session {session_id}, patient v{patient.version}"
+            + (f", overlay sim {simulation_id}" if simulation_id else ""),
+        )
+    return LiveSession(
+        id=session_id,
+        patient_id=str(patient.id),
+        patient_version=int(patient.version),
+        label=f"patient {patient.code} · {'replay' if source.kind == 'replay' else 'device'}",
+        mirror=Mirror(mech, dyn),
+        source=source,
+        overlay=overlay,
+        cuff_labels=list(fitted.cuff_labels),
+        human_joints=tuple(mech.human_joints),
+    )
+
+
+async def _start(
+    request: Request,
+    patient_id: str,
+    simulation_id: int | None,
+    source: Any,
+    user: User,
+) -> dict[str, Any]:
+    manager = _manager(request)
+    try:
+        session_id = await anyio.to_thread.run_sync(manager.reserve)
+    except LiveError as error:
+        source.stop()  # removes an uploaded bag
+        code = http.HTTP_409_CONFLICT if isinstance(error, LiveBusy) else 503
+        raise HTTPException(code, detail=str(error)) from error
+    try:
+        session = await request.app.state.planner.run(
+            _build_session, request, session_id, patient_id, simulation_id, source, user
+        )
+        await anyio.to_thread.run_sync(manager.activate, session)
+    except RosUnavailable as error:
+        manager.release()
+        raise HTTPException(http.HTTP_503_SERVICE_UNAVAILABLE, detail=str(error)) from error
+    except BaseException:
+        manager.release()
+        source.stop()
+        raise
+    return session.info()
+
+
+# ---------------------------------------------------------------------------------- routes
+@router.get("/live", responses={401: {"description": "Not signed in"}})
+def read_live(request: Request, _: CurrentUser) -> dict[str, Any]:
+    """The live session (or ``null``), whether ROS is available here, and the limits."""
+    session = _manager(request).current()
+    ok, reason = ros_available()
+    return {
+        "session": session.info() if session is not None else None,
+        "ros": {"available": ok, "reason": reason},
+        "limits": {
+            "max_bag_bytes": MAX_BAG_BYTES,
+            "max_live_duration_s": MAX_LIVE_DURATION_S,
+            "max_recorded_duration_s": MAX_RECORDED_DURATION_S,
+            "speed_min": 0.1,
+            "speed_max": 10.0,
+            "rate_hz_default": DEFAULT_RATE_HZ,
+        },
+    }
+
+
+@router.post("/live/replay", status_code=http.HTTP_201_CREATED, responses=_RESP)
+async def start_replay(
+    request: Request,
+    user: CurrentUser,
+    patient_id: Annotated[str, Form(min_length=1, max_length=64)],
+    file: Annotated[UploadFile, File(description="rosbag2 .mcap of a device session")],
+    simulation_id: Annotated[int | None, Form(ge=1, le=2**62)] = None,
+    speed: Annotated[float, Form(ge=0.1, le=10.0, description="× real time")] = 1.0,
+    topic: Annotated[str | None, Form(min_length=1, max_length=200)] = None,
+    crank_joint: Annotated[str | None, Form(min_length=1, max_length=100)] = None,
+) -> dict[str, Any]:
+    """Replay an uploaded recording as live (real time × ``speed``) for a patient."""
+    current = _manager(request).current()
+    if current is not None and current.running:  # fail fast, before reading the upload
+        raise HTTPException(
+            http.HTTP_409_CONFLICT,
+            detail=f"a live session is running (session {current.id}); stop it first",
+        )
+    folder, path = await _save_upload(file)
+    try:
+        found, records = await anyio.to_thread.run_sync(_read_records, path, topic)
+        duration = _duration(records)
+        if duration > MAX_LIVE_DURATION_S:
+            raise _field(
+                "file",
+                f"the recording lasts {duration:.1f} s; allowed ≤ {MAX_LIVE_DURATION_S:g} s",
+                le=MAX_LIVE_DURATION_S,
+            )
+        source = ReplaySource(records, found, speed, crank_joint, cleanup=folder)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return await _start(request, patient_id, simulation_id, source, user)
+
+
+@router.post(
+    "/live/ros",
+    status_code=http.HTTP_201_CREATED,
+    responses={**_RESP, 503: {"description": "The ros extra cannot be imported here"}},
+)
+async def start_ros(body: RosStart, request: Request, user: CurrentUser) -> dict[str, Any]:
+    """Mirror the live device through the ROS 2 bridge (needs the ``ros`` extra)."""
+    ok, reason = await anyio.to_thread.run_sync(ros_available, True)
+    if not ok:
+        raise HTTPException(http.HTTP_503_SERVICE_UNAVAILABLE, detail=reason)
+    source = RosSource(body.device_topic, body.crank_joint, body.reliability)
+    return await _start(request, body.patient_id, body.simulation_id, source, user)
+
+
+@router.post("/live/stop", responses={401: {"description": "Not signed in"}})
+async def stop_live(request: Request, user: CurrentUser) -> dict[str, Any]:
+    """Stop the live session (its threads are joined); ``stopped: false`` if none ran."""
+    info = await anyio.to_thread.run_sync(_stop, request, user)
+    return {"stopped": info is not None, "session": info}
+
+
+def _stop(request: Request, user: User) -> dict[str, Any] | None:
+    info = _manager(request).stop()
+    if info is not None:
+        with Session(request.app.state.engine) as db:
+            audit.record(
+                db, request, user, "mirror.stop", patient_id=info["patient_id"],
+                detail=f"live session {info['id']}",
+            )  # fmt: skip
+    return info
+
+
+def _event(name: str, data: dict[str, Any]) -> str:
+    return f"event: {name}\ndata: {json.dumps(data, allow_nan=False, separators=(',', ':'))}\n\n"
+
+
+@router.get(
+    "/live/stream",
+    responses={
+        401: {"description": "Not signed in"},
+        200: {"content": {"text/event-stream": {}}, "description": "Server-sent events"},
+    },
+    response_class=StreamingResponse,
+)
+async def live_stream(
+    request: Request,
+    auth: StreamAuth,
+    rate_hz: float = Query(default=DEFAULT_RATE_HZ, ge=5.0, le=60.0, description="Hz"),
+    max_s: float = Query(default=600.0, ge=1.0, le=3600.0, description="stream lifetime, s"),
+) -> StreamingResponse:
+    """Server-sent events of the live session at display rate (``EventSource`` reconnects
+    after ``max_s``): ``session`` (with the planned ``overlay``), ``state``, ``status``."""
+    manager = _manager(request)
+    engine = request.app.state.engine
+    auth_id = auth.auth_session.id or 0
+
+    async def events() -> AsyncIterator[str]:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / rate_hz
+        start = loop.time()
+        deadline = start
+        next_status = next_auth = start
+        shown: int | None = -1
+        sent_seq: tuple[int, float] | None = None
+        yield "retry: 1000\n\n"
+        while not manager.closed and loop.time() - start < max_s:
+            now = loop.time()
+            if now >= next_auth:
+                next_auth = now + _AUTH_RECHECK_S
+                if not await anyio.to_thread.run_sync(_still_signed_in, engine, auth_id):
+                    yield _event("end", {"reason": "signed out or session expired"})
+                    return
+            session = manager.current()
+            sid = session.id if session is not None else None
+            if sid != shown:
+                shown, sent_seq = sid, None
+                info = await anyio.to_thread.run_sync(session.info) if session else None
+                overlay = session.overlay.to_dict() if session and session.overlay else None
+                yield _event("session", {"session": info, "overlay": overlay})
+            if session is not None:
+                entry = session.latest()
+                if entry is not None and (sid, entry[0].stamp) != sent_seq:
+                    sent_seq = (sid, entry[0].stamp)
+                    yield _event("state", session.payload(*entry))
+            if now >= next_status:
+                next_status = now + _STATUS_PERIOD_S
+                # percentiles over the bridge's latency windows: off the event loop
+                info = await anyio.to_thread.run_sync(session.info) if session else None
+                yield _event("status", {"session": info, "server_time": time.time()})
+            deadline += period
+            delay = deadline - loop.time()
+            if delay < -period:  # fell behind (loaded machine): skip, never queue
+                deadline = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+        yield _event(
+            "end", {"reason": "stream lifetime reached" if not manager.closed else "shutdown"}
+        )
+
+    return StreamingResponse(
+        events(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )
+
+
+def _compare(
+    request: Request, path: Path, patient_id: str, topic: str | None, user: User, points: int
+) -> dict[str, Any]:
+    """Blocking part of ``POST /mirror/replay`` (on the planner pool)."""
+    from app.mirror import Mirror
+    from app.planning import fit_patient
+    from app.replay import BagError, replay_bag
+    from twin import ReducedDynamics, TwinError
+
+    engine = request.app.state.engine
+    patient = store.get_patient(engine, patient_id)
+    found, records = _read_records(path, topic)
+    duration = _duration(records)
+    if duration > MAX_RECORDED_DURATION_S:
+        raise _field(
+            "file",
+            f"the recording lasts {duration:.1f} s; allowed ≤ {MAX_RECORDED_DURATION_S:g} s "
+            "here (use `exotwin replay` for longer ones)",
+            le=MAX_RECORDED_DURATION_S,
+        )
+    fitted = fit_patient(patient)
+    mech = fitted.mechanism
+    mirror = Mirror(mech, ReducedDynamics(mech, friction=fitted.friction, passive=fitted.passive))
+    try:
+        result = replay_bag(path, mirror, topic=found)
+    except (BagError, TwinError) as error:
+        raise _field("file", str(error)) from error
+    out = result.to_dict(max_points=points)
+    report = out["report"]
+    report["bag"] = "upload"
+    deg = 180.0 / math.pi
+    for key in ("crank_rmse", "crank_max_error", "crank_rmse_shifted"):
+        value = report.get(key)
+        report[f"{key}_deg"] = None if value is None else value * deg
+    out["measured"]["crank_angle_deg"] = [a * deg for a in out["measured"].pop("crank_angle")]
+    out["predicted"]["crank_angle_deg"] = [a * deg for a in out["predicted"].pop("crank_angle")]
+    out["cuff_labels"] = list(fitted.cuff_labels)
+    with Session(engine) as db:
+        audit.record(
+            db, request, user, "mirror.compare", patient_id=patient.id,
+            detail=f"recorded session, {report['messages']} messages",
+        )  # fmt: skip
+    return out
+
+
+@router.post("/replay", responses={k: v for k, v in _RESP.items() if k != 409})
+async def compare_recorded(
+    request: Request,
+    user: CurrentUser,
+    patient_id: Annotated[str, Form(min_length=1, max_length=64)],
+    file: Annotated[UploadFile, File(description="rosbag2 .mcap of a device session")],
+    topic: Annotated[str | None, Form(min_length=1, max_length=200)] = None,
+    points: Annotated[int, Form(ge=10, le=4000)] = 2000,
+) -> dict[str, Any]:
+    """``exotwin replay`` for an uploaded bag: the mirror's path, then measured vs the twin
+    simulated from the first sample under the recorded torques (RMSE [deg], time shift [s],
+    rate, rejections, peak forces) and the decimated series (s, deg, N)."""
+    folder, path = await _save_upload(file)
+    try:
+        return await request.app.state.planner.run(
+            _compare, request, path, patient_id, topic, user, points
+        )
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
