@@ -128,10 +128,19 @@ function patientFromForm() {
   };
 }
 
+// While a patient is saved or (re)loaded the form is read-only, so nothing typed meanwhile
+// is silently overwritten when the stored profile arrives.
+function setPatientFormBusy(busy) {
+  const form = $("patient-form");
+  form.setAttribute("aria-busy", busy ? "true" : "false");
+  form.querySelectorAll("input, select, textarea, button").forEach((el) => { el.disabled = busy; });
+}
+
 async function savePatient(ev) {
   ev.preventDefault();
   $("patient-error").textContent = "";
   const data = patientFromForm();
+  setPatientFormBusy(true);
   try {
     let p;
     if ($("p-id").value) {
@@ -142,6 +151,8 @@ async function savePatient(ev) {
     await loadPatients(p.id);
   } catch (e) {
     $("patient-error").textContent = (e.status === 409 ? "Conflict: " : "") + e.message;
+  } finally {
+    setPatientFormBusy(false);
   }
 }
 
@@ -150,9 +161,15 @@ async function selectPatient() {
   state.patient = null;
   $("patient-info").textContent = "";
   if (!id) { fillPatientForm(null); return; }
-  const p = await api("GET", `/patients/${id}`);
-  state.patient = p;
-  fillPatientForm(p);
+  setPatientFormBusy(true);
+  let p;
+  try {
+    p = await api("GET", `/patients/${id}`);
+    state.patient = p;
+    fillPatientForm(p);
+  } finally {
+    setPatientFormBusy(false);
+  }
   const [l1, l2, l3] = p.phalanx_lengths_used_mm;
   $("patient-info").textContent =
     `Phalanges used ${l1.toFixed(1)} / ${l2.toFixed(1)} / ${l3.toFixed(1)} mm · Ashworth ${p.ashworth} · version ${p.version}` +
