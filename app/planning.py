@@ -264,62 +264,74 @@ def compute_warnings(
                 }
             )
     f_lim = limits["max_fingertip_force_n"]
-    if len(fingertip_force_n):
-        k = int(np.argmax(fingertip_force_n))
-        if fingertip_force_n[k] > f_lim:
-            out.append(
-                {
-                    "code": "fingertip_force_exceeded",
-                    "value": float(fingertip_force_n[k]),
-                    "limit": float(f_lim),
-                    "unit": "N",
-                    "time_s": float(time_s[k]),
-                    "message": (
-                        f"fingertip force reaches {fingertip_force_n[k]:.2f} N at "
-                        f"t = {time_s[k]:.2f} s, above the patient's limit {f_lim:g} N"
-                    ),
-                }
-            )
+    out += _peak_warnings(
+        "fingertip_force_exceeded",
+        fingertip_force_n,
+        f_lim,
+        "N",
+        time_s,
+        lambda v, t: (
+            f"fingertip force reaches {v:.2f} N at t = {t:.2f} s, "
+            f"above the patient's limit {f_lim:g} N"
+        ),
+    )
     c_lim = limits["max_cuff_force_n"]
     for i, label in enumerate(cuff_labels):
         col = cuff_force_n[:, i] if cuff_force_n.ndim == 2 else np.zeros(0)
-        if len(col) == 0:
-            continue
-        k = int(np.argmax(col))
-        if col[k] > c_lim:
-            out.append(
-                {
-                    "code": "cuff_force_exceeded",
-                    "cuff": label,
-                    "value": float(col[k]),
-                    "limit": float(c_lim),
-                    "unit": "N",
-                    "time_s": float(time_s[k]),
-                    "message": (
-                        f"cuff force on the {label} reaches {col[k]:.2f} N at "
-                        f"t = {time_s[k]:.2f} s, above the patient's limit {c_lim:g} N"
-                    ),
-                }
-            )
+        out += _peak_warnings(
+            "cuff_force_exceeded",
+            col,
+            c_lim,
+            "N",
+            time_s,
+            lambda v, t, label=label: (
+                f"cuff force on the {label} reaches {v:.2f} N at t = {t:.2f} s, "
+                f"above the patient's limit {c_lim:g} N"
+            ),
+            cuff=label,
+        )
     v_lim = limits["max_crank_speed_deg_s"]
-    speed = np.abs(crank_velocity_deg_s)
-    if len(speed):
-        k = int(np.argmax(speed))
-        if speed[k] > v_lim:
-            out.append(
-                {
-                    "code": "crank_speed_exceeded",
-                    "value": float(speed[k]),
-                    "limit": float(v_lim),
-                    "unit": "deg/s",
-                    "time_s": float(time_s[k]),
-                    "message": (
-                        f"crank speed reaches {speed[k]:.0f} deg/s at t = {time_s[k]:.2f} s, "
-                        f"above the patient's limit {v_lim:g} deg/s"
-                    ),
-                }
-            )
+    out += _peak_warnings(
+        "crank_speed_exceeded",
+        np.abs(crank_velocity_deg_s),
+        v_lim,
+        "deg/s",
+        time_s,
+        lambda v, t: (
+            f"crank speed reaches {v:.0f} deg/s at t = {t:.2f} s, "
+            f"above the patient's limit {v_lim:g} deg/s"
+        ),
+    )
     return out
+
+
+def _peak_warnings(
+    code: str,
+    values: np.ndarray,
+    limit: float,
+    unit: str,
+    time_s: np.ndarray,
+    message: Callable[[float, float], str],
+    **extra: str,
+) -> list[dict]:
+    """One warning at the peak of ``values`` if it exceeds ``limit`` (none otherwise)."""
+    if not len(values):
+        return []
+    k = int(np.argmax(values))
+    if not values[k] > limit:
+        return []
+    value, time = float(values[k]), float(time_s[k])
+    return [
+        {
+            "code": code,
+            **extra,
+            "value": value,
+            "limit": float(limit),
+            "unit": unit,
+            "time_s": time,
+            "message": message(value, time),
+        }
+    ]
 
 
 def _r(a: np.ndarray, digits: int = 4) -> list[float | None]:
