@@ -5,6 +5,7 @@ live uvicorn server on a free loopback port.
 
 from __future__ import annotations
 
+import shutil
 import socket
 import threading
 import time
@@ -33,6 +34,7 @@ __all__ = [
     "add_users",
     "free_port",
     "http_login",
+    "launch_chromium",
     "login_headers",
     "make_settings",
 ]
@@ -154,3 +156,24 @@ def http_login(base_url: str, username: str = ADMIN) -> dict[str, str]:
     )
     response.raise_for_status()
     return {"Authorization": f"Bearer {response.json()['access_token']}"}
+
+
+#: Debian's chromium (scripts/test.sh installs it); never a browser download.
+CHROMIUM = "/usr/bin/chromium"
+#: Flags for a sandbox with no network beyond loopback.
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def launch_chromium(playwright: Any) -> Any:
+    """Launch Debian's chromium through Playwright; fail (never skip) when it is missing."""
+    if shutil.which(CHROMIUM) is None:
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium (scripts/test.sh does)")
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

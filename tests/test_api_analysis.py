@@ -244,12 +244,7 @@ def test_uncertainty_bands_and_exceedance(client, auth):
 @pytest.mark.browser
 def test_page_section_identify_inverse_uncertainty(tmp_path):
     """Section 5 of the page in Debian's chromium: fit, plan backwards, bands, odds."""
-    import shutil
-
     import httpx
-
-    if shutil.which("/usr/bin/chromium") is None:  # pragma: no cover
-        pytest.skip("Debian's chromium is not installed")
     from playwright.sync_api import expect, sync_playwright
 
     expect.set_options(timeout=60_000)
@@ -260,9 +255,7 @@ def test_page_section_identify_inverse_uncertainty(tmp_path):
         (tmp_path / "session.csv").write_text(_session_csv(patient))
         page_errors: list[str] = []
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(
-                executable_path="/usr/bin/chromium", args=["--headless", "--no-sandbox"]
-            )
+            browser = support.launch_chromium(pw)
             pg = browser.new_page(viewport={"width": 1400, "height": 2400})
             pg.on("pageerror", lambda e: page_errors.append(str(e)))
             pg.goto(live.url)

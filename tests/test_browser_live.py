@@ -6,7 +6,6 @@ and open the offline ``/docs`` — without console errors or requests to other h
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,30 +20,15 @@ from _service_support import (
     add_users,
     free_port,
     http_login,
+    launch_chromium,
     make_settings,
 )
+from playwright.sync_api import Page, expect, sync_playwright
 
 from app.replay import JointStateRecord, write_joint_states
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-
-if shutil.which(CHROMIUM) is None:  # pragma: no cover - scripts/test.sh installs it
-    pytest.skip(
-        "Debian's chromium is not installed (apt-get install -y chromium)", allow_module_level=True
-    )
-
-from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
 expect.set_options(timeout=30_000)
 API = "/api/v1"
@@ -65,7 +49,7 @@ def page(server: LiveServer) -> Iterator[tuple[Page, list[str], list[str]]]:
     errors: list[str] = []
     requests: list[str] = []
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        browser = launch_chromium(pw)
         context = browser.new_context(viewport={"width": 1400, "height": 2400})
         pg = context.new_page()
         pg.on(

@@ -4,33 +4,23 @@ the 3D view connect, compare two plans, download the CSV — without console err
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-from _service_support import PASSWORD, LiveServer, add_users, free_port, make_settings
+from _service_support import (
+    PASSWORD,
+    LiveServer,
+    add_users,
+    free_port,
+    launch_chromium,
+    make_settings,
+)
+from playwright.sync_api import Page, expect, sync_playwright
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-
-if shutil.which(CHROMIUM) is None:  # pragma: no cover - scripts/test.sh installs it
-    pytest.skip(
-        "Debian's chromium is not installed (apt-get install -y chromium)", allow_module_level=True
-    )
-
-from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
 expect.set_options(timeout=30_000)  # a shared 2-core machine: fitting + tabulating can be slow
 
@@ -49,7 +39,7 @@ def page(server: LiveServer) -> Iterator[tuple[Page, list[str]]]:
     """A chromium page and the console errors / page errors it collected."""
     errors: list[str] = []
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        browser = launch_chromium(pw)
         context = browser.new_context(
             viewport={"width": 1400, "height": 1800}, accept_downloads=True
         )
