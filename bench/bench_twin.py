@@ -24,12 +24,12 @@ import pinocchio as pin
 
 from twin import (
     CrankFriction,
-    DoubleExponentialPassive,
     ElasticObject,
     Mechanism,
     ProfileSequence,
     RampHoldRelease,
     ReducedDynamics,
+    healthy_index_passive,
     simulate,
 )
 
@@ -44,14 +44,7 @@ def scenario() -> ReducedDynamics:
     return ReducedDynamics(
         mech,
         friction=CrankFriction(viscous=1e-3),
-        passive=[
-            DoubleExponentialPassive.from_published(
-                "mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68, 5e-3
-            ),
-            DoubleExponentialPassive.from_published(
-                "pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31, 5e-3
-            ),
-        ],
+        passive=healthy_index_passive(damping=5e-3),
         contact=ElasticObject.touching_at(mech, 1.0, radius=0.02, stiffness=2500.0, damping=2.0),
     )
 

@@ -10,12 +10,12 @@ import pytest
 from twin import (
     ClosureFailed,
     CrankFriction,
-    DoubleExponentialPassive,
     ElasticObject,
     ProfileSequence,
     RampHoldRelease,
     ReducedDynamics,
     SpecError,
+    healthy_index_passive,
     simulate,
 )
 
@@ -27,14 +27,7 @@ def dynamics(nominal_mechanism):
     return ReducedDynamics(
         nominal_mechanism,
         friction=CrankFriction(1e-3, 3e-3, 0.05),
-        passive=[
-            DoubleExponentialPassive.from_published(
-                "mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68, 5e-3
-            ),
-            DoubleExponentialPassive.from_published(
-                "pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31, 5e-3
-            ),
-        ],
+        passive=healthy_index_passive(damping=5e-3),
         contact=ElasticObject.touching_at(nominal_mechanism, 1.0, 0.02, 2500.0, 2.0),
     )
 
@@ -73,14 +66,7 @@ def test_rk4_converges_far_beyond_the_papers_first_order_scheme(nominal_mechanis
     dynamics = ReducedDynamics(
         nominal_mechanism,
         friction=CrankFriction(viscous=1e-3),
-        passive=[
-            DoubleExponentialPassive.from_published(
-                "mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68, 5e-3
-            ),
-            DoubleExponentialPassive.from_published(
-                "pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31, 5e-3
-            ),
-        ],
+        passive=healthy_index_passive(damping=5e-3),
         contact=ElasticObject.touching_at(nominal_mechanism, 1.0, 0.02, 2500.0, 2.0),
     )
     table = dynamics.tabulate()

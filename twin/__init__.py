@@ -13,7 +13,13 @@ from .exceptions import (
 )
 from .friction import CrankFriction
 from .mechanism import CLOSURE_TOLERANCE, Kinematics, Mechanism
-from .passive import DoubleExponentialPassive, ExponentialPassive, PassiveJoint
+from .passive import (
+    HEALTHY_INDEX,
+    DoubleExponentialPassive,
+    ExponentialPassive,
+    PassiveJoint,
+    healthy_index_passive,
+)
 from .profiles import ProfileSequence, RampHoldRelease, TorqueProfile
 from .simulate import MAX_STEPS, Trajectory, simulate
 from .spec import ClosureSpec, Loop
@@ -21,6 +27,7 @@ from .tabulated import OutOfTable, TabulatedDynamics
 
 __all__ = [
     "CLOSURE_TOLERANCE",
+    "HEALTHY_INDEX",
     "MAX_STEPS",
     "ClosureFailed",
     "ClosureSpec",
@@ -51,6 +58,7 @@ __all__ = [
     "Trajectory",
     "TwinError",
     "device_files",
+    "healthy_index_passive",
     "simulate",
     "write_device",
 ]

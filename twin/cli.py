@@ -17,20 +17,14 @@ from .dynamics import ReducedDynamics
 from .exceptions import TwinError
 from .friction import CrankFriction
 from .mechanism import Mechanism
-from .passive import DoubleExponentialPassive
+from .passive import HEALTHY_INDEX, healthy_index_passive
 from .profiles import ProfileSequence, RampHoldRelease
 from .simulate import simulate
 
-__all__ = ["DEFAULT_URDF", "HEALTHY_INDEX", "run_simulate"]
+__all__ = ["DEFAULT_URDF", "run_simulate"]
 
 #: The nominal device committed in the repository.
 DEFAULT_URDF = Path(__file__).resolve().parents[1] / "urdf" / "exo_finger.urdf"
-
-#: Healthy index finger (design.md §4; Kuo & Deshpande-type double-exponential fits).
-HEALTHY_INDEX = (
-    ("mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68),
-    ("pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31),
-)
 
 
 class _ProgressBar:
@@ -86,11 +80,9 @@ def run_simulate(args: argparse.Namespace) -> int:
             contact = FreeMotion()
         passive = []
         if args.passive == "healthy":
-            passive = [
-                DoubleExponentialPassive.from_published(*row, damping=5e-3)
-                for row in HEALTHY_INDEX
-                if row[0] in mechanism.human_joints
-            ]
+            passive = healthy_index_passive(
+                joints=tuple(j for j in HEALTHY_INDEX if j in mechanism.human_joints)
+            )
         dynamics = ReducedDynamics(
             mechanism,
             gravity=args.gravity,

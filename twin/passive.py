@@ -20,7 +20,13 @@ from scipy.optimize import brentq
 
 from .exceptions import SpecError
 
-__all__ = ["DoubleExponentialPassive", "ExponentialPassive", "PassiveJoint"]
+__all__ = [
+    "HEALTHY_INDEX",
+    "DoubleExponentialPassive",
+    "ExponentialPassive",
+    "PassiveJoint",
+    "healthy_index_passive",
+]
 
 _DEG = math.pi / 180.0
 
@@ -174,3 +180,27 @@ class DoubleExponentialPassive:
 
 
 PassiveJoint = ExponentialPassive | DoubleExponentialPassive
+
+
+#: Healthy index finger, published units (A N·mm, B 1/deg, C N·mm, D 1/deg, E deg, F deg):
+#: Kuo & Deshpande-type double-exponential fits quoted in design.md §4 (no DIP fit exists;
+#: patients/literature.py documents the DIP assumption used for patient profiles).
+HEALTHY_INDEX: dict[str, tuple[float, float, float, float, float, float]] = {
+    "mcp": (1.01, 0.05, 3.39, 0.05, 70.96, 13.68),
+    "pip": (0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31),
+}
+
+
+def healthy_index_passive(
+    damping: float = 5e-3, joints: tuple[str, ...] = ("mcp", "pip")
+) -> list[DoubleExponentialPassive]:
+    """Passive models of a healthy index finger's MCP and PIP.
+
+    Args:
+        damping: Joint damping d [N·m·s/rad].
+        joints: Which of :data:`HEALTHY_INDEX` to include.
+    """
+    return [
+        DoubleExponentialPassive.from_published(joint, *HEALTHY_INDEX[joint], damping=damping)
+        for joint in joints
+    ]
