@@ -88,3 +88,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     parser.add_argument("--no-figure", action="store_true", help="skip figure.png")
     parser.set_defaults(func=_run)
+
+    native = subparsers.add_parser(
+        "native",
+        help="build or inspect the compiled θ-terms stage of the direct twin",
+        description=(
+            "Compile twin/closed_chain.cpp against the installed Pinocchio (about a "
+            "minute, once per source/Pinocchio version), or say whether it is in use."
+        ),
+    )
+    native.add_argument("action", choices=["build", "status"], help="what to do")
+    native.add_argument("--force", action="store_true", help="rebuild even if cached")
+    native.set_defaults(func=_native)
+
+
+def _native(args: argparse.Namespace) -> int:
+    from twin.native import main
+
+    return main([args.action, *(["--force"] if args.force else [])])

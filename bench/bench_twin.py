@@ -7,7 +7,9 @@ Prints (as Markdown tables):
 2. the paper's Δt sweep {0.1, 0.5, 1, 2} ms: θ error against a converged reference;
 3. the tabulated twin: table build time and a 10 s plan at 1 kHz.
 
-Run: ``.venv/bin/python bench/bench_twin.py`` (about two minutes on 2 cores).
+Run: ``.venv/bin/python bench/bench_twin.py`` (about two minutes on 2 cores). The direct
+pipeline runs the compiled θ-terms stage when it is built (``exotwin native build``,
+which both README commands run) and is also timed with the Python stage.
 """
 
 from __future__ import annotations
@@ -38,14 +40,18 @@ PROFILE = RampHoldRelease(peak_torque=0.3, ramp_up=0.5, hold=1.5, ramp_down=0.5)
 DURATION = 3.0
 
 
-def scenario() -> ReducedDynamics:
-    """The paper's excitation: ramp–hold–release into an elastic object, passive finger."""
+def scenario(native: bool | None = None) -> ReducedDynamics:
+    """The paper's excitation: ramp–hold–release into an elastic object, passive finger.
+
+    ``native`` picks the θ-terms stage of the direct model (None: compiled if built).
+    """
     mech = Mechanism.from_urdf(REPO / "urdf" / "exo_finger.urdf")
     return ReducedDynamics(
         mech,
         friction=CrankFriction(viscous=1e-3),
         passive=healthy_index_passive(damping=5e-3),
         contact=ElasticObject.touching_at(mech, 1.0, radius=0.02, stiffness=2500.0, damping=2.0),
+        native=native,
     )
 
 
@@ -119,6 +125,14 @@ def breakdown(dyn: ReducedDynamics) -> list[tuple[str, float, float]]:
 
     sample = min(n, 1500)
     stages = 4  # classic RK4
+    compiled = None
+    if dyn.uses_native:
+        native = dyn._native
+
+        def compiled_stage(i: int) -> None:
+            native.terms(thetas[i + 1], configurations[i], 1e-10)
+
+        compiled = stages * per_call(compiled_stage, sample)
     for name, ours, paper in (
         ("loop closure Φ(q)=0", ours_closure, paper_closure),
         ("B(q) (least squares)", ours_direction, paper_direction),
@@ -132,6 +146,8 @@ def breakdown(dyn: ReducedDynamics) -> list[tuple[str, float, float]]:
                 per_call(paper, min(sample, 400) if paper is paper_closure else sample),
             )
         )
+    if compiled is not None:
+        rows.append(("all of the above, compiled stage (one C call)", compiled, float("nan")))
     return rows
 
 
@@ -147,6 +163,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     dyn = scenario()
+    python_dyn = scenario(native=False)
     table = dyn.tabulate()
     steps = int(DURATION / 1e-3)
     print(
@@ -161,7 +178,10 @@ def main() -> None:
         lambda: simulate(dyn, PROFILE, DURATION, 1e-3, mode="paper"), steps, repeat=1
     )
     direct_step = wall_per_step(
-        lambda: simulate(dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=2
+        lambda: simulate(dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=3
+    )
+    python_step = wall_per_step(
+        lambda: simulate(python_dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=2
     )
     tabulated_step = wall_per_step(
         lambda: simulate(table, PROFILE, DURATION, 1e-3), steps, repeat=5
@@ -174,8 +194,13 @@ def main() -> None:
     print(
         f"| paper (TRF closure, FD Ḃ, semi-implicit Euler) | {paper_step * 1e6:8.1f} µs | 1.0× | {paper_run.closure_residual.max():.1e} m |"
     )
+    stage = "compiled θ-terms stage" if dyn.uses_native else "Python stage: compiled one NOT built"
     print(
-        f"| ours, direct (Gauss-Newton, exact Ḃ, RK4 = 4 closures/step) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+        f"| ours, direct (Gauss-Newton, exact Ḃ, RK4 = 4 closures/step; {stage}) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+    )
+    python_run = simulate(python_dyn, PROFILE, DURATION, 1e-3, mode="direct")
+    print(
+        f"| ours, direct, Python θ-terms stage (native=False) | {python_step * 1e6:8.1f} µs | {paper_step / python_step:.1f}× | {python_run.closure_residual.max():.1e} m |"
     )
     tab_residual = max(
         dyn.mechanism.closure_residual(q) for q in simulate(table, PROFILE, DURATION, 1e-3).q
@@ -185,10 +210,11 @@ def main() -> None:
     )
     print()
     print("### Per-section breakdown (mean per step)\n")
-    print("| section | ours direct (×4 stages) | paper (×1) |")
+    print("| section | ours direct, Python stage (×4 stages) | paper (×1) |")
     print("|---|---:|---:|")
     for name, ours, paper in breakdown(dyn):
-        print(f"| {name} | {ours * 1e6:8.1f} µs | {paper * 1e6:8.1f} µs |")
+        paper_cell = "—" if paper != paper else f"{paper * 1e6:8.1f} µs"
+        print(f"| {name} | {ours * 1e6:8.1f} µs | {paper_cell} |")
     print()
 
     # 2. Δt sweep

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Create .venv (once) and install exotwin into it, editable, with the extras given as $1
-# (e.g. "test,ros"). Re-installs only when pyproject.toml or the extras changed.
+# (e.g. "test,ros"). Re-installs only when pyproject.toml or the extras changed. Then builds
+# the compiled θ-terms stage of the twin (about a minute, once per source/Pinocchio version;
+# without a compiler the twin runs its Python path and this says why).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extras="${1:-}"
@@ -19,3 +21,4 @@ if [ ! -f "$stamp" ] || ! grep -qxF "$want" "$stamp"; then
     .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$spec"
     echo "$want" >> "$stamp"
 fi
+.venv/bin/exotwin native build || echo "exotwin: continuing without the compiled stage" >&2

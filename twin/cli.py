@@ -117,8 +117,11 @@ def run_simulate(args: argparse.Namespace) -> int:
         for name in mechanism.human_joints
         if name in angles
     )
+    mode = args.mode
+    if mode == "direct":
+        mode += ", compiled stage" if dynamics.uses_native else ", Python stage"
     print(
-        f"simulated {trajectory.time[-1]:.3f} s in {len(trajectory)} steps ({args.mode}, "
+        f"simulated {trajectory.time[-1]:.3f} s in {len(trajectory)} steps ({mode}, "
         f"{elapsed:.2f} s wall); peak fingertip force "
         f"{trajectory.fingertip_force_norm.max():.2f} N; "
         f"max closure residual {trajectory.closure_residual.max():.1e} m"

@@ -45,6 +45,15 @@ class ContactModel:
         """Depth δ [m] (…,) and unit gradient ∇δ (…, 3) at fingertip positions (…, 3) [m]."""
         raise NotImplementedError
 
+    def normal_kinematics(self, position: np.ndarray, lever: np.ndarray) -> tuple[float, float]:
+        """(δ [m], dδ/dθ = ∇δ · J_ce B [m/rad]) at one fingertip position (3,) [m].
+
+        ``lever`` is the fingertip velocity per crank velocity J_ce B (3,) [m/rad]. Scalar
+        hot path of the integrator; subclasses override it with plain float arithmetic.
+        """
+        depth, gradient = self.penetration(position)
+        return float(depth), float(gradient @ lever)
+
     def gap(self, depth: float, depth_rate: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the force acts iff g > 0 (scalars)."""
         if self.stiffness <= 0.0:
@@ -129,6 +138,13 @@ class ElasticObject(ContactModel):
         outward = offset / np.maximum(distance, 1e-12)[..., None]
         return self.radius - distance, -outward
 
+    def normal_kinematics(self, position: np.ndarray, lever: np.ndarray) -> tuple[float, float]:
+        x, _, z = position.tolist()
+        lever_x, _, lever_z = lever.tolist()
+        dx, dz = x - self.center[0], z - self.center[1]
+        distance = math.hypot(dx, dz)
+        return self.radius - distance, -(dx * lever_x + dz * lever_z) / max(distance, 1e-12)
+
 
 @dataclass(frozen=True)
 class IsometricHold(ContactModel):
@@ -179,3 +195,15 @@ class IsometricHold(ContactModel):
         normal = np.asarray(self.normal)
         depth = (position - np.asarray(self.point)) @ normal
         return depth, np.broadcast_to(normal, position.shape).copy()
+
+    def normal_kinematics(self, position: np.ndarray, lever: np.ndarray) -> tuple[float, float]:
+        if self.point is None or self.normal is None:
+            raise SpecError("IsometricHold must be bound to a mechanism (ReducedDynamics does it)")
+        x, y, z = position.tolist()
+        lever_x, lever_y, lever_z = lever.tolist()
+        px, py, pz = self.point
+        nx, ny, nz = self.normal
+        return (
+            (x - px) * nx + (y - py) * ny + (z - pz) * nz,
+            lever_x * nx + lever_y * ny + lever_z * nz,
+        )

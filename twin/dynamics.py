@@ -10,16 +10,18 @@ KKT equation once θ̈ is known.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
+from . import native as native_stage
 from .contact import ContactModel, FreeMotion
 from .exceptions import ClosureFailed, JointNotFound, SpecError
 from .friction import CrankFriction
-from .mechanism import Mechanism
+from .mechanism import CLOSURE_TOLERANCE, Mechanism
 from .passive import PassiveJoint
 
 __all__ = ["ReducedDynamics", "State", "ThetaTerms"]
@@ -48,6 +50,11 @@ class ThetaTerms:
         fingertip_lever: J_ce B, fingertip velocity per crank velocity (3,) [m/rad].
         human_angles: Human joint angles (n_h,) [rad].
         human_directions: B at the human joints (n_h,).
+        gravity_vector: Generalized gravity g(q) (nv,) [N·m].
+        velocity_bias: rnea(q, B, dB/dθ) − g(q) (nv,): the joint torques per θ̇² of a
+            motion at unit crank velocity and zero crank acceleration [N·m·s²/rad²].
+        fingertip_jacobian: Translational Jacobian of the contact frame J_ce (3, nv) [m/rad]
+            (zeros without a contact frame).
     """
 
     theta: float
@@ -64,6 +71,9 @@ class ThetaTerms:
     fingertip_lever: np.ndarray
     human_angles: np.ndarray
     human_directions: np.ndarray
+    gravity_vector: np.ndarray
+    velocity_bias: np.ndarray
+    fingertip_jacobian: np.ndarray
 
     @property
     def mechanical_advantage(self) -> float:
@@ -132,8 +142,13 @@ class ReducedDynamics:
         friction: Crank friction (none if omitted).
         passive: Passive torque models of human joints (none if omitted).
         contact: Fingertip contact (free motion if omitted).
+        native: Use the compiled θ-terms stage (:mod:`twin.native`): ``None`` (default) when
+            it is available, ``True`` to require it (raises
+            :class:`~twin.native.NativeUnavailable` otherwise), ``False`` for the Python path.
 
     Without friction, passive or contact terms the model is rigid bodies plus gravity only.
+    An instance keeps Pinocchio work data and a warm start: use one per thread (or a lock,
+    as the planning service does).
     """
 
     def __init__(
@@ -143,6 +158,7 @@ class ReducedDynamics:
         friction: CrankFriction | None = None,
         passive: Sequence[PassiveJoint] = (),
         contact: ContactModel | None = None,
+        native: bool | None = None,
     ):
         gravity = np.asarray(gravity, dtype=float)
         if gravity.shape != (3,) or not np.all(np.isfinite(gravity)):
@@ -159,11 +175,19 @@ class ReducedDynamics:
             if model.joint not in human:
                 raise JointNotFound(model.joint, human)
         self._passive_slots = [human.index(model.joint) for model in self.passive]
+        self._passive_pairs = list(zip(self._passive_slots, self.passive, strict=True))
+        self._passive_scalar = [
+            (slot, model.scalar_torque() if hasattr(model, "scalar_torque") else model.torque)
+            for slot, model in self._passive_pairs
+        ]
         self.contact = (contact or FreeMotion()).bind(mechanism)
         self._has_contact = not isinstance(self.contact, FreeMotion)
         if self._has_contact and mechanism.contact_frame_id is None:
             raise SpecError("a contact model needs 'contact_frame' in the closure spec")
         self._contact_id = mechanism.contact_frame_id
+        self._contact_k = float(self.contact.stiffness)
+        self._contact_c = float(self.contact.damping)
+        self._friction_torque = self.friction.torque
         self._human_v = np.array(mechanism.human_joint_indices, dtype=int)
         self._human_q = np.array(
             [self.model.joints[self.model.getJointId(n)].idx_q for n in human], dtype=int
@@ -171,18 +195,109 @@ class ReducedDynamics:
         self._theta_v = mechanism.independent_index
         self._lower = np.tril_indices(self.model.nv, -1)
         self._last: ThetaTerms | None = None
+        self._native: native_stage.NativeChain | None = None
+        self.native_status = "not requested (native=False)"
+        if native is not False:
+            try:
+                self._native = native_stage.NativeChain(self.model, mechanism, _PREDICTOR_REACH)
+                self.native_status = native_stage.status()
+            except native_stage.NativeUnavailable as error:
+                if native:
+                    raise
+                self.native_status = f"Python path: {error}"
+        nq, nv, rows = self.model.nq, self.model.nv, 3 * mechanism.n_loops
+        edges = np.cumsum([0, nq, nv, nv, rows * nv, nv * nv, 4, 3, 3, nv, nv, 3 * nv, 3])
+        edges = edges.tolist()
+        *self._slices, self._payload = [
+            slice(start, end) for start, end in itertools.pairwise(edges)
+        ]
+        self._a_shape, self._m_shape = (rows, nv), (nv, nv)
 
     # ------------------------------------------------------------------ θ-only terms
     def theta_terms(self, theta: float, q_guess: np.ndarray | None = None) -> ThetaTerms:
         """Close the chain at θ [rad] and evaluate every θ-only term.
 
         Warm-started from the previous call with the second-order predictor
-        q + B Δθ + ½ (dB/dθ) Δθ², unless ``q_guess`` is given.
+        q + B Δθ + ½ (dB/dθ) Δθ², unless ``q_guess`` is given. Runs the compiled stage
+        (:mod:`twin.native`) when it is available, the Python implementation otherwise;
+        both perform the same algorithm on the same model.
         """
-        mech, model, data = self.mechanism, self.model, self.data
         theta = float(theta)
-        if q_guess is None and self._last is not None and self._last.theta == theta:
-            return self._last  # same crank angle again (e.g. output state after a stage)
+        last = self._last
+        if q_guess is None and last is not None and last.theta == theta:
+            return last  # same crank angle again (e.g. output state after a stage)
+        if self._native is not None:
+            terms = self._native_terms(theta, q_guess)
+        else:
+            terms = self._python_terms(theta, q_guess)
+        self._last = terms
+        return terms
+
+    def _native_terms(self, theta: float, q_guess: np.ndarray | None) -> ThetaTerms:
+        native, mech = self._native, self.mechanism
+        assert native is not None
+        if (
+            q_guess is None
+            and self._last is not None
+            and abs(theta - self._last.theta) <= _PREDICTOR_REACH
+        ):
+            code, out = native.terms(theta, None, CLOSURE_TOLERANCE)
+            if code == native_stage.OK:
+                return self._unpack(theta, out)
+            # otherwise the mechanism's continuation table keeps us on the reference branch
+        guess = mech._branch_guess(theta) if q_guess is None else q_guess
+        code, out = native.terms(theta, guess, CLOSURE_TOLERANCE)
+        if code == native_stage.OK:
+            return self._unpack(theta, out)
+        payload = out[self._payload]
+        if code == native_stage.LIMIT:
+            name, _, lower, upper = mech._bounded[int(payload[1])]
+            raise ClosureFailed(
+                theta,
+                float(payload[0]),
+                mech._reachable,
+                f"joint {name!r} would be at {payload[2]:.4f} rad, outside its limits "
+                f"[{lower:.4f}, {upper:.4f}] rad",
+            )
+        if code == native_stage.NOT_CONVERGED:
+            raise ClosureFailed(
+                theta, float(payload[0]), mech._reachable, "Gauss-Newton did not converge"
+            )
+        native.forget()  # singular normal matrix: the Python path falls back to lstsq
+        return self._python_terms(theta, q_guess)
+
+    def _unpack(self, theta: float, out: np.ndarray) -> ThetaTerms:
+        q_slice, b_slice, db_slice, a_slice, m_slice, scalars, tip, lever, g, bias, jac = (
+            self._slices
+        )
+        q, B = out[q_slice], out[b_slice]
+        residual, inertia, velocity_coefficient, gravity_torque = out[scalars].tolist()
+        # the frozen dataclass filled in one step (its __init__ sets 17 fields one by one,
+        # a measurable share of a compiled stage); same fields, same values
+        terms = object.__new__(ThetaTerms)
+        terms.__dict__.update(
+            theta=theta,
+            q=q,
+            closure_residual=residual,
+            constraint_jacobian=out[a_slice].reshape(self._a_shape),
+            motion_direction=B,
+            motion_direction_derivative=out[db_slice],
+            mass_matrix=out[m_slice].reshape(self._m_shape),
+            effective_inertia=inertia,
+            velocity_coefficient=velocity_coefficient,
+            gravity_torque=gravity_torque,
+            fingertip_position=out[tip],
+            fingertip_lever=out[lever],
+            human_angles=q[self._human_q],
+            human_directions=B[self._human_v],
+            gravity_vector=out[g],
+            velocity_bias=out[bias],
+            fingertip_jacobian=out[jac].reshape(3, -1),
+        )
+        return terms
+
+    def _python_terms(self, theta: float, q_guess: np.ndarray | None) -> ThetaTerms:
+        mech, model, data = self.mechanism, self.model, self.data
         predicted = None
         if q_guess is None and self._last is not None:
             step = theta - self._last.theta
@@ -211,15 +326,18 @@ class ReducedDynamics:
         inertia = float(B @ M @ B)
         gravity_vector = pin.computeGeneralizedGravity(model, data, q)
         gravity_torque = float(B @ gravity_vector)
-        velocity_coefficient = float(B @ (pin.rnea(model, data, q, B, dB) - gravity_vector))
+        gravity_vector = gravity_vector.copy()
+        velocity_bias = pin.rnea(model, data, q, B, dB) - gravity_vector
+        velocity_coefficient = float(B @ velocity_bias)
         if self._contact_id is not None:
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
             tip = data.oMf[self._contact_id].translation.copy()
-            lever = pin.getFrameJacobian(model, data, self._contact_id, _LWA)[:3] @ B
+            tip_jacobian = pin.getFrameJacobian(model, data, self._contact_id, _LWA)[:3].copy()
         else:
-            tip, lever = np.zeros(3), np.zeros(3)
-        terms = ThetaTerms(
+            tip, tip_jacobian = np.zeros(3), np.zeros((3, model.nv))
+        lever = tip_jacobian @ B
+        return ThetaTerms(
             theta=theta,
             q=q,
             closure_residual=kin.closure_residual,
@@ -234,9 +352,10 @@ class ReducedDynamics:
             fingertip_lever=lever,
             human_angles=q[self._human_q],
             human_directions=B[self._human_v],
+            gravity_vector=gravity_vector,
+            velocity_bias=velocity_bias,
+            fingertip_jacobian=tip_jacobian,
         )
-        self._last = terms
-        return terms
 
     # ------------------------------------------------------------------ generalized forces
     def _load_torques(self, terms: ThetaTerms, theta_dot: float, contact_active=None):
@@ -271,10 +390,30 @@ class ReducedDynamics:
         motor_torque: float,
         contact_active: bool | None = None,
     ) -> float:
-        """θ̈ [rad/s²] from precomputed θ-only terms (paper eq. 18)."""
-        friction, passive, _, external, _ = self._load_torques(terms, theta_dot, contact_active)
+        """θ̈ [rad/s²] from precomputed θ-only terms (paper eq. 18).
+
+        The integrator's hot path: the same loads as :meth:`state_from_terms` in scalar
+        float arithmetic (τ_ext = F ∇δ·J_ce B, only the crank-space sum is formed).
+        """
+        load = self._friction_torque(theta_dot)
+        if self._passive_scalar:
+            angles = terms.human_angles.tolist()
+            directions = terms.human_directions.tolist()
+            for slot, torque in self._passive_scalar:
+                direction = directions[slot]
+                load += direction * torque(angles[slot], direction * theta_dot)
+        if self._has_contact and contact_active is not False:
+            depth, slope = self.contact.normal_kinematics(
+                terms.fingertip_position, terms.fingertip_lever
+            )
+            if contact_active:
+                load += (self._contact_k * depth + self._contact_c * slope * theta_dot) * slope
+            elif depth > 0.0:
+                force = self._contact_k * depth + self._contact_c * slope * theta_dot
+                if force > 0.0:
+                    load += force * slope
         projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
-        return (motor_torque - friction - external - passive - projection) / terms.effective_inertia
+        return (motor_torque - load - projection) / terms.effective_inertia
 
     def acceleration(
         self,
@@ -333,6 +472,70 @@ class ReducedDynamics:
             kkt_residual=kkt_residual,
         )
 
+    def loads_and_cuff_forces(
+        self,
+        terms: Sequence[ThetaTerms],
+        theta_dot: np.ndarray,
+        theta_ddot: np.ndarray,
+        motor_torque: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Fingertip forces and cuff forces along a run, vectorised over its states.
+
+        The same quantities as :meth:`state_from_terms` (per state), from the stored θ-only
+        terms: with q̇ = B θ̇ and q̈ = B θ̈ + (dB/dθ) θ̇², the inverse dynamics is
+        M B θ̈ + (velocity bias) θ̇² + g, and the multipliers solve A_depᵀ λ = f_dep.
+
+        Args:
+            terms: θ-only terms per state (n).
+            theta_dot: θ̇ per state (n,) [rad/s].
+            theta_ddot: θ̈ per state (n,) [rad/s²].
+            motor_torque: τ_m per state (n,) [N·m].
+
+        Returns:
+            (fingertip force (n, 3) [N], cuff forces (n, n_loops, 3) [N]).
+        """
+        mech = self.mechanism
+        n, nv = len(terms), self.model.nv
+        theta_dot = np.asarray(theta_dot, dtype=float)
+        theta_ddot = np.asarray(theta_ddot, dtype=float)
+        jacobian = np.array([t.constraint_jacobian for t in terms]).reshape(n, -1, nv)
+        mass = np.array([t.mass_matrix for t in terms]).reshape(n, nv, nv)
+        direction = np.array([t.motion_direction for t in terms]).reshape(n, nv)
+        bias = np.array([t.velocity_bias for t in terms]).reshape(n, nv)
+        gravity = np.array([t.gravity_vector for t in terms]).reshape(n, nv)
+        generalized = np.zeros((n, nv))
+        generalized[:, self._theta_v] = np.asarray(motor_torque, dtype=float) - np.asarray(
+            self.friction.torque(theta_dot), dtype=float
+        )
+        if self.passive:
+            angles = np.array([t.human_angles for t in terms]).reshape(n, -1)
+            directions = np.array([t.human_directions for t in terms]).reshape(n, -1)
+            for slot, model in self._passive_pairs:
+                generalized[:, self._human_v[slot]] -= model.torque(
+                    angles[:, slot], directions[:, slot] * theta_dot
+                )
+        fingertip_force = np.zeros((n, 3))
+        if self._has_contact:
+            tip = np.array([t.fingertip_position for t in terms]).reshape(n, 3)
+            lever = np.array([t.fingertip_lever for t in terms]).reshape(n, 3)
+            depth, gradient = self.contact.penetration(tip)
+            rate = (gradient * lever).sum(axis=1) * theta_dot
+            fingertip_force = self.contact.force_magnitude(depth, rate)[:, None] * gradient
+            tip_jacobian = np.array([t.fingertip_jacobian for t in terms]).reshape(n, 3, nv)
+            generalized -= np.einsum("nij,ni->nj", tip_jacobian, fingertip_force)
+        rhs = (
+            np.einsum("nij,nj->ni", mass, direction) * theta_ddot[:, None]
+            + bias * (theta_dot**2)[:, None]
+            + gravity
+            - generalized
+        )
+        dependent = mech.dependent_indices
+        jac_dep = jacobian[:, :, dependent]
+        normal = np.einsum("nri,nrj->nij", jac_dep, jac_dep)
+        solution = np.linalg.solve(normal, rhs[:, dependent, None])[..., 0]
+        multipliers = np.einsum("nri,ni->nr", jac_dep, solution)
+        return fingertip_force, -multipliers.reshape(n, mech.n_loops, 3)
+
     def contact_gap(self, theta: float, theta_dot: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""
         if not self._has_contact:
@@ -358,6 +561,13 @@ class ReducedDynamics:
     def reset(self) -> None:
         """Forget the warm start (the next closure starts from the reference branch)."""
         self._last = None
+        if self._native is not None:
+            self._native.forget()
+
+    @property
+    def uses_native(self) -> bool:
+        """Whether θ-terms are evaluated by the compiled stage (see :attr:`native_status`)."""
+        return self._native is not None
 
     @property
     def has_contact(self) -> bool:

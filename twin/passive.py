@@ -13,6 +13,7 @@ flexion) that enters the reduced equation as τ_pass = Σ_i B_i τ_i (paper eq. 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,11 @@ class ExponentialPassive:
 
     def torque(self, angle, angular_velocity):
         """Resisting torque [N·m] at q [rad], q̇ [rad/s]."""
+        if isinstance(angle, float) and isinstance(angular_velocity, float):
+            return (
+                self.stiffness * (math.exp(self.alpha * angle) - 1.0)
+                + self.damping * angular_velocity
+            )
         return self.elastic_torque(angle) + self.damping * np.asarray(angular_velocity)
 
     def stiffness_at(self, angle: float) -> float:
@@ -71,6 +77,15 @@ class ExponentialPassive:
     def rest_angle(self) -> float:
         """Angle of zero elastic torque [rad]."""
         return 0.0
+
+    def scalar_torque(self) -> Callable[[float, float], float]:
+        """:meth:`torque` for float arguments with the parameters bound (integrator hot path)."""
+        stiffness, alpha, damping, exp = self.stiffness, self.alpha, self.damping, math.exp
+
+        def torque(angle: float, angular_velocity: float) -> float:
+            return stiffness * (exp(alpha * angle) - 1.0) + damping * angular_velocity
+
+        return torque
 
 
 @dataclass(frozen=True)
@@ -177,6 +192,17 @@ class DoubleExponentialPassive:
     def rest_angle(self) -> float:
         """Angle of zero passive moment [rad] (searched in [−90°, 180°])."""
         return float(brentq(lambda q: float(self.moment(q)), -math.pi / 2, math.pi))
+
+    def scalar_torque(self) -> Callable[[float, float], float]:
+        """:meth:`torque` for float arguments with the parameters bound (integrator hot path)."""
+        A, B, C, D, E, F = self.A, self.B, self.C, self.D, self.E, self.F
+        damping, exp = self.damping, math.exp
+
+        def torque(angle: float, angular_velocity: float) -> float:
+            moment = A * (exp(-B * (angle - E)) - 1.0) - C * (exp(D * (angle - F)) - 1.0)
+            return damping * angular_velocity - moment
+
+        return torque
 
 
 PassiveJoint = ExponentialPassive | DoubleExponentialPassive

@@ -343,10 +343,12 @@ def _run_direct(
 ):
     steps = len(times) - 1
     dyn.reset()
+    theta_terms, from_terms = dyn.theta_terms, dyn.acceleration_from_terms
 
     def first_stage(th: float, thd: float, tau: float):
-        state = dyn.evaluate(th, thd, tau)
-        return state.crank_acceleration, state
+        terms = theta_terms(th)
+        acceleration = from_terms(terms, thd, tau)
+        return acceleration, (terms, acceleration)
 
     result = integrate_rk4(
         dyn.acceleration,
@@ -369,27 +371,27 @@ def _run_direct(
             times[len(result.crank_angle) - 1],
             dyn.mechanism.reachable_range(),
         )
-    return _pack_states(
-        dyn, result.payloads, times, "direct", float(times[1] - times[0]), termination
-    )
-
-
-def _pack_states(dyn, states, times, mode, dt, termination) -> Trajectory:
-    count = len(states)
+    # θ̈ at the grid points, then the forces vectorised over the stored θ-terms
+    count = len(result.payloads)
+    terms = [payload[0] for payload in result.payloads]
+    acceleration = np.array([payload[1] for payload in result.payloads])
+    velocity = np.array(result.crank_velocity)
+    motor = torque_full[:count]
+    fingertip_force, cuff_forces = dyn.loads_and_cuff_forces(terms, velocity, acceleration, motor)
     return _trajectory(
         dyn.mechanism,
-        mode,
-        dt,
+        "direct",
+        float(times[1] - times[0]),
         termination,
         time=times[:count],
-        crank_angle=np.array([s.terms.theta for s in states]),
-        crank_velocity=np.array([s.crank_velocity for s in states]),
-        crank_acceleration=np.array([s.crank_acceleration for s in states]),
-        motor_torque=np.array([s.motor_torque for s in states]),
-        q=np.array([s.terms.q for s in states]),
-        fingertip_force=np.array([s.fingertip_force for s in states]),
-        cuff_forces=np.array([s.cuff_forces for s in states]),
-        closure_residual=np.array([s.closure_residual for s in states]),
+        crank_angle=np.array(result.crank_angle),
+        crank_velocity=velocity,
+        crank_acceleration=acceleration,
+        motor_torque=motor,
+        q=np.array([t.q for t in terms]),
+        fingertip_force=fingertip_force,
+        cuff_forces=cuff_forces,
+        closure_residual=np.array([t.closure_residual for t in terms]),
     )
 
 
@@ -432,14 +434,12 @@ def _run_paper(dyn: ReducedDynamics, times, torque_full, theta, theta_dot, progr
         pin.updateFramePlacements(model, data)
         if mech.contact_frame_id is not None:
             tip = data.oMf[mech.contact_frame_id].translation.copy()
-            lever = (
-                pin.getFrameJacobian(
-                    model, data, mech.contact_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-                )[:3]
-                @ direction
-            )
+            tip_jacobian = pin.getFrameJacobian(
+                model, data, mech.contact_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+            )[:3]
         else:
-            tip, lever = np.zeros(3), np.zeros(3)
+            tip, tip_jacobian = np.zeros(3), np.zeros((3, model.nv))
+        lever = tip_jacobian @ direction
         # the loads are the twin's own (same friction, passive and contact models)
         terms = ThetaTerms(
             theta=theta,
@@ -456,6 +456,9 @@ def _run_paper(dyn: ReducedDynamics, times, torque_full, theta, theta_dot, progr
             fingertip_lever=lever,
             human_angles=q[dyn._human_q],
             human_directions=direction[mech.human_joint_indices],
+            gravity_vector=np.full(model.nv, math.nan),
+            velocity_bias=np.full(model.nv, math.nan),
+            fingertip_jacobian=tip_jacobian,
         )
         friction, passive, _, external, fingertip_force = dyn._load_torques(terms, theta_dot)
         theta_ddot = (tau - friction - external - passive - projection) / inertia

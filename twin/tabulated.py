@@ -118,35 +118,18 @@ class TabulatedDynamics:
         nv = mech.nv
         for terms in samples:
             pinv = np.linalg.pinv(terms.constraint_jacobian.T)  # (m, nv)
-            M, B, dB = terms.mass_matrix, terms.motion_direction, terms.motion_direction_derivative
-            gravity_vector = self._gravity_vector(terms.q)
-            velocity_part = self._velocity_part(terms.q, B, dB, gravity_vector)
-            columns = [M @ B, velocity_part, gravity_vector, np.eye(nv)[mech.independent_index]]
+            M, B = terms.mass_matrix, terms.motion_direction
+            columns = [
+                M @ B,
+                terms.velocity_bias,
+                terms.gravity_vector,
+                np.eye(nv)[mech.independent_index],
+            ]
             columns += [np.eye(nv)[i] for i in mech.human_joint_indices]
             if dyn.has_contact:
-                jac = self._contact_jacobian(terms.q)
-                columns += list(jac)  # rows of J_ce = columns of J_ceᵀ
+                columns += list(terms.fingertip_jacobian)  # rows of J_ce = columns of J_ceᵀ
             operators.append(pinv @ np.stack(columns, axis=1))
         self._operators = CubicSpline(grid, np.array(operators), axis=0)
-
-    def _gravity_vector(self, q: np.ndarray) -> np.ndarray:
-        import pinocchio as pin
-
-        return pin.computeGeneralizedGravity(self.dynamics.model, self.dynamics.data, q).copy()
-
-    def _velocity_part(self, q, B, dB, gravity_vector) -> np.ndarray:
-        import pinocchio as pin
-
-        return pin.rnea(self.dynamics.model, self.dynamics.data, q, B, dB) - gravity_vector
-
-    def _contact_jacobian(self, q: np.ndarray) -> np.ndarray:
-        import pinocchio as pin
-
-        model, data = self.dynamics.model, self.dynamics.data
-        pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacements(model, data)
-        frame = self.mechanism.contact_frame_id
-        return pin.getFrameJacobian(model, data, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
 
     # ------------------------------------------------------------------ scalar fast path
     def _make_acceleration(self):

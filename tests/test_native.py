@@ -1,0 +1,219 @@
+"""The compiled θ-terms stage (twin/native.py) against the Python implementation.
+
+Both evaluate the same algorithm on the same model; every output must agree to round-off
+on the nominal device, the four-bar (continuous joints, nq ≠ nv) and an offset
+slider-crank (unaligned revolute and prismatic axes, gravity in the plane), and the
+failures must raise the same errors. The physics tests elsewhere (KKT, energy,
+Freudenstein) run on the compiled stage, which is the default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from twin import (
+    ClosureFailed,
+    CrankFriction,
+    ElasticObject,
+    IsometricHold,
+    Mechanism,
+    RampHoldRelease,
+    ReducedDynamics,
+    ThetaTerms,
+    healthy_index_passive,
+    simulate,
+)
+from twin import native as native_stage
+
+TEST_URDF = Path(__file__).resolve().parent / "urdf"
+ARRAY_FIELDS = [f.name for f in fields(ThetaTerms) if f.name != "theta"]
+
+
+def assert_terms_equal(
+    native: ThetaTerms, python: ThetaTerms, rtol: float = 1e-10, atol: float = 1e-13
+) -> None:
+    """Every field equal up to rtol relative to the field's own scale (plus atol near 0)."""
+    assert native.theta == python.theta
+    for name in ARRAY_FIELDS:
+        a = np.asarray(getattr(native, name), dtype=float)
+        b = np.asarray(getattr(python, name), dtype=float)
+        assert a.shape == b.shape, name
+        if name == "closure_residual":
+            assert a <= 1e-10 and b <= 1e-10
+            continue
+        scale = float(np.abs(b).max(initial=0.0))
+        assert np.abs(a - b).max(initial=0.0) <= rtol * scale + atol, (name, a, b)
+
+
+@pytest.fixture(scope="module")
+def slider_crank() -> Mechanism:
+    return Mechanism.from_urdf(TEST_URDF / "slider_crank.urdf")
+
+
+def pair(mechanism: Mechanism, **kwargs) -> tuple[ReducedDynamics, ReducedDynamics]:
+    return (
+        ReducedDynamics(mechanism, native=True, **kwargs),
+        ReducedDynamics(mechanism, native=False, **kwargs),
+    )
+
+
+def test_the_compiled_stage_is_built_and_used(nominal_mechanism):
+    # the README's test command builds it; a missing build is a failure, not a skip
+    assert native_stage.load() is not None, native_stage.status()
+    dyn = ReducedDynamics(nominal_mechanism)
+    assert dyn.uses_native
+    assert dyn.native_status.startswith("in use")
+    assert not ReducedDynamics(nominal_mechanism, native=False).uses_native
+
+
+def test_device_terms_match_python_from_the_reference_branch(nominal_mechanism):
+    contact = ElasticObject.touching_at(nominal_mechanism, 1.0, radius=0.02, stiffness=2500.0)
+    native, python = pair(nominal_mechanism, contact=contact)
+    low, high = nominal_mechanism.reachable_range()
+    for theta in np.random.default_rng(3).uniform(low, high, 25):
+        native.reset()
+        python.reset()
+        assert_terms_equal(native.theta_terms(theta), python.theta_terms(theta))
+
+
+def test_device_terms_match_python_along_the_predictor(nominal_mechanism):
+    native, python = pair(nominal_mechanism, gravity=(0.0, 9.81, -3.0))
+    low, high = nominal_mechanism.reachable_range()
+    for theta in np.linspace(low + 0.01, high - 0.01, 400):  # warm-started sweep
+        assert_terms_equal(native.theta_terms(theta), python.theta_terms(theta))
+
+
+def test_fourbar_continuous_joints_match_python(fourbar):
+    native, python = pair(fourbar)
+    low, high = fourbar.reachable_range()
+    for theta in np.linspace(low, high, 60):
+        assert_terms_equal(native.theta_terms(theta), python.theta_terms(theta))
+
+
+def test_slider_crank_unaligned_and_prismatic_joints_match_python(slider_crank):
+    kinds = [joint.shortname() for joint in slider_crank.model.joints[1:]]
+    assert kinds == [
+        "JointModelRevoluteUnaligned",
+        "JointModelRevoluteUnaligned",
+        "JointModelPrismaticUnaligned",
+    ]
+    native, python = pair(slider_crank, gravity=(0.0, -9.81, 0.0))
+    low, high = slider_crank.reachable_range()
+    for theta in np.random.default_rng(5).uniform(low, high, 20):
+        native.reset()
+        python.reset()
+        terms = native.theta_terms(theta)
+        assert_terms_equal(terms, python.theta_terms(theta))
+        assert abs(terms.gravity_torque) > 0.0  # gravity lies in the plane of motion
+
+
+def test_an_explicit_guess_is_honoured(nominal_mechanism):
+    native, python = pair(nominal_mechanism)
+    guess = nominal_mechanism.close(0.8)
+    assert_terms_equal(native.theta_terms(0.81, guess), python.theta_terms(0.81, guess))
+
+
+def test_joint_limit_errors_match_python(nominal_mechanism):
+    # tighten the PIP limits: closing from a guess then lands outside them
+    urdf = nominal_mechanism.urdf_xml.replace(
+        '<limit lower="-0.7" upper="2" effort="5" velocity="20"/>',
+        '<limit lower="-0.7" upper="0.3" effort="5" velocity="20"/>',
+    )
+    assert urdf != nominal_mechanism.urdf_xml
+    tight = Mechanism.from_strings(urdf, nominal_mechanism.spec)
+    native, python = pair(tight)
+    guess = nominal_mechanism.close(1.5)
+    messages = []
+    for dyn in (native, python):
+        with pytest.raises(ClosureFailed, match="'pip' would be at") as error:
+            dyn.theta_terms(1.5, guess)
+        messages.append(str(error.value))
+    assert messages[0] == messages[1]
+
+
+def test_non_convergence_errors_match_python(nominal_mechanism):
+    # far below the reachable range the loops cannot close: Gauss-Newton stalls
+    native, python = pair(nominal_mechanism)
+    guess = nominal_mechanism.close(1.8)
+    messages = []
+    for dyn in (native, python):
+        with pytest.raises(ClosureFailed, match="Gauss-Newton did not converge") as error:
+            dyn.theta_terms(-1.5, guess)
+        assert error.value.residual > 1e-3
+        messages.append(str(error.value))
+    assert messages[0] == messages[1]
+
+
+def test_outside_the_reachable_range_names_it(nominal_mechanism):
+    dyn = ReducedDynamics(nominal_mechanism, native=True)
+    with pytest.raises(ClosureFailed, match="reachable crank range"):
+        dyn.theta_terms(2.5)
+
+
+def test_direct_runs_agree_and_forces_match_the_per_state_kkt(nominal_mechanism):
+    mech = nominal_mechanism
+    kwargs = dict(
+        friction=CrankFriction(viscous=1e-3, coulomb=2e-3),
+        passive=healthy_index_passive(damping=5e-3),
+        contact=ElasticObject.touching_at(mech, 0.9, radius=0.02, stiffness=2500.0),
+    )
+    native, python = pair(mech, **kwargs)
+    profile = RampHoldRelease(peak_torque=0.25, ramp_up=0.3, hold=0.4, ramp_down=0.3)
+    fast = simulate(native, profile, 1.2, 1e-3)
+    slow = simulate(python, profile, 1.2, 1e-3)
+    assert np.abs(fast.crank_angle - slow.crank_angle).max() <= 1e-9
+    assert np.abs(fast.q - slow.q).max() <= 1e-9
+    assert fast.closure_residual.max() <= 1e-10
+    assert fast.fingertip_force_norm.max() > 0.1  # the run does press into the object
+    # the vectorised forces equal the per-state KKT solution (State.cuff_forces); θ̈ to
+    # round-off of the torque balance (1e-12 N·m over I_eff ~ 1e-5 kg·m² near rest)
+    scale = np.abs(fast.crank_acceleration).max()
+    for index in np.linspace(0, len(fast) - 1, 25).astype(int):
+        state = python.evaluate(
+            fast.crank_angle[index], fast.crank_velocity[index], fast.motor_torque[index]
+        )
+        assert abs(state.crank_acceleration - fast.crank_acceleration[index]) <= 1e-8 * scale
+        np.testing.assert_allclose(fast.fingertip_force[index], state.fingertip_force, atol=1e-9)
+        np.testing.assert_allclose(fast.cuff_forces[index], state.cuff_forces, atol=1e-8)
+
+
+def test_isometric_contact_runs_agree(nominal_mechanism):
+    native, python = pair(nominal_mechanism, contact=IsometricHold(crank_angle=0.6))
+    profile = RampHoldRelease(peak_torque=0.2, ramp_up=0.3, hold=0.3, ramp_down=0.2)
+    fast, slow = simulate(native, profile, 0.9, 1e-3), simulate(python, profile, 0.9, 1e-3)
+    assert np.abs(fast.crank_angle - slow.crank_angle).max() <= 1e-9
+    np.testing.assert_allclose(fast.fingertip_force, slow.fingertip_force, atol=1e-8)
+
+
+def test_disabled_stage_falls_back_to_python(nominal_mechanism, monkeypatch):
+    monkeypatch.setattr(native_stage, "_library", None)
+    monkeypatch.setenv("EXOTWIN_NATIVE", "0")
+    dyn = ReducedDynamics(nominal_mechanism)
+    assert not dyn.uses_native
+    assert "EXOTWIN_NATIVE=0" in dyn.native_status
+    with pytest.raises(native_stage.NativeUnavailable, match="EXOTWIN_NATIVE=0"):
+        ReducedDynamics(nominal_mechanism, native=True)
+    assert dyn.theta_terms(0.5).closure_residual <= 1e-10
+
+
+def test_build_errors_are_reported(monkeypatch, tmp_path):
+    monkeypatch.setenv("EXOTWIN_NATIVE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(native_stage.NativeUnavailable, match="no C\\+\\+ compiler"):
+        native_stage.build()
+    monkeypatch.setenv("CXX", "false")
+    with pytest.raises(native_stage.NativeUnavailable, match=r"compiling closed_chain\.cpp failed"):
+        native_stage.build()
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))
+
+
+def test_the_build_is_cached_by_source_and_pinocchio_version(monkeypatch, tmp_path):
+    path = native_stage.library_path()
+    assert path.is_file()
+    assert native_stage.build() == path  # already built: returns at once
+    monkeypatch.setenv("CXX", "clang++-does-not-exist")
+    assert native_stage.library_path() != path  # another compiler, another key

@@ -1,0 +1,348 @@
+// One θ-terms evaluation of a one-DoF closed chain, compiled against Pinocchio's C++ API.
+//
+// The Python twin (twin/dynamics.py) evaluates, at every integrator stage, the closure
+// Φ(q) = 0 by Gauss-Newton, the motion direction B, its exact derivative dB/dθ and the
+// reduced inertia, velocity and gravity terms. Each of those is a handful of Pinocchio calls
+// wrapped in Python; this file does the same sequence of Pinocchio algorithms in one C call
+// (loaded with ctypes by twin/native.py), so a stage costs what Pinocchio costs.
+//
+// The model is rebuilt here from the numbers of the Python pin.Model (joint types, axes,
+// placements, inertias), so both sides compute on the same model; tests/test_native.py
+// checks every output against the Python implementation.
+//
+// Units: SI throughout (rad, m, kg, N·m, m/s²).
+
+#include <pinocchio/multibody.hpp>
+#include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/frames.hpp>
+#include <pinocchio/algorithm/jacobian.hpp>
+#include <pinocchio/algorithm/joint-configuration.hpp>
+#include <pinocchio/algorithm/kinematics.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
+
+#include <Eigen/Cholesky>
+
+#include <cmath>
+#include <string>
+#include <vector>
+
+namespace {
+
+using pinocchio::Data;
+using pinocchio::JointIndex;
+using pinocchio::Model;
+using pinocchio::SE3;
+using Eigen::MatrixXd;
+using Eigen::VectorXd;
+
+enum Status : int {
+  kOk = 0,
+  kNotConverged = 1,  // Gauss-Newton stalled above the tolerance
+  kSingular = 2,      // normal matrix A_depᵀ A_dep not positive definite
+  kLimit = 3,         // a joint left its limits (index in the status payload)
+  kPredictorRejected = 4,  // predictor step too long, or the solve jumped branch
+};
+
+struct Chain {
+  Model model;
+  Data data;
+  int theta_q = 0;
+  int theta_v = 0;
+  bool theta_continuous = false;
+  std::vector<int> dependent;       // velocity indices of the dependent joints
+  std::vector<JointIndex> point_joint;  // loop frames a0, b0, a1, b1, ..., then contact
+  std::vector<SE3> point_placement;
+  int n_loops = 0;
+  bool has_contact = false;
+  std::vector<int> bounded_q;       // configuration indices with finite limits
+  std::vector<double> lower, upper;
+  double predictor_reach = 0.05;    // rad
+  // last accepted solution (for the predictor)
+  bool has_last = false;
+  double last_theta = 0.0;
+  VectorXd last_q, last_B, last_dB;
+  // work buffers
+  Data::Matrix6x J6;
+  MatrixXd A, A_dep, normal;
+  VectorXd phi, q, q_try, step, B, dB, drift, zero_v;
+  Eigen::LLT<MatrixXd> llt;
+
+  Chain(const Model& m) : model(m), data(m) {}
+};
+
+void with_theta(const Chain& c, VectorXd& q, double theta) {
+  if (c.theta_continuous) {
+    q[c.theta_q] = std::cos(theta);
+    q[c.theta_q + 1] = std::sin(theta);
+  } else {
+    q[c.theta_q] = theta;
+  }
+}
+
+// Φ(q), A(q) and the largest loop gap; leaves data.oMi and data.J at q.
+double evaluate(Chain& c, const VectorXd& q) {
+  pinocchio::computeJointJacobians(c.model, c.data, q);
+  double residual = 0.0;
+  for (int i = 0; i < c.n_loops; ++i) {
+    Eigen::Vector3d gap = Eigen::Vector3d::Zero();
+    for (int side = 0; side < 2; ++side) {
+      const int k = 2 * i + side;
+      const double sign = side == 0 ? 1.0 : -1.0;
+      const SE3 oMp = c.data.oMi[c.point_joint[k]] * c.point_placement[k];
+      gap += sign * oMp.translation();
+      c.J6.setZero();
+      pinocchio::getFrameJacobian(c.model, c.data, c.point_joint[k], c.point_placement[k],
+                                  pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
+      if (side == 0)
+        c.A.middleRows<3>(3 * i) = c.J6.topRows<3>();
+      else
+        c.A.middleRows<3>(3 * i) -= c.J6.topRows<3>();
+    }
+    c.phi.segment<3>(3 * i) = gap;
+    residual = std::max(residual, gap.norm());
+  }
+  return residual;
+}
+
+void gather_dependent(Chain& c) {
+  for (std::size_t j = 0; j < c.dependent.size(); ++j) c.A_dep.col(j) = c.A.col(c.dependent[j]);
+}
+
+bool factor(Chain& c) {
+  gather_dependent(c);
+  c.normal.noalias() = c.A_dep.transpose() * c.A_dep;
+  c.llt.compute(c.normal);
+  return c.llt.info() == Eigen::Success;
+}
+
+// x_dep = argmin ‖A_dep x − rhs‖ (normal equations), scattered into a velocity vector.
+void solve_dependent(Chain& c, const VectorXd& rhs, VectorXd& out) {
+  const VectorXd x = c.llt.solve(c.A_dep.transpose() * rhs);
+  for (std::size_t j = 0; j < c.dependent.size(); ++j) out[c.dependent[j]] = x[j];
+}
+
+}  // namespace
+
+extern "C" {
+
+// Joint type codes (twin/native.py keeps the same table).
+// 0-2 revolute X/Y/Z, 3 revolute about `axis`, 4-6 continuous X/Y/Z, 7 continuous about
+// `axis`, 8-10 prismatic X/Y/Z, 11 prismatic along `axis`.
+void* exo_chain_create(int n_joints, const int* types, const int* parents,
+                       const double* placements,  // n_joints × 12: R (row-major 3×3), p
+                       const double* axes,        // n_joints × 3
+                       const double* inertias,    // n_joints × 13: m, c (3), I (row-major 3×3)
+                       const double* gravity,     // 3
+                       int theta_joint,           // Pinocchio joint id of the crank
+                       int n_points, const int* point_joints,
+                       const double* point_placements,  // n_points × 12
+                       int n_loops, int has_contact, int n_bounded, const int* bounded_q,
+                       const double* lower, const double* upper, double predictor_reach) {
+  try {
+    Model model;
+    for (int j = 0; j < n_joints; ++j) {
+      const double* pl = placements + 12 * j;
+      Eigen::Matrix3d R;
+      R << pl[0], pl[1], pl[2], pl[3], pl[4], pl[5], pl[6], pl[7], pl[8];
+      const SE3 placement(R, Eigen::Vector3d(pl[9], pl[10], pl[11]));
+      const Eigen::Vector3d axis(axes[3 * j], axes[3 * j + 1], axes[3 * j + 2]);
+      pinocchio::JointModel joint;
+      switch (types[j]) {
+        case 0: joint = pinocchio::JointModelRX(); break;
+        case 1: joint = pinocchio::JointModelRY(); break;
+        case 2: joint = pinocchio::JointModelRZ(); break;
+        case 3: joint = pinocchio::JointModelRevoluteUnaligned(axis); break;
+        case 4: joint = pinocchio::JointModelRUBX(); break;
+        case 5: joint = pinocchio::JointModelRUBY(); break;
+        case 6: joint = pinocchio::JointModelRUBZ(); break;
+        case 7: joint = pinocchio::JointModelRevoluteUnboundedUnaligned(axis); break;
+        case 8: joint = pinocchio::JointModelPX(); break;
+        case 9: joint = pinocchio::JointModelPY(); break;
+        case 10: joint = pinocchio::JointModelPZ(); break;
+        case 11: joint = pinocchio::JointModelPrismaticUnaligned(axis); break;
+        default: return nullptr;
+      }
+      const JointIndex id =
+          model.addJoint(static_cast<JointIndex>(parents[j]), joint, placement, "joint" + std::to_string(j + 1));
+      const double* in = inertias + 13 * j;
+      Eigen::Matrix3d I;
+      I << in[4], in[5], in[6], in[7], in[8], in[9], in[10], in[11], in[12];
+      model.appendBodyToJoint(id, pinocchio::Inertia(in[0], Eigen::Vector3d(in[1], in[2], in[3]), I),
+                              SE3::Identity());
+    }
+    model.gravity.linear(Eigen::Vector3d(gravity[0], gravity[1], gravity[2]));
+    Chain* c = new Chain(model);
+    const auto& crank = c->model.joints[theta_joint];
+    c->theta_q = crank.idx_q();
+    c->theta_v = crank.idx_v();
+    c->theta_continuous = crank.nq() == 2;
+    for (int v = 0; v < c->model.nv; ++v)
+      if (v != c->theta_v) c->dependent.push_back(v);
+    for (int k = 0; k < n_points; ++k) {
+      const double* pl = point_placements + 12 * k;
+      Eigen::Matrix3d R;
+      R << pl[0], pl[1], pl[2], pl[3], pl[4], pl[5], pl[6], pl[7], pl[8];
+      c->point_joint.push_back(static_cast<JointIndex>(point_joints[k]));
+      c->point_placement.emplace_back(R, Eigen::Vector3d(pl[9], pl[10], pl[11]));
+    }
+    c->n_loops = n_loops;
+    c->has_contact = has_contact != 0;
+    c->bounded_q.assign(bounded_q, bounded_q + n_bounded);
+    c->lower.assign(lower, lower + n_bounded);
+    c->upper.assign(upper, upper + n_bounded);
+    c->predictor_reach = predictor_reach;
+    const int nv = c->model.nv;
+    const int rows = 3 * n_loops;
+    c->J6 = Data::Matrix6x::Zero(6, nv);
+    c->A = MatrixXd::Zero(rows, nv);
+    c->A_dep = MatrixXd::Zero(rows, nv - 1);
+    c->phi = VectorXd::Zero(rows);
+    c->drift = VectorXd::Zero(rows);
+    c->step = VectorXd::Zero(nv);
+    c->B = VectorXd::Zero(nv);
+    c->dB = VectorXd::Zero(nv);
+    c->zero_v = VectorXd::Zero(nv);
+    return c;
+  } catch (...) {
+    return nullptr;
+  }
+}
+
+void exo_chain_destroy(void* handle) { delete static_cast<Chain*>(handle); }
+
+void exo_chain_forget(void* handle) { static_cast<Chain*>(handle)->has_last = false; }
+
+// Close the chain at θ and evaluate every θ-only term.
+//
+// guess: a configuration (nq) to start from, or NULL to use the second-order predictor
+//   q_last ⊕ (Δθ B + ½ Δθ² dB/dθ) from the last accepted solution.
+// out (one buffer): q (nq) | B (nv) | dB/dθ (nv) | A (3·n_loops × nv, row-major) |
+//   M (nv × nv, row-major) | residual [m], I_eff [kg·m²], Γ [kg·m²/rad], G [N·m] |
+//   fingertip position (3) [m] | fingertip lever J_ce B (3) [m/rad] |
+//   generalized gravity g(q) (nv) [N·m] | velocity bias rnea(q, B, dB/dθ) − g (nv) [N·m] |
+//   fingertip Jacobian J_ce (3 × nv, row-major) [m/rad] |
+//   status payload (3): residual [m], index of the bounded joint and its value on kLimit.
+// Returns a Status code.
+int exo_chain_terms(void* handle, double theta, const double* guess, double tolerance,
+                    int max_iterations, double* out) {
+  Chain& c = *static_cast<Chain*>(handle);
+  const Model& model = c.model;
+  Data& data = c.data;
+  const int nq = model.nq, nv = model.nv, rows = 3 * c.n_loops;
+  double* const payload = out + nq + 2 * nv + rows * nv + nv * nv + 4 + 6 + 5 * nv;
+  const bool predicted = guess == nullptr;
+  VectorXd start;
+  if (predicted) {
+    if (!c.has_last) return kPredictorRejected;
+    const double dtheta = theta - c.last_theta;
+    if (std::abs(dtheta) > c.predictor_reach) return kPredictorRejected;
+    c.step = dtheta * (c.last_B + 0.5 * dtheta * c.last_dB);
+    if (c.step.cwiseAbs().maxCoeff() > c.predictor_reach) return kPredictorRejected;
+    start = pinocchio::integrate(model, c.last_q, c.step);
+  } else {
+    start = Eigen::Map<const VectorXd>(guess, nq);
+  }
+  c.q = start;
+  with_theta(c, c.q, theta);
+  double residual = evaluate(c, c.q);
+  const double target = tolerance * 1e-2;
+  bool singular = false;
+  for (int iteration = 0; iteration < max_iterations && residual > target; ++iteration) {
+    if (!factor(c)) { singular = true; break; }
+    c.step.setZero();
+    solve_dependent(c, -c.phi, c.step);
+    double scale = 1.0, residual_try;
+    // backtracking, as in Mechanism._newton
+    while (true) {
+      c.q_try = pinocchio::integrate(model, c.q, scale * c.step);
+      residual_try = evaluate(c, c.q_try);
+      if (residual_try < residual || scale < 1e-3) break;
+      scale *= 0.5;
+    }
+    if (!(residual_try < residual)) {
+      evaluate(c, c.q);  // leave A and the kinematics at the accepted q
+      break;
+    }
+    c.q.swap(c.q_try);
+    residual = residual_try;
+  }
+  payload[0] = residual;
+  if (singular) return kSingular;
+  if (!(residual <= tolerance)) return kNotConverged;
+  for (std::size_t k = 0; k < c.bounded_q.size(); ++k) {
+    const double value = c.q[c.bounded_q[k]];
+    if (!(c.lower[k] - 1e-9 <= value && value <= c.upper[k] + 1e-9)) {
+      payload[1] = static_cast<double>(k);
+      payload[2] = value;
+      return kLimit;
+    }
+  }
+  if (predicted && (c.q - start).cwiseAbs().maxCoeff() > c.predictor_reach)
+    return kPredictorRejected;  // wandered far from the prediction: maybe another branch
+  if (!factor(c)) return kSingular;
+  // B: A B = 0 with B_θ = 1
+  c.B.setZero();
+  c.B[c.theta_v] = 1.0;
+  solve_dependent(c, -c.A.col(c.theta_v), c.B);
+  // fingertip, from the Jacobians still at q
+  Eigen::Vector3d tip = Eigen::Vector3d::Zero(), lever = Eigen::Vector3d::Zero();
+  c.J6.setZero();
+  if (c.has_contact) {
+    const int k = 2 * c.n_loops;
+    tip = (data.oMi[c.point_joint[k]] * c.point_placement[k]).translation();
+    c.J6.setZero();
+    pinocchio::getFrameJacobian(model, data, c.point_joint[k], c.point_placement[k],
+                                pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
+    lever = c.J6.topRows<3>() * c.B;
+  }
+  // dB/dθ: A dB = −Ȧ(q, B) B, the loop frames' classical accelerations at q̈ = 0
+  pinocchio::forwardKinematics(model, data, c.q, c.B, c.zero_v);
+  for (int i = 0; i < c.n_loops; ++i) {
+    c.drift.segment<3>(3 * i) =
+        pinocchio::getFrameClassicalAcceleration(model, data, c.point_joint[2 * i],
+                                                 c.point_placement[2 * i],
+                                                 pinocchio::LOCAL_WORLD_ALIGNED)
+            .linear() -
+        pinocchio::getFrameClassicalAcceleration(model, data, c.point_joint[2 * i + 1],
+                                                 c.point_placement[2 * i + 1],
+                                                 pinocchio::LOCAL_WORLD_ALIGNED)
+            .linear();
+  }
+  c.dB.setZero();
+  solve_dependent(c, -c.drift, c.dB);
+  // rigid-body terms
+  pinocchio::crba(model, data, c.q);
+  data.M.triangularView<Eigen::StrictlyLower>() = data.M.transpose().triangularView<Eigen::StrictlyLower>();
+  const double inertia = c.B.dot(data.M * c.B);
+  const VectorXd gravity = pinocchio::computeGeneralizedGravity(model, data, c.q);
+  const double gravity_torque = c.B.dot(gravity);
+  const VectorXd bias = pinocchio::rnea(model, data, c.q, c.B, c.dB);
+  const double velocity_coefficient = c.B.dot(bias - gravity);
+  // out
+  double* o = out;
+  Eigen::Map<VectorXd>(o, nq) = c.q; o += nq;
+  Eigen::Map<VectorXd>(o, nv) = c.B; o += nv;
+  Eigen::Map<VectorXd>(o, nv) = c.dB; o += nv;
+  Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(o, rows, nv) = c.A;
+  o += rows * nv;
+  Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(o, nv, nv) = data.M;
+  o += nv * nv;
+  o[0] = residual; o[1] = inertia; o[2] = velocity_coefficient; o[3] = gravity_torque; o += 4;
+  Eigen::Map<Eigen::Vector3d>{o} = tip;
+  o += 3;
+  Eigen::Map<Eigen::Vector3d>{o} = lever;
+  o += 3;
+  Eigen::Map<VectorXd>(o, nv) = gravity;
+  o += nv;
+  Eigen::Map<VectorXd>(o, nv) = bias - gravity;
+  o += nv;
+  Eigen::Map<Eigen::Matrix<double, 3, Eigen::Dynamic, Eigen::RowMajor>>(o, 3, nv) = c.J6.topRows<3>();
+  c.has_last = true;
+  c.last_theta = theta;
+  c.last_q = c.q;
+  c.last_B = c.B;
+  c.last_dB = c.dB;
+  return kOk;
+}
+
+}  // extern "C"
