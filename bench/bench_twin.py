@@ -151,6 +151,60 @@ def breakdown(dyn: ReducedDynamics) -> list[tuple[str, float, float]]:
     return rows
 
 
+def compiled_breakdown(dyn: ReducedDynamics, steps: int) -> tuple[list[tuple[str, float]], float]:
+    """Per-section cost per step of the compiled direct pipeline, timed inside a real run.
+
+    Returns the C++ sections [s per step] and the run's wall time per step [s]; the rest is
+    the Python around the compiled stage (RK4 arithmetic, loads, contact-event check).
+    """
+    native = dyn._native
+    native.profile(True)
+    native.read_profile()  # reset
+    start = time.perf_counter()
+    simulate(dyn, PROFILE, DURATION, 1e-3, mode="direct")
+    wall = (time.perf_counter() - start) / steps
+    sections, calls = native.read_profile()
+    native.profile(False)
+    rows = [(name, seconds / steps) for name, seconds in sections.items()]
+    rows.append((f"(compiled evaluations per step: {calls / steps:.2f})", float("nan")))
+    return rows, wall
+
+
+def tabulated_loops(table, steps: int) -> tuple[float | None, float]:
+    """Per-step cost [s] of the tabulated RK4 loop alone: compiled (None if not built), Python."""
+    from twin.integrator import integrate_rk4
+    from twin.native import TabulatedRK4
+    from twin.tabulated import OutOfTable
+
+    times = np.arange(steps + 1) * 1e-3
+    full, half = PROFILE.sample(times), PROFILE.sample(times[:-1] + 0.5e-3)
+    breakpoints = list(PROFILE.breakpoints())
+    accel = table._acceleration
+
+    def python_loop() -> None:
+        integrate_rk4(
+            accel,
+            lambda th, thd, tau: (accel(th, thd, tau), None),
+            PROFILE,
+            times,
+            full,
+            half,
+            0.0,
+            0.0,
+            breakpoints,
+            table.contact_gap,
+            (OutOfTable,),
+        )
+
+    compiled = TabulatedRK4.for_run(table, PROFILE, 1e-3, breakpoints, float(times[-1]))
+    compiled_step = None
+    if compiled is not None:
+        compiled_step = wall_per_step(
+            lambda: compiled.integrate(times, full, half, 0.0, 0.0), steps, repeat=7
+        )
+    return compiled_step, wall_per_step(python_loop, steps, repeat=5)
+
+
 def rms_relative(run, reference, stride: int) -> float:
     ref = reference.crank_angle[::stride][: len(run.crank_angle)]
     return float(np.sqrt(np.mean((run.crank_angle - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
@@ -206,7 +260,15 @@ def main() -> None:
         dyn.mechanism.closure_residual(q) for q in simulate(table, PROFILE, DURATION, 1e-3).q
     )
     print(
-        f"| ours, tabulated (RK4 on interpolated θ-terms) | {tabulated_step * 1e6:8.1f} µs | {paper_step / tabulated_step:.0f}× | {tab_residual:.1e} m |"
+        f"| ours, tabulated (RK4 on interpolated θ-terms; whole run with every output) | {tabulated_step * 1e6:8.1f} µs | {paper_step / tabulated_step:.0f}× | {tab_residual:.1e} m |"
+    )
+    compiled_loop, python_loop = tabulated_loops(table, steps)
+    if compiled_loop is not None:
+        print(
+            f"| … of which the RK4 loop, compiled (twin/tabulated_rk4.cpp) | {compiled_loop * 1e6:8.2f} µs | {paper_step / compiled_loop:.0f}× | |"
+        )
+    print(
+        f"| … the same RK4 loop in Python (twin/integrator.py), for comparison | {python_loop * 1e6:8.2f} µs | {paper_step / python_loop:.0f}× | |"
     )
     print()
     print("### Per-section breakdown (mean per step)\n")
@@ -216,6 +278,23 @@ def main() -> None:
         paper_cell = "—" if paper != paper else f"{paper * 1e6:8.1f} µs"
         print(f"| {name} | {ours * 1e6:8.1f} µs | {paper_cell} |")
     print()
+    if dyn.uses_native:
+        rows, wall = compiled_breakdown(dyn, steps)
+        print("### Compiled direct pipeline, timed inside a run (mean per step)\n")
+        print("| section | per step |")
+        print("|---|---:|")
+        compiled_total = 0.0
+        for name, per_step in rows:
+            if per_step == per_step:
+                compiled_total += per_step
+                print(f"| {name} | {per_step * 1e6:6.2f} µs |")
+            else:
+                print(f"| {name} | |")
+        print(
+            f"| Python around it (RK4, loads, contact-event check, ctypes) | {(wall - compiled_total) * 1e6:6.2f} µs |"
+        )
+        print(f"| whole step (this run, timing on) | {wall * 1e6:6.2f} µs |")
+        print()
 
     # 2. Δt sweep
     reference = simulate(table, PROFILE, DURATION, 1e-5)

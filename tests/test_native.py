@@ -21,6 +21,7 @@ from twin import (
     ElasticObject,
     IsometricHold,
     Mechanism,
+    ProfileSequence,
     RampHoldRelease,
     ReducedDynamics,
     ThetaTerms,
@@ -206,7 +207,8 @@ def test_build_errors_are_reported(monkeypatch, tmp_path):
     with pytest.raises(native_stage.NativeUnavailable, match="no C\\+\\+ compiler"):
         native_stage.build()
     monkeypatch.setenv("CXX", "false")
-    with pytest.raises(native_stage.NativeUnavailable, match=r"compiling closed_chain\.cpp failed"):
+    failed = r"compiling closed_chain\.cpp and tabulated_rk4\.cpp failed"
+    with pytest.raises(native_stage.NativeUnavailable, match=failed):
         native_stage.build()
     assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))
 
@@ -217,3 +219,112 @@ def test_the_build_is_cached_by_source_and_pinocchio_version(monkeypatch, tmp_pa
     assert native_stage.build() == path  # already built: returns at once
     monkeypatch.setenv("CXX", "clang++-does-not-exist")
     assert native_stage.library_path() != path  # another compiler, another key
+
+
+def test_section_timing_counts_every_evaluation(nominal_mechanism):
+    dyn = ReducedDynamics(nominal_mechanism, native=True)
+    chain = dyn._native
+    chain.profile(True)
+    chain.read_profile()  # reset
+    for theta in np.linspace(0.1, 0.5, 41):
+        dyn.theta_terms(theta)
+    sections, calls = chain.read_profile()
+    assert calls == 41
+    assert list(sections) == list(chain.SECTIONS)
+    assert all(seconds >= 0.0 for seconds in sections.values())
+    assert sections["loop closure Φ(q)=0"] > 0.0
+    chain.profile(False)
+    dyn.theta_terms(0.6)
+    assert chain.read_profile()[1] == 0  # off: nothing counted
+
+
+# ---------------------------------------------------------------- compiled tabulated RK4
+def _both_loops(table, profile, duration, dt=1e-3, theta0=0.0, theta_dot0=0.0):
+    """(compiled, Python) RK4 results of the same tabulated run."""
+    from twin.integrator import integrate_rk4
+    from twin.native import TabulatedRK4
+    from twin.tabulated import OutOfTable
+
+    steps = round(duration / dt)
+    times = np.arange(steps + 1) * dt
+    full, half = profile.sample(times), profile.sample(times[:-1] + 0.5 * dt)
+    breakpoints = list(profile.breakpoints())
+    compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
+    assert compiled is not None
+    reports: list[int] = []
+    fast = compiled.integrate(times, full, half, theta0, theta_dot0, reports.append)
+    slow = integrate_rk4(
+        table._acceleration,
+        lambda th, thd, tau: (table._acceleration(th, thd, tau), None),
+        profile,
+        times,
+        full,
+        half,
+        theta0,
+        theta_dot0,
+        breakpoints,
+        table.contact_gap if table.dynamics.has_contact else None,
+        (OutOfTable,),
+    )
+    if fast.stopped_by is None:  # progress reached the last step
+        assert reports and reports[-1] == len(fast.crank_angle) - 1
+    assert reports == sorted(reports)
+    return fast, slow
+
+
+@pytest.fixture(scope="module")
+def object_table(nominal_mechanism):
+    dyn = ReducedDynamics(
+        nominal_mechanism,
+        friction=CrankFriction(viscous=1e-3, coulomb=2e-3),
+        passive=healthy_index_passive(damping=5e-3),
+        contact=ElasticObject.touching_at(nominal_mechanism, 0.9, radius=0.02, stiffness=2500.0),
+    )
+    return dyn.tabulate()
+
+
+def test_compiled_tabulated_loop_matches_python_through_contact_events(object_table):
+    # off-grid breakpoints (ramp of 0.3333 s) and contact engagement / release
+    profile = ProfileSequence(
+        [RampHoldRelease(0.3, 0.3333, 0.7, 0.4111, rest=0.2), RampHoldRelease(0.1, 0.2, 0.3, 0.2)]
+    )
+    fast, slow = _both_loops(object_table, profile, profile.duration)
+    assert fast.events == slow.events >= 2
+    assert len(fast.crank_angle) == len(slow.crank_angle)
+    np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(fast.crank_velocity, slow.crank_velocity, rtol=0, atol=1e-8)
+    assert fast.stopped_by is None and slow.stopped_by is None
+
+
+def test_compiled_tabulated_loop_stops_at_the_table_end_like_python(object_table):
+    from twin.tabulated import OutOfTable
+
+    low = object_table.theta_range[0]
+    profile = RampHoldRelease(-0.4, 0.1, 2.0, 0.1)  # drives the crank to its extension stop
+    fast, slow = _both_loops(object_table, profile, 2.2, theta0=low + 0.05)
+    assert isinstance(fast.stopped_by, OutOfTable) and isinstance(slow.stopped_by, OutOfTable)
+    assert len(fast.crank_angle) == len(slow.crank_angle)
+    assert fast.stopped_by.theta == pytest.approx(slow.stopped_by.theta, abs=1e-9)
+    np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
+
+
+def test_tabulated_simulation_uses_the_compiled_loop_and_keeps_its_outputs(object_table):
+    profile = RampHoldRelease(0.25, 0.3, 0.4, 0.3)
+    trajectory = simulate(object_table, profile, 1.0, 1e-3)
+    direct = simulate(object_table.dynamics, profile, 1.0, 1e-3)
+    # the tabulated twin interpolates the θ-terms: agreement to the table's accuracy
+    assert np.abs(trajectory.crank_angle - direct.crank_angle).max() <= 1e-6
+    np.testing.assert_allclose(
+        trajectory.fingertip_force, direct.fingertip_force, rtol=0, atol=2e-3
+    )
+
+
+def test_profiles_without_knots_run_the_python_loop(object_table):
+    from twin.native import TabulatedRK4
+
+    def custom(t: float) -> float:
+        return 0.1 * t
+
+    assert TabulatedRK4.for_run(object_table, custom, 1e-3, [], 1.0) is None
+    trajectory = simulate(object_table, custom, 0.3, 1e-3)
+    assert len(trajectory) == 301 and trajectory.crank_angle[-1] > 0.0

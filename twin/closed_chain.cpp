@@ -22,6 +22,7 @@
 
 #include <Eigen/Cholesky>
 
+#include <chrono>
 #include <cmath>
 #include <string>
 #include <vector>
@@ -61,6 +62,10 @@ struct Chain {
   bool has_last = false;
   double last_theta = 0.0;
   VectorXd last_q, last_B, last_dB;
+  // optional per-section wall-time accounting (bench/bench_twin.py, paper Fig. 6)
+  bool profiling = false;
+  double section_ns[6] = {0, 0, 0, 0, 0, 0};
+  double profiled_calls = 0;
   // work buffers
   Data::Matrix6x J6;
   MatrixXd A, A_dep, normal;
@@ -212,6 +217,22 @@ void exo_chain_destroy(void* handle) { delete static_cast<Chain*>(handle); }
 
 void exo_chain_forget(void* handle) { static_cast<Chain*>(handle)->has_last = false; }
 
+// Switch the per-section timing on or off; if `out` is given, copy the accumulated times
+// [ns] of closure, B, fingertip, dB/dθ, rigid-body terms, output, then the number of
+// timed calls (7 values), and reset them.
+void exo_chain_profile(void* handle, int enable, double* out) {
+  Chain& c = *static_cast<Chain*>(handle);
+  c.profiling = enable != 0;
+  if (out != nullptr) {
+    for (int k = 0; k < 6; ++k) {
+      out[k] = c.section_ns[k];
+      c.section_ns[k] = 0.0;
+    }
+    out[6] = c.profiled_calls;
+    c.profiled_calls = 0;
+  }
+}
+
 // Close the chain at θ and evaluate every θ-only term.
 //
 // guess: a configuration (nq) to start from, or NULL to use the second-order predictor
@@ -231,6 +252,15 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   const int nq = model.nq, nv = model.nv, rows = 3 * c.n_loops;
   double* const payload = out + nq + 2 * nv + rows * nv + nv * nv + 4 + 6 + 5 * nv;
   const bool predicted = guess == nullptr;
+  using Clock = std::chrono::steady_clock;
+  Clock::time_point mark_time;
+  if (c.profiling) mark_time = Clock::now();
+  auto mark = [&](int section) {
+    if (!c.profiling) return;
+    const Clock::time_point now = Clock::now();
+    c.section_ns[section] += std::chrono::duration<double, std::nano>(now - mark_time).count();
+    mark_time = now;
+  };
   VectorXd start;
   if (predicted) {
     if (!c.has_last) return kPredictorRejected;
@@ -279,11 +309,13 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   }
   if (predicted && (c.q - start).cwiseAbs().maxCoeff() > c.predictor_reach)
     return kPredictorRejected;  // wandered far from the prediction: maybe another branch
+  mark(0);
   if (!factor(c)) return kSingular;
   // B: A B = 0 with B_θ = 1
   c.B.setZero();
   c.B[c.theta_v] = 1.0;
   solve_dependent(c, -c.A.col(c.theta_v), c.B);
+  mark(1);
   // fingertip, from the Jacobians still at q
   Eigen::Vector3d tip = Eigen::Vector3d::Zero(), lever = Eigen::Vector3d::Zero();
   c.J6.setZero();
@@ -295,6 +327,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
                                 pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
     lever = c.J6.topRows<3>() * c.B;
   }
+  mark(2);
   // dB/dθ: A dB = −Ȧ(q, B) B, the loop frames' classical accelerations at q̈ = 0
   pinocchio::forwardKinematics(model, data, c.q, c.B, c.zero_v);
   for (int i = 0; i < c.n_loops; ++i) {
@@ -310,6 +343,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   }
   c.dB.setZero();
   solve_dependent(c, -c.drift, c.dB);
+  mark(3);
   // rigid-body terms
   pinocchio::crba(model, data, c.q);
   data.M.triangularView<Eigen::StrictlyLower>() = data.M.transpose().triangularView<Eigen::StrictlyLower>();
@@ -318,6 +352,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   const double gravity_torque = c.B.dot(gravity);
   const VectorXd bias = pinocchio::rnea(model, data, c.q, c.B, c.dB);
   const double velocity_coefficient = c.B.dot(bias - gravity);
+  mark(4);
   // out
   double* o = out;
   Eigen::Map<VectorXd>(o, nq) = c.q; o += nq;
@@ -337,6 +372,8 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   Eigen::Map<VectorXd>(o, nv) = bias - gravity;
   o += nv;
   Eigen::Map<Eigen::Matrix<double, 3, Eigen::Dynamic, Eigen::RowMajor>>(o, 3, nv) = c.J6.topRows<3>();
+  mark(5);
+  if (c.profiling) c.profiled_calls += 1;
   c.has_last = true;
   c.last_theta = theta;
   c.last_q = c.q;

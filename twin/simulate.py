@@ -29,6 +29,7 @@ import pinocchio as pin
 from .dynamics import ReducedDynamics, ThetaTerms
 from .exceptions import ClosureFailed, SimulationDiverged, SpecError
 from .integrator import integrate_rk4
+from .native import TabulatedRK4
 from .tabulated import OutOfTable, TabulatedDynamics
 
 __all__ = ["MAX_STEPS", "Trajectory", "simulate"]
@@ -291,20 +292,27 @@ def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta
     def first_stage(th: float, thd: float, tau: float) -> tuple[float, None]:
         return accel(th, thd, tau), None
 
-    result = integrate_rk4(
-        accel,
-        first_stage,
-        profile,
-        times,
-        torque_full,
-        torque_half,
-        theta,
-        theta_dot,
-        _breakpoints(profile),
-        table.contact_gap if table.dynamics.has_contact else None,
-        (OutOfTable,),
-        _reporter(progress, steps),
-    )
+    breakpoints = _breakpoints(profile)
+    compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
+    if compiled is not None:  # the same loop, compiled (twin/tabulated_rk4.cpp)
+        result = compiled.integrate(
+            times, torque_full, torque_half, theta, theta_dot, _reporter(progress, steps)
+        )
+    else:
+        result = integrate_rk4(
+            accel,
+            first_stage,
+            profile,
+            times,
+            torque_full,
+            torque_half,
+            theta,
+            theta_dot,
+            breakpoints,
+            table.contact_gap if table.dynamics.has_contact else None,
+            (OutOfTable,),
+            _reporter(progress, steps),
+        )
     termination = None
     if result.stopped_by is not None:
         termination = _end_stop_message(
