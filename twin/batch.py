@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .exceptions import SpecError
+from .integrator import split_steps
 from .passive import DoubleExponentialPassive, ExponentialPassive
 from .tabulated import TabulatedDynamics
 
@@ -460,15 +461,6 @@ class BatchTrajectory:
         }
 
 
-def _split_steps(breakpoints: Sequence[float], dt: float, end: float) -> dict[int, list[float]]:
-    out: dict[int, list[float]] = {}
-    for b in breakpoints:
-        if 0.0 < b < end and abs(b / dt - round(b / dt)) > 1e-9:
-            n = int(b // dt)
-            out.setdefault(n, []).append(b - n * dt)
-    return {n: sorted(v) for n, v in out.items()}
-
-
 def simulate_batch(
     table: TabulatedDynamics,
     profile: Callable[[float], float],
@@ -520,7 +512,7 @@ def simulate_batch(
         tau_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
     if not (np.all(np.isfinite(tau_full)) and np.all(np.isfinite(tau_half))):
         raise SpecError("the torque profile returned a non-finite value")
-    splits = _split_steps(
+    splits = split_steps(
         profile.breakpoints() if hasattr(profile, "breakpoints") else [], dt, times[-1]
     )
     rhs = dyn.make_rhs(params)

@@ -54,6 +54,18 @@ class ContactModel:
         depth, gradient = self.penetration(position)
         return float(depth), float(gradient @ lever)
 
+    def fingertip_force(self, position, lever, crank_velocity) -> np.ndarray:
+        """Force the fingertip exerts on the environment (…, 3) [N], vectorised.
+
+        Args:
+            position: Fingertip positions (…, 3) [m].
+            lever: J_ce B at them (…, 3) [m/rad].
+            crank_velocity: θ̇ (…) [rad/s].
+        """
+        depth, gradient = self.penetration(position)
+        rate = (gradient * lever).sum(axis=-1) * crank_velocity
+        return np.asarray(self.force_magnitude(depth, rate))[..., None] * gradient
+
     def gap(self, depth: float, depth_rate: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the force acts iff g > 0 (scalars)."""
         if self.stiffness <= 0.0:

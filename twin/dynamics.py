@@ -10,7 +10,6 @@ KKT equation once θ̈ is known.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -187,6 +186,11 @@ class ReducedDynamics:
         self._contact_id = mechanism.contact_frame_id
         self._contact_k = float(self.contact.stiffness)
         self._contact_c = float(self.contact.damping)
+        # a contact subclass with its own force law is asked for it; the built-in law is
+        # evaluated inline on the hot path
+        self._builtin_contact_law = (
+            type(self.contact).force_magnitude is ContactModel.force_magnitude
+        )
         self._friction_torque = self.friction.torque
         self._human_v = np.array(mechanism.human_joint_indices, dtype=int)
         self._human_q = np.array(
@@ -205,13 +209,10 @@ class ReducedDynamics:
                 if native:
                     raise
                 self.native_status = f"Python path: {error}"
-        nq, nv, rows = self.model.nq, self.model.nv, 3 * mechanism.n_loops
-        edges = np.cumsum([0, nq, nv, nv, rows * nv, nv * nv, 4, 3, 3, nv, nv, 3 * nv, 3])
-        edges = edges.tolist()
-        *self._slices, self._payload = [
-            slice(start, end) for start, end in itertools.pairwise(edges)
-        ]
-        self._a_shape, self._m_shape = (rows, nv), (nv, nv)
+        if self._native is not None:
+            *self._slices, self._payload = self._native.layout.slices
+        self._a_shape = (3 * mechanism.n_loops, self.model.nv)
+        self._m_shape = (self.model.nv, self.model.nv)
 
     # ------------------------------------------------------------------ θ-only terms
     def theta_terms(self, theta: float, q_guess: np.ndarray | None = None) -> ThetaTerms:
@@ -251,14 +252,7 @@ class ReducedDynamics:
             return self._unpack(theta, out)
         payload = out[self._payload]
         if code == native_stage.LIMIT:
-            name, _, lower, upper = mech._bounded[int(payload[1])]
-            raise ClosureFailed(
-                theta,
-                float(payload[0]),
-                mech._reachable,
-                f"joint {name!r} would be at {payload[2]:.4f} rad, outside its limits "
-                f"[{lower:.4f}, {upper:.4f}] rad",
-            )
+            raise mech._limit_failure(theta, float(payload[0]), int(payload[1]), float(payload[2]))
         if code == native_stage.NOT_CONVERGED:
             raise ClosureFailed(
                 theta, float(payload[0]), mech._reachable, "Gauss-Newton did not converge"
@@ -370,18 +364,30 @@ class ReducedDynamics:
         passive = float(terms.human_directions @ joint_torques) if len(joint_torques) else 0.0
         if self._has_contact:
             depth, gradient = self.contact.penetration(terms.fingertip_position)
-            depth_rate = float(gradient @ terms.fingertip_lever) * theta_dot
-            if contact_active is None:
-                force = float(self.contact.force_magnitude(float(depth), depth_rate))
-            elif contact_active:
-                force = self.contact.stiffness * float(depth) + self.contact.damping * depth_rate
-            else:
-                force = 0.0
+            slope = float(gradient @ terms.fingertip_lever)
+            force = self._contact_force(float(depth), slope, theta_dot, contact_active)
             fingertip_force = force * gradient
             external = float(terms.fingertip_lever @ fingertip_force)
         else:
             fingertip_force, external = np.zeros(3), 0.0
         return friction, passive, joint_torques, external, fingertip_force
+
+    def _contact_force(
+        self, depth: float, slope: float, theta_dot: float, contact_active: bool | None
+    ) -> float:
+        """Normal contact force F [N] from δ [m], dδ/dθ [m/rad] and θ̇ [rad/s].
+
+        ``contact_active`` forces the regime (the integrator's two sides of an event): on,
+        F = kδ + cδ̇ whatever its sign; off, 0; ``None``, the contact's own law.
+        """
+        if contact_active is False:
+            return 0.0
+        if contact_active is None and not self._builtin_contact_law:
+            return float(self.contact.force_magnitude(depth, slope * theta_dot))
+        force = self._contact_k * depth + self._contact_c * slope * theta_dot
+        if contact_active or (depth > 0.0 and force > 0.0):
+            return force
+        return 0.0
 
     def acceleration_from_terms(
         self,
@@ -406,12 +412,7 @@ class ReducedDynamics:
             depth, slope = self.contact.normal_kinematics(
                 terms.fingertip_position, terms.fingertip_lever
             )
-            if contact_active:
-                load += (self._contact_k * depth + self._contact_c * slope * theta_dot) * slope
-            elif depth > 0.0:
-                force = self._contact_k * depth + self._contact_c * slope * theta_dot
-                if force > 0.0:
-                    load += force * slope
+            load += self._contact_force(depth, slope, theta_dot, contact_active) * slope
         projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
         return (motor_torque - load - projection) / terms.effective_inertia
 
@@ -472,6 +473,20 @@ class ReducedDynamics:
             kkt_residual=kkt_residual,
         )
 
+    def human_joint_torques(self, angles, directions, theta_dot) -> np.ndarray:
+        """Resisting passive torque at each human joint (…, n_h) [N·m], vectorised.
+
+        Args:
+            angles: Human joint angles (…, n_h) [rad].
+            directions: B at the human joints (…, n_h).
+            theta_dot: θ̇ (…) [rad/s].
+        """
+        angles = np.asarray(angles, dtype=float)
+        out = np.zeros(angles.shape)
+        for slot, model in self._passive_pairs:
+            out[..., slot] += model.torque(angles[..., slot], directions[..., slot] * theta_dot)
+        return out
+
     def loads_and_cuff_forces(
         self,
         terms: Sequence[ThetaTerms],
@@ -510,17 +525,12 @@ class ReducedDynamics:
         if self.passive:
             angles = np.array([t.human_angles for t in terms]).reshape(n, -1)
             directions = np.array([t.human_directions for t in terms]).reshape(n, -1)
-            for slot, model in self._passive_pairs:
-                generalized[:, self._human_v[slot]] -= model.torque(
-                    angles[:, slot], directions[:, slot] * theta_dot
-                )
+            generalized[:, self._human_v] -= self.human_joint_torques(angles, directions, theta_dot)
         fingertip_force = np.zeros((n, 3))
         if self._has_contact:
             tip = np.array([t.fingertip_position for t in terms]).reshape(n, 3)
             lever = np.array([t.fingertip_lever for t in terms]).reshape(n, 3)
-            depth, gradient = self.contact.penetration(tip)
-            rate = (gradient * lever).sum(axis=1) * theta_dot
-            fingertip_force = self.contact.force_magnitude(depth, rate)[:, None] * gradient
+            fingertip_force = self.contact.fingertip_force(tip, lever, theta_dot)
             tip_jacobian = np.array([t.fingertip_jacobian for t in terms]).reshape(n, 3, nv)
             generalized -= np.einsum("nij,ni->nj", tip_jacobian, fingertip_force)
         rhs = (

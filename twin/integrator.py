@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["RK4Result", "integrate_rk4"]
+__all__ = ["RK4Result", "integrate_rk4", "split_steps"]
 
 Acceleration = Callable[[float, float, float], float]
 
@@ -29,6 +29,22 @@ class RK4Result:
     payloads: list[object] = field(default_factory=list)
     stopped_by: Exception | None = None
     events: int = 0
+
+
+def split_steps(breakpoints, dt: float, end: float) -> dict[int, list[float]]:
+    """Steps that hold a breakpoint off the grid: {step index: sorted offsets in it [s]}.
+
+    Args:
+        breakpoints: Times where the profile changes slope [s].
+        dt: Grid step [s].
+        end: Last grid time [s] (breakpoints at or beyond it are ignored).
+    """
+    out: dict[int, list[float]] = {}
+    for b in breakpoints:
+        if 0.0 < b < end and abs(b / dt - round(b / dt)) > 1e-9:
+            n = int(b // dt)
+            out.setdefault(n, []).append(b - n * dt)
+    return {n: sorted(v) for n, v in out.items()}
 
 
 def _rk4_step(accel, profile, t, theta, theta_dot, h, a1, regime=None):
@@ -79,11 +95,7 @@ def integrate_rk4(
     steps = len(times) - 1
     dt = float(times[1] - times[0])
     half = 0.5 * dt
-    split_steps = {
-        int(b // dt)
-        for b in breakpoints
-        if 0.0 < b < times[-1] and abs(b / dt - round(b / dt)) > 1e-9
-    }
+    split = split_steps(breakpoints, dt, float(times[-1]))
     result = RK4Result()
     tau_full, tau_half = torque_full.tolist(), torque_half.tolist()
     try:
@@ -94,7 +106,7 @@ def integrate_rk4(
         g_start = gap(theta, theta_dot) if gap is not None else 0.0
         for n in range(steps):
             t = n * dt
-            if n in split_steps:
+            if n in split:
                 inner = sorted(b - t for b in breakpoints if t < b < t + dt)
                 theta_next, theta_dot_next = _piecewise(
                     accel, profile, t, theta, theta_dot, [*inner, dt], a1

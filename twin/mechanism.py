@@ -332,15 +332,22 @@ class Mechanism:
         return q, self.closure_residual(q)
 
     def _check_limits(self, theta: float, q: np.ndarray, residual: float) -> None:
-        for name, index, lower, upper in self._bounded:
+        for slot, (_, index, lower, upper) in enumerate(self._bounded):
             if not lower - _LIMIT_SLACK <= q[index] <= upper + _LIMIT_SLACK:
-                raise ClosureFailed(
-                    theta,
-                    residual,
-                    self._reachable,
-                    f"joint {name!r} would be at {q[index]:.4f} rad, outside its limits "
-                    f"[{lower:.4f}, {upper:.4f}] rad",
-                )
+                raise self._limit_failure(theta, residual, slot, float(q[index]))
+
+    def _limit_failure(
+        self, theta: float, residual: float, slot: int, value: float
+    ) -> ClosureFailed:
+        """The error for bounded joint number ``slot`` at ``value`` [rad] outside its limits."""
+        name, _, lower, upper = self._bounded[slot]
+        return ClosureFailed(
+            theta,
+            residual,
+            self._reachable,
+            f"joint {name!r} would be at {value:.4f} rad, outside its limits "
+            f"[{lower:.4f}, {upper:.4f}] rad",
+        )
 
     def close(
         self,

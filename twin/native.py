@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import fcntl
 import hashlib
+import itertools
 import math
 import os
 import shlex
@@ -38,6 +39,7 @@ import numpy as np
 import pinocchio as pin
 
 from .exceptions import TwinError
+from .integrator import split_steps
 
 __all__ = [
     "JOINT_TYPES",
@@ -278,24 +280,25 @@ def _doubles(values) -> ctypes.Array:
 
 @dataclass(frozen=True)
 class _Layout:
-    """Offsets of the output buffer of ``exo_chain_terms``."""
+    """The output buffer of ``exo_chain_terms`` (the order its comment in closed_chain.cpp
+    gives): q, B, dB/dθ, A, M, 4 scalars, fingertip position, lever, g(q), velocity bias,
+    J_ce, status payload."""
 
     nq: int
     nv: int
     rows: int
 
     @property
+    def slices(self) -> list[slice]:
+        """One slice per block, in buffer order (the payload last)."""
+        nq, nv, rows = self.nq, self.nv, self.rows
+        sizes = [nq, nv, nv, rows * nv, nv * nv, 4, 3, 3, nv, nv, 3 * nv, 3]
+        edges = np.cumsum([0, *sizes]).tolist()
+        return [slice(start, end) for start, end in itertools.pairwise(edges)]
+
+    @property
     def size(self) -> int:
-        return (
-            self.nq
-            + 2 * self.nv
-            + self.rows * self.nv
-            + self.nv * self.nv
-            + 4
-            + 6
-            + 5 * self.nv
-            + 3
-        )
+        return self.slices[-1].stop
 
 
 class NativeChain:
@@ -437,16 +440,7 @@ class TabulatedRK4:
         coefficients = np.ascontiguousarray(table._rhs_coefficients.transpose(0, 2, 1))
         knot_times, knot_torques = (np.ascontiguousarray(a, dtype=float) for a in profile.knots())
         points = np.ascontiguousarray(sorted(breakpoints), dtype=float)
-        split = np.array(
-            sorted(
-                {
-                    int(b // dt)
-                    for b in breakpoints
-                    if 0.0 < b < end_time and abs(b / dt - round(b / dt)) > 1e-9
-                }
-            ),
-            dtype=np.int64,
-        )
+        split = np.array(sorted(split_steps(breakpoints, dt, end_time)), dtype=np.int64)
         self._keep = (coefficients, knot_times, knot_torques, points, split)
         friction, contact = dyn.friction, dyn.contact
         self._library = library

@@ -288,10 +288,6 @@ def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta
     steps = len(times) - 1
     dt = float(times[1] - times[0])
     accel = table._acceleration  # the bound hot-path function
-
-    def first_stage(th: float, thd: float, tau: float) -> tuple[float, None]:
-        return accel(th, thd, tau), None
-
     breakpoints = _breakpoints(profile)
     compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     if compiled is not None:  # the same loop, compiled (twin/tabulated_rk4.cpp)
@@ -301,7 +297,7 @@ def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta
     else:
         result = integrate_rk4(
             accel,
-            first_stage,
+            lambda th, thd, tau: (accel(th, thd, tau), None),
             profile,
             times,
             torque_full,

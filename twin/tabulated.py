@@ -257,15 +257,10 @@ class TabulatedDynamics:
 
     def human_joint_torques(self, theta, theta_dot) -> np.ndarray:
         """Resisting torque at each human joint, (…, n_h) [N·m]."""
-        mech, dyn = self.mechanism, self.dynamics
+        dyn = self.dynamics
         q = self.configuration(theta)
         B = self.motion_direction(theta)
-        out = np.zeros((*np.shape(theta), len(mech.human_joints)))
-        for slot, model in zip(dyn._passive_slots, dyn.passive, strict=True):
-            v_index = mech.human_joint_indices[slot]
-            q_index = dyn._human_q[slot]
-            out[..., slot] += model.torque(q[..., q_index], B[..., v_index] * theta_dot)
-        return out
+        return dyn.human_joint_torques(q[..., dyn._human_q], B[..., dyn._human_v], theta_dot)
 
     def fingertip_force(self, theta, theta_dot) -> np.ndarray:
         """Force the fingertip exerts on the environment, (…, 3) [N]."""
@@ -273,10 +268,9 @@ class TabulatedDynamics:
         theta = np.asarray(theta, dtype=float)
         if not dyn.has_contact:
             return np.zeros((*theta.shape, 3))
-        tip = self.fingertip_position(theta)
-        depth, gradient = dyn.contact.penetration(tip)
-        rate = (gradient * self.fingertip_lever(theta)).sum(axis=-1) * theta_dot
-        return dyn.contact.force_magnitude(depth, rate)[..., None] * gradient
+        return dyn.contact.fingertip_force(
+            self.fingertip_position(theta), self.fingertip_lever(theta), theta_dot
+        )
 
     def cuff_forces(self, theta, theta_dot, theta_ddot, motor_torque) -> np.ndarray:
         """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N]."""
