@@ -157,6 +157,23 @@ def test_two_processes_migrating_a_fresh_database_at_once(
         eng.dispose()
 
 
+def test_processes_opening_a_fresh_sqlite_file_at_the_same_instant(tmp_path: Path) -> None:
+    # every connection switches the file to WAL; racing on a fresh file used to fail one of
+    # them with "database is locked" (SQLite skips the busy handler there)
+    code = (
+        "import sys, time; from app.core.db import make_engine; e = make_engine(sys.argv[1]); "
+        "time.sleep(max(0.0, float(sys.argv[2]) - time.time())); "
+        "c = e.connect(); c.exec_driver_sql('SELECT 1'); c.close()"
+    )
+    for trial in range(5):
+        url = f"sqlite:///{tmp_path / f'open{trial}.db'}"
+        at = str(time.time() + 2.5)  # after every child has imported
+        children = [_spawn(code, url, at) for _ in range(8)]
+        for child in children:
+            _, err = child.communicate(timeout=60)
+            assert child.returncode == 0, err
+
+
 def test_migration_0001_matches_the_table_definitions(engine: Engine) -> None:
     with engine.connect() as conn:
         diffs = compare_metadata(
