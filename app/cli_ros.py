@@ -31,12 +31,12 @@ def build_mirror(urdf: str | Path, **config: Any):
 
     Args:
         urdf: URDF path (``NAME.closure.yaml`` beside it).
-        **config: :class:`app.mirror.MirrorConfig` fields.
+        **config: :class:`app.live.mirror.MirrorConfig` fields.
 
     Returns:
-        An :class:`app.mirror.Mirror`.
+        An :class:`app.live.mirror.Mirror`.
     """
-    from app.mirror import Mirror, MirrorConfig
+    from app.live.mirror import Mirror, MirrorConfig
     from twin import Mechanism, ReducedDynamics
 
     mech = Mechanism.from_urdf(urdf)
@@ -53,17 +53,17 @@ def build_patient_mirror(key: str, database_url: str | None = None, **config: An
         key: Patient clinic code or id.
         database_url: SQLAlchemy URL (default: ``EXOTWIN_DATABASE_URL``, else the SQLite
             default); migrated first, as every ``exotwin patients`` command does.
-        **config: :class:`app.mirror.MirrorConfig` fields.
+        **config: :class:`app.live.mirror.MirrorConfig` fields.
 
     Returns:
-        An :class:`app.mirror.Mirror`.
+        An :class:`app.live.mirror.Mirror`.
 
     Raises:
         patients.errors.PatientError: Unknown patient, or the device cannot be fitted.
     """
     from app.core.config import Settings
     from app.core.db import make_engine, run_migrations
-    from app.mirror import Mirror, MirrorConfig
+    from app.live.mirror import Mirror, MirrorConfig
     from patients import store
     from patients.scaling import fit_patient
     from twin import ReducedDynamics
@@ -127,7 +127,7 @@ def _add_mirror_options(parser: argparse.ArgumentParser) -> None:
 
 def _run_mirror(args: argparse.Namespace) -> int:
     try:
-        from app.ros_bridge import BridgeConfig, run_bridge
+        from app.live.ros_bridge import BridgeConfig, run_bridge
     except ImportError as error:
         print(_ROS_MISSING.format(error=error), file=sys.stderr)
         return 2
@@ -152,7 +152,7 @@ def _run_mirror(args: argparse.Namespace) -> int:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from app.replay import BagError, format_report, replay_bag
+    from app.live.replay import BagError, format_report, replay_bag
     from patients.errors import PatientError
     from twin import TwinError
 

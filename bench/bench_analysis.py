@@ -33,10 +33,10 @@ from twin import (
     ReducedDynamics,
     simulate,
 )
-from twin.batch import BatchDynamics, simulate_batch
-from twin.identify import identify, synthetic_dataset
-from twin.inverse import Infeasible, PlanLimits, Target, plan_inverse, rest_crank_angle
-from twin.uncertainty import prior_samples, run_uncertainty
+from twin.analysis.batch import BatchDynamics, simulate_batch
+from twin.analysis.identify import identify, synthetic_dataset
+from twin.analysis.inverse import Infeasible, PlanLimits, Target, plan_inverse, rest_crank_angle
+from twin.analysis.uncertainty import prior_samples, run_uncertainty
 
 REPO = Path(__file__).resolve().parents[1]
 HEALTHY = {

@@ -57,8 +57,8 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
 
-    from app.replay import JointStateRecord
-    from app.ros_bridge import OUTPUT_QOS, DevicePlayer, Spinner, stamp_to_seconds
+    from app.live.replay import JointStateRecord
+    from app.live.ros_bridge import OUTPUT_QOS, DevicePlayer, Spinner, stamp_to_seconds
 
     ns, device_topic = "/bench", "/bench_device/joint_states"
     command = ["-m", "app.cli", "mirror", "--namespace", ns, "--device-topic", device_topic]

@@ -173,8 +173,8 @@ def compiled_breakdown(dyn: ReducedDynamics, steps: int) -> tuple[list[tuple[str
 def tabulated_loops(table, steps: int) -> tuple[float | None, float]:
     """Per-step cost [s] of the tabulated RK4 loop alone: compiled (None if not built), Python."""
     from twin.integrator import integrate_rk4
-    from twin.native import TabulatedRK4
     from twin.tabulated import OutOfTable
+    from twin.tabulated_compiled import TabulatedRK4
 
     times = np.arange(steps + 1) * 1e-3
     full, half = PROFILE.sample(times), PROFILE.sample(times[:-1] + 0.5e-3)

@@ -12,8 +12,8 @@ from _service_support import PATIENT
 from app.planning import fit_patient
 from patients.model import PatientPublic
 from twin import CrankFriction, ProfileSequence, RampHoldRelease, ReducedDynamics, simulate
-from twin.identify import _scaled, synthetic_dataset
-from twin.inverse import rest_crank_angle
+from twin.analysis.identify import _scaled, synthetic_dataset
+from twin.analysis.inverse import rest_crank_angle
 
 client, auth, settings = support.client, support.auth, support.settings
 
@@ -114,8 +114,8 @@ def test_identify_accepts_a_zipped_rosbag2_session(client, auth, tmp_path):
     import io
     import zipfile
 
-    from app.replay import session_from_trajectory, write_joint_states
-    from twin.identify import MeasuredDataset
+    from app.live.replay import session_from_trajectory, write_joint_states
+    from twin.analysis.identify import MeasuredDataset
 
     patient = _patient(client, auth)
     dataset = MeasuredDataset.from_csv(_session_csv(patient, seed=2).encode())

@@ -1,4 +1,4 @@
-"""Live mirroring in the app (app/api/routes/mirror.py, app/live.py) on a real app + SQLite.
+"""Live mirroring in the app (api/routes/mirror.py, app/live/sessions.py), real app + SQLite.
 
 A recorded session is written here as a rosbag2 MCAP with ``rosbags``, uploaded, and replayed
 *as live* through the mirror; the server-sent-events feed is read with the TestClient. The
@@ -28,8 +28,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from app.api.routes.mirror import MAX_BAG_BYTES
+from app.live.replay import JointStateRecord, session_from_trajectory, write_joint_states
 from app.planning import fit_patient
-from app.replay import JointStateRecord, session_from_trajectory, write_joint_states
 from patients import store
 
 client, auth, settings = support.client, support.auth, support.settings
@@ -351,7 +351,7 @@ def test_live_ros_device_through_the_bridge(client, auth):
     from rclpy.context import Context
     from rclpy.node import Node
 
-    from app.ros_bridge import DevicePlayer
+    from app.live.ros_bridge import DevicePlayer
 
     patient, _ = patient_plan_sim(client, auth)
     topic = f"/apitest_{os.getpid()}/joint_states"

@@ -17,8 +17,8 @@ from twin import (
     SpecError,
     simulate,
 )
-from twin.batch import BatchDynamics, BatchParameters, simulate_batch
-from twin.inverse import rest_crank_angle
+from twin.analysis.batch import BatchDynamics, BatchParameters, simulate_batch
+from twin.analysis.inverse import rest_crank_angle
 
 MCP = ("mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68)
 PIP = ("pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31)

@@ -25,7 +25,7 @@ from _service_support import (
 )
 from playwright.sync_api import Page, expect, sync_playwright
 
-from app.replay import JointStateRecord, write_joint_states
+from app.live.replay import JointStateRecord, write_joint_states
 
 pytestmark = pytest.mark.browser
 

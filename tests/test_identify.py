@@ -16,14 +16,14 @@ from twin import (
     ReducedDynamics,
     simulate,
 )
-from twin.identify import (
+from twin.analysis.identify import (
     DatasetError,
     MeasuredDataset,
     NotIdentifiable,
     identify,
     synthetic_dataset,
 )
-from twin.inverse import rest_crank_angle
+from twin.analysis.inverse import rest_crank_angle
 
 HEALTHY = {
     "mcp": (1.01, 0.05, 3.39, 0.05, 70.96, 13.68),
@@ -170,7 +170,7 @@ def test_csv_round_trip_and_rosbag_records(prior_table, session, tmp_path):
     path = tmp_path / "s.csv"
     path.write_text(text)
     assert MeasuredDataset.from_csv(path).source == "s.csv"
-    from app.replay import read_joint_states, session_from_trajectory, write_joint_states
+    from app.live.replay import read_joint_states, session_from_trajectory, write_joint_states
 
     noisy = type("Noisy", (), {})()
     noisy.time, noisy.crank_angle = dataset.time, dataset.crank_angle

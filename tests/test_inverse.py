@@ -15,7 +15,7 @@ from twin import (
     SpecError,
     simulate,
 )
-from twin.inverse import Infeasible, PlanLimits, Target, plan_inverse, rest_crank_angle
+from twin.analysis.inverse import Infeasible, PlanLimits, Target, plan_inverse, rest_crank_angle
 
 R = math.radians
 ROM = {"mcp": (0.0, R(90)), "pip": (0.0, R(100)), "dip": (0.0, R(90))}

@@ -1,4 +1,4 @@
-"""The mirror core (app/mirror.py): validation, closed-chain reconstruction, torque error.
+"""The mirror core (app/live/mirror.py): validation, closed-chain reconstruction, torque error.
 
 Real Pinocchio on the committed nominal device; the oracle is the twin called directly
 (``mech.close`` + ``dyn.evaluate`` + the secant of ``dyn.acceleration``), never the mirror.
@@ -14,7 +14,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from app.mirror import DeviceSample, Mirror, MirrorConfig, RejectReason, sample_from_joint_state
+from app.live.mirror import (
+    DeviceSample,
+    Mirror,
+    MirrorConfig,
+    RejectReason,
+    sample_from_joint_state,
+)
 from twin import Mechanism, ReducedDynamics
 
 URDF = Path(__file__).resolve().parents[1] / "urdf" / "exo_finger.urdf"

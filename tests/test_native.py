@@ -242,8 +242,8 @@ def test_section_timing_counts_every_evaluation(nominal_mechanism):
 def _both_loops(table, profile, duration, dt=1e-3, theta0=0.0, theta_dot0=0.0):
     """(compiled, Python) RK4 results of the same tabulated run."""
     from twin.integrator import integrate_rk4
-    from twin.native import TabulatedRK4
     from twin.tabulated import OutOfTable
+    from twin.tabulated_compiled import TabulatedRK4
 
     steps = round(duration / dt)
     times = np.arange(steps + 1) * dt
@@ -320,7 +320,7 @@ def test_tabulated_simulation_uses_the_compiled_loop_and_keeps_its_outputs(objec
 
 
 def test_profiles_without_knots_run_the_python_loop(object_table):
-    from twin.native import TabulatedRK4
+    from twin.tabulated_compiled import TabulatedRK4
 
     def custom(t: float) -> float:
         return 0.1 * t

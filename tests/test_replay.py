@@ -1,4 +1,4 @@
-"""Recorded sessions (app/replay.py, ``exotwin replay``): rosbag2 MCAP written here with rosbags.
+"""Recorded sessions (app/live/replay.py, ``exotwin replay``): rosbag2 MCAP written with rosbags.
 
 The device data are the twin's own simulation (passive finger + crank friction, started at
 rest), so measured and predicted must agree to the integration error; a recording whose
@@ -18,8 +18,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from app.cli import main
-from app.mirror import Mirror
-from app.replay import (
+from app.live.mirror import Mirror
+from app.live.replay import (
     BagError,
     JointStateRecord,
     format_report,

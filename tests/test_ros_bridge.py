@@ -29,9 +29,9 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from app.mirror import Mirror
-from app.replay import JointStateRecord, replay_bag, write_joint_states
-from app.ros_bridge import (
+from app.live.mirror import Mirror
+from app.live.replay import JointStateRecord, replay_bag, write_joint_states
+from app.live.ros_bridge import (
     DESCRIPTION_QOS,
     BridgeConfig,
     DevicePlayer,

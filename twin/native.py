@@ -11,7 +11,8 @@ on the same model; ``tests/test_native.py`` checks every output against the Pyth
 ``twin/tabulated_rk4.cpp`` is the RK4 loop of :mod:`twin.integrator` (profile-breakpoint
 splits, contact events by Illinois regula falsi, each side in its own regime) on the
 right-hand side of :class:`~twin.tabulated.TabulatedDynamics` (piecewise cubics in θ);
-:class:`TabulatedRK4` runs it for ramp–hold–release profiles and sequences.
+:class:`twin.tabulated_compiled.TabulatedRK4` runs it for ramp–hold–release profiles and
+sequences.
 
 The library is compiled once per source/Pinocchio version (about a minute with g++) by
 ``exotwin native build`` — both README commands run it — and cached under
@@ -26,7 +27,6 @@ import ctypes
 import fcntl
 import hashlib
 import itertools
-import math
 import os
 import shlex
 import subprocess
@@ -39,13 +39,11 @@ import numpy as np
 import pinocchio as pin
 
 from .exceptions import TwinError
-from .integrator import split_steps
 
 __all__ = [
     "JOINT_TYPES",
     "NativeChain",
     "NativeUnavailable",
-    "TabulatedRK4",
     "build",
     "library_path",
     "load",
@@ -421,146 +419,6 @@ class NativeChain:
         self._library.exo_chain_profile(self._handle, enabled, out.ctypes.data)
         seconds = {name: float(ns) * 1e-9 for name, ns in zip(self.SECTIONS, out[:6], strict=True)}
         return seconds, int(out[6])
-
-
-class TabulatedRK4:
-    """The compiled RK4 loop of :func:`twin.integrator.integrate_rk4` for a tabulated model.
-
-    Use :meth:`for_run`, which returns ``None`` when the run needs the Python loop: the
-    library is not built, the profile is not a :class:`~twin.profiles.RampHoldRelease` or
-    :class:`~twin.profiles.ProfileSequence` (the loop evaluates τ_m(t) from their knots), or
-    the friction or contact model is a subclass with its own force law.
-    """
-
-    def __init__(self, table, profile, dt: float, breakpoints: list[float], end_time: float):
-        library = load()
-        if library is None:
-            raise NativeUnavailable(_reason)
-        dyn = table.dynamics
-        coefficients = np.ascontiguousarray(table._rhs_coefficients.transpose(0, 2, 1))
-        knot_times, knot_torques = (np.ascontiguousarray(a, dtype=float) for a in profile.knots())
-        points = np.ascontiguousarray(sorted(breakpoints), dtype=float)
-        split = np.array(sorted(split_steps(breakpoints, dt, end_time)), dtype=np.int64)
-        self._keep = (coefficients, knot_times, knot_torques, points, split)
-        friction, contact = dyn.friction, dyn.contact
-        self._library = library
-        self._handle = ctypes.c_void_p(
-            library.exo_tab_create(
-                coefficients.ctypes.data,
-                coefficients.shape[0],
-                coefficients.shape[1],
-                table.theta_range[0],
-                table.theta_range[1],
-                table._step,
-                friction.viscous,
-                friction.coulomb,
-                friction.epsilon,
-                float(contact.stiffness),
-                float(contact.damping),
-                knot_times.ctypes.data,
-                knot_torques.ctypes.data,
-                len(knot_times),
-                points.ctypes.data,
-                len(points),
-                split.ctypes.data,
-                len(split),
-            )
-        )
-        self.table = table
-
-    @classmethod
-    def for_run(cls, table, profile, dt: float, breakpoints: list[float], end_time: float):
-        """The compiled loop for this run, or ``None`` if it must run in Python."""
-        from .contact import ContactModel
-        from .friction import CrankFriction
-        from .profiles import ProfileSequence, RampHoldRelease
-        from .tabulated import TabulatedDynamics
-
-        dyn = table.dynamics
-        contact = type(dyn.contact)
-        eligible = (
-            type(table) is TabulatedDynamics
-            and type(profile) in (RampHoldRelease, ProfileSequence)
-            and type(dyn.friction) is CrankFriction
-            and (
-                not dyn.has_contact
-                or (
-                    contact.gap is ContactModel.gap
-                    and contact.force_magnitude is ContactModel.force_magnitude
-                    and table._rhs_channels == 7
-                )
-            )
-        )
-        if not eligible or load() is None:
-            return None
-        return cls(table, profile, dt, breakpoints, end_time)
-
-    def __del__(self):
-        handle = getattr(self, "_handle", None)
-        if handle is not None and handle.value:
-            self._library.exo_tab_destroy(handle)
-            self._handle = None
-
-    def integrate(
-        self,
-        times: np.ndarray,
-        torque_full: np.ndarray,
-        torque_half: np.ndarray,
-        theta: float,
-        theta_dot: float,
-        report=None,
-    ):
-        """Like :func:`~twin.integrator.integrate_rk4` (same arguments, same result type).
-
-        Raises:
-            FloatingPointError: A non-finite state appeared.
-        """
-        from .integrator import RK4Result
-        from .tabulated import OutOfTable
-
-        steps = len(times) - 1
-        dt = float(times[1] - times[0])
-        full = np.ascontiguousarray(torque_full, dtype=float)
-        half = np.ascontiguousarray(torque_half, dtype=float)
-        out_theta, out_theta_dot = np.empty(steps + 1), np.empty(steps + 1)
-        state = np.array([theta, theta_dot, math.nan, 0.0])
-        completed, events, fail = ctypes.c_long(-1), ctypes.c_long(0), ctypes.c_double(0.0)
-        chunk = max(1, steps // 100) if report is not None else max(1, steps)
-        result = RK4Result()
-        begin, code = 0, OK
-        while True:
-            end = min(steps, begin + chunk)
-            code = self._library.exo_tab_run(
-                self._handle,
-                dt,
-                begin,
-                end,
-                full.ctypes.data,
-                half.ctypes.data,
-                state.ctypes.data,
-                out_theta.ctypes.data,
-                out_theta_dot.ctypes.data,
-                ctypes.byref(completed),
-                ctypes.byref(events),
-                ctypes.byref(fail),
-            )
-            if code != OK or end == steps:
-                break
-            begin = end
-            if report is not None:
-                report(completed.value)
-        count = completed.value + 1
-        result.crank_angle = out_theta[:count].tolist()
-        result.crank_velocity = out_theta_dot[:count].tolist()
-        result.payloads = [None] * count
-        result.events = events.value
-        if code == 1:
-            result.stopped_by = OutOfTable(fail.value, self.table.theta_range)
-        elif code == 2:
-            raise FloatingPointError(f"non-finite crank state at t = {fail.value:.4f} s")
-        elif report is not None:
-            report(steps)
-        return result
 
 
 def main(argv: list[str] | None = None) -> int:

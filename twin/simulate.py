@@ -29,8 +29,8 @@ import pinocchio as pin
 from .dynamics import ReducedDynamics, ThetaTerms
 from .exceptions import ClosureFailed, SimulationDiverged, SpecError
 from .integrator import integrate_rk4
-from .native import TabulatedRK4
 from .tabulated import OutOfTable, TabulatedDynamics
+from .tabulated_compiled import TabulatedRK4
 
 __all__ = ["MAX_STEPS", "Trajectory", "simulate"]
 

@@ -11,12 +11,15 @@ otherwise. Evaluating the right-hand side then costs a few floating-point operat
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
-from .dynamics import ReducedDynamics
 from .exceptions import SpecError
+
+if TYPE_CHECKING:  # the direct model builds tables; the table never builds a model
+    from .dynamics import ReducedDynamics
 
 __all__ = ["TabulatedDynamics"]
 

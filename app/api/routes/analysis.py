@@ -1,7 +1,7 @@
 """Beyond the paper: identify a patient from data, plan backwards from a goal, uncertainty.
 
 * ``POST /patients/{id}/identify`` — upload a measured session (CSV, format of
-  :mod:`twin.identify`, or a zipped rosbag2 recording); the fitted passive stiffness is
+  :mod:`twin.analysis.identify`, or a zipped rosbag2 recording); the fitted passive stiffness is
   stored as a new version of the patient profile (measured fits per joint) with the
   dataset's provenance in the change note; ``store=false`` only previews the fit.
 * ``POST /plans/inverse`` — the ramp–hold–release plan that reaches a joint flexion or
@@ -74,7 +74,7 @@ def _unprocessable(field: list[str], msg: str, kind: str = "value_error", **ctx:
 
 
 def _limits(patient: Any, fitted: FittedPatient):
-    from twin.inverse import PlanLimits
+    from twin.analysis.inverse import PlanLimits
 
     return PlanLimits(
         max_fingertip_force=float(patient.limits.max_fingertip_force_n),
@@ -125,13 +125,13 @@ def _provenance(result: Any, user: User) -> str:
 
 
 def _dataset_from_upload(raw: bytes, filename: str):
-    """A :class:`twin.identify.MeasuredDataset` from an uploaded CSV or zipped rosbag2 bag.
+    """A :class:`twin.analysis.identify.MeasuredDataset` from an uploaded CSV or zipped rosbag2 bag.
 
     A ``.zip`` holds one rosbag2 directory (``metadata.yaml`` + the MCAP/SQLite3 file, as
     ``ros2 bag record`` writes it); its only JointState topic is read with
-    :func:`app.replay.read_joint_states` (position = crank angle, effort = motor torque).
+    :func:`app.live.replay.read_joint_states` (position = crank angle, effort = motor torque).
     """
-    from twin.identify import DatasetError, MeasuredDataset
+    from twin.analysis.identify import DatasetError, MeasuredDataset
 
     if not filename.lower().endswith(".zip"):
         return MeasuredDataset.from_csv(raw, filename)
@@ -141,7 +141,7 @@ def _dataset_from_upload(raw: bytes, filename: str):
     import zipfile
     from pathlib import Path as FilePath
 
-    from app.replay import BagError, read_joint_states
+    from app.live.replay import BagError, read_joint_states
 
     try:
         archive = zipfile.ZipFile(io.BytesIO(raw))
@@ -190,7 +190,7 @@ def _run_identify(
     save: bool,
     expected_version: int | None,
 ) -> dict[str, Any]:
-    from twin.identify import DEFAULT_GROUPS, DatasetError, identify
+    from twin.analysis.identify import DEFAULT_GROUPS, DatasetError, identify
 
     engine = request.app.state.engine
     patient = store.get_patient(engine, patient_id)
@@ -364,7 +364,7 @@ class InverseRequest(BaseModel):
 
 
 def _run_inverse(request: Request, body: InverseRequest, user: User) -> dict[str, Any]:
-    from twin.inverse import Infeasible, Target, plan_inverse
+    from twin.analysis.inverse import Infeasible, Target, plan_inverse
 
     engine = request.app.state.engine
     patient = store.get_patient(engine, body.patient_id)
@@ -510,7 +510,12 @@ class UncertaintyRequest(BaseModel):
 
 def _run_uncertainty(request: Request, body: UncertaintyRequest, user: User) -> dict[str, Any]:
     from twin import TwinError
-    from twin.uncertainty import PriorSpread, identified_samples, prior_samples, run_uncertainty
+    from twin.analysis.uncertainty import (
+        PriorSpread,
+        identified_samples,
+        prior_samples,
+        run_uncertainty,
+    )
 
     engine = request.app.state.engine
     patient = store.get_patient(engine, body.patient_id)

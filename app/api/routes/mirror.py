@@ -183,7 +183,7 @@ async def _save_upload(file: UploadFile) -> tuple[Path, Path]:
 
 def _read_records(path: Path, topic: str | None) -> tuple[str, list[Any]]:
     """The device messages of an uploaded bag; 422 naming ``file`` or ``topic``."""
-    from app.replay import BagError, read_joint_states
+    from app.live.replay import BagError, read_joint_states
 
     def clean(error: Exception) -> str:  # no server paths in answers
         return str(error).replace(str(path), "the uploaded file")
@@ -244,7 +244,7 @@ def _build_session(
     user: User,
 ) -> LiveSession:
     """Fit a private copy of the patient's device and wrap it in a mirror (blocking)."""
-    from app.mirror import Mirror
+    from app.live.mirror import Mirror
     from app.planning import contact_from_api, fit_patient
     from twin import ReducedDynamics
 
@@ -476,9 +476,9 @@ def _compare(
     request: Request, path: Path, patient_id: str, topic: str | None, user: User, points: int
 ) -> dict[str, Any]:
     """Blocking part of ``POST /mirror/replay`` (on the planner pool)."""
-    from app.mirror import Mirror
+    from app.live.mirror import Mirror
+    from app.live.replay import BagError, replay_bag
     from app.planning import fit_patient
-    from app.replay import BagError, replay_bag
     from twin import ReducedDynamics, TwinError
 
     engine = request.app.state.engine

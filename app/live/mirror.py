@@ -16,8 +16,9 @@ motor torque τ [N·m]. For every such sample the mirror
    twin needs for that measured acceleration with the commanded motor torque.
 
 It keeps counters and the latest :class:`MirrorState` for the app's live feed
-(:meth:`Mirror.latest`, :meth:`Mirror.subscribe`). This module is pure Python: the ROS 2 side
-lives in :mod:`app.ros_bridge`, the rosbag2 side in :mod:`app.replay`; both feed the mirror
+(:meth:`Mirror.latest`, :meth:`Mirror.subscribe`). This module is pure Python: the ROS 2
+side lives in :mod:`app.live.ros_bridge`, the rosbag2 side in :mod:`app.live.replay`; both feed
+the mirror
 through :meth:`Mirror.feed_joint_state`, so live and replayed sessions share one code path.
 
 Units: SI throughout (s, rad, rad/s, rad/s², N·m, N, m).

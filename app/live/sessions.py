@@ -1,13 +1,13 @@
 """Live sessions in the service: one mirror source per server, read at display rate.
 
-A *live session* is a :class:`app.mirror.Mirror` of one patient's fitted device (its own
+A *live session* is a :class:`app.live.mirror.Mirror` of one patient's fitted device (its own
 ``Mechanism`` / ``ReducedDynamics``: Pinocchio data are not shared with the planner) fed by
 one *source* in a background thread:
 
 * :class:`ReplaySource` — a recorded rosbag2 session played at real time (``speed`` × real
-  time) through :meth:`~app.mirror.Mirror.feed_joint_state`, the live bridge's path, so a
+  time) through :meth:`~app.live.mirror.Mirror.feed_joint_state`, the live bridge's path, so a
   clinic can rehearse without the device;
-* :class:`RosSource` — the ROS 2 bridge (:class:`app.ros_bridge.MirrorBridge`) on the device's
+* :class:`RosSource` — the ROS 2 bridge (:class:`app.live.ros_bridge.MirrorBridge`) on the device's
   ``sensor_msgs/JointState`` topic; needs the ``ros`` extra (:func:`ros_available`).
 
 Readers (the server-sent-events feed, the 3D view) never queue device-rate states: they
@@ -34,8 +34,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.mirror import Mirror, MirrorState
-from app.replay import JointStateRecord
+from app.live.mirror import Mirror, MirrorState
+from app.live.replay import JointStateRecord
 
 __all__ = [
     "DEG",
@@ -73,7 +73,7 @@ def ros_available(import_it: bool = False) -> tuple[bool, str | None]:
     """Whether the ROS bridge can run in this process.
 
     Args:
-        import_it: Actually import :mod:`app.ros_bridge` (loads rclpy: do it off the event
+        import_it: Actually import :mod:`app.live.ros_bridge` (loads rclpy: do it off the event
             loop); otherwise only check that ``rclpy`` is installed.
 
     Returns:
@@ -83,7 +83,7 @@ def ros_available(import_it: bool = False) -> tuple[bool, str | None]:
         return False, "the ros extra is not installed (pip install -e '.[ros]'): no rclpy"
     if import_it:
         try:
-            importlib.import_module("app.ros_bridge")
+            importlib.import_module("app.live.ros_bridge")
         except Exception as error:  # ImportError, OSError from missing shared libraries
             return False, f"the ROS bridge cannot be loaded: {error!r}"
     return True, None
@@ -283,7 +283,7 @@ class RosSource:
         import rclpy
         from rclpy.context import Context
 
-        from app.ros_bridge import BridgeConfig, MirrorBridge
+        from app.live.ros_bridge import BridgeConfig, MirrorBridge
 
         context = Context()
         kwargs: dict[str, Any] = {"args": ["exotwin-serve"], "context": context}

@@ -2,7 +2,7 @@
 
 A node (default name ``exotwin_mirror`` in namespace ``/exotwin``) subscribes to the device's
 ``sensor_msgs/JointState`` (crank position θ [rad], velocity θ̇ [rad/s], effort = commanded
-motor torque τ [N·m]), feeds every message to :class:`app.mirror.Mirror` at the device rate
+motor torque τ [N·m]), feeds every message to :class:`app.live.mirror.Mirror` at the device rate
 and publishes, for every accepted sample, with the device's header stamp:
 
 ===============================  ==========================  ==================================
@@ -32,7 +32,7 @@ own; the device subscription is BEST_EFFORT by default (compatible with any publ
 KEEP_LAST 1000 so bursts are absorbed rather than silently overwritten.
 
 The node also offers the URDF as its read-only ``robot_description`` parameter. Malformed
-messages are counted by reason (see :class:`app.mirror.RejectReason`); no exception in a
+messages are counted by reason (see :class:`app.live.mirror.RejectReason`); no exception in a
 callback stops the node. Outputs nobody subscribes to are not serialised (checked every
 0.1 s).
 
@@ -76,7 +76,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
-from app.mirror import Mirror, MirrorState
+from app.live.mirror import Mirror, MirrorState
 
 __all__ = [
     "DESCRIPTION_QOS",
@@ -271,7 +271,7 @@ class BridgeStats:
 
 
 class MirrorBridge:
-    """The ROS 2 node around a :class:`~app.mirror.Mirror`.
+    """The ROS 2 node around a :class:`~app.live.mirror.Mirror`.
 
     Embedded use (e.g. in the service process)::
 
@@ -646,7 +646,7 @@ def run_bridge(mirror: Mirror, config: BridgeConfig, ros_args: list[str] | None 
 
 
 def record_message(record: Any, stamp: TimeMsg | None = None) -> JointState:
-    """A ``sensor_msgs/JointState`` from an :class:`app.replay.JointStateRecord`.
+    """A ``sensor_msgs/JointState`` from an :class:`app.live.replay.JointStateRecord`.
 
     Args:
         record: The record (stamp, names, positions, velocities, efforts).
@@ -735,7 +735,7 @@ class DevicePlayer:
         seconds) is appended to :attr:`publish_times` and returned.
 
         Args:
-            records: :class:`app.replay.JointStateRecord` sequence.
+            records: :class:`app.live.replay.JointStateRecord` sequence.
             speed: Playback speed factor (> 0).
 
         Returns:

@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .exceptions import SpecError, TwinError
-from .profiles import RampHoldRelease
-from .simulate import Trajectory, simulate
-from .tabulated import TabulatedDynamics
+from ..exceptions import SpecError, TwinError
+from ..profiles import RampHoldRelease
+from ..simulate import Trajectory, simulate
+from ..tabulated import TabulatedDynamics
 
 __all__ = [
     "Infeasible",

@@ -1,6 +1,6 @@
 """Identify crank friction and the patient's passive stiffness from a measured session.
 
-The data format and its checks are in :mod:`twin.measured` (re-exported here):
+The data format and its checks are in :mod:`twin.analysis.measured` (re-exported here):
 ``time_s, crank_angle_rad, motor_torque_Nm[, fingertip_force_N]`` in SI units, or the
 JointState records of a recorded rosbag2 session.
 
@@ -44,11 +44,11 @@ from scipy import stats
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from .exceptions import SpecError
-from .friction import CrankFriction
+from ..exceptions import SpecError
+from ..friction import CrankFriction
+from ..passive import DoubleExponentialPassive, ExponentialPassive
+from ..tabulated import TabulatedDynamics
 from .measured import COLUMNS, DatasetError, MeasuredDataset, synthetic_dataset
-from .passive import DoubleExponentialPassive, ExponentialPassive
-from .tabulated import TabulatedDynamics
 
 __all__ = [
     "COLUMNS",

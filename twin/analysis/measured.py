@@ -9,11 +9,11 @@ crank angle θ of the twin's convention (0 = the fitted straight finger, + = fle
 ``motor_torque_Nm`` the measured motor torque; ``fingertip_force_N`` (optional) the normal
 force of a fingertip load cell along the fingertip's path. A recorded rosbag2 session is
 read by :meth:`MeasuredDataset.from_joint_states` from the JointState records of
-``app.replay.read_joint_states`` (position = θ, effort = τ_m).
+``app.live.replay.read_joint_states`` (position = θ, effort = τ_m).
 
 A dataset that cannot be used is refused on construction with a :class:`DatasetError`
 whose ``reason`` and message say why; the checks that need the fitted device (crank range,
-travel, two-way motion) run in :func:`twin.identify.identify`.
+travel, two-way motion) run in :func:`twin.analysis.identify.identify`.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .exceptions import TwinError
+from ..exceptions import TwinError
 
 __all__ = [
     "COLUMNS",
@@ -274,7 +274,7 @@ class MeasuredDataset:
     ) -> MeasuredDataset:
         """From JointState-shaped records (``stamp`` [s], ``names``, ``positions``, ``efforts``).
 
-        ``app.replay.read_joint_states(bag)[1]`` gives such records for a recorded bag.
+        ``app.live.replay.read_joint_states(bag)[1]`` gives such records for a recorded bag.
 
         Args:
             records: Records in time order.

@@ -5,7 +5,7 @@ A recorded session is a rosbag2 bag whose device topic carries ``sensor_msgs/Joi
 `rosbags <https://pypi.org/project/rosbags/>`_ package reads and writes it without ROS.
 
 :func:`replay_bag` feeds every message, in bag order, through
-:meth:`app.mirror.Mirror.feed_joint_state` — the exact path of the live bridge — and then
+:meth:`app.live.mirror.Mirror.feed_joint_state` — the exact path of the live bridge — and then
 compares measured with predicted: the twin simulated forward (:func:`twin.simulate`) from the
 first accepted sample under the recorded motor torques (zero-order hold, as a motor driver
 holds its command between samples). The :class:`ReplayReport` holds the RMSE of the crank
@@ -26,7 +26,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from app.mirror import Mirror, MirrorState
+from app.live.mirror import Mirror, MirrorState
 
 if TYPE_CHECKING:
     from twin import ReducedDynamics

@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .exceptions import SpecError
-from .integrator import split_steps
-from .passive import DoubleExponentialPassive, ExponentialPassive
-from .tabulated import TabulatedDynamics
+from ..exceptions import SpecError
+from ..integrator import split_steps
+from ..passive import DoubleExponentialPassive, ExponentialPassive
+from ..tabulated import TabulatedDynamics
 
 __all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
 

@@ -5,7 +5,7 @@ with their Jacobian covariance) or from a prior spread around the patient's pass
 (planning assumption, documented in :class:`PriorSpread`: the spasticity prior of
 PMC7775510 spans 12–16× healthy MCP stiffness at MAS 2–3 and rest angles 35–64°, i.e. a
 stiffness factor known to about ±30–40 % and a rest angle to about ±10°). Every sample is
-run by :func:`twin.batch.simulate_batch`; the result holds 5/50/95 % bands over time (crank
+run by :func:`twin.analysis.batch.simulate_batch`; the result holds 5/50/95 % bands over time (crank
 and joint angles, fingertip and largest cuff force, crank speed), bands of the force–angle
 map per crank-angle bin, and per limit the share of samples that exceed it, with a 95 %
 Wilson interval on that share.
@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..exceptions import SpecError
+from ..passive import DoubleExponentialPassive
+from ..tabulated import TabulatedDynamics
 from .batch import BatchDynamics, BatchParameters, simulate_batch
-from .exceptions import SpecError
 from .inverse import PlanLimits
-from .passive import DoubleExponentialPassive
-from .tabulated import TabulatedDynamics
 
 __all__ = [
     "PERCENTILES",
