@@ -90,8 +90,8 @@ def test_device_terms_match_python_along_the_predictor(nominal_mechanism):
 
 def test_fourbar_continuous_joints_match_python(fourbar):
     native, python = pair(fourbar)
-    low, high = fourbar.reachable_range()
-    for theta in np.linspace(low, high, 60):
+    assert fourbar.reachable_range() == (-np.inf, np.inf)  # the crank turns fully round
+    for theta in np.linspace(-2.0 * np.pi, 2.0 * np.pi, 60):
         assert_terms_equal(native.theta_terms(theta), python.theta_terms(theta))
 
 

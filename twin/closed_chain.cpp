@@ -57,6 +57,7 @@ struct Chain {
   bool has_contact = false;
   std::vector<int> bounded_q;       // configuration indices with finite limits
   std::vector<double> lower, upper;
+  std::vector<int> bounded_periodic;  // 1: revolute, wrapped modulo 2π into its limits
   double predictor_reach = 0.05;    // rad
   // last accepted solution (for the predictor)
   bool has_last = false;
@@ -142,7 +143,9 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
                        int n_points, const int* point_joints,
                        const double* point_placements,  // n_points × 12
                        int n_loops, int has_contact, int n_bounded, const int* bounded_q,
-                       const double* lower, const double* upper, double predictor_reach) {
+                       const double* lower, const double* upper, double predictor_reach,
+                       const int* bounded_periodic,  // n_bounded flags
+                       const double* armature) {     // nv: rotor inertias on M's diagonal
   try {
     Model model;
     for (int j = 0; j < n_joints; ++j) {
@@ -176,6 +179,7 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
                               SE3::Identity());
     }
     model.gravity.linear(Eigen::Vector3d(gravity[0], gravity[1], gravity[2]));
+    model.armature = Eigen::Map<const VectorXd>(armature, model.nv);
     Chain* c = new Chain(model);
     const auto& crank = c->model.joints[theta_joint];
     c->theta_q = crank.idx_q();
@@ -195,6 +199,7 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
     c->bounded_q.assign(bounded_q, bounded_q + n_bounded);
     c->lower.assign(lower, lower + n_bounded);
     c->upper.assign(upper, upper + n_bounded);
+    c->bounded_periodic.assign(bounded_periodic, bounded_periodic + n_bounded);
     c->predictor_reach = predictor_reach;
     const int nv = c->model.nv;
     const int rows = 3 * n_loops;
@@ -299,16 +304,26 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   payload[0] = residual;
   if (singular) return kSingular;
   if (!(residual <= tolerance)) return kNotConverged;
+  // wandered far from the prediction (before any 2π wrap): maybe another branch
+  const bool wandered = predicted && (c.q - start).cwiseAbs().maxCoeff() > c.predictor_reach;
+  const double two_pi = 2.0 * M_PI;
   for (std::size_t k = 0; k < c.bounded_q.size(); ++k) {
     const double value = c.q[c.bounded_q[k]];
-    if (!(c.lower[k] - 1e-9 <= value && value <= c.upper[k] + 1e-9)) {
-      payload[1] = static_cast<double>(k);
-      payload[2] = value;
-      return kLimit;
+    const double lo = c.lower[k], hi = c.upper[k];
+    if (lo - 1e-9 <= value && value <= hi + 1e-9) continue;
+    if (c.bounded_periodic[k]) {  // as Mechanism._wrap_into_limits
+      double shifted = value - two_pi * std::floor((value - lo) / two_pi);
+      if (shifted > hi + 1e-9 && shifted - two_pi >= lo - 1e-9) shifted -= two_pi;
+      if (lo - 1e-9 <= shifted && shifted <= hi + 1e-9) {
+        c.q[c.bounded_q[k]] = shifted;
+        continue;
+      }
     }
+    payload[1] = static_cast<double>(k);
+    payload[2] = value;
+    return kLimit;
   }
-  if (predicted && (c.q - start).cwiseAbs().maxCoeff() > c.predictor_reach)
-    return kPredictorRejected;  // wandered far from the prediction: maybe another branch
+  if (wandered) return kPredictorRejected;
   mark(0);
   if (!factor(c)) return kSingular;
   // B: A B = 0 with B_θ = 1

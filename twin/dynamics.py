@@ -6,10 +6,18 @@ A (dB/dθ) = −Ȧ(q, B) B), so the projection term proj = Bᵀ[M (dB/dθ) θ̇�
 splits into Γ(θ) θ̇² + G(θ) with Γ = ½ dI_eff/dθ (the Lagrangian identity the tests check).
 The loop multipliers λ (the cuff forces on the patient's phalanges) are recovered from the
 KKT equation once θ̈ is known.
+
+Actuator and joint dynamics: the reflected rotor inertia N²·J_rotor of the closure spec's
+``actuator`` sits on the crank's diagonal of M (Pinocchio's armature), so I_eff grows by
+exactly N²·J_rotor; URDF ``<dynamics damping=d_j friction=f_j>`` on any joint is a joint
+torque τ_j = d_j q̇_j + f_j tanh(q̇_j/ε) (ε the crank friction's velocity scale), mapped to
+the crank through B: Σ_j B_j τ_j = (Σ_j d_j B_j²) θ̇ + Σ_j B_j f_j tanh(B_j θ̇/ε), whose
+power θ̇ Σ_j B_j τ_j = Σ_j q̇_j τ_j is the power the joints dissipate.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -24,6 +32,16 @@ from .mechanism import CLOSURE_TOLERANCE, Mechanism
 from .passive import PassiveJoint
 
 __all__ = ["ReducedDynamics", "State", "ThetaTerms"]
+
+
+def _wandered(difference: np.ndarray, revolute_q: np.ndarray) -> bool:
+    """Whether a solve moved farther than the predictor's reach (revolute angles compared
+    modulo 2π: a wrap into the joint limits is no jump)."""
+    difference = np.array(difference, dtype=float)
+    if len(revolute_q):
+        turned = difference[revolute_q]
+        difference[revolute_q] = turned - 2.0 * math.pi * np.round(turned / (2.0 * math.pi))
+    return bool(np.abs(difference).max() > _PREDICTOR_REACH)
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 #: Largest crank step [rad] over which the previous solution warm-starts the closure.
@@ -54,6 +72,8 @@ class ThetaTerms:
             motion at unit crank velocity and zero crank acceleration [N·m·s²/rad²].
         fingertip_jacobian: Translational Jacobian of the contact frame J_ce (3, nv) [m/rad]
             (zeros without a contact frame).
+        joint_damping: Σ_j d_j B_j², the URDF joint damping seen at the crank
+            [N·m·s/rad].
     """
 
     theta: float
@@ -73,6 +93,7 @@ class ThetaTerms:
     gravity_vector: np.ndarray
     velocity_bias: np.ndarray
     fingertip_jacobian: np.ndarray
+    joint_damping: float = 0.0
 
     @property
     def mechanical_advantage(self) -> float:
@@ -89,7 +110,8 @@ class State:
         crank_velocity: θ̇ [rad/s].
         crank_acceleration: θ̈ [rad/s²].
         motor_torque: τ_m [N·m].
-        friction_torque: τ_fric [N·m].
+        friction_torque: τ_fric [N·m]: crank friction plus the URDF joint damping and
+            friction mapped to the crank, Σ_j B_j τ_j.
         passive_torque: τ_pass = Σ B_i τ_i [N·m].
         passive_joint_torques: Resisting torque at each human joint τ_i (n_h,) [N·m].
         external_torque: τ_ext = (J_ce B)ᵀ f_tip [N·m].
@@ -97,6 +119,8 @@ class State:
         cuff_forces: Force the linkage exerts on the finger at each loop's frame_b
             (n_loops, 3) [N] (−λ from the KKT equation).
         kkt_residual: ‖Aᵀλ − (M q̈ + h − τ)‖, consistency of the multipliers [N·m].
+        joint_dissipation_torques: τ_j = d_j q̇_j + f_j tanh(q̇_j/ε) at every joint from URDF
+            ``<dynamics>`` (nv,) [N·m]; zeros without it.
     """
 
     terms: ThetaTerms
@@ -110,6 +134,7 @@ class State:
     fingertip_force: np.ndarray
     cuff_forces: np.ndarray
     kkt_residual: float
+    joint_dissipation_torques: np.ndarray | None = None
 
     @property
     def q(self) -> np.ndarray:
@@ -192,6 +217,15 @@ class ReducedDynamics:
             type(self.contact).force_magnitude is ContactModel.force_magnitude
         )
         self._friction_torque = self.friction.torque
+        self._joint_damping = np.array(mechanism.joint_damping, dtype=float)
+        self._joint_friction = np.array(mechanism.joint_friction, dtype=float)
+        self._has_joint_damping = bool(np.any(self._joint_damping))
+        self._friction_joints = np.flatnonzero(self._joint_friction).tolist()
+        self._friction_pairs = [
+            (int(v), float(self._joint_friction[v])) for v in self._friction_joints
+        ]
+        self._inverse_epsilon = 1.0 / self.friction.epsilon
+        self._range: tuple[float, float] | None = None
         self._human_v = np.array(mechanism.human_joint_indices, dtype=int)
         self._human_q = np.array(
             [self.model.joints[self.model.getJointId(n)].idx_q for n in human], dtype=int
@@ -219,7 +253,9 @@ class ReducedDynamics:
         """Close the chain at θ [rad] and evaluate every θ-only term.
 
         Warm-started from the previous call with the second-order predictor
-        q + B Δθ + ½ (dB/dθ) Δθ², unless ``q_guess`` is given. Runs the compiled stage
+        q + B Δθ + ½ (dB/dθ) Δθ², unless ``q_guess`` is given. Without a guess, θ outside
+        :meth:`~twin.mechanism.Mechanism.reachable_range` is a :class:`ClosureFailed`
+        (a trajectory stops at the range ends, the same in every mode). Runs the compiled stage
         (:mod:`twin.native`) when it is available, the Python implementation otherwise;
         both perform the same algorithm on the same model.
         """
@@ -227,6 +263,12 @@ class ReducedDynamics:
         last = self._last
         if q_guess is None and last is not None and last.theta == theta:
             return last  # same crank angle again (e.g. output state after a stage)
+        reach = self._range
+        if reach is None:
+            reach = self._range = self.mechanism.reachable_range()
+        if q_guess is None and not reach[0] - 1e-9 <= theta <= reach[1] + 1e-9:
+            # a trajectory never leaves the range the mechanism reports
+            raise ClosureFailed(theta, math.nan, reach, "outside the reachable range")
         if self._native is not None:
             terms = self._native_terms(theta, q_guess)
         else:
@@ -287,6 +329,7 @@ class ReducedDynamics:
             gravity_vector=out[g],
             velocity_bias=out[bias],
             fingertip_jacobian=out[jac].reshape(3, -1),
+            joint_damping=float(self._joint_damping @ (B * B)) if self._has_joint_damping else 0.0,
         )
         return terms
 
@@ -310,7 +353,7 @@ class ReducedDynamics:
             except ClosureFailed:
                 kin = None
             # a solve that wandered far from its prediction may have changed branch
-            if kin is not None and np.abs(kin.q - predicted).max() > _PREDICTOR_REACH:
+            if kin is not None and _wandered(kin.q - predicted, mech._revolute_q):
                 kin = None
         if kin is None:
             kin = mech.kinematics(theta, q_guess)
@@ -349,12 +392,35 @@ class ReducedDynamics:
             gravity_vector=gravity_vector,
             velocity_bias=velocity_bias,
             fingertip_jacobian=tip_jacobian,
+            joint_damping=float(self._joint_damping @ (B * B)) if self._has_joint_damping else 0.0,
         )
 
     # ------------------------------------------------------------------ generalized forces
+    def joint_dissipation(self, direction: np.ndarray, theta_dot) -> np.ndarray:
+        """URDF joint torques τ_j = d_j q̇_j + f_j tanh(q̇_j/ε) at q̇ = B θ̇, (…, nv) [N·m].
+
+        Args:
+            direction: B (…, nv).
+            theta_dot: θ̇ (…) [rad/s].
+        """
+        velocity = np.asarray(direction, dtype=float) * np.asarray(theta_dot, dtype=float)[
+            ..., None
+        ]
+        return self._joint_damping * velocity + self._joint_friction * np.tanh(
+            velocity * self._inverse_epsilon
+        )
+
+    @property
+    def has_joint_dissipation(self) -> bool:
+        """Whether any joint has URDF ``<dynamics>`` damping or friction."""
+        return self._has_joint_damping or bool(self._friction_pairs)
+
     def _load_torques(self, terms: ThetaTerms, theta_dot: float, contact_active=None):
         """(τ_fric, τ_pass, per-joint τ_i, τ_ext, f_tip) at this state."""
         friction = float(self.friction.torque(float(theta_dot)))
+        if self.has_joint_dissipation:
+            B = terms.motion_direction
+            friction += float(B @ self.joint_dissipation(B, float(theta_dot)))
         joint_torques = np.zeros(len(terms.human_angles))
         for slot, model in zip(self._passive_slots, self.passive, strict=True):
             direction = terms.human_directions[slot]
@@ -402,6 +468,14 @@ class ReducedDynamics:
         float arithmetic (τ_ext = F ∇δ·J_ce B, only the crank-space sum is formed).
         """
         load = self._friction_torque(theta_dot)
+        if self._has_joint_damping:
+            load += terms.joint_damping * theta_dot
+        if self._friction_pairs:
+            directions = terms.motion_direction
+            scale = self._inverse_epsilon * theta_dot
+            for index, coulomb in self._friction_pairs:
+                b = float(directions[index])
+                load += b * coulomb * math.tanh(b * scale)
         if self._passive_scalar:
             angles = terms.human_angles.tolist()
             directions = terms.human_directions.tolist()
@@ -447,7 +521,13 @@ class ReducedDynamics:
         ) / terms.effective_inertia
         B, dB = terms.motion_direction, terms.motion_direction_derivative
         generalized = np.zeros(self.model.nv)
-        generalized[self._theta_v] = motor_torque - friction
+        joint_dissipation = None
+        if self.has_joint_dissipation:
+            joint_dissipation = self.joint_dissipation(B, float(theta_dot))
+            generalized[self._theta_v] = motor_torque - friction + float(B @ joint_dissipation)
+            generalized -= joint_dissipation
+        else:
+            generalized[self._theta_v] = motor_torque - friction
         if len(self._human_v):
             generalized[self._human_v] -= joint_torques
         if self._has_contact:
@@ -471,6 +551,7 @@ class ReducedDynamics:
             fingertip_force=fingertip_force,
             cuff_forces=-multipliers.reshape(-1, 3),
             kkt_residual=kkt_residual,
+            joint_dissipation_torques=joint_dissipation,
         )
 
     def human_joint_torques(self, angles, directions, theta_dot) -> np.ndarray:
@@ -522,6 +603,8 @@ class ReducedDynamics:
         generalized[:, self._theta_v] = np.asarray(motor_torque, dtype=float) - np.asarray(
             self.friction.torque(theta_dot), dtype=float
         )
+        if self.has_joint_dissipation:
+            generalized -= self.joint_dissipation(direction, theta_dot)
         if self.passive:
             angles = np.array([t.human_angles for t in terms]).reshape(n, -1)
             directions = np.array([t.human_directions for t in terms]).reshape(n, -1)

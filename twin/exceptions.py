@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 __all__ = [
+    "AssemblyFailed",
     "ClosureFailed",
     "FrameNotFound",
     "JointNotFound",
@@ -94,3 +95,15 @@ class SimulationDiverged(TwinError):
     def __init__(self, time: float, message: str):
         self.time = float(time)
         super().__init__(f"simulation stopped at t = {self.time:.4f} s: {message}")
+
+
+class AssemblyFailed(SpecError):
+    """No assembled (closed, within limits, well-conditioned) pose was found at load.
+
+    Attributes:
+        gaps: Largest gap of each loop in the best configuration found {loop: gap [m]}.
+    """
+
+    def __init__(self, message: str, gaps: dict[str, float] | None = None):
+        self.gaps = dict(gaps or {})
+        super().__init__(message)

@@ -213,6 +213,8 @@ def load(build_if_missing: bool = False) -> ctypes.CDLL | None:
         double_p,
         double_p,
         ctypes.c_double,
+        int_p,
+        double_p,
     ]
     library.exo_chain_destroy.argtypes = [ctypes.c_void_p]
     library.exo_chain_forget.argtypes = [ctypes.c_void_p]
@@ -362,6 +364,8 @@ class NativeChain:
             _doubles([lower for _, _, lower, _ in bounded]),
             _doubles([upper for _, _, _, upper in bounded]),
             float(predictor_reach),
+            _ints([int(flag) for flag in mechanism._bounded_periodic]),
+            _doubles(model.armature),
         )
         if not handle:
             raise NativeUnavailable("exo_chain_create rejected the model")

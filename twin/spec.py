@@ -6,11 +6,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import math
+
 import yaml
 
 from .exceptions import SpecError
 
-__all__ = ["ClosureSpec", "Loop"]
+__all__ = ["Actuator", "Assembly", "ClosureSpec", "Loop"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,92 @@ class Loop:
 
 
 @dataclass(frozen=True)
+class Actuator:
+    """The motor and gearbox that drive the independent joint (the crank).
+
+    The rotor turns ``gear_ratio`` times faster than the crank, so its inertia appears at
+    the crank multiplied by N²: the reflected inertia N²·J_rotor is added to the crank's
+    diagonal entry of M(q) (Pinocchio's ``armature``), hence to I_eff(θ) exactly.
+
+    Attributes:
+        rotor_inertia_kg_m2: J_rotor, rotor (plus gearbox input stage) inertia [kg·m²].
+        gear_ratio: N, rotor turns per crank turn (≥ 1 for a reduction) [-].
+    """
+
+    rotor_inertia_kg_m2: float = 0.0
+    gear_ratio: float = 1.0
+
+    def __post_init__(self) -> None:
+        inertia, ratio = self.rotor_inertia_kg_m2, self.gear_ratio
+        if not isinstance(inertia, int | float) or not math.isfinite(inertia) or inertia < 0:
+            raise SpecError(
+                f"actuator.rotor_inertia_kg_m2 must be a finite number ≥ 0 kg·m², got {inertia!r}"
+            )
+        if not isinstance(ratio, int | float) or not math.isfinite(ratio) or ratio <= 0:
+            raise SpecError(f"actuator.gear_ratio must be a finite number > 0, got {ratio!r}")
+
+    @property
+    def reflected_inertia(self) -> float:
+        """N²·J_rotor, the rotor inertia seen at the crank [kg·m²]."""
+        return float(self.gear_ratio) ** 2 * float(self.rotor_inertia_kg_m2)
+
+
+@dataclass(frozen=True)
+class Assembly:
+    """How to assemble the chain when the URDF's zero pose is not closed.
+
+    Attributes:
+        reference_pose: Joint angles [rad] (displacements [m] for prismatic joints) of an
+            approximate assembled pose; unnamed joints start at 0. The closure solver starts
+            from it and the assembly branch nearest to it is the reference branch.
+    """
+
+    reference_pose: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def pose(self) -> dict[str, float]:
+        """The reference pose as a mapping joint → value."""
+        return dict(self.reference_pose)
+
+
+def _actuator(raw: Any) -> Actuator:
+    if not isinstance(raw, dict):
+        raise SpecError("'actuator' must be a mapping {rotor_inertia_kg_m2, gear_ratio}")
+    allowed = {"rotor_inertia_kg_m2", "gear_ratio"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise SpecError(f"unknown actuator keys {unknown}; allowed: {sorted(allowed)}")
+    for key in allowed & set(raw):
+        if isinstance(raw[key], bool) or not isinstance(raw[key], int | float):
+            raise SpecError(f"actuator.{key} must be a number, got {raw[key]!r}")
+    return Actuator(
+        rotor_inertia_kg_m2=float(raw.get("rotor_inertia_kg_m2", 0.0)),
+        gear_ratio=float(raw.get("gear_ratio", 1.0)),
+    )
+
+
+def _assembly(raw: Any) -> Assembly:
+    if not isinstance(raw, dict):
+        raise SpecError("'assembly' must be a mapping {reference_pose: {joint: angle_rad, ...}}")
+    unknown = sorted(set(raw) - {"reference_pose"})
+    if unknown:
+        raise SpecError(f"unknown assembly keys {unknown}; allowed: ['reference_pose']")
+    pose = raw.get("reference_pose") or {}
+    if not isinstance(pose, dict):
+        raise SpecError("'assembly.reference_pose' must map joint names to angles [rad]")
+    items = []
+    for joint, value in pose.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SpecError(
+                f"assembly.reference_pose[{joint!r}] must be a number [rad or m], got {value!r}"
+            )
+        if not math.isfinite(value):
+            raise SpecError(f"assembly.reference_pose[{joint!r}] must be finite, got {value!r}")
+        items.append((str(joint), float(value)))
+    return Assembly(reference_pose=tuple(items))
+
+
+@dataclass(frozen=True)
 class ClosureSpec:
     """What turns a tree URDF back into a closed chain.
 
@@ -37,19 +125,30 @@ class ClosureSpec:
         loops: Frame pairs whose origins must coincide.
         contact_frame: Frame where external (fingertip) forces act, or ``None``.
         human_joints: Joints where passive human torques act.
+        actuator: Motor rotor inertia and gear ratio at the crank (none if omitted).
+        assembly: Assembly guess / branch choice (the URDF zero pose if omitted).
     """
 
     independent_joint: str
     loops: tuple[Loop, ...]
     contact_frame: str | None = None
     human_joints: tuple[str, ...] = field(default_factory=tuple)
+    actuator: Actuator | None = None
+    assembly: Assembly | None = None
 
     @classmethod
     def from_dict(cls, data: Any) -> ClosureSpec:
         """Build a spec from parsed YAML, with errors that name the offending key."""
         if not isinstance(data, dict):
             raise SpecError("closure spec must be a mapping with keys independent_joint, loops")
-        known = {"independent_joint", "loops", "contact_frame", "human_joints"}
+        known = {
+            "independent_joint",
+            "loops",
+            "contact_frame",
+            "human_joints",
+            "actuator",
+            "assembly",
+        }
         unknown = sorted(set(data) - known)
         if unknown:
             raise SpecError(f"unknown closure-spec keys {unknown}; allowed: {sorted(known)}")
@@ -81,6 +180,8 @@ class ClosureSpec:
             loops=tuple(loops),
             contact_frame=str(contact) if contact is not None else None,
             human_joints=tuple(human),
+            actuator=_actuator(data["actuator"]) if data.get("actuator") is not None else None,
+            assembly=_assembly(data["assembly"]) if data.get("assembly") is not None else None,
         )
 
     @classmethod
@@ -111,4 +212,12 @@ class ClosureSpec:
             lines.append(f"contact_frame: {self.contact_frame}")
         if self.human_joints:
             lines.append(f"human_joints: [{', '.join(self.human_joints)}]")
+        if self.actuator is not None:
+            lines.append(
+                f"actuator: {{rotor_inertia_kg_m2: {self.actuator.rotor_inertia_kg_m2!r}, "
+                f"gear_ratio: {self.actuator.gear_ratio!r}}}"
+            )
+        if self.assembly is not None:
+            pose = ", ".join(f"{joint}: {value!r}" for joint, value in self.assembly.reference_pose)
+            lines.append(f"assembly: {{reference_pose: {{{pose}}}}}")
         return "\n".join(lines) + "\n"
