@@ -43,6 +43,7 @@ def _wandered(difference: np.ndarray, revolute_q: np.ndarray) -> bool:
         difference[revolute_q] = turned - 2.0 * math.pi * np.round(turned / (2.0 * math.pi))
     return bool(np.abs(difference).max() > _PREDICTOR_REACH)
 
+
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 #: Largest crank step [rad] over which the previous solution warm-starts the closure.
 _PREDICTOR_REACH = 0.05
@@ -403,9 +404,9 @@ class ReducedDynamics:
             direction: B (…, nv).
             theta_dot: θ̇ (…) [rad/s].
         """
-        velocity = np.asarray(direction, dtype=float) * np.asarray(theta_dot, dtype=float)[
-            ..., None
-        ]
+        velocity = (
+            np.asarray(direction, dtype=float) * np.asarray(theta_dot, dtype=float)[..., None]
+        )
         return self._joint_damping * velocity + self._joint_friction * np.tanh(
             velocity * self._inverse_epsilon
         )

@@ -118,10 +118,10 @@ class Mechanism:
         if facts is not None:
             for joint in model.joints[1:]:
                 fact = facts.joints.get(model.names[joint.id])
-                if fact is not None and fact.kind in ("revolute", "prismatic"):
-                    if not fact.bounded:
-                        model.lowerPositionLimit[joint.idx_q] = -np.inf
-                        model.upperPositionLimit[joint.idx_q] = np.inf
+                unbounded = fact is not None and not fact.bounded
+                if unbounded and fact.kind in ("revolute", "prismatic"):
+                    model.lowerPositionLimit[joint.idx_q] = -np.inf
+                    model.upperPositionLimit[joint.idx_q] = np.inf
         self.model = model
         self.data = model.createData()
         self.spec = spec
@@ -212,7 +212,10 @@ class Mechanism:
             raise SpecError(f"URDF {path} not found")
         closure_path = Path(closure) if closure else path.with_suffix(".closure.yaml")
         return cls.from_strings(
-            path.read_text(), ClosureSpec.from_file(closure_path), name=path.stem, reference=reference
+            path.read_text(),
+            ClosureSpec.from_file(closure_path),
+            name=path.stem,
+            reference=reference,
         )
 
     @classmethod
@@ -457,9 +460,7 @@ class Mechanism:
             return
         for offset in (0.03, -0.03):
             try:
-                q2, residual, jac2 = self._gauss_newton(
-                    theta + offset, q, CLOSURE_TOLERANCE, 30
-                )
+                _, residual, jac2 = self._gauss_newton(theta + offset, q, CLOSURE_TOLERANCE, 30)
             except (ClosureFailed, np.linalg.LinAlgError):
                 continue
             if residual <= CLOSURE_TOLERANCE and self._mobility(jac2)[0] == 1:
@@ -634,7 +635,7 @@ class Mechanism:
         slot = self._wrap_into_limits(q)
         if slot is None:
             return None
-        name, index, lower, upper = self._bounded[slot]
+        name, _, lower, upper = self._bounded[slot]
         return f"joint {name!r} outside its limits [{lower:.4f}, {upper:.4f}]"
 
     def _check_limits(self, theta: float, q: np.ndarray, residual: float) -> None:
@@ -918,7 +919,7 @@ class Mechanism:
         if self.period is not None:
             theta, turns = self._periodic_shift(theta)
         index = min(
-            max(int(round((theta - thetas[0]) / _SWEEP_STEP)), 0), len(thetas) - 1
+            max(round((theta - thetas[0]) / _SWEEP_STEP), 0), len(thetas) - 1
         )  # the sweep grid is uniform from its first angle
         if abs(thetas[index] - theta) > _SWEEP_STEP:
             index = int(np.argmin(np.abs(thetas - theta)))
