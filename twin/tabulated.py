@@ -6,6 +6,12 @@ arms and the operators that map loads to loop multipliers depend on the crank an
 as piecewise cubics on a uniform grid: cubic Hermite where the exact derivative is known
 (q with B, B with dB/dθ, I_eff with 2Γ, the fingertip with J_ce B), not-a-knot splines
 otherwise. Evaluating the right-hand side then costs a few floating-point operations.
+
+A fully rotating crank (:attr:`Mechanism.period <twin.mechanism.Mechanism.period>`) gets a
+periodic table: one turn [θ0, θ0 + 2π] is tabulated and θ is wrapped into it (q is shifted
+back by the whole turns of each revolute joint), so a run may turn the crank any number of
+times. URDF joint damping enters the damping channel D(θ) as Σ_j d_j B_j²; URDF joint
+Coulomb friction adds one channel B_j per such joint (and then needs the Python loop).
 """
 
 from __future__ import annotations
@@ -54,6 +60,10 @@ class TabulatedDynamics:
         self.dynamics = dynamics
         self.mechanism = mech = dynamics.mechanism
         reachable = mech.reachable_range()
+        #: Whether θ is wrapped into one tabulated crank turn (a fully rotating crank).
+        self.periodic = theta_range is None and mech.period is not None
+        if self.periodic:
+            theta_range = (mech.reference_angle, mech.reference_angle + float(mech.period))
         low, high = theta_range if theta_range is not None else reachable
         if not (reachable[0] - 1e-9 <= low < high <= reachable[1] + 1e-9):
             raise SpecError(
@@ -61,6 +71,7 @@ class TabulatedDynamics:
                 f"[{reachable[0]:.4f}, {reachable[1]:.4f}] rad"
             )
         self.theta_range = (float(low), float(high))
+        self._period = float(high - low) if self.periodic else 0.0
         self.grid = np.linspace(low, high, points)
         self._step = float(self.grid[1] - self.grid[0])
         self._build()
@@ -96,12 +107,24 @@ class TabulatedDynamics:
         for slot, model in zip(dyn._passive_slots, dyn.passive, strict=True):
             elastic += human_directions[:, slot] * model.elastic_torque(human_angles[:, slot])
             damping += model.damping * human_directions[:, slot] ** 2
+        damping += (direction**2) @ mech.joint_damping  # URDF joint damping Σ d_j B_j²
         channels = [inertia, gamma, gravity, elastic, damping]
+        self._with_contact = dyn.has_contact
         if dyn.has_contact:
             depth, gradient = dyn.contact.penetration(tip)
             channels += [depth, (gradient * lever).sum(axis=1)]
+        #: (channel, f_j) of each joint with URDF Coulomb friction: its B_j is tabulated.
+        self._friction_channels = []
+        for index, coulomb in dyn._friction_pairs:
+            self._friction_channels.append((len(channels), coulomb))
+            channels.append(direction[:, index])
+        #: Whether the compiled tabulated loop cannot run this table (it has no joint
+        #: Coulomb-friction channels and does not wrap θ): the Python loop runs it.
+        self.needs_python_loop = bool(self._friction_channels) or self.periodic
         self._rhs_channels = len(channels)
 
+        if self.periodic:
+            self._winding = mech.wind(np.zeros(mech.nq), 1)
         if mech.nq == mech.nv:
             self._q = CubicHermiteSpline(grid, q_grid, direction, axis=0)
         else:
@@ -116,7 +139,11 @@ class TabulatedDynamics:
         self._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in coefficients]
         self._acceleration = self._make_acceleration()
 
-        # loop multipliers: λ = Λ_a θ̈ + Λ_v θ̇² + Λ_g − Λ_θ (τ_m − τ_fric) + Σ Λ_i τ_i + Λ_ce f_tip
+        # loop multipliers: λ = Λ_a θ̈ + Λ_v θ̇² + Λ_g − Λ_θ (τ_m − τ_fric) + Σ Λ_i τ_i
+        #   + Σ Λ_j τ_j (URDF joint dissipation) + Λ_ce f_tip
+        self._dissipative_joints = np.flatnonzero(
+            (mech.joint_damping != 0) | (mech.joint_friction != 0)
+        ).tolist()
         operators = []
         nv = mech.nv
         for terms in samples:
@@ -129,6 +156,7 @@ class TabulatedDynamics:
                 np.eye(nv)[mech.independent_index],
             ]
             columns += [np.eye(nv)[i] for i in mech.human_joint_indices]
+            columns += [np.eye(nv)[i] for i in self._dissipative_joints]
             if dyn.has_contact:
                 columns += list(terms.fingertip_jacobian)  # rows of J_ce = columns of J_ceᵀ
             operators.append(pinv @ np.stack(columns, axis=1))
@@ -143,7 +171,10 @@ class TabulatedDynamics:
         last = len(table) - 1
         friction = self.dynamics.friction
         viscous, coulomb, epsilon = friction.viscous, friction.coulomb, friction.epsilon
-        with_contact = self._rhs_channels > 5
+        with_contact = self._with_contact
+        joint_friction = [(4 * channel, f) for channel, f in self._friction_channels]
+        inverse_epsilon = 1.0 / epsilon
+        period = self._period
         contact = self.dynamics.contact
         stiffness, damping_c = contact.stiffness, contact.damping
         tanh = math.tanh
@@ -152,6 +183,8 @@ class TabulatedDynamics:
         def acceleration(
             theta: float, theta_dot: float, motor_torque: float, contact_active: bool | None = None
         ) -> float:
+            if period and not low <= theta < high:
+                theta = low + (theta - low) % period
             index = int((theta - low) * inverse_step)
             if index < 0 or index > last:
                 if not low - 1e-12 <= theta <= high + 1e-12:
@@ -176,15 +209,20 @@ class TabulatedDynamics:
                     force = stiffness * depth + damping_c * slope * theta_dot
                     if force > 0.0 or contact_active:
                         load += force * slope
+            for k, f in joint_friction:
+                b = c[k] + s * (c[k + 1] + s * (c[k + 2] + s * c[k + 3]))
+                load += b * f * tanh(b * theta_dot * inverse_epsilon)
             return (motor_torque - load) / (c[0] + s * (c[1] + s * (c[2] + s * c[3])))
 
         return acceleration
 
     def contact_gap(self, theta: float, theta_dot: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""
-        if self._rhs_channels <= 5:
+        if not self._with_contact:
             return -1.0
         low = self.theta_range[0]
+        if self._period:
+            theta = low + (theta - low) % self._period
         index = min(max(int((theta - low) / self._step), 0), len(self._rhs_table) - 1)
         s = theta - (low + index * self._step)
         c = self._rhs_table[index]
@@ -216,7 +254,7 @@ class TabulatedDynamics:
         Channel order: I_eff [kg·m²], Γ [kg·m²/rad], G [N·m], passive elastic P [N·m],
         passive damping D [N·m·s/rad], then (with contact) depth δ [m] and dδ/dθ [m/rad].
         """
-        theta = np.asarray(theta, dtype=float)
+        theta = self._wrap(theta)
         low, high = self.theta_range
         if np.any(theta < low - 1e-12) or np.any(theta > high + 1e-12):
             bad = theta[(theta < low - 1e-12) | (theta > high + 1e-12)].ravel()[0]
@@ -232,31 +270,48 @@ class TabulatedDynamics:
         c = self.rhs_channels(theta)
         friction = self.dynamics.friction.torque(theta_dot)
         load = friction + c[..., 1] * theta_dot**2 + c[..., 2] + c[..., 3] + c[..., 4] * theta_dot
-        if self._rhs_channels > 5:
+        inverse_epsilon = 1.0 / self.dynamics.friction.epsilon
+        for channel, coulomb in self._friction_channels:
+            b = c[..., channel]
+            load = load + b * coulomb * np.tanh(b * theta_dot * inverse_epsilon)
+        if self._with_contact:
             contact = self.dynamics.contact
             force = contact.force_magnitude(c[..., 5], c[..., 6] * theta_dot)
             load = load + force * c[..., 6]
         return (np.asarray(motor_torque, dtype=float) - load) / c[..., 0]
 
+    def _wrap(self, theta) -> np.ndarray:
+        """θ [rad] wrapped into the tabulated turn (periodic tables; unchanged otherwise)."""
+        theta = np.asarray(theta, dtype=float)
+        if not self._period:
+            return theta
+        low, high = self.theta_range
+        inside = (theta >= low) & (theta < high)
+        return np.where(inside, theta, low + np.mod(theta - low, self._period))
+
     def configuration(self, theta) -> np.ndarray:
-        """Interpolated closed configurations q(θ), (…, nq)."""
-        return self._q(theta)
+        """Interpolated closed configurations q(θ), (…, nq) (revolute angles unwrapped)."""
+        if not self._period:
+            return self._q(theta)
+        theta = np.asarray(theta, dtype=float)
+        turns = np.floor((theta - self.theta_range[0]) / self._period)
+        return self._q(self._wrap(theta)) + turns[..., None] * self._winding
 
     def motion_direction(self, theta) -> np.ndarray:
         """Interpolated B(θ), (…, nv)."""
-        return self._direction(theta)
+        return self._direction(self._wrap(theta))
 
     def fingertip_position(self, theta) -> np.ndarray:
         """Interpolated contact-frame position, (…, 3) [m]."""
-        return self._tip(theta)
+        return self._tip(self._wrap(theta))
 
     def fingertip_lever(self, theta) -> np.ndarray:
         """Interpolated J_ce B, (…, 3) [m/rad]."""
-        return self._lever(theta)
+        return self._lever(self._wrap(theta))
 
     def multiplier_operators(self, theta) -> np.ndarray:
-        """Interpolated load-to-multiplier operators, (…, m, 4 + n_h [+ 3])."""
-        return self._operators(theta)
+        """Interpolated load-to-multiplier operators, (…, m, 4 + n_h + n_d [+ 3])."""
+        return self._operators(self._wrap(theta))
 
     def human_joint_torques(self, theta, theta_dot) -> np.ndarray:
         """Resisting torque at each human joint, (…, n_h) [N·m]."""
@@ -289,6 +344,11 @@ class TabulatedDynamics:
         ]
         joint_torques = self.human_joint_torques(theta, theta_dot)
         loads += [joint_torques[..., i] for i in range(n_h)]
+        if self._dissipative_joints:
+            dissipation = self.dynamics.joint_dissipation(
+                self.motion_direction(theta), theta_dot
+            )
+            loads += [dissipation[..., j] for j in self._dissipative_joints]
         if self.dynamics.has_contact:
             force = self.fingertip_force(theta, theta_dot)
             loads += [force[..., i] for i in range(3)]

@@ -76,6 +76,7 @@ class TabulatedRK4:
         contact = type(dyn.contact)
         eligible = (
             type(table) is TabulatedDynamics
+            and not table.needs_python_loop  # periodic θ or joint Coulomb-friction channels
             and type(profile) in (RampHoldRelease, ProfileSequence)
             and type(dyn.friction) is CrankFriction
             and (
