@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from twin import ClosureSpec, Mechanism, ReducedDynamics, SpecError, simulate
+from twin import Mechanism, ReducedDynamics, SpecError, simulate
 from twin.exceptions import AssemblyFailed
 
 TEST_URDF = Path(__file__).resolve().parent / "urdf"
@@ -234,9 +234,10 @@ def test_onshape_limits_without_lower_upper_are_unbounded_everywhere():
 
 
 def test_a_zero_width_limit_names_the_joint():
+    end = '\n  </joint>\n  <joint name="tip_a_joint"'
     urdf = text("onshape_limits").replace(
-        '<limit effort="2" velocity="12"/>\n  </joint>\n  <joint name="tip_a_joint"',
-        '<limit lower="0" upper="0" effort="2" velocity="12"/>\n  </joint>\n  <joint name="tip_a_joint"',
+        '<limit effort="2" velocity="12"/>' + end,
+        '<limit lower="0" upper="0" effort="2" velocity="12"/>' + end,
     )
     assert 'lower="0" upper="0"' in urdf
     with pytest.raises(SpecError, match=r"joint 'rocker'.*\[0\.0, 0\.0\].*no motion"):

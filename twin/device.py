@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from .exceptions import SpecError
-from .spec import ClosureSpec, Loop
+from .spec import Actuator, ClosureSpec, Loop
 
 __all__ = ["DeviceGeometry", "device_files", "write_device"]
 
@@ -46,6 +46,17 @@ class DeviceGeometry:
         link_radius: Radius used for the linkage inertias and visuals [m].
         crank_travel: Mechanical stops of the crank (URDF limits of θ) [rad]; the nominal
             travel is where the transmission stays well conditioned (cond(A_red) < 150).
+        rotor_inertia: J_rotor of the crank motor, rotor plus gearhead input stage [kg·m²].
+        gear_ratio: N, motor turns per crank turn [-]. The reflected inertia N²·J_rotor is
+            added at the crank (closure spec ``actuator``).
+
+    The nominal actuator is *nominal*, not a part number: the class of drive used on
+    finger exoskeletons, a 13–16 mm coreless brushed DC motor (datasheet rotor inertias
+    of about 0.1–1 g·cm²) with a 16 mm planetary gearhead (catalogue ratios about 19:1 to
+    150:1). Chosen values: J_rotor = 0.5 g·cm² = 5.0e-8 kg·m², N = 64, so
+    N²·J_rotor = 2.048e-4 kg·m² at the crank — about as large as the linkage and finger
+    inertia at full extension and six times it at full flexion, as on real devices.
+    Replace them with the datasheet values of the motor you fit.
     """
 
     proximal_length: float = 45.0 * _MM
@@ -70,6 +81,8 @@ class DeviceGeometry:
     finger_radius: float = 8.0 * _MM
     link_radius: float = 2.5 * _MM
     crank_travel: tuple[float, float] = (-0.45, 1.85)
+    rotor_inertia: float = 5.0e-8
+    gear_ratio: float = 64.0
 
     @classmethod
     def nominal(cls) -> DeviceGeometry:
@@ -84,6 +97,10 @@ class DeviceGeometry:
         for name in ("proximal_length", "middle_length", "distal_length", "crank_length"):
             if not 0.0 < getattr(self, name) < 0.5:
                 raise SpecError(f"{name} must be in (0, 0.5) m, got {getattr(self, name)!r}")
+        if not 0.0 <= self.rotor_inertia < 1e-3:
+            raise SpecError(f"rotor_inertia must be in [0, 1e-3) kg·m², got {self.rotor_inertia!r}")
+        if not 0.0 < self.gear_ratio <= 1e4:
+            raise SpecError(f"gear_ratio must be in (0, 1e4], got {self.gear_ratio!r}")
 
     def fitted(
         self, proximal_length: float, middle_length: float, distal_length: float
@@ -297,6 +314,9 @@ def device_files(geometry: DeviceGeometry, name: str = "exo_finger") -> tuple[st
         loops=tuple(Loop(f"loop{i}", f"loop{i}_a", f"loop{i}_b") for i in (1, 2, 3)),
         contact_frame="fingertip",
         human_joints=("mcp", "pip", "dip"),
+        actuator=Actuator(rotor_inertia_kg_m2=g.rotor_inertia, gear_ratio=g.gear_ratio)
+        if g.rotor_inertia > 0
+        else None,
     )
     return "".join(parts), spec.to_yaml()
 

@@ -440,7 +440,7 @@ class Mechanism:
             message += (
                 f"Best found: loop {worst!r} ({loop.frame_a} ↔ {loop.frame_b}) still open by "
                 f"{gaps[worst]:.3g} m with joints "
-                + ", ".join(f"{k} = {v:.3f}" for k, v in self.joint_angles(best_q).items())
+                + ", ".join(f"{k} = {v:.3f}" for k, v in self._display_angles(best_q).items())
                 + ". "
             )
         if reasons:
@@ -451,6 +451,15 @@ class Mechanism:
             "Mechanism(..., reference={joint: angle_rad})."
         )
         raise AssemblyFailed(message, gaps)
+
+    def _display_angles(self, q: np.ndarray) -> dict[str, float]:
+        """Joint angles for messages: revolute angles in (−π, π]."""
+        angles = self.joint_angles(q)
+        for j in self.model.joints[1:]:
+            if j.nq == 2 or _is_revolute(j.shortname()):
+                name = self.model.names[j.id]
+                angles[name] = math.remainder(angles[name], _TWO_PI)
+        return angles
 
     def _check_mobility(self, theta: float, q: np.ndarray, jac: np.ndarray) -> None:
         """SpecError unless A(q) leaves exactly one degree of freedom (checked at two poses:

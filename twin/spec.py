@@ -78,6 +78,29 @@ class Assembly:
         return dict(self.reference_pose)
 
 
+def _number(value: Any) -> float | None:
+    """A YAML number, also in the ``5e-8`` spelling YAML 1.1 reads as a string."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _yaml_float(value: float) -> str:
+    """A float YAML 1.1 reads back as a float (a mantissa with a dot: 5.0e-08)."""
+    text = repr(float(value))
+    if "e" in text and "." not in text.split("e")[0]:
+        mantissa, exponent = text.split("e")
+        text = f"{mantissa}.0e{exponent}"
+    return text
+
+
 def _actuator(raw: Any) -> Actuator:
     if not isinstance(raw, dict):
         raise SpecError("'actuator' must be a mapping {rotor_inertia_kg_m2, gear_ratio}")
@@ -85,13 +108,13 @@ def _actuator(raw: Any) -> Actuator:
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise SpecError(f"unknown actuator keys {unknown}; allowed: {sorted(allowed)}")
+    values = {"rotor_inertia_kg_m2": 0.0, "gear_ratio": 1.0}
     for key in allowed & set(raw):
-        if isinstance(raw[key], bool) or not isinstance(raw[key], int | float):
+        number = _number(raw[key])
+        if number is None:
             raise SpecError(f"actuator.{key} must be a number, got {raw[key]!r}")
-    return Actuator(
-        rotor_inertia_kg_m2=float(raw.get("rotor_inertia_kg_m2", 0.0)),
-        gear_ratio=float(raw.get("gear_ratio", 1.0)),
-    )
+        values[key] = number
+    return Actuator(**values)
 
 
 def _assembly(raw: Any) -> Assembly:
@@ -104,10 +127,11 @@ def _assembly(raw: Any) -> Assembly:
     if not isinstance(pose, dict):
         raise SpecError("'assembly.reference_pose' must map joint names to angles [rad]")
     items = []
-    for joint, value in pose.items():
-        if isinstance(value, bool) or not isinstance(value, int | float):
+    for joint, raw_value in pose.items():
+        value = _number(raw_value)
+        if value is None:
             raise SpecError(
-                f"assembly.reference_pose[{joint!r}] must be a number [rad or m], got {value!r}"
+                f"assembly.reference_pose[{joint!r}] must be a number [rad or m], got {raw_value!r}"
             )
         if not math.isfinite(value):
             raise SpecError(f"assembly.reference_pose[{joint!r}] must be finite, got {value!r}")
@@ -213,10 +237,13 @@ class ClosureSpec:
             lines.append(f"human_joints: [{', '.join(self.human_joints)}]")
         if self.actuator is not None:
             lines.append(
-                f"actuator: {{rotor_inertia_kg_m2: {self.actuator.rotor_inertia_kg_m2!r}, "
-                f"gear_ratio: {self.actuator.gear_ratio!r}}}"
+                f"actuator: {{rotor_inertia_kg_m2: "
+                f"{_yaml_float(self.actuator.rotor_inertia_kg_m2)}, "
+                f"gear_ratio: {_yaml_float(self.actuator.gear_ratio)}}}"
             )
         if self.assembly is not None:
-            pose = ", ".join(f"{joint}: {value!r}" for joint, value in self.assembly.reference_pose)
+            pose = ", ".join(
+                f"{joint}: {_yaml_float(value)}" for joint, value in self.assembly.reference_pose
+            )
             lines.append(f"assembly: {{reference_pose: {{{pose}}}}}")
         return "\n".join(lines) + "\n"

@@ -345,9 +345,7 @@ class TabulatedDynamics:
         joint_torques = self.human_joint_torques(theta, theta_dot)
         loads += [joint_torques[..., i] for i in range(n_h)]
         if self._dissipative_joints:
-            dissipation = self.dynamics.joint_dissipation(
-                self.motion_direction(theta), theta_dot
-            )
+            dissipation = self.dynamics.joint_dissipation(self.motion_direction(theta), theta_dot)
             loads += [dissipation[..., j] for j in self._dissipative_joints]
         if self.dynamics.has_contact:
             force = self.fingertip_force(theta, theta_dot)
