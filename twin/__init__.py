@@ -22,13 +22,15 @@ from .passive import (
 )
 from .profiles import ProfileSequence, RampHoldRelease, TorqueProfile
 from .simulate import MAX_STEPS, Trajectory, simulate
-from .spec import ClosureSpec, Loop
+from .spec import Actuator, Assembly, ClosureSpec, Loop
 from .tabulated import OutOfTable, TabulatedDynamics
 
 __all__ = [
     "CLOSURE_TOLERANCE",
     "HEALTHY_INDEX",
     "MAX_STEPS",
+    "Actuator",
+    "Assembly",
     "ClosureFailed",
     "ClosureSpec",
     "ContactModel",
