@@ -317,3 +317,17 @@ def test_five_turns_direct_and_tabulated_agree_and_stay_in_the_range():
     assert np.abs(direct.crank_angle - tabulated.crank_angle).max() <= 1e-6 * scale
     velocity = np.abs(direct.crank_velocity).max()
     assert np.abs(direct.crank_velocity - tabulated.crank_velocity).max() <= 1e-5 * velocity
+
+
+def test_direct_and_tabulated_runs_stop_inside_the_reported_range(nominal_mechanism):
+    dyn = ReducedDynamics(nominal_mechanism)
+    low, high = nominal_mechanism.reachable_range()
+
+    def push(time: float) -> float:
+        return 0.3  # N·m into flexion, beyond the end stop
+
+    for model in (dyn, dyn.tabulate()):
+        run = simulate(model, push, 1.0, dt=1e-3, theta0=1.0)
+        assert run.termination is not None and "flexion end stop" in run.termination
+        assert low - 1e-9 <= run.crank_angle.min() and run.crank_angle.max() <= high + 1e-9
+        assert run.crank_angle.max() > high - 0.05  # it did reach the stop

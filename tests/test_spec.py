@@ -67,3 +67,39 @@ def test_missing_spec_file_is_a_spec_error(tmp_path):
     urdf.write_text(URDF)
     with pytest.raises(SpecError, match=r"lonely\.closure\.yaml"):
         Mechanism.from_urdf(urdf)
+
+
+def test_actuator_and_assembly_round_trip():
+    text = (
+        SPEC
+        + "actuator: {rotor_inertia_kg_m2: 5.0e-08, gear_ratio: 64.0}\n"
+        + "assembly: {reference_pose: {mcp: 0.1, crank: 0.2}}\n"
+    )
+    spec = ClosureSpec.from_yaml(text)
+    assert spec.actuator.reflected_inertia == pytest.approx(64.0**2 * 5e-8, rel=1e-15)
+    assert spec.assembly.pose == {"mcp": 0.1, "crank": 0.2}
+    assert ClosureSpec.from_yaml(spec.to_yaml()) == spec
+
+
+@pytest.mark.parametrize(
+    "extra, fragment",
+    [
+        ("assembly: [1, 2]", "'assembly' must be a mapping"),
+        ("assembly: {reference: {mcp: 0.1}}", "unknown assembly keys \\['reference'\\]"),
+        ("assembly: {reference_pose: {mcp: bent}}", "reference_pose\\['mcp'\\] must be a number"),
+        ("assembly: {reference_pose: {mcp: .nan}}", "reference_pose\\['mcp'\\] must be finite"),
+        ("actuator: 3", "'actuator' must be a mapping"),
+        ("actuator: {rotor_inertia_kg_m2: -1.0}", "rotor_inertia_kg_m2 must be a finite number"),
+    ],
+)
+def test_bad_actuator_or_assembly_names_the_key(extra, fragment):
+    with pytest.raises(SpecError, match=fragment):
+        ClosureSpec.from_yaml(SPEC + extra + "\n")
+
+
+def test_a_reference_pose_naming_an_unknown_joint_lists_the_joints():
+    spec = SPEC + "assembly: {reference_pose: {thumb: 0.3}}\n"
+    with pytest.raises(JointNotFound, match="'thumb' not in model"):
+        Mechanism.from_strings(URDF, spec)
+    with pytest.raises(JointNotFound, match="'ring' not in model"):
+        Mechanism.from_strings(URDF, SPEC, reference={"ring": 0.1})
