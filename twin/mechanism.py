@@ -401,8 +401,9 @@ class Mechanism:
         best_q, best_residual = guess, self.closure_residual(guess)
         reasons: set[str] = set()
         checked_mobility = False
+        anchor = guess  # becomes the guess's own closed pose if only its conditioning fails
         for theta in self._assembly_angles(theta_ref):
-            starts = [guess] + [self._random_start(guess, rng) for _ in range(_ASSEMBLY_STARTS)]
+            starts = [anchor] + [self._random_start(guess, rng) for _ in range(_ASSEMBLY_STARTS)]
             accepted = []
             for start in starts:
                 q, residual, jac = self._gauss_newton(theta, start, CLOSURE_TOLERANCE, 60)
@@ -420,10 +421,12 @@ class Mechanism:
                 condition = np.linalg.cond(jac[:, self.dependent_indices])
                 if not condition <= MAX_CONDITION:
                     reasons.add(f"near a singular configuration (cond(A_red) = {condition:.3g})")
+                    if start is anchor:
+                        anchor = q  # keep the guess's branch: step the crank off the dead point
                     continue
                 accepted.append(q)
-                if start is guess:
-                    return q  # the guess closes on its own: keep its branch exactly
+                if start is anchor:
+                    return q  # the guess (or its branch) closes on its own: keep that branch
             if accepted:
                 distances = [np.abs(pin.difference(self.model, guess, q)).max() for q in accepted]
                 return accepted[int(np.argmin(distances))]
