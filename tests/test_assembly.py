@@ -331,3 +331,13 @@ def test_direct_and_tabulated_runs_stop_inside_the_reported_range(nominal_mechan
         assert run.termination is not None and "flexion end stop" in run.termination
         assert low - 1e-9 <= run.crank_angle.min() and run.crank_angle.max() <= high + 1e-9
         assert run.crank_angle.max() > high - 0.05  # it did reach the stop
+
+
+def test_a_guess_many_turns_away_closes_on_the_same_branch():
+    mech = load("onshape_limits")  # unbounded revolute crank: θ is the joint value itself
+    guess = mech.close(0.2)
+    far = mech.close(0.2 + 2.0 * math.pi * 7 + 0.3, guess)
+    assert mech.closure_residual(far) <= 1e-10
+    assert mech.crank_angle(far) == pytest.approx(0.5 + 2.0 * math.pi * 7, abs=1e-12)
+    near = mech.close(0.5)
+    assert np.abs(np.asarray(far) - mech.wind(near, 7)).max() < 1e-9

@@ -719,6 +719,12 @@ class Mechanism:
         """
         start = self.crank_angle(q_guess, near=theta)
         span = theta - start
+        if self.period is not None and abs(span) > math.pi:
+            # on a periodic branch the guess's pose whole turns later is the same pose
+            turns = round(span / self.period)
+            q_guess = self.wind(q_guess, turns)
+            start = self.crank_angle(q_guess, near=theta)
+            span = theta - start
         steps = max(1, math.ceil(abs(span) / _SWEEP_STEP - 1e-9))
         q = q_guess
         residual = math.inf
