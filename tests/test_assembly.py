@@ -341,3 +341,10 @@ def test_a_guess_many_turns_away_closes_on_the_same_branch():
     assert mech.crank_angle(far) == pytest.approx(0.5 + 2.0 * math.pi * 7, abs=1e-12)
     near = mech.close(0.5)
     assert np.abs(np.asarray(far) - mech.wind(near, 7)).max() < 1e-9
+
+
+def test_a_model_built_without_its_urdf_text_reads_zero_limits_as_unbounded():
+    model = pin.buildModelFromXML(text("onshape_limits"))  # urdfdom: [0, 0]
+    spec = Mechanism.from_urdf(TEST_URDF / "onshape_limits.urdf").spec
+    mech = Mechanism(model, spec)
+    assert mech.reachable_range() == (-np.inf, np.inf)

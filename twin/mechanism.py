@@ -122,6 +122,15 @@ class Mechanism:
                 if unbounded and fact.kind in ("revolute", "prismatic"):
                     model.lowerPositionLimit[joint.idx_q] = -np.inf
                     model.upperPositionLimit[joint.idx_q] = np.inf
+        else:  # a model built elsewhere: urdfdom's [0, 0] for absent lower/upper
+            for joint in model.joints[1:]:
+                if joint.nq == 1 and (
+                    model.lowerPositionLimit[joint.idx_q]
+                    == model.upperPositionLimit[joint.idx_q]
+                    == 0.0
+                ):
+                    model.lowerPositionLimit[joint.idx_q] = -np.inf
+                    model.upperPositionLimit[joint.idx_q] = np.inf
         self.model = model
         self.data = model.createData()
         self.spec = spec
