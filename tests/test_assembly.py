@@ -348,3 +348,15 @@ def test_a_model_built_without_its_urdf_text_reads_zero_limits_as_unbounded():
     spec = Mechanism.from_urdf(TEST_URDF / "onshape_limits.urdf").spec
     mech = Mechanism(model, spec)
     assert mech.reachable_range() == (-np.inf, np.inf)
+
+
+def test_a_run_may_start_turns_away_on_a_fully_rotating_crank():
+    mech = load("continuous_crank")
+    dyn = ReducedDynamics(mech, gravity=(0.0, 0.0, -9.81))
+    start = 4.0 * math.pi + 0.3
+    shifted = simulate(dyn, lambda t: 1e-4, 0.05, dt=1e-3, theta0=start, theta_dot0=-20.0)
+    dyn.reset()
+    base = simulate(dyn, lambda t: 1e-4, 0.05, dt=1e-3, theta0=0.3, theta_dot0=-20.0)
+    assert shifted.termination is None
+    np.testing.assert_allclose(shifted.crank_angle - 4.0 * math.pi, base.crank_angle, atol=1e-9)
+    np.testing.assert_allclose(shifted.crank_velocity, base.crank_velocity, atol=1e-7)
