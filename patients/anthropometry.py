@@ -8,14 +8,35 @@ length overrides its prediction.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from patients.literature import BUCHHOLZ_RATIOS, Finger
 
-if TYPE_CHECKING:
-    from patients.model import PatientData
+__all__ = ["HandMeasurements", "phalanx_lengths_mm", "predicted_phalanx_lengths_mm"]
 
-__all__ = ["phalanx_lengths_mm", "predicted_phalanx_lengths_mm"]
+
+class _MeasuredLengths(Protocol):
+    @property
+    def proximal_mm(self) -> float | None: ...
+    @property
+    def middle_mm(self) -> float | None: ...
+    @property
+    def distal_mm(self) -> float | None: ...
+
+
+class HandMeasurements(Protocol):
+    """What :func:`phalanx_lengths_mm` reads from a profile (``patients.model.PatientData``).
+
+    A structural type, so this module depends on the literature only and
+    ``patients.model`` can use the predictions without an import cycle.
+    """
+
+    @property
+    def hand_length_mm(self) -> float: ...
+    @property
+    def finger(self) -> Finger: ...
+    @property
+    def phalanx_lengths(self) -> _MeasuredLengths: ...
 
 
 def predicted_phalanx_lengths_mm(
@@ -34,11 +55,11 @@ def predicted_phalanx_lengths_mm(
     return (r1 * hand_length_mm, r2 * hand_length_mm, r3 * hand_length_mm)
 
 
-def phalanx_lengths_mm(data: PatientData) -> tuple[float, float, float]:
+def phalanx_lengths_mm(data: HandMeasurements) -> tuple[float, float, float]:
     """Phalanx lengths used for the device fit, mm: measured where given, else predicted.
 
     Args:
-        data: The patient profile.
+        data: The patient profile (a ``patients.model.PatientData``).
 
     Returns:
         ``(L1, L2, L3)`` in mm.
@@ -49,6 +70,5 @@ def phalanx_lengths_mm(data: PatientData) -> tuple[float, float, float]:
         data.phalanx_lengths.middle_mm,
         data.phalanx_lengths.distal_mm,
     )
-    return tuple(  # type: ignore[return-value]
-        p if m is None else m for m, p in zip(measured, predicted, strict=True)
-    )
+    l1, l2, l3 = (p if m is None else m for m, p in zip(measured, predicted, strict=True))
+    return (l1, l2, l3)

@@ -36,6 +36,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from patients.anthropometry import predicted_phalanx_lengths_mm
 from patients.literature import (
     AAOS_ROM_DEG,
     DEFAULT_DAMPING_NMS_PER_RAD,
@@ -293,8 +294,6 @@ class PatientData(_Strict):
 
     def plausibility_warnings(self) -> list[str]:
         """Plausibility warnings (accepted, but worth a second look), as sentences."""
-        from patients.anthropometry import predicted_phalanx_lengths_mm
-
         out: list[str] = []
         lo, hi = HAND_LENGTH_TYPICAL_MM
         if not lo <= self.hand_length_mm <= hi:

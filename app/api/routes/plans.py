@@ -26,8 +26,9 @@ from app.models import (
     Simulation,
     utcnow,
 )
+from app.plans_common import plan_duration_s
 
-__all__ = ["get_plan_or_404", "plan_duration_s", "plan_public", "router"]
+__all__ = ["get_plan_or_404", "plan_public", "router"]
 
 router = APIRouter(prefix="/plans", tags=["plans"])
 
@@ -36,15 +37,6 @@ _RESP: dict[int | str, dict[str, Any]] = {
     401: {"description": "Not signed in"},
     404: {"description": "No such plan"},
 }
-
-
-def plan_duration_s(segments: list[dict[str, Any]] | list[Segment], repetitions: int) -> float:
-    """Total plan duration, s (repetitions × Σ segment durations)."""
-    total = 0.0
-    for seg in segments:
-        s = seg if isinstance(seg, Segment) else Segment.model_validate(seg)
-        total += s.duration_s
-    return total * repetitions
 
 
 def _check_duration(segments: list[Segment], repetitions: int) -> None:

@@ -14,7 +14,6 @@ from sqlmodel import Session, func, select
 
 from app import audit
 from app.api.deps import CurrentUser, SessionDep
-from app.api.routes.plans import plan_duration_s
 from app.core.writes import begin_write
 from app.models import (
     LIMITS,
@@ -27,6 +26,7 @@ from app.models import (
     User,
 )
 from app.planning import TwinInputError
+from app.plans_common import plan_duration_s
 from app.report import csv_text, report_png
 from patients import store
 from twin import TwinError
