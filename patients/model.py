@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import re
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeAlias
 
 from pydantic import (
     AfterValidator,
@@ -104,22 +104,40 @@ def _check_code(value: str) -> str:
 
 
 ClinicCode = Annotated[str, AfterValidator(_check_code)]
-HandLengthMM = _bounded(*HAND_LENGTH_PLAUSIBLE_MM, "mm")
-ProximalMM = _bounded(15.0, 80.0, "mm")
-MiddleMM = _bounded(8.0, 50.0, "mm")
-DistalMM = _bounded(8.0, 40.0, "mm")
-RomMinDeg = _bounded(-60.0, 90.0, "deg")
-RomMaxDeg = _bounded(0.0, 130.0, "deg")
-AmplitudeNmm = _bounded(0.0, 500.0, "N·mm")
-StiffnessNmm = _bounded(0.001, 500.0, "N·mm")
-RatePerDeg = _bounded(0.001, 0.5, "1/deg")
-OffsetDeg = _bounded(-90.0, 180.0, "deg")
-DampingNmsPerRad = _bounded(0.0, 0.05, "N·m·s/rad")
-FingertipForceN = _bounded(0.5, 40.0, "N")
-CuffForceN = _bounded(0.5, 50.0, "N")
-CrankSpeedDegS = _bounded(5.0, 360.0, "deg/s")
-CuffOffsetMM = _bounded(-10.0, 10.0, "mm")
-CrankOffsetDeg = _bounded(-20.0, 20.0, "deg")
+if TYPE_CHECKING:  # the type checker sees the float behind each bounded alias
+    HandLengthMM: TypeAlias = float
+    ProximalMM: TypeAlias = float
+    MiddleMM: TypeAlias = float
+    DistalMM: TypeAlias = float
+    RomMinDeg: TypeAlias = float
+    RomMaxDeg: TypeAlias = float
+    AmplitudeNmm: TypeAlias = float
+    StiffnessNmm: TypeAlias = float
+    RatePerDeg: TypeAlias = float
+    OffsetDeg: TypeAlias = float
+    DampingNmsPerRad: TypeAlias = float
+    FingertipForceN: TypeAlias = float
+    CuffForceN: TypeAlias = float
+    CrankSpeedDegS: TypeAlias = float
+    CuffOffsetMM: TypeAlias = float
+    CrankOffsetDeg: TypeAlias = float
+else:  # pydantic sees the bounds (value and range named in the error)
+    HandLengthMM = _bounded(*HAND_LENGTH_PLAUSIBLE_MM, "mm")
+    ProximalMM = _bounded(15.0, 80.0, "mm")
+    MiddleMM = _bounded(8.0, 50.0, "mm")
+    DistalMM = _bounded(8.0, 40.0, "mm")
+    RomMinDeg = _bounded(-60.0, 90.0, "deg")
+    RomMaxDeg = _bounded(0.0, 130.0, "deg")
+    AmplitudeNmm = _bounded(0.0, 500.0, "N·mm")
+    StiffnessNmm = _bounded(0.001, 500.0, "N·mm")
+    RatePerDeg = _bounded(0.001, 0.5, "1/deg")
+    OffsetDeg = _bounded(-90.0, 180.0, "deg")
+    DampingNmsPerRad = _bounded(0.0, 0.05, "N·m·s/rad")
+    FingertipForceN = _bounded(0.5, 40.0, "N")
+    CuffForceN = _bounded(0.5, 50.0, "N")
+    CrankSpeedDegS = _bounded(5.0, 360.0, "deg/s")
+    CuffOffsetMM = _bounded(-10.0, 10.0, "mm")
+    CrankOffsetDeg = _bounded(-20.0, 20.0, "deg")
 
 
 class _Strict(BaseModel):

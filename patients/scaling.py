@@ -181,7 +181,7 @@ def passive_torques(
             raise DeviceFitError(
                 f"the mechanism's human joint {joint!r} is not one of {list(JOINTS)}"
             )
-        fit = resolved[joint].fit  # type: ignore[index]
+        fit = resolved[joint].fit
         if isinstance(fit, DoubleExponentialFit):
             out.append(
                 DoubleExponentialPassive.from_published(
@@ -279,12 +279,12 @@ def reach_report(mechanism: Mechanism, data: PatientData) -> ReachReport:
             f"The exoskeleton cannot be fitted to this finger ({_lengths_text(lengths)}): "
             f"the linkage does not assemble in the straight-finger pose ({error})."
         ) from error
-    joints = [j for j in mechanism.human_joints if j in JOINTS]
+    joints: list[str] = [j for j in mechanism.human_joints if j in JOINTS]
     angles = np.degrees(
         np.array([[mechanism.joint_angle(q, j) for j in joints] for q in configurations])
     )
     crank_deg = (math.degrees(lo), math.degrees(hi))
-    ranges = {
+    ranges: dict[str, tuple[float, float]] = {
         j: (float(angles[:, i].min()), float(angles[:, i].max())) for i, j in enumerate(joints)
     }
     ends = (
@@ -298,7 +298,9 @@ def reach_report(mechanism: Mechanism, data: PatientData) -> ReachReport:
             f"{_deg(crank_deg[1])}, moving {_ranges_text(ranges)}. Check the measured "
             "lengths or choose another device size."
         )
-    rom = {j: r for j, r in data.rom.resolved_deg().items() if j in joints}
+    rom: dict[str, tuple[float, float]] = {
+        j: r for j, r in data.rom.resolved_deg().items() if j in joints
+    }
     inside = np.ones(len(thetas), dtype=bool)
     for i, j in enumerate(joints):
         inside &= (angles[:, i] >= rom[j][0] - _ROM_SLACK_DEG) & (
@@ -363,7 +365,7 @@ def _build(data: PatientData, key: tuple[str, int] | None) -> FittedFinger:
             f"({_lengths_text(phalanx_lengths_mm(data))}): {error}"
         ) from error
     reach = reach_report(mechanism, data)
-    sources = {j: r.source for j, r in resolve_passive(data).items()}
+    sources: dict[str, str] = {j: r.source for j, r in resolve_passive(data).items()}
     return FittedFinger(
         key=key,
         phalanx_lengths_mm=phalanx_lengths_mm(data),

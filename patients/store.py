@@ -23,7 +23,7 @@ import uuid
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, cast
 
 import sqlalchemy as sa
 from pydantic import ValidationError
@@ -102,7 +102,7 @@ def _reading(bind: Bind) -> Iterator[Session]:
 def _writing(bind: Bind) -> Iterator[Session]:
     """One write transaction (``BEGIN IMMEDIATE`` on SQLite), committed on success."""
     own = not isinstance(bind, Session)
-    session = Session(bind) if own else bind
+    session = bind if isinstance(bind, Session) else Session(bind)
     try:
         if not own:
             if session.new or session.dirty or session.deleted:
@@ -126,7 +126,7 @@ def _is_code_violation(exc: IntegrityError) -> bool:
     return "uq_patient_code" in text or "patient.code" in text
 
 
-def _to_public(patient_id: str, row: Mapping[str, Any]) -> PatientPublic:
+def _to_public(patient_id: str, row: Mapping[Any, Any]) -> PatientPublic:
     data = PatientData.model_validate(row["data"])
     return PatientPublic(
         **dict(data),
@@ -355,10 +355,13 @@ def update_patient(
                     raise PatientNotFound(patient_id)
                 raise VersionConflict(patient_id, expected_version, current)
             data = changes.apply_to(PatientData.model_validate(base))
-            moved = session.execute(
-                sa.update(_P)
-                .where(_P.c.id == patient_id, _P.c.current_version == expected_version)
-                .values(current_version=new_version, code=data.code, updated_at=now)
+            moved = cast(
+                "sa.CursorResult[Any]",
+                session.execute(
+                    sa.update(_P)
+                    .where(_P.c.id == patient_id, _P.c.current_version == expected_version)
+                    .values(current_version=new_version, code=data.code, updated_at=now)
+                ),
             )
             if moved.rowcount != 1:
                 raise VersionConflict(

@@ -34,7 +34,7 @@ _JSON = sa.JSON().with_variant(JSONB(), "postgresql")
 class PatientRow(SQLModel, table=True):
     """One patient: identity and the pointer to the latest version."""
 
-    __tablename__: ClassVar[str] = "patient"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "patient"
     __table_args__: ClassVar[tuple[Any, ...]] = (
         sa.UniqueConstraint("code", name="uq_patient_code"),
         sa.CheckConstraint("current_version >= 1", name="ck_patient_current_version"),
@@ -50,7 +50,7 @@ class PatientRow(SQLModel, table=True):
 class PatientVersionRow(SQLModel, table=True):
     """One saved version of a patient's profile (immutable once written)."""
 
-    __tablename__: ClassVar[str] = "patient_version"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "patient_version"
     __table_args__: ClassVar[tuple[Any, ...]] = (
         sa.CheckConstraint("version >= 1", name="ck_patient_version_version"),
     )

@@ -1,0 +1,24 @@
+"""mypy is clean on patients/ with the configuration in pyproject.toml ([tool.mypy])."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_mypy_is_clean_on_patients() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "mypy", "patients/"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Success: no issues found" in result.stdout, result.stdout
