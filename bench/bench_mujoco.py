@@ -359,38 +359,49 @@ def main() -> None:
         MujocoSetting("RK4, stiffest, 0.05 ms", 5e-5, "RK4", tight=True),
     ]
     ours_dts = [2e-2, 1e-2, 5e-3, 2e-3, 1e-3, 5e-4, 1e-4]
-    mj_rows = []
-    for setting in settings:
-        m = setting.model(xml)
-        n = round(DURATION / setting.dt)
-        walls, run = [], None
-        for _ in range(max(1, repeats // 2)):
-            run = run_mujoco(m, n)
-            walls.append(run.wall)
-        grid = np.arange(1, n + 1) * setting.dt
-        error = theta_error(grid, run.theta, reference)
-        mj_rows.append((setting.label, error, statistics.median(walls) / DURATION, run.gap.max()))
-    our_rows = []
-    for mode, model in (("direct", dyn), ("tabulated", table)):
-        for step in ours_dts:
-            walls, trajectory = [], None
-            for _ in range(max(1, repeats // 2)):
-                trajectory, wall = run_ours(model, step)
-                walls.append(wall)
+    # every configuration once per repetition, repetitions interleaved
+    jobs: list[tuple[str, object]] = [("mujoco", setting) for setting in settings]
+    jobs += [(mode, step) for mode in ("direct", "tabulated") for step in ours_dts]
+    models = {setting: setting.model(xml) for setting in settings}
+    walls: dict[tuple[str, object], list[float]] = {job: [] for job in jobs}
+    last: dict[tuple[str, object], object] = {}
+    for _ in range(max(2, repeats // 2)):
+        for job in jobs:
+            kind, what = job
+            if kind == "mujoco":
+                run = run_mujoco(models[what], round(DURATION / what.dt))
+                walls[job].append(run.wall)
+                last[job] = run
+            else:
+                trajectory, wall = run_ours(dyn if kind == "direct" else table, what)
+                walls[job].append(wall)
+                last[job] = trajectory
+    mj_rows, our_rows = [], []
+    for job in jobs:
+        kind, what = job
+        cost = statistics.median(walls[job]) / DURATION
+        if kind == "mujoco":
+            run = last[job]
+            grid = np.arange(1, len(run.theta) + 1) * what.dt
+            error = theta_error(grid, run.theta, reference)
+            mj_rows.append((what.label, error, cost, float(run.gap.max())))
+        else:
+            trajectory = last[job]
             error = theta_error(trajectory.time[1:], trajectory.crank_angle[1:], reference)
-            our_rows.append(
-                (
-                    f"ours, {mode}, {step * 1e3:g} ms",
-                    error,
-                    statistics.median(walls) / DURATION,
-                    float(trajectory.closure_residual.max()),
-                )
-            )
+            label = f"ours, {kind}, {what * 1e3:g} ms"
+            our_rows.append((label, error, cost, float(trajectory.closure_residual.max())))
+    # physics agreement at the step the service uses: MuJoCo stiffest vs ours, both at 1 ms
+    stiffest_1ms = next(s for s in settings if s.tight and s.dt == 1e-3)
+    mj_1ms = last[("mujoco", stiffest_1ms)]
+    ours_1ms = last[("direct", 1e-3)]
+    agreement = float(np.max(np.abs(mj_1ms.theta - ours_1ms.crank_angle[1:])))
     print(
         "## θ accuracy and cost per simulated second\n\n"
         f"Reference: ours, direct, Δt = {REFERENCE_DT * 1e3:g} ms ({_ms(reference_wall)}); "
         f"MuJoCo RK4 at its stiffest settings at the same Δt differs from it by "
-        f"max |Δθ| = {cross:.1e} rad (largest gap {mj_ref.gap.max():.1e} m).\n"
+        f"max |Δθ| = {cross:.1e} rad (largest gap {mj_ref.gap.max():.1e} m); at Δt = 1 ms, "
+        f"MuJoCo stiffest vs ours direct: max |Δθ| = {agreement:.1e} rad. Costs: median of "
+        f"{max(2, repeats // 2)} interleaved runs.\n"
     )
     print("| setting | max \\|θ − θ_ref\\| | cost per simulated s | largest loop gap |")
     print("|---|---:|---:|---:|")
