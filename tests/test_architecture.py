@@ -10,6 +10,7 @@ and app/ are held to the stricter rule that counts them too. The same contracts 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import subprocess
 import sys
 import textwrap
@@ -20,6 +21,15 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("twin", "patients", "app")
+
+
+def test_the_graph_is_of_this_checkout() -> None:
+    for package in PACKAGES:
+        spec = importlib.util.find_spec(package)
+        assert spec is not None and spec.origin is not None, package
+        assert Path(spec.origin).resolve().is_relative_to(REPO), (
+            f"{package} imports from {spec.origin}, not from {REPO}: run with PYTHONPATH={REPO}"
+        )
 
 
 @functools.cache
