@@ -312,13 +312,18 @@ def main() -> None:
     steps = round(DURATION / dt)
     default = MujocoSetting("MuJoCo defaults (Euler)", dt)
     m_default = default.model(xml)
-    samples: dict[str, list[float]] = {k: [] for k in ("rollout", "loop", "direct", "tab")}
+    m_rk4 = MujocoSetting("MuJoCo RK4", dt, "RK4").model(xml)
+    keys = ("rollout", "loop", "rk4", "direct", "tab")
+    samples: dict[str, list[float]] = {k: [] for k in keys}
     gaps: dict[str, float] = {}
     for _ in range(repeats):
         run = run_mujoco(m_default, steps)
         samples["rollout"].append(run.wall / steps)
         gaps["rollout"] = float(run.gap.max())
         samples["loop"].append(run_mujoco(m_default, steps, python_loop=True).wall / steps)
+        run = run_mujoco(m_rk4, steps)
+        samples["rk4"].append(run.wall / steps)
+        gaps["rk4"] = float(run.gap.max())
         trajectory, wall = run_ours(dyn, dt)
         samples["direct"].append(wall / steps)
         gaps["direct"] = float(trajectory.closure_residual.max())
@@ -338,6 +343,7 @@ def main() -> None:
     rows = [
         ("MuJoCo `mj_step`, defaults, `mujoco.rollout` (C loop)", "rollout"),
         ("MuJoCo `mj_step`, defaults, Python loop", "loop"),
+        ("MuJoCo `mj_step`, RK4 (4 stages like ours), rollout", "rk4"),
         ('ours, `simulate(..., mode="direct")`', "direct"),
         ("ours, tabulated (table built once: " + _ms(table_build) + ")", "tab"),
     ]
@@ -362,14 +368,14 @@ def main() -> None:
         MujocoSetting("RK4, stiffest, 0.1 ms", 1e-4, "RK4", tight=True),
         MujocoSetting("RK4, stiffest, 0.05 ms", 5e-5, "RK4", tight=True),
     ]
-    ours_dts = [2e-2, 1e-2, 5e-3, 2e-3, 1e-3, 5e-4, 1e-4]
+    ours_dts = [2e-2, 1e-2, 5e-3, 4e-3, 2.5e-3, 2e-3, 1e-3, 5e-4, 1e-4]
     # every configuration once per repetition, repetitions interleaved
     jobs: list[tuple[str, object]] = [("mujoco", setting) for setting in settings]
     jobs += [(mode, step) for mode in ("direct", "tabulated") for step in ours_dts]
     models = {setting: setting.model(xml) for setting in settings}
     walls: dict[tuple[str, object], list[float]] = {job: [] for job in jobs}
     last: dict[tuple[str, object], object] = {}
-    for _ in range(max(2, repeats // 2)):
+    for _ in range(max(3, repeats // 2)):
         for job in jobs:
             kind, what = job
             if kind == "mujoco":
@@ -405,7 +411,7 @@ def main() -> None:
         f"MuJoCo RK4 at its stiffest settings at the same Δt differs from it by "
         f"max |Δθ| = {cross:.1e} rad (largest gap {mj_ref.gap.max():.1e} m); at Δt = 1 ms, "
         f"MuJoCo stiffest vs ours direct: max |Δθ| = {agreement:.1e} rad. Costs: median of "
-        f"{max(2, repeats // 2)} interleaved runs.\n"
+        f"{max(3, repeats // 2)} interleaved runs.\n"
     )
     print("| setting | max \\|θ − θ_ref\\| | cost per simulated s | largest loop gap |")
     print("|---|---:|---:|---:|")
