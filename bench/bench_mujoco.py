@@ -256,6 +256,40 @@ def _gap(m: mujoco.MjModel, d: mujoco.MjData) -> float:
     return worst
 
 
+def tree_dynamics_difference(m: mujoco.MjModel, model: pin.Model, seed: int = 0) -> float:
+    """Largest |M_mj − M_pin| and |bias_mj − bias_pin| relative to their size, at random (q, v).
+
+    Checks the generated MJCF against the Pinocchio model it came from: mass matrix (CRBA)
+    and bias forces (Coriolis, centrifugal and gravity; MuJoCo keeps joint damping out of
+    them) of the open tree.
+    """
+    rng = np.random.default_rng(seed)
+    d = mujoco.MjData(m)
+    pd = model.createData()
+    worst = 0.0
+    for _ in range(5):
+        q = rng.uniform(-1.0, 1.0, model.nq)
+        v = rng.uniform(-5.0, 5.0, model.nv)
+        d.qpos[:], d.qvel[:] = q, v
+        mujoco.mj_forward(m, d)
+        mass = np.empty((m.nv, m.nv))
+        for k in range(m.nv):
+            unit = np.zeros(m.nv)
+            unit[k] = 1.0
+            column = np.zeros(m.nv)
+            mujoco.mj_mulM(m, d, column, unit)
+            mass[:, k] = column
+        reference = pin.crba(model, pd, q)
+        reference = np.triu(reference) + np.triu(reference, 1).T
+        bias = pin.rnea(model, pd, q, v, np.zeros(model.nv))
+        worst = max(
+            worst,
+            float(np.abs(mass - reference).max() / np.abs(reference).max()),
+            float(np.abs(d.qfrc_bias - bias).max() / np.abs(bias).max()),
+        )
+    return worst
+
+
 # ---------------------------------------------------------------------------- ours
 
 
@@ -336,6 +370,13 @@ def main() -> None:
         f"# exotwin vs MuJoCo {mujoco.__version__}: {platform.machine()}, "
         f"{os.cpu_count()} cores, Python {platform.python_version()}, "
         f"Pinocchio {pin.__version__}, load average {load_start:.1f} at start\n"
+    )
+    gravity_model = pin.Model(dyn.mechanism.model)
+    gravity_model.gravity.linear = np.array(GRAVITY)
+    difference = tree_dynamics_difference(m_default, gravity_model)
+    print(
+        "MJCF check: mass matrix and bias forces of the open tree equal Pinocchio's to "
+        f"{difference:.1e} (relative, 5 random states).\n"
     )
     print(f"## Per step at Δt = 1 ms ({steps} steps, median of {repeats} interleaved runs)\n")
     print("| pipeline | per step | vs `mj_step` (rollout) | largest loop gap over the run |")
