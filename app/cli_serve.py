@@ -117,8 +117,8 @@ def _users_add(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
     from sqlmodel import Session
 
-    from app.api.routes.users import create_user
     from app.core.db import make_engine, run_migrations
+    from app.core.users import create_user
     from app.models import UserCreate
 
     settings = _settings(args)

@@ -19,8 +19,8 @@ import uvicorn
 from fastapi.testclient import TestClient
 from sqlmodel import Session
 
-from app.api.routes.users import create_user
 from app.core.config import Settings
+from app.core.users import create_user
 from app.main import create_app
 from app.models import UserCreate
 

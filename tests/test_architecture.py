@@ -135,6 +135,20 @@ def test_route_modules_import_no_other_route_module() -> None:
     assert not offenders, "move shared helpers out of app/api/routes/: " + ", ".join(offenders)
 
 
+def test_only_the_app_factory_imports_the_http_layer() -> None:
+    graph = _graph(exclude_type_checking_imports=False)
+    http = _modules_of(graph, "app.api")
+    importers = sorted(
+        module
+        for module in set(graph.modules) - http
+        if graph.find_modules_directly_imported_by(module) & http
+    )
+    assert importers == ["app.main"], (
+        "only app.main mounts the routes; services, the CLI and the live mirror use "
+        f"app.core / app.planning / app.plans_common instead: {importers}"
+    )
+
+
 def _write_package(root: Path, files: dict[str, str]) -> None:
     for name, text in files.items():
         path = root / name

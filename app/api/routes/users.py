@@ -3,32 +3,17 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, status
-from sqlmodel import Session, func, select
+from sqlmodel import func, select
 
 from app.api.deps import CurrentSuperuser, CurrentUser, SessionDep
 from app.core.security import hash_password
+from app.core.users import create_user
 from app.core.writes import begin_write
 from app.models import User, UserCreate, UserPublic, UsersPublic, UserUpdate
 
-__all__ = ["create_user", "router"]
+__all__ = ["router"]
 
 router = APIRouter(prefix="/users", tags=["users"])
-
-
-def create_user(session: Session, user_in: UserCreate) -> User:
-    """Insert a user with an argon2 password hash.
-
-    Raises:
-        ValueError: when the username is taken.
-    """
-    begin_write(session)
-    if session.exec(select(User).where(User.username == user_in.username)).first():
-        raise ValueError(f"username {user_in.username!r} already exists")
-    user = User.model_validate(user_in, update={"hashed_password": hash_password(user_in.password)})
-    session.add(user)
-    session.commit()
-    session.refresh(user)
-    return user
 
 
 @router.get("/me", responses={401: {"description": "Not signed in"}})
