@@ -24,7 +24,7 @@ Prints Markdown tables:
 2. θ accuracy and cost per simulated second against a converged reference (ours, direct, at
    Δt = 0.02 ms, cross-checked with MuJoCo at its stiffest settings at Δt = 0.02 ms):
    MuJoCo from its defaults to its stiffest settings (RK4, solref time constant Δt with
-   refsafe off — more accurate here than the 2·Δt floor and than 0.5·Δt —, solimp
+   refsafe off — 4× more accurate here than the 2·Δt floor, 7× than 0.5·Δt —, solimp
    d = 0.9999 (MuJoCo's maximum), 1000 iterations, tolerance 1e-15) vs ours at several Δt;
 3. cost at equal accuracy: for each MuJoCo setting, the cheapest of ours that is at least as
    accurate, and the ratio.
@@ -184,7 +184,7 @@ class MujocoSetting:
             m.opt.tolerance = 1e-15
             m.opt.ls_tolerance = 1e-15
             # time constant Δt, below the 2·Δt floor of MuJoCo's refsafe: on this model it is
-            # 4× more accurate than 2·Δt and than 0.5·Δt at the same cost
+            # 4× more accurate than 2·Δt and 7× more than 0.5·Δt at the same cost
             m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_REFSAFE
             m.eq_solref[:] = (self.dt, 1.0)
             m.eq_solimp[:] = (0.9999, 0.9999, 0.001, 0.5, 2.0)
