@@ -29,8 +29,9 @@ Prints Markdown tables:
 3. cost at equal accuracy: for each MuJoCo setting, the cheapest of ours that is at least as
    accurate, and the ratio.
 
-Run: ``.venv/bin/python bench/bench_mujoco.py`` (about two minutes on 2 cores; MuJoCo comes
-with the ``bench`` extra: ``pip install -e '.[bench]'``). ``--quick`` runs fewer repetitions.
+Run: ``.venv/bin/python bench/bench_mujoco.py`` (about 3 min on a quiet 2-core machine;
+MuJoCo comes with the ``bench`` extra: ``pip install -e '.[bench]'``). ``--quick`` runs
+fewer repetitions.
 """
 
 from __future__ import annotations
