@@ -38,9 +38,7 @@ def test_no_file_points_outside_the_repository() -> None:
         for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
             if outside.search(line):
                 offenders.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()[:80]}")
-    assert not offenders, "files refer to material outside the repository:\n" + "\n".join(
-        offenders
-    )
+    assert not offenders, "files refer to material outside the repository:\n" + "\n".join(offenders)
 
 
 def test_docs_nav_lists_every_page() -> None:
