@@ -134,7 +134,8 @@ def _good(stamp: float, angle: float = 0.5) -> DeviceSample:
         (DeviceSample(10.002, 0.5, 0.1, 20.0), RejectReason.OUT_OF_RANGE),
         (DeviceSample(9.0, 0.5, 0.1, 0.01), RejectReason.OUT_OF_ORDER),
         (DeviceSample(10.001, 0.5, 0.1, 0.01), RejectReason.DUPLICATE_STAMP),
-        (DeviceSample(10.00101, 0.5, 0.1, 0.01), RejectReason.BURST),
+        (DeviceSample(10.0015, 0.9, 0.1, 0.01), RejectReason.SPIKE),
+        (DeviceSample(3610.0, 0.5, 0.1, 0.01), RejectReason.FUTURE_STAMP),
     ],
 )
 def test_bad_samples_are_rejected_and_never_reach_the_twin(mirror, sample, reason):
@@ -251,11 +252,13 @@ def test_latest_is_safe_to_read_while_feeding(mirror):
 
 def test_reset_and_limits():
     mech = Mechanism.from_urdf(URDF)
-    strict = Mirror(mech, ReducedDynamics(mech), MirrorConfig(max_torque=0.01, min_interval=1e-3))
+    strict = Mirror(mech, ReducedDynamics(mech), MirrorConfig(max_torque=0.01))
     assert strict.feed(DeviceSample(1.0, 0.5, 0.0, 0.02)) is None
-    assert strict.feed(DeviceSample(1.0, 0.5, 0.0, 0.005)) is not None
-    assert strict.feed(DeviceSample(1.0005, 0.5, 0.0, 0.005)) is None
-    assert strict.counters().rejected == {"out_of_range": 1, "burst": 1}
+    assert strict.feed(DeviceSample(1.0, 0.5, 0.0, 0.005), sequence=7) is not None
+    assert strict.feed(DeviceSample(1.0005, 0.5, 0.0, 0.005), sequence=7) is None
+    # clean samples microseconds apart (a device catching up) are not a burst
+    assert strict.feed(DeviceSample(1.00051, 0.5, 0.0, 0.005), sequence=8) is not None
+    assert strict.counters().rejected == {"out_of_range": 1, "duplicate_message": 1}
     strict.reset()
     assert strict.latest() is None and strict.counters().received == 0
     assert strict.feed(DeviceSample(0.5, 0.5, 0.0, 0.0)) is not None  # history forgotten
@@ -289,3 +292,120 @@ def test_two_feeders_are_serialised(mirror):
     assert set(counters.rejected) <= {"out_of_order"}
     assert accepted == sorted(accepted) and len(accepted) == counters.accepted
     assert mirror.latest().closure_residual <= 1e-9
+
+
+# --------------------------------------------------------------------- device clock faults
+def stream(t0: float, n: int, theta0: float = 0.2, speed: float = 0.5, rate: float = 1000.0):
+    """Clean samples of a crank moving at ``speed`` rad/s, stamped on the device's clock."""
+    return [DeviceSample(t0 + k / rate, theta0 + speed * k / rate, speed, 0.01) for k in range(n)]
+
+
+def logged_mirror() -> tuple[Mirror, list[str]]:
+    mech = Mechanism.from_urdf(URDF)
+    lines: list[str] = []
+    return Mirror(mech, ReducedDynamics(mech), log=lines.append), lines
+
+
+def test_one_future_stamp_is_rejected_logged_once_and_never_freezes_the_mirror():
+    mirror, lines = logged_mirror()
+    before, after = stream(100.0, 50), stream(100.05, 500, theta0=0.225)
+    for s in before:
+        assert mirror.feed(s) is not None
+    assert mirror.feed(DeviceSample(3700.0, 0.3, 0.5, 0.01)) is None  # 1 h ahead
+    accepted = [mirror.feed(s) is not None for s in after]
+    assert all(accepted)  # the very next sample is mirrored again
+    c = mirror.counters()
+    assert c.rejected == {"future_stamp": 1} and c.resyncs == 0
+    assert len(lines) == 1 and "future_stamp" in lines[0] and "ahead" in lines[0]
+
+
+def test_a_first_sample_from_the_future_is_left_behind_within_a_few_messages():
+    mirror, lines = logged_mirror()
+    assert mirror.feed(DeviceSample(3700.0, 0.2, 0.5, 0.01)) is not None
+    results = [mirror.feed(s) is not None for s in stream(100.0, 100)]
+    assert results[:2] == [False, False] and all(results[2:])
+    assert mirror.counters().resyncs == 1 and len(lines) == 1
+
+
+def test_a_device_clock_reset_is_resynchronised_within_three_messages():
+    mirror, lines = logged_mirror()
+    for s in stream(1_700_000_000.0, 200):
+        assert mirror.feed(s) is not None
+    restarted = stream(1000.0, 300, theta0=0.3)  # the device rebooted: stamps from 1000 s
+    results = [mirror.feed(s) for s in restarted]
+    assert [r is not None for r in results[:3]] == [False, False, True]
+    assert all(r is not None for r in results[3:])
+    c = mirror.counters()
+    assert c.resyncs == 1 and c.rejected == {"out_of_order": 2}
+    assert results[2].gap_before and math.isnan(results[2].crank_acceleration)
+    assert results[3].crank_acceleration == pytest.approx(0.0, abs=1e-6)
+    assert len(lines) == 1 and "re-anchored" in lines[0] and "-1699999" in lines[0]
+
+
+def test_a_small_reordering_never_moves_the_anchor():
+    mirror, _ = logged_mirror()
+    for s in stream(10.0, 20):
+        mirror.feed(s)
+    late = stream(9.99, 5)  # 10 ms late deliveries, consistent among themselves
+    assert all(mirror.feed(s) is None for s in late)
+    assert mirror.counters().resyncs == 0
+    assert mirror.counters().rejected == {"out_of_order": 5}
+
+
+def test_a_spike_has_its_own_counter_and_a_real_jump_is_followed():
+    mirror, lines = logged_mirror()
+    samples = stream(5.0, 100, theta0=0.6, speed=0.0)
+    for s in samples[:50]:
+        assert mirror.feed(s) is not None
+    spike = DeviceSample(samples[50].stamp, 1.8, 0.0, 0.01)  # 0.6 → 1.8 rad in 1 ms
+    assert mirror.feed(spike) is None
+    assert all(mirror.feed(s) is not None for s in samples[51:])
+    assert mirror.counters().rejected == {"spike": 1}
+    assert len(lines) == 1 and "spike" in lines[0] and "speed limit" in lines[0]
+    # a re-zeroed encoder (every sample after it jumped) is followed after three samples
+    moved = stream(5.1, 50, theta0=1.2, speed=0.0)
+    results = [mirror.feed(s) is not None for s in moved]
+    assert results[:3] == [False, False, True] and all(results[3:])
+    assert mirror.counters().resyncs == 1
+
+
+def test_clean_samples_microseconds_apart_are_kept_and_duplicates_are_not():
+    mirror, _ = logged_mirror()
+    # a device that ran late and catches up: stamps taken at publish time, 20 µs apart
+    t = 50.0 + np.cumsum(np.r_[1e-3, np.full(20, 2e-5), np.full(30, 1e-3)])
+    for k, stamp in enumerate(t):
+        assert mirror.feed(DeviceSample(float(stamp), 0.3, 0.0, 0.0), sequence=k) is not None
+    assert mirror.feed(DeviceSample(float(t[-1]), 0.3, 0.0, 0.0), sequence=99) is None
+    assert mirror.feed(DeviceSample(float(t[-1]) + 1e-3, 0.3, 0.0, 0.0), sequence=50) is None
+    assert mirror.counters().rejected == {"duplicate_stamp": 1, "duplicate_message": 1}
+
+
+def test_a_two_second_gap_is_accepted_at_once_and_rejections_are_rate_limited():
+    mirror, lines = logged_mirror()
+    for s in stream(20.0, 10):
+        mirror.feed(s)
+    resumed = mirror.feed(DeviceSample(22.01, 0.21, 0.5, 0.01))
+    assert resumed is not None and resumed.gap_before and mirror.counters().gaps == 1
+    for k in range(100):
+        mirror.feed(DeviceSample(22.02 + k * 1e-3, math.nan, 0.0, 0.0))
+    assert mirror.counters().rejected == {"non_finite": 100}
+    assert len(lines) == 1 and "non_finite" in lines[0]  # 99 more are summarised later
+
+
+def test_admit_then_evaluate_at_the_output_rate_matches_feed():
+    samples = ramp(100)
+    a, _ = logged_mirror()
+    b, _ = logged_mirror()
+    full = [a.feed(s) for s in samples]
+    got = []
+    for k, s in enumerate(samples):
+        assert b.admit_joint_state(
+            s.stamp, ["crank"], [s.crank_angle], [s.crank_velocity], [s.motor_torque]
+        )
+        if k % 10 == 9:
+            got.append(b.evaluate_latest())
+    assert b.evaluate_latest() is None  # nothing new
+    assert b.counters().accepted == 100 and len(got) == 10
+    for state, ref in zip(got, full[9::10], strict=True):
+        np.testing.assert_allclose(state.joint_positions, ref.joint_positions, atol=1e-9)
+        assert state.torque_error == pytest.approx(ref.torque_error, rel=1e-9, abs=1e-12)

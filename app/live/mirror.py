@@ -4,8 +4,9 @@ The exoskeleton reports only its crank: angle θ [rad], velocity θ̇ [rad/s] an
 motor torque τ [N·m]. For every such sample the mirror
 
 1. validates it (finite, inside the mechanism's reachable crank range and the plausibility
-   limits, stamped after the previous accepted sample, not a burst) and rejects bad ones with
-   a counted :class:`RejectReason` — a rejected sample never reaches the twin;
+   limits, consistent with the device clock and with the previous accepted sample) and
+   rejects bad ones with a counted :class:`RejectReason` — a rejected sample never reaches
+   the twin — and a rate-limited log line;
 2. closes the chain warm-started on the previous accepted pose (``mech.close(θ,
    q_guess=last_q)``; with :class:`twin.ReducedDynamics` the same solve runs once inside
    ``dyn.theta_terms(θ, q_guess=last_q)``);
@@ -21,11 +22,31 @@ side lives in :mod:`app.live.ros_bridge`, the rosbag2 side in :mod:`app.live.rep
 the mirror
 through :meth:`Mirror.feed_joint_state`, so live and replayed sessions share one code path.
 
+Time handling (what a real device needs): the order check is anchored to the last accepted
+sample, and that anchor only moves by consensus. A sample that breaks continuity with it — a
+stamp more than ``max_clock_jump`` ahead (a future stamp), more than ``clock_step`` behind (a
+clock reset), or a crank jump the reported velocity and the linkage's speed limit cannot
+explain (a spike) — is rejected with its own reason and held as a candidate; when
+``resync_after`` consecutive candidates agree with each other (increasing stamps, no spike
+between them) the device clock (or the crank) really moved: the mirror re-anchors on them,
+counts a ``resyncs`` and logs one line. When the next sample agrees with the old anchor
+instead, the candidates were one-off faults: one log line says what was ignored. Duplicates
+are found by stamp equality and by the publisher's message sequence number, never by
+spacing (a device that publishes late and catches up sends clean samples microseconds
+apart).
+
+Cost: :meth:`Mirror.feed` validates and evaluates every sample (replay, tests). The live
+bridge separates the two — :meth:`Mirror.admit_joint_state` validates (a few µs) and
+:meth:`Mirror.evaluate_latest` runs the twin on the newest admitted sample at the output
+rate — so the device rate and the output rate are independent.
+
 Units: SI throughout (s, rad, rad/s, rad/s², N·m, N, m).
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import threading
 import time
@@ -68,11 +89,16 @@ class RejectReason(StrEnum):
     OUT_OF_RANGE = "out_of_range"
     """Angle outside the reachable crank range, or velocity/torque beyond the limits."""
     OUT_OF_ORDER = "out_of_order"
-    """Stamp earlier than the last accepted sample."""
+    """Stamp earlier than the last accepted sample (late delivery, or a clock reset that is
+    not yet confirmed)."""
+    FUTURE_STAMP = "future_stamp"
+    """Stamp more than ``MirrorConfig.max_clock_jump`` ahead of the last accepted sample."""
     DUPLICATE_STAMP = "duplicate_stamp"
     """Stamp equal to the last accepted sample."""
-    BURST = "burst"
-    """Stamp closer than ``MirrorConfig.min_interval`` to the last accepted sample."""
+    DUPLICATE_MESSAGE = "duplicate_message"
+    """Same publisher sequence number as the last accepted message (delivered twice)."""
+    SPIKE = "spike"
+    """Crank jump that neither the reported velocity nor the linkage's speed limit explains."""
     CLOSURE_FAILED = "closure_failed"
     """The twin could not close the chain at this angle (``twin.ClosureFailed``)."""
     TWIN_ERROR = "twin_error"
@@ -119,19 +145,33 @@ class MirrorConfig:
             rejected as out of range.
         max_velocity: Plausibility limit |θ̇| [rad/s].
         max_torque: Plausibility limit |τ| [N·m].
-        min_interval: Smallest accepted stamp spacing [s]; closer samples are a burst
-            (default 0.25 ms: nothing above a 4 kHz device rate).
         max_gap: Stamp spacing [s] above which a gap is counted; the acceleration estimate
             restarts after a gap (the sample itself is accepted).
         max_joints: Largest accepted number of joint names in one message.
+        max_clock_jump: Largest forward stamp step [s] accepted at once (a longer pause of
+            the device is accepted after ``resync_after`` agreeing samples).
+        clock_step: Backward stamp step [s] beyond which a sample may start a clock reset
+            (smaller steps are late deliveries: rejected, never re-anchored on).
+        resync_after: Consecutive mutually consistent samples that move the anchor.
+        spike_tolerance: Largest |Δθ − ½(θ̇₀ + θ̇₁)·Δt| [rad] between consecutive samples
+            (and the slack on the linkage's speed limit after a gap).
+        speed_limit: Largest crank speed [rad/s] a jump may imply (default: the URDF's
+            crank velocity limit, else ``max_velocity``).
+        log_interval: Shortest time [s] between two log lines of one kind (the lines in
+            between are counted and summarised in the next one).
     """
 
     angle_margin: float = 1e-6
     max_velocity: float = 50.0
     max_torque: float = 10.0
-    min_interval: float = 2.5e-4
     max_gap: float = 0.02
     max_joints: int = 256
+    max_clock_jump: float = 5.0
+    clock_step: float = 0.25
+    resync_after: int = 3
+    spike_tolerance: float = 0.05
+    speed_limit: float | None = None
+    log_interval: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -233,6 +273,11 @@ class MirrorCounters:
         rejected: Rejections by :class:`RejectReason` value.
         gaps: Accepted samples preceded by a stamp gap longer than ``max_gap``.
         callback_errors: Exceptions raised by subscriber callbacks (caught).
+        resyncs: Times the anchor moved to a new device clock (or crank position) after
+            ``resync_after`` agreeing samples (a clock reset, a long pause, a re-zeroed
+            encoder).
+        dropped: Messages lost before the mirror saw them (queue overflow, oldest first;
+            counted by the bridge from the publisher's sequence numbers).
     """
 
     received: int = 0
@@ -240,6 +285,8 @@ class MirrorCounters:
     rejected: dict[str, int] = field(default_factory=dict)
     gaps: int = 0
     callback_errors: int = 0
+    resyncs: int = 0
+    dropped: int = 0
 
     @property
     def rejected_total(self) -> int:
@@ -255,6 +302,8 @@ class MirrorCounters:
             "rejected_total": self.rejected_total,
             "gaps": self.gaps,
             "callback_errors": self.callback_errors,
+            "resyncs": self.resyncs,
+            "dropped": self.dropped,
         }
 
 
@@ -355,6 +404,46 @@ StateCallback = Callable[[MirrorState], None]
 RejectCallback = Callable[[SampleError], None]
 
 
+LogSink = Callable[[str], None]
+
+_LOGGER = logging.getLogger(__name__)
+
+
+class _RateLimitedLog:
+    """One line per kind at most every ``interval`` seconds; the rest counted and summarised."""
+
+    def __init__(self, sink: LogSink, interval: float):
+        self.sink = sink
+        self.interval = interval
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self.lines = 0
+
+    def __call__(self, kind: str, text: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(kind)
+        if last is not None and now - last < self.interval:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        self._last[kind] = now
+        more = self._suppressed.pop(kind, 0)
+        if more:
+            text += f" ({more} more of this kind in the last {now - last:.0f} s)"
+        self.lines += 1
+        with contextlib.suppress(Exception):  # a broken log sink must not stop the mirror
+            self.sink(text)
+
+
+@dataclass
+class _Anchor:
+    """The last accepted sample: what the next one must be consistent with."""
+
+    stamp: float
+    angle: float
+    velocity: float
+    sequence: int | None
+
+
 class Mirror:
     """Validates device samples and runs the twin on the good ones.
 
@@ -369,6 +458,10 @@ class Mirror:
         mech: The (patient-fitted) mechanism.
         dyn: Its reduced dynamics (gravity, friction, passive torques, contact).
         config: Validation limits.
+        log: Where rejections, re-anchoring and drops are reported, one line each
+            (rate-limited per kind by ``config.log_interval``); default: the
+            ``app.live.mirror`` logger at WARNING. The ROS bridge points it at its node's
+            logger.
     """
 
     def __init__(
@@ -376,6 +469,7 @@ class Mirror:
         mech: Mechanism,
         dyn: ReducedDynamics,
         config: MirrorConfig | None = None,
+        log: LogSink | None = None,
     ):
         self.mech = mech
         self.dyn = dyn
@@ -396,10 +490,29 @@ class Mirror:
         for name in self.joint_names:
             joint = model.joints[model.getJointId(name)]
             self._joint_slots.append((joint.idx_q, joint.nq, joint.idx_v))
+        self.speed_limit = self._speed_limit()
+        self.log = _RateLimitedLog(log or _LOGGER.warning, self.config.log_interval)
         self._lock = threading.Lock()
         self._feed_lock = threading.Lock()
         self._subscribers: list[tuple[StateCallback, RejectCallback | None]] = []
         self.reset()
+
+    def _speed_limit(self) -> float:
+        """The crank speed limit [rad/s] a jump between samples may imply."""
+        if self.config.speed_limit is not None:
+            return float(self.config.speed_limit)
+        try:
+            joint = self._model.joints[self._model.getJointId(self.mech.independent_joint)]
+            urdf = float(self._model.velocityLimit[joint.idx_v])
+        except Exception:
+            urdf = math.nan
+        if math.isfinite(urdf) and urdf > 0:
+            return min(urdf, self.config.max_velocity)
+        return self.config.max_velocity
+
+    def set_log(self, log: LogSink) -> None:
+        """Send the mirror's log lines to ``log`` (e.g. a ROS node's logger)."""
+        self.log.sink = log
 
     # ------------------------------------------------------------------ bookkeeping
     def reset(self) -> None:
@@ -409,8 +522,10 @@ class Mirror:
                 self._counters = MirrorCounters()
                 self._latest: MirrorState | None = None
                 self._last_q: np.ndarray | None = None
-                self._last_stamp: float | None = None
-                self._last_velocity: float | None = None
+                self._anchor: _Anchor | None = None
+                self._candidates: list[tuple[DeviceSample, RejectReason, str]] = []
+                self._pending: tuple[DeviceSample, float | None, float | None, bool, float] | None
+                self._pending = None
                 self.last_rejection: SampleError | None = None
             reset_dynamics = getattr(self.dyn, "reset", None)
             if callable(reset_dynamics):
@@ -431,7 +546,27 @@ class Mirror:
                 rejected=dict(c.rejected),
                 gaps=c.gaps,
                 callback_errors=c.callback_errors,
+                resyncs=c.resyncs,
+                dropped=c.dropped,
             )
+
+    def count_dropped(self, count: int, detail: str = "") -> None:
+        """Record ``count`` messages lost before the mirror saw them (and log it, rate-limited).
+
+        Args:
+            count: Lost messages (≥ 1).
+            detail: Where they were lost (e.g. "device queue overflow").
+        """
+        if count <= 0:
+            return
+        with self._lock:
+            self._counters.dropped += count
+            total = self._counters.dropped
+        self.log(
+            "dropped",
+            f"mirror fell behind: {count} device message(s) dropped, oldest first"
+            f"{f' ({detail})' if detail else ''}; {total} dropped so far",
+        )
 
     def subscribe(
         self, on_state: StateCallback, on_reject: RejectCallback | None = None
@@ -460,12 +595,14 @@ class Mirror:
 
         return unsubscribe
 
-    def _reject(self, error: SampleError) -> None:
+    def _reject(self, error: SampleError, log: bool = True) -> None:
         with self._lock:
             key = error.reason.value
             self._counters.rejected[key] = self._counters.rejected.get(key, 0) + 1
             self.last_rejection = error
             subscribers = list(self._subscribers)
+        if log:
+            self.log(key, f"device sample rejected ({key}): {error.detail}")
         for _, on_reject in subscribers:
             if on_reject is None:
                 continue
@@ -484,6 +621,7 @@ class Mirror:
         velocities: Sequence[float],
         efforts: Sequence[float],
         crank_joint: str | None = None,
+        sequence: int | None = None,
     ) -> MirrorState | None:
         """Validate and mirror the fields of one ``sensor_msgs/JointState``.
 
@@ -495,16 +633,84 @@ class Mirror:
             efforts: Efforts [N·m] (the crank's is the commanded motor torque).
             crank_joint: The crank's name in the message (default: the mechanism's
                 independent joint).
+            sequence: The publisher's message sequence number, if known (a repeat of the
+                last accepted one is a duplicate).
 
         Returns:
             The new state, or ``None`` if the message was rejected (see
             :attr:`last_rejection` and :meth:`counters`).
         """
         started = time.perf_counter()
+        sample = self._extract(stamp, names, positions, velocities, efforts, crank_joint)
+        if sample is None:
+            return None
+        return self._feed(sample, started, sequence)
+
+    def admit_joint_state(
+        self,
+        stamp: float,
+        names: Sequence[str],
+        positions: Sequence[float],
+        velocities: Sequence[float],
+        efforts: Sequence[float],
+        crank_joint: str | None = None,
+        sequence: int | None = None,
+    ) -> bool:
+        """Validate one ``sensor_msgs/JointState`` without running the twin yet.
+
+        The accepted sample becomes the one :meth:`evaluate_latest` evaluates (the live
+        bridge admits every device message and evaluates at its output rate). Same
+        arguments as :meth:`feed_joint_state`.
+
+        Returns:
+            Whether the sample was accepted.
+        """
+        started = time.perf_counter()
+        sample = self._extract(stamp, names, positions, velocities, efforts, crank_joint)
+        if sample is None:
+            return False
+        with self._feed_lock:
+            return self._admit(sample, started, sequence)
+
+    def evaluate_latest(self) -> MirrorState | None:
+        """Run the twin on the newest admitted sample not evaluated yet.
+
+        Returns:
+            Its state (also stored as :meth:`latest` and given to subscribers), or ``None``
+            if there is none (or the twin failed on it: counted as a rejection).
+        """
+        with self._feed_lock:
+            return self._evaluate_pending()
+
+    def feed(self, sample: DeviceSample, sequence: int | None = None) -> MirrorState | None:
+        """Validate and mirror one device sample.
+
+        Args:
+            sample: The crank measurement.
+            sequence: The publisher's message sequence number, if known.
+
+        Returns:
+            The new state, or ``None`` if the sample was rejected (see
+            :attr:`last_rejection` and :meth:`counters`).
+        """
+        started = time.perf_counter()
+        with self._lock:
+            self._counters.received += 1
+        return self._feed(sample, started, sequence)
+
+    def _extract(
+        self,
+        stamp: float,
+        names: Sequence[str],
+        positions: Sequence[float],
+        velocities: Sequence[float],
+        efforts: Sequence[float],
+        crank_joint: str | None,
+    ) -> DeviceSample | None:
         with self._lock:
             self._counters.received += 1
         try:
-            sample = sample_from_joint_state(
+            return sample_from_joint_state(
                 stamp,
                 names,
                 positions,
@@ -516,25 +722,9 @@ class Mirror:
         except SampleError as error:
             self._reject(error)
             return None
-        return self._feed(sample, started)
 
-    def feed(self, sample: DeviceSample) -> MirrorState | None:
-        """Validate and mirror one device sample.
-
-        Args:
-            sample: The crank measurement.
-
-        Returns:
-            The new state, or ``None`` if the sample was rejected (see
-            :attr:`last_rejection` and :meth:`counters`).
-        """
-        started = time.perf_counter()
-        with self._lock:
-            self._counters.received += 1
-        return self._feed(sample, started)
-
-    def _validate(self, s: DeviceSample) -> bool:
-        """Raise :class:`SampleError` for a bad sample; return whether a gap preceded it."""
+    def _check_values(self, s: DeviceSample) -> None:
+        """Raise :class:`SampleError` for a non-finite or out-of-range sample."""
         cfg = self.config
         for label, value in (
             ("stamp", s.stamp),
@@ -565,10 +755,51 @@ class Mirror:
                 RejectReason.OUT_OF_RANGE,
                 f"motor torque {s.motor_torque:.6g} N·m beyond ±{cfg.max_torque} N·m",
             )
-        last = self._last_stamp
-        if last is None:
-            return False
-        dt = s.stamp - last
+
+    def _continuity(
+        self, s: DeviceSample, ref: _Anchor | DeviceSample
+    ) -> tuple[RejectReason, str] | None:
+        """Why ``s`` cannot follow ``ref`` (a clock jump or a spike), or ``None`` if it can."""
+        cfg = self.config
+        dt = s.stamp - ref.stamp
+        if dt > cfg.max_clock_jump:
+            return (
+                RejectReason.FUTURE_STAMP,
+                f"stamp {s.stamp:.6f} s is {dt:.3f} s ahead of the device clock "
+                f"(last accepted {ref.stamp:.6f} s; limit {cfg.max_clock_jump:g} s)",
+            )
+        if dt < -cfg.clock_step:
+            return (
+                RejectReason.OUT_OF_ORDER,
+                f"stamp {s.stamp:.6f} s is {-dt:.3f} s behind the device clock "
+                f"(last accepted {ref.stamp:.6f} s): a clock reset?",
+            )
+        if dt <= 0.0:
+            return None  # handled by the order check (not a candidate for re-anchoring)
+        ref_angle = ref.angle if isinstance(ref, _Anchor) else ref.crank_angle
+        ref_velocity = ref.velocity if isinstance(ref, _Anchor) else ref.crank_velocity
+        step = s.crank_angle - ref_angle
+        reach = self.speed_limit * dt + cfg.spike_tolerance
+        if abs(step) > reach:
+            return (
+                RejectReason.SPIKE,
+                f"crank jumped {step:+.4f} rad in {dt * 1e3:.3f} ms (the linkage's speed limit "
+                f"{self.speed_limit:g} rad/s allows ±{reach:.4f} rad)",
+            )
+        if dt <= cfg.max_gap:
+            expected = 0.5 * (ref_velocity + s.crank_velocity) * dt
+            if abs(step - expected) > cfg.spike_tolerance:
+                return (
+                    RejectReason.SPIKE,
+                    f"crank jumped {step:+.4f} rad in {dt * 1e3:.3f} ms; the reported "
+                    f"velocities imply {expected:+.4f} rad (tolerance "
+                    f"{cfg.spike_tolerance:g} rad)",
+                )
+        return None
+
+    def _order(self, s: DeviceSample, anchor: _Anchor, sequence: int | None) -> None:
+        """Raise :class:`SampleError` for a late, repeated or re-delivered sample."""
+        dt = s.stamp - anchor.stamp
         if dt < 0.0:
             raise SampleError(
                 RejectReason.OUT_OF_ORDER,
@@ -576,46 +807,115 @@ class Mirror:
             )
         if dt == 0.0:
             raise SampleError(RejectReason.DUPLICATE_STAMP, f"stamp {s.stamp:.9f} s repeated")
-        if dt < cfg.min_interval:
+        if sequence is not None and sequence == anchor.sequence:
             raise SampleError(
-                RejectReason.BURST,
-                f"{dt * 1e6:.1f} µs after the last accepted sample "
-                f"(minimum {cfg.min_interval * 1e6:.0f} µs)",
+                RejectReason.DUPLICATE_MESSAGE,
+                f"message sequence number {sequence} delivered again (stamp {s.stamp:.9f} s)",
             )
-        return dt > cfg.max_gap
 
-    def _feed(self, s: DeviceSample, started: float) -> MirrorState | None:
+    def _admit(self, s: DeviceSample, started: float, sequence: int | None) -> bool:
+        """Validate ``s`` against the anchor; on success it becomes the pending sample."""
+        try:
+            self._check_values(s)
+        except SampleError as error:
+            self._reject(error)
+            return False
+        anchor = self._anchor
+        resynced = False
+        if anchor is not None:
+            fault = self._continuity(s, anchor)
+            if fault is None:
+                try:
+                    self._order(s, anchor, sequence)
+                except SampleError as error:
+                    self._reject(error)
+                    return False
+                if self._candidates:
+                    self._dismiss_candidates()
+            else:
+                if not self._hold_candidate(s, *fault):
+                    return False
+                resynced = True
+        gap = anchor is None or resynced or s.stamp - anchor.stamp > self.config.max_gap
+        prev_stamp = None if gap or anchor is None else anchor.stamp
+        prev_velocity = None if gap or anchor is None else anchor.velocity
+        with self._lock:
+            self._anchor = _Anchor(s.stamp, s.crank_angle, s.crank_velocity, sequence)
+            self._pending = (s, prev_stamp, prev_velocity, gap, started)
+            self._counters.accepted += 1
+            if resynced:
+                self._counters.resyncs += 1
+            elif gap and anchor is not None:
+                self._counters.gaps += 1
+        return True
+
+    def _hold_candidate(self, s: DeviceSample, reason: RejectReason, detail: str) -> bool:
+        """Reject ``s`` as a fault candidate; return True when it confirms a re-anchoring."""
+        chain = self._candidates
+        if chain and self._continuity(s, chain[-1][0]) is None and s.stamp > chain[-1][0].stamp:
+            chain.append((s, reason, detail))
+        else:
+            if chain:
+                self._dismiss_candidates()
+            chain = self._candidates = [(s, reason, detail)]
+        if len(chain) >= self.config.resync_after:
+            first = chain[0]
+            anchor = self._anchor
+            moved = first[0].stamp - anchor.stamp if anchor is not None else 0.0
+            jump = first[0].crank_angle - anchor.angle if anchor is not None else 0.0
+            what = (
+                f"device clock moved by {moved:+.3f} s"
+                if first[1] is not RejectReason.SPIKE
+                else f"crank moved by {jump:+.4f} rad"
+            )
+            self.log(
+                "resync",
+                f"{what} ({first[1].value}: {first[2]}); {len(chain)} consecutive samples "
+                f"agree, so the mirror re-anchored on them ({len(chain) - 1} rejected while "
+                "confirming)",
+            )
+            self._candidates = []
+            return True
+        self._reject(SampleError(reason, detail), log=False)
+        return False
+
+    def _dismiss_candidates(self) -> None:
+        """The old anchor held: the held candidates were one-off faults (one line each run)."""
+        chain, self._candidates = self._candidates, []
+        if not chain:
+            return
+        _, reason, detail = chain[0]
+        self.log(
+            reason.value,
+            f"ignored {len(chain)} device sample(s) ({reason.value}): {detail}; the samples "
+            "after agree with the previous ones",
+        )
+
+    def _feed(self, s: DeviceSample, started: float, sequence: int | None) -> MirrorState | None:
         # One feeder at a time (the twin's Pinocchio data are not shareable); readers of
         # latest() / counters() only wait for the short bookkeeping sections.
         with self._feed_lock:
-            return self._feed_serialised(s, started)
+            if not self._admit(s, started, sequence):
+                return None
+            return self._evaluate_pending()
 
-    def _feed_serialised(self, s: DeviceSample, started: float) -> MirrorState | None:
+    def _evaluate_pending(self) -> MirrorState | None:
         with self._lock:
-            try:
-                gap = self._validate(s)
-            except SampleError as error:
-                rejected = error
-            else:
-                rejected = None
-                last_q = self._last_q
-                last_stamp = self._last_stamp
-                last_velocity = self._last_velocity
-        if rejected is not None:
-            self._reject(rejected)
+            pending, self._pending = self._pending, None
+            last_q = self._last_q
+        if pending is None:
             return None
+        s, prev_stamp, prev_velocity, gap, started = pending
         try:
-            state = self._evaluate(s, last_q, last_stamp, last_velocity, gap, started)
+            state = self._evaluate(s, last_q, prev_stamp, prev_velocity, gap, started)
         except SampleError as error:
+            with self._lock:
+                self._counters.accepted -= 1
             self._reject(error)
             return None
         with self._lock:
             self._last_q = state.q
-            self._last_stamp = s.stamp
-            self._last_velocity = s.crank_velocity
             self._latest = state
-            self._counters.accepted += 1
-            self._counters.gaps += int(gap)
             subscribers = list(self._subscribers)
         for on_state, _ in subscribers:
             try:
