@@ -144,6 +144,7 @@ def _run_mirror(args: argparse.Namespace) -> int:
         crank_joint=args.joint,
         device_reliability=args.reliability,
         device_depth=args.depth,
+        output_rate=args.output_rate,
         namespace=args.namespace,
         frame_prefix=args.frame_prefix,
     )
@@ -198,10 +199,18 @@ def register(subparsers: Any) -> None:
         "--reliability",
         choices=["best_effort", "reliable"],
         default="best_effort",
-        help="device subscription reliability (default best_effort: matches any publisher)",
+        help="device subscription reliability (default best_effort, sensor-data QoS: matches "
+        "reliable and best-effort devices)",
     )
     mirror.add_argument(
         "--depth", type=int, default=1000, help="device subscription queue depth (default 1000)"
+    )
+    mirror.add_argument(
+        "--output-rate",
+        type=float,
+        default=100.0,
+        help="rate of the outputs [Hz]: the newest accepted sample is evaluated and published "
+        "(default 100; 0 = every accepted sample, at the device rate)",
     )
     mirror.add_argument(
         "--frame-prefix",

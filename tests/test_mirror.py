@@ -389,7 +389,8 @@ def test_a_two_second_gap_is_accepted_at_once_and_rejections_are_rate_limited():
     for k in range(100):
         mirror.feed(DeviceSample(22.02 + k * 1e-3, math.nan, 0.0, 0.0))
     assert mirror.counters().rejected == {"non_finite": 100}
-    assert len(lines) == 1 and "non_finite" in lines[0]  # 99 more are summarised later
+    assert len(lines) == 2 and "silent for 2.001 s" in lines[0]
+    assert "non_finite" in lines[1]  # 99 more are summarised in the next line of the kind
 
 
 def test_admit_then_evaluate_at_the_output_rate_matches_feed():

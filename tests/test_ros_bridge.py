@@ -117,6 +117,8 @@ def test_live_ramp_at_1khz_is_closed_matches_offline_and_replays_the_same(
             str(URDF),
             "--namespace",
             ns,
+            "--output-rate",
+            "0",  # every accepted sample published (compared one by one below)
             "--ros-args",  # the device topic as a ROS parameter override
             "-p",
             f"device_topic:={device_topic}",
@@ -248,7 +250,9 @@ def test_adversarial_messages_are_counted_rejected_and_survived(context):
     mirror = Mirror(mech, ReducedDynamics(mech))
     ns, device_topic = "/adversarial_test", "/adversarial_test_device/joint_states"
     bridge = MirrorBridge(
-        mirror, BridgeConfig(device_topic=device_topic, namespace=ns), context=context
+        mirror,
+        BridgeConfig(device_topic=device_topic, namespace=ns, output_rate=0.0),
+        context=context,
     )
     bridge.start()
     node = rclpy.create_node("adversarial_device", context=context)
@@ -288,13 +292,13 @@ def test_adversarial_messages_are_counted_rejected_and_survived(context):
             (_msg(t + 0.001, ["crank"], [0.5], [0.1], [500.0]), "out_of_range"),
             (good(t - 1.0), "out_of_order"),
             (good(t), "duplicate_stamp"),
-            (good(t + 10e-6), "burst"),
+            (good(t + 10e-6), None),  # 10 µs later is a clean sample, not a burst
             (good(t + 0.5, angle=0.6), None),  # after a 0.5 s gap: accepted, gap counted
         ]
         for msg, _ in sequence:
             player.publish(msg)
             time.sleep(0.002)
-        # a flood: 200 messages 11 µs apart -> the mirror keeps one per ≥ 250 µs: 9 of them
+        # a flood: 200 clean messages 11 µs apart (a device catching up) -> all kept
         base = t + 0.6
         for k in range(200):
             player.publish(good(base + k * 11e-6, angle=0.6))
@@ -303,7 +307,7 @@ def test_adversarial_messages_are_counted_rejected_and_survived(context):
         for msg in flush:
             player.publish(msg)
         player.publish(good(base + 0.5, angle=0.7))
-        expected_accepted = 2 + 9 + 300 + 1
+        expected_accepted = 3 + 200 + 300 + 1
         assert listener.wait_for(expected_accepted, timeout=15)
         time.sleep(0.2)
 
@@ -312,11 +316,11 @@ def test_adversarial_messages_are_counted_rejected_and_survived(context):
         for _, reason in sequence:
             if reason:
                 expected[reason] = expected.get(reason, 0) + 1
-        expected["burst"] += 191
         assert counters.rejected == expected
         assert counters.accepted == expected_accepted
         assert counters.received == len(sequence) + 200 + 300 + 1
         assert counters.gaps == 3  # before t + 0.5, before the flood, before the last one
+        assert counters.dropped == 0 and counters.resyncs == 0
         assert bridge.stats.internal_errors == 0
         assert bridge.running
         assert len(listener.joint_states) == expected_accepted

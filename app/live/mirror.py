@@ -159,6 +159,8 @@ class MirrorConfig:
             crank velocity limit, else ``max_velocity``).
         log_interval: Shortest time [s] between two log lines of one kind (the lines in
             between are counted and summarised in the next one).
+        report_gap: Stamp gaps at least this long [s] are also logged (the device was
+            silent; shorter gaps are only counted).
     """
 
     angle_margin: float = 1e-6
@@ -172,6 +174,7 @@ class MirrorConfig:
     spike_tolerance: float = 0.05
     speed_limit: float | None = None
     log_interval: float = 5.0
+    report_gap: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -847,6 +850,12 @@ class Mirror:
                 self._counters.resyncs += 1
             elif gap and anchor is not None:
                 self._counters.gaps += 1
+        if anchor is not None and not resynced and s.stamp - anchor.stamp >= self.config.report_gap:
+            self.log(
+                "gap",
+                f"device silent for {s.stamp - anchor.stamp:.3f} s (stamps {anchor.stamp:.6f} → "
+                f"{s.stamp:.6f} s); mirroring again",
+            )
         return True
 
     def _hold_candidate(self, s: DeviceSample, reason: RejectReason, detail: str) -> bool:

@@ -2,8 +2,9 @@
 
 A node (default name ``exotwin_mirror`` in namespace ``/exotwin``) subscribes to the device's
 ``sensor_msgs/JointState`` (crank position θ [rad], velocity θ̇ [rad/s], effort = commanded
-motor torque τ [N·m]), feeds every message to :class:`app.live.mirror.Mirror` at the device rate
-and publishes, for every accepted sample, with the device's header stamp:
+motor torque τ [N·m]), validates every message with :class:`app.live.mirror.Mirror` at the
+device rate and publishes, at the output rate (``output_rate``, default 100 Hz; 0 = every
+accepted sample), the newest accepted sample's reconstruction with the device's header stamp:
 
 ===============================  ==========================  ==================================
 topic (relative to namespace)    type                        content
@@ -28,8 +29,14 @@ QoS: outputs are RELIABLE / VOLATILE / KEEP_LAST 1000 (matches both robot_state_
 best-effort ``SensorDataQoS`` joint-state subscription and reliable subscribers; the depth
 lets a slow reliable reader such as a recorder fall 1 s behind at 1 kHz without loss);
 ``robot_description`` is RELIABLE / TRANSIENT_LOCAL / depth 1 like robot_state_publisher's
-own; the device subscription is BEST_EFFORT by default (compatible with any publisher),
-KEEP_LAST 1000 so bursts are absorbed rather than silently overwritten.
+own; the device subscription is sensor-data QoS by default (BEST_EFFORT / VOLATILE: it
+matches reliable and best-effort devices alike), KEEP_LAST 1000 so bursts are absorbed; when
+the queue overflows anyway DDS drops the oldest messages, and the bridge counts them from the
+publisher's sequence numbers (``dropped`` in ``mirror_status``, one rate-limited log line).
+Incompatible-QoS events (e.g. ``device_reliability=reliable`` against a best-effort device,
+or a subscriber asking more than an output offers) are taken from rclpy's event handlers,
+logged once per new incompatible peer and reported in ``mirror_status`` (``qos``) and on the
+web page's live panel.
 
 The node also offers the URDF as its read-only ``robot_description`` parameter. Malformed
 messages are counted by reason (see :class:`app.live.mirror.RejectReason`); no exception in a
@@ -37,10 +44,12 @@ callback stops the node. Outputs nobody subscribes to are not serialised (checke
 0.1 s).
 
 Threads: the device subscription sits on a helper node (``<name>_input``) that no executor
-spins; one thread waits on it alone and runs the mirror for every queued message
-(:class:`_DeviceLoop`: about 25 % less CPU per message than rclpy's executor, which
-rebuilds its wait set on every wake-up). The main node (parameters, status timer) spins in
-an ordinary ``SingleThreadedExecutor``.
+spins; one thread waits on it — and on its QoS event handlers — alone, takes every queued
+message (a batch), validates each and evaluates/publishes the newest when an output is due
+(:class:`_DeviceLoop`; rclpy's executor rebuilds its wait set on every wake-up). Every wait
+blocks: an untaken QoS event keeps a DDS wait set triggered, which is why the handlers are in
+the loop's wait set. The main node (parameters, status timer, output QoS events) spins in an
+ordinary ``SingleThreadedExecutor``.
 
 Setup: the ``ros-jazzy-*`` wheels from PyPI (``pip install -e '.[ros]'``). Their bootstrap
 (``ros_wheels_bootstrapper.pth``) sets ``LD_LIBRARY_PATH`` and re-executes the interpreter
@@ -67,12 +76,19 @@ from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.context import Context
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_policy_name_from_kind,
+)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
@@ -212,6 +228,8 @@ class BridgeConfig:
         frame_prefix: Prefix of the wrench ``frame_id`` values (as robot_state_publisher's
             ``frame_prefix``).
         status_period: Period of ``mirror_status`` [s].
+        output_rate: Rate of the outputs [Hz] (the newest accepted sample is evaluated and
+            published; 0 = every accepted sample, at the device rate).
     """
 
     device_topic: str = "/device/joint_states"
@@ -222,6 +240,7 @@ class BridgeConfig:
     namespace: str = "/exotwin"
     frame_prefix: str = ""
     status_period: float = 1.0
+    output_rate: float = 100.0
 
 
 @dataclass
@@ -233,7 +252,11 @@ class BridgeStats:
         published: Accepted samples whose outputs were published.
         internal_errors: Exceptions caught in the callback outside the mirror's validation.
         sequence_drops: Messages missing in the publisher's sequence numbers (assumes one
-            device publisher; a restart or a second publisher resets the count base).
+            device publisher; a restart or a second publisher resets the count base): lost
+            in transport or dropped oldest-first by a full device queue.
+        batches: Wake-ups of the device thread that took at least one message.
+        max_batch: Most messages taken in one wake-up (a backlog being worked off).
+        qos_events: Incompatible-QoS (and incompatible-type) events, newest last (≤ 20).
         processing: Receive → outputs published [s], per published sample (last 100 000).
         transport: DDS source timestamp → reception [s], per message (last 100 000).
         lag: Header stamp → outputs published, by the wall clock [s], per published sample
@@ -245,6 +268,10 @@ class BridgeStats:
     published: int = 0
     internal_errors: int = 0
     sequence_drops: int = 0
+    batches: int = 0
+    max_batch: int = 0
+    qos_events: list[dict[str, Any]] = field(default_factory=list)
+    qos_event_count: int = 0
     processing: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     transport: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     lag: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
@@ -260,6 +287,9 @@ class BridgeStats:
             "published": self.published,
             "internal_errors": self.internal_errors,
             "sequence_drops": self.sequence_drops,
+            "batches": self.batches,
+            "max_batch": self.max_batch,
+            "qos": {"incompatible": self.qos_event_count, "events": list(self.qos_events)},
             "processing_ms_p50": pct(self.processing, 50),
             "processing_ms_p95": pct(self.processing, 95),
             "transport_ms_p50": pct(self.transport, 50),
@@ -316,6 +346,9 @@ class MirrorBridge:
         reliability = node.declare_parameter("device_reliability", cfg.device_reliability).value
         depth = node.declare_parameter("device_depth", cfg.device_depth).value
         prefix = node.declare_parameter("frame_prefix", cfg.frame_prefix).value
+        output_rate = float(node.declare_parameter("output_rate", float(cfg.output_rate)).value)
+        if not (output_rate >= 0.0 and output_rate < float("inf")):
+            raise ValueError(f"output_rate {output_rate} Hz; must be ≥ 0 (0 = every sample)")
         urdf_xml = mirror.mech.urdf_xml
         node.declare_parameter(
             "robot_description",
@@ -331,21 +364,33 @@ class MirrorBridge:
             namespace=cfg.namespace,
             frame_prefix=str(prefix),
             status_period=cfg.status_period,
+            output_rate=output_rate,
         )
+        self._output_period = 1.0 / output_rate if output_rate > 0 else 0.0
+        self._next_output = 0.0
         self._crank = str(crank)
+        log = node.get_logger()
+        mirror.set_log(log.warning)
         self._tip_frame = prefix + (mirror.fingertip_frame or "")
         self._cuff_frames = [prefix + f for f in mirror.cuff_frames]
 
-        self.joint_pub = node.create_publisher(JointState, "joint_states", OUTPUT_QOS)
-        self.tip_pub = node.create_publisher(WrenchStamped, "fingertip_wrench", OUTPUT_QOS)
+        def publisher(kind: Any, topic: str, qos: QoSProfile) -> Any:
+            events = PublisherEventCallbacks(
+                incompatible_qos=lambda event: self._on_qos_event("subscriber", topic, event),
+                incompatible_type=lambda event: self._on_type_event("subscriber", topic),
+            )
+            return node.create_publisher(kind, topic, qos, event_callbacks=events)
+
+        self.joint_pub = publisher(JointState, "joint_states", OUTPUT_QOS)
+        self.tip_pub = publisher(WrenchStamped, "fingertip_wrench", OUTPUT_QOS)
         self.cuff_pubs = [
-            node.create_publisher(WrenchStamped, f"cuff_wrench/{name}", OUTPUT_QOS)
+            publisher(WrenchStamped, f"cuff_wrench/{name}", OUTPUT_QOS)
             for name in mirror.loop_names
         ]
-        self.residual_pub = node.create_publisher(Float64, "closure_residual", OUTPUT_QOS)
-        self.torque_pub = node.create_publisher(Float64, "torque_error", OUTPUT_QOS)
-        self.description_pub = node.create_publisher(String, "robot_description", DESCRIPTION_QOS)
-        self.status_pub = node.create_publisher(String, "mirror_status", DESCRIPTION_QOS)
+        self.residual_pub = publisher(Float64, "closure_residual", OUTPUT_QOS)
+        self.torque_pub = publisher(Float64, "torque_error", OUTPUT_QOS)
+        self.description_pub = publisher(String, "robot_description", DESCRIPTION_QOS)
+        self.status_pub = publisher(String, "mirror_status", DESCRIPTION_QOS)
         self.description_pub.publish(String(data=urdf_xml))
         self._joint_msg = JointState()
         self._joint_msg.name = list(mirror.joint_names)
@@ -369,37 +414,79 @@ class MirrorBridge:
         self.input_node = Node(
             f"{cfg.node_name}_input", namespace=cfg.namespace, context=node.context
         )
+        device = self.config.device_topic
         self.subscription = self.input_node.create_subscription(
             JointState,
-            self.config.device_topic,
+            device,
             self._on_device,
             device_qos(self.config.device_reliability, self.config.device_depth),
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=lambda event: self._on_qos_event("device", device, event),
+                incompatible_type=lambda event: self._on_type_event("device", device),
+            ),
         )
+        self._admitted_stamp: TimeMsg | None = None
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ callbacks
-    def _on_device(self, msg: JointState, info: Any) -> None:
-        received = time.perf_counter()
+    def _on_qos_event(self, peer: str, topic: str, event: Any) -> None:
+        """An incompatible-QoS event (rclpy event handler): log it, keep it for the status."""
         try:
-            self._count_transport(info)
-            state = self.mirror.feed_joint_state(
+            policy = qos_policy_name_from_kind(event.last_policy_kind)
+        except Exception:
+            policy = str(getattr(event, "last_policy_kind", "?"))
+        total = int(getattr(event, "total_count", 0))
+        if peer == "device":
+            ours = self.config.device_reliability
+            text = (
+                f"a device publisher on {topic} offers QoS incompatible with this subscription "
+                f"(policy {policy}; subscription {ours}): none of its messages arrive. "
+                "Use device_reliability:=best_effort (the default, matches any device)"
+            )
+        else:
+            text = (
+                f"a subscriber of {self.node.get_namespace().rstrip('/')}/{topic} requests QoS "
+                f"this output does not offer (policy {policy}): it receives nothing. Outputs "
+                "are RELIABLE / VOLATILE; subscribe with those or weaker (best effort)"
+            )
+        with self._stats_lock:
+            self.stats.qos_event_count += 1
+            self.stats.qos_events.append(
+                {"peer": peer, "topic": topic, "policy": policy, "total": total, "text": text}
+            )
+            del self.stats.qos_events[:-20]
+        self.node.get_logger().error(f"incompatible QoS: {text}")
+
+    def _on_type_event(self, peer: str, topic: str) -> None:
+        text = f"a {peer} on {topic} uses another message type: nothing is exchanged with it"
+        with self._stats_lock:
+            self.stats.qos_event_count += 1
+            self.stats.qos_events.append(
+                {"peer": peer, "topic": topic, "policy": "TYPE", "total": 1, "text": text}
+            )
+            del self.stats.qos_events[:-20]
+        self.node.get_logger().error(f"incompatible type: {text}")
+
+    def _on_device(self, msg: JointState, info: Any) -> None:
+        """One device message: counted and validated (the twin runs in :meth:`_output`)."""
+        try:
+            sequence = self._count_transport(info)
+            admitted = self.mirror.admit_joint_state(
                 stamp_to_seconds(msg.header.stamp),
                 msg.name,
                 msg.position,
                 msg.velocity,
                 msg.effort,
                 self._crank,
+                sequence,
             )
-            if state is not None:
-                self._publish(state, msg.header.stamp)
-                done = time.perf_counter()
-                with self._stats_lock:
-                    self.stats.published += 1
-                    self.stats.processing.append(done - received)
-                    self.stats.lag.append(time.time() - state.stamp)
+            if admitted:
+                self._admitted_stamp = msg.header.stamp
+                if self._output_period == 0.0:
+                    self._output(time.perf_counter())
         except Exception as error:  # the node must survive anything a message can cause
             with self._stats_lock:
                 self.stats.internal_errors += 1
@@ -407,21 +494,70 @@ class MirrorBridge:
                 f"device message dropped: {error!r}", throttle_duration_sec=1.0
             )
 
-    def _count_transport(self, info: Any) -> None:
+    def _output_due(self, now: float) -> float | None:
+        """Seconds until the pending sample's outputs are due (``None``: nothing pending)."""
+        if self._admitted_stamp is None:
+            return None
+        return max(0.0, self._next_output - now)
+
+    def _output(self, received: float) -> None:
+        """Evaluate the newest accepted sample and publish its outputs."""
+        stamp, self._admitted_stamp = self._admitted_stamp, None
+        if stamp is None:
+            return
+        try:
+            state = self.mirror.evaluate_latest()
+            if state is None:
+                return
+            self._publish(state, stamp)
+            done = time.perf_counter()
+            if self._output_period:
+                upcoming = self._next_output + self._output_period
+                self._next_output = upcoming if upcoming > done else done + self._output_period
+            with self._stats_lock:
+                self.stats.published += 1
+                self.stats.processing.append(done - received)
+                self.stats.lag.append(time.time() - state.stamp)
+        except Exception as error:
+            with self._stats_lock:
+                self.stats.internal_errors += 1
+            self.node.get_logger().error(
+                f"outputs not published: {error!r}", throttle_duration_sec=1.0
+            )
+
+    def _batch_done(self, taken: int, received: float) -> None:
+        """After a wake-up's messages were taken: publish if an output is due."""
+        if taken:
+            with self._stats_lock:
+                self.stats.batches += 1
+                if taken > self.stats.max_batch:
+                    self.stats.max_batch = taken
+        due = self._output_due(time.perf_counter())
+        if due is not None and due <= 0.0:
+            self._output(received)
+
+    def _count_transport(self, info: Any) -> int | None:
         with self._stats_lock:
             self.stats.messages += 1
             if not isinstance(info, dict):
-                return
+                return None
             source = info.get("source_timestamp")
             arrival = info.get("received_timestamp")
             if source and arrival:
                 self.stats.transport.append((arrival - source) * 1e-9)
             seq = info.get("publication_sequence_number")
-            if isinstance(seq, int):
-                last = self._last_sequence
-                if last is not None and seq > last + 1:
-                    self.stats.sequence_drops += seq - last - 1
-                self._last_sequence = seq
+            if not isinstance(seq, int) or seq <= 0 or seq >= 2**63:
+                return None  # the RMW does not report sequence numbers
+            last = self._last_sequence
+            self._last_sequence = seq
+            lost = seq - last - 1 if last is not None and seq > last + 1 else 0
+            if lost:
+                self.stats.sequence_drops += lost
+        if lost:
+            self.mirror.count_dropped(
+                lost, f"publisher sequence {last} → {seq}: device queue overflow or transport loss"
+            )
+        return seq
 
     def _listened(self) -> tuple[bool, ...]:
         """Which outputs have a matched subscription (re-checked every 0.1 s)."""
@@ -479,6 +615,8 @@ class MirrorBridge:
         bridge["cpu_ms_per_message"] = (
             cpu * 1e3 / bridge["messages"] if bridge["messages"] else None
         )
+        bridge["output_rate_hz"] = self.config.output_rate
+        bridge["device_reliability"] = self.config.device_reliability
         return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
 
     def publish_status(self) -> None:
@@ -492,7 +630,13 @@ class MirrorBridge:
     def start_device_loop(self) -> None:
         """Start taking device messages (the thread that runs the mirror)."""
         if self._device_loop is None:
-            self._device_loop = _DeviceLoop(self.node.context, self.subscription, self._on_device)
+            self._device_loop = _DeviceLoop(
+                self.node.context,
+                self.subscription,
+                self._on_device,
+                self._batch_done,
+                self._output_due,
+            )
             self._device_loop.start()
 
     def stop_device_loop(self, timeout: float = 5.0) -> None:
@@ -541,20 +685,34 @@ class MirrorBridge:
 
 
 class _DeviceLoop:
-    """Waits on the device subscription alone and takes every queued message.
+    """Waits on the device subscription (and its QoS events) alone; takes every queued message.
 
     rclpy's Python executors rebuild their wait set for every wake-up (a few hundred µs of
     CPU); at a 1 kHz device rate that is a large share of a core. This loop keeps one wait
-    set with the subscription and a wake-up guard condition, and after each wake takes
-    messages until the queue is empty, so a backlog is worked off at the mirror's own speed.
+    set with the subscription, its QoS event handlers and a wake-up guard condition; after
+    each wake it takes events and then messages until the queue is empty (one batch, worked
+    off at the mirror's own speed), then lets the bridge publish if an output is due. The
+    wait blocks until a message, an event, the wake-up or the next due output — never a
+    poll: a QoS event left untaken would keep the DDS wait set triggered (a busy loop).
     """
 
-    def __init__(self, context: Context, subscription: Any, handler: Any):
+    def __init__(
+        self,
+        context: Context,
+        subscription: Any,
+        handler: Any,
+        batch_done: Any = None,
+        output_due: Any = None,
+    ):
         self._context = context
         self._subscription = subscription
         self._handler = handler
+        self._batch_done = batch_done
+        self._output_due = output_due
+        self._events = list(getattr(subscription, "event_handlers", ()))
         self._wake = GuardCondition(None, None, context)
         self._stop = threading.Event()
+        self.wakeups = 0
         self.thread = threading.Thread(target=self._run, name="exotwin-device", daemon=True)
 
     def start(self) -> None:
@@ -570,24 +728,54 @@ class _DeviceLoop:
         with contextlib.suppress(Exception):
             self._wake.destroy()
 
+    def _timeout_ns(self) -> int:
+        due = self._output_due(time.perf_counter()) if self._output_due is not None else None
+        if due is None:
+            return _WAIT_TIMEOUT_NS
+        return max(1, min(_WAIT_TIMEOUT_NS, int(due * 1e9)))
+
+    def _take_events(self, wait_set: Any) -> None:
+        for event in self._events:
+            if event.is_ready(wait_set):
+                data = event.take_data()
+                if data:
+                    with contextlib.suppress(Exception):  # the callbacks log their own
+                        event.callback(data)
+
     def _run(self) -> None:
         context, handle = self._context, self._subscription.handle
         msg_type = self._subscription.msg_type
         wait_set = None
+        events = self._events
         while not self._stop.is_set() and context.ok():
             try:
-                with context.handle, handle, self._wake.handle:
+                with contextlib.ExitStack() as stack:
+                    stack.enter_context(context.handle)
+                    stack.enter_context(handle)
+                    stack.enter_context(self._wake.handle)
+                    for event in events:
+                        stack.enter_context(event)
                     if wait_set is None:
-                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
+                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), context.handle)
                     wait_set.clear_entities()
                     wait_set.add_subscription(handle)
                     wait_set.add_guard_condition(self._wake.handle)
-                    wait_set.wait(_WAIT_TIMEOUT_NS)
+                    for event in events:
+                        event.add_to_wait_set(wait_set)
+                    wait_set.wait(self._timeout_ns())
+                    self.wakeups += 1
+                    if events:
+                        self._take_events(wait_set)
+                    received = time.perf_counter()
+                    taken = 0
                     while not self._stop.is_set():
-                        taken = handle.take_message(msg_type, False)
-                        if taken is None:
+                        message = handle.take_message(msg_type, False)
+                        if message is None:
                             break
-                        self._handler(*taken)
+                        self._handler(*message)
+                        taken += 1
+                    if self._batch_done is not None:
+                        self._batch_done(taken, received)
             except InvalidHandle:
                 return  # node destroyed
             except Exception:
