@@ -1,21 +1,17 @@
-"""Benchmark of the live ROS 2 mirror: lag and dropped messages at the device rate.
+"""Benchmark of the live ROS 2 mirror: CPU per message, lag and drops at the device rate.
 
-Starts ``exotwin mirror`` as its own process (as deployed), publishes a crank ramp at the
-device rate from a stand-in device node, listens to the bridge's full joint states, stops
-the bridge with SIGINT and prints one table:
+Starts ``exotwin mirror`` as its own process (as deployed, default output rate 100 Hz),
+publishes a crank ramp at the device rate from a stand-in device node, listens to 1, 3 or
+all of the bridge's outputs, idle or beside a busy neighbour process (one core spinning),
+stops the bridge with SIGINT and prints one row per case:
 
-- sent / received by the bridge / published / received by the listener, and the drops
-  between them (device → bridge from the bridge's own count, bridge → listener from the
-  listener's);
-- device lateness: header stamp → the stand-in device actually published it (its thread
-  shares a process with the listener), p50 / p95 — part of every lag below;
-- bridge lag: header stamp → all outputs of that sample published (the bridge's clock,
-  same host), p50 / p95 / max;
-- end-to-end lag: header stamp → full joint state received by the listener, p50 / p95;
-- processing: message taken → outputs published, p50 / p95;
-- bridge CPU per message: the bridge process's CPU time (all threads, start-up excluded)
-  per device message — the load-independent cost; above 1 ms the bridge cannot keep a
-  1 kHz device on one core.
+- bridge CPU per message: the bridge process's CPU time (all threads, DDS included) per
+  device message — the load-independent cost (target ≤ 0.1 ms at 1 kHz);
+- bridge lag: header stamp → all outputs of the published sample published, p50 / p95 /
+  max (the bridge's clock, same host; target p95 ≤ 5 ms);
+- drops: device messages the bridge never saw (sent − received) plus those it counted from
+  the publisher's sequence numbers; rejected (should be 0: the ramp is clean);
+- device lateness p95: header stamp → the stand-in actually published (part of every lag).
 
 Usage::
 
@@ -40,12 +36,41 @@ __all__ = ["main", "run"]
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
+_OUTPUTS = {
+    "1": ("joint_states",),
+    "3": ("joint_states", "fingertip_wrench", "torque_error"),
+    "all": (
+        "joint_states",
+        "fingertip_wrench",
+        "cuff_wrench/loop1",
+        "cuff_wrench/loop2",
+        "cuff_wrench/loop3",
+        "closure_residual",
+        "torque_error",
+    ),
+}
+
+
+def _busy() -> subprocess.Popen:
+    """A neighbour process spinning one core."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def run(
+    seconds: float = 5.0,
+    rate: float = 1000.0,
+    outputs: str = "all",
+    busy: bool = False,
+    output_rate: float = 100.0,
+) -> dict[str, Any]:
     """Run the benchmark once.
 
     Args:
         seconds: Length of the ramp [s].
         rate: Device rate [Hz].
+        outputs: Which outputs are subscribed: ``"1"``, ``"3"`` or ``"all"``.
+        busy: Run a busy neighbour process (one core spinning) meanwhile.
+        output_rate: The bridge's output rate [Hz] (0 = every sample).
 
     Returns:
         The measurements (lags in ms).
@@ -54,14 +79,18 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
     os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 90))
     import numpy as np
     import rclpy
+    from geometry_msgs.msg import WrenchStamped
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
 
     from app.live.replay import JointStateRecord
     from app.live.ros_bridge import OUTPUT_QOS, DevicePlayer, Spinner, stamp_to_seconds
 
     ns, device_topic = "/bench", "/bench_device/joint_states"
     command = ["-m", "app.cli", "mirror", "--namespace", ns, "--device-topic", device_topic]
+    command += ["--output-rate", str(output_rate)]
+    neighbour = _busy() if busy else None
     bridge = subprocess.Popen(
         [sys.executable, *command],
         cwd=REPO,
@@ -73,6 +102,7 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
     rclpy.init(context=context)
     node = rclpy.create_node("bench_device", context=context)
     arrivals: list[tuple[float, float]] = []
+    other = [0]
     spinner = None
     try:
         player = DevicePlayer(node, device_topic)
@@ -82,6 +112,13 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
             lambda msg: arrivals.append((time.time(), stamp_to_seconds(msg.header.stamp))),
             OUTPUT_QOS,
         )
+
+        def count(_msg: Any) -> None:
+            other[0] += 1
+
+        for topic in _OUTPUTS[outputs][1:]:
+            kind = WrenchStamped if "wrench" in topic else Float64
+            node.create_subscription(kind, f"{ns}/{topic}", count, OUTPUT_QOS)
         spinner = Spinner(node)
         if not player.wait_for_subscribers(timeout=60):
             raise RuntimeError("the bridge never subscribed to the device topic")
@@ -106,10 +143,7 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
                 )
             )
         published_at = player.play(records)
-        end = time.monotonic() + 15
-        while len(arrivals) < n and time.monotonic() < end:
-            time.sleep(0.05)
-        time.sleep(0.2)
+        time.sleep(0.5)
     finally:
         if spinner is not None:
             spinner.stop()
@@ -121,35 +155,57 @@ def run(seconds: float = 5.0, rate: float = 1000.0) -> dict[str, Any]:
         except subprocess.TimeoutExpired:
             bridge.kill()
             out, err = bridge.communicate()
+        if neighbour is not None:
+            neighbour.kill()
+            neighbour.wait()
     if bridge.returncode != 0 or not out.strip():
         raise RuntimeError(f"bridge failed ({bridge.returncode}): {err[-2000:]}")
     final = json.loads(out.strip().splitlines()[-1])
     lag = np.array([arrival - stamp for arrival, stamp in arrivals]) * 1e3
     late = np.array([at - r.stamp for at, r in zip(published_at, records, strict=True)]) * 1e3
     received = final["mirror"]["received"]
-    published = final["bridge"]["published"]
     return {
+        "outputs": outputs,
+        "neighbour": "busy" if busy else "idle",
         "rate_hz": rate,
-        "seconds": seconds,
+        "output_rate_hz": output_rate,
         "sent": n,
         "bridge_received": received,
-        "published": published,
-        "listener_received": len(arrivals),
-        "dropped_device_to_bridge": n - received,
-        "dropped_bridge_to_listener": published - len(arrivals),
+        "accepted": final["mirror"]["accepted"],
+        "published": final["bridge"]["published"],
+        "dropped": n - received + final["mirror"]["dropped"],
         "rejected": final["mirror"]["rejected_total"],
-        "device_late_ms_p50": float(np.percentile(late, 50)),
-        "device_late_ms_p95": float(np.percentile(late, 95)),
+        "bridge_cpu_ms_per_message": final["bridge"]["cpu_ms_per_message_active"],
+        "bridge_cpu_ms_per_message_with_startup": final["bridge"]["cpu_ms_per_message"],
         "bridge_lag_ms_p50": final["bridge"]["lag_ms_p50"],
         "bridge_lag_ms_p95": final["bridge"]["lag_ms_p95"],
         "bridge_lag_ms_max": final["bridge"]["lag_ms_max"],
         "end_to_end_lag_ms_p50": float(np.percentile(lag, 50)) if lag.size else None,
         "end_to_end_lag_ms_p95": float(np.percentile(lag, 95)) if lag.size else None,
-        "processing_ms_p50": final["bridge"]["processing_ms_p50"],
-        "processing_ms_p95": final["bridge"]["processing_ms_p95"],
-        "bridge_cpu_ms_per_message": final["bridge"]["cpu_ms_per_message"],
+        "device_late_ms_p95": float(np.percentile(late, 95)),
+        "max_batch": final["bridge"]["max_batch"],
         "load_average_1min": os.getloadavg()[0],
     }
+
+
+_COLUMNS = (
+    ("outputs", "outputs", "{}"),
+    ("neighbour", "neighbour", "{}"),
+    ("bridge_cpu_ms_per_message", "CPU/msg ms", "{:.3f}"),
+    ("bridge_lag_ms_p50", "lag p50 ms", "{:.2f}"),
+    ("bridge_lag_ms_p95", "lag p95 ms", "{:.2f}"),
+    ("bridge_lag_ms_max", "lag max ms", "{:.1f}"),
+    ("end_to_end_lag_ms_p95", "e2e p95 ms", "{:.2f}"),
+    ("dropped", "dropped", "{}"),
+    ("rejected", "rejected", "{}"),
+    ("published", "published", "{}"),
+    ("device_late_ms_p95", "device late p95 ms", "{:.2f}"),
+    ("load_average_1min", "load", "{:.1f}"),
+)
+
+
+def _cell(fmt: str, value: Any) -> str:
+    return "n/a" if value is None else fmt.format(value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,16 +213,28 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=5.0, help="ramp length [s]")
     parser.add_argument("--rate", type=float, default=1000.0, help="device rate [Hz]")
+    parser.add_argument(
+        "--output-rate", type=float, default=100.0, help="bridge output rate [Hz] (0 = all)"
+    )
+    parser.add_argument("--outputs", nargs="+", default=["1", "3", "all"], choices=sorted(_OUTPUTS))
+    parser.add_argument(
+        "--neighbour", nargs="+", default=["idle", "busy"], choices=["idle", "busy"]
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = parser.parse_args(argv)
-    result = run(args.seconds, args.rate)
+    results = [
+        run(args.seconds, args.rate, outputs, neighbour == "busy", args.output_rate)
+        for neighbour in args.neighbour
+        for outputs in args.outputs
+    ]
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(results, indent=2))
         return 0
-    width = max(len(k) for k in result)
-    for key, value in result.items():
-        shown = f"{value:.3f}" if isinstance(value, float) else str(value)
-        print(f"{key:<{width}}  {shown}")
+    print("| " + " | ".join(title for _, title, _ in _COLUMNS) + " |")
+    print("|" + "|".join("---" for _ in _COLUMNS) + "|")
+    for result in results:
+        cells = (_cell(fmt, result[key]) for key, _, fmt in _COLUMNS)
+        print("| " + " | ".join(cells) + " |")
     return 0
 
 

@@ -60,10 +60,10 @@ machine.
 
 from __future__ import annotations
 
-import array
 import contextlib
 import json
 import signal
+import struct
 import threading
 import time
 from collections import deque
@@ -99,6 +99,7 @@ __all__ = [
     "OUTPUT_QOS",
     "BridgeConfig",
     "BridgeStats",
+    "CdrError",
     "DevicePlayer",
     "MirrorBridge",
     "MirrorListener",
@@ -106,7 +107,9 @@ __all__ = [
     "ReceivedWrench",
     "Spinner",
     "device_qos",
+    "float64_cdr",
     "joint_state_message",
+    "parse_joint_state",
     "record_message",
     "run_bridge",
     "seconds_to_stamp",
@@ -164,6 +167,154 @@ def device_qos(reliability: str = "best_effort", depth: int = 1000) -> QoSProfil
         reliability=policies[reliability],
         durability=DurabilityPolicy.VOLATILE,
     )
+
+
+_U32 = struct.Struct("<I")
+_HEAD = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id length
+
+
+class CdrError(ValueError):
+    """A serialized JointState that is not little-endian plain CDR, or truncated."""
+
+
+def parse_joint_state(raw: bytes) -> tuple[int, int, list[str], Any, Any, Any]:
+    """Read a serialized ``sensor_msgs/JointState`` (plain CDR, as Fast DDS sends it).
+
+    About ten times cheaper than rclpy's deserialisation into a message object (no
+    ``JointState``/``Header``/``Time`` objects per message); the bridge takes raw messages
+    and falls back to rclpy for anything this does not read.
+
+    Args:
+        raw: The serialized message, encapsulation header included.
+
+    Returns:
+        ``(sec, nanosec, names, positions, velocities, efforts)``; the arrays are read-only
+        ``float`` sequences (memoryview casts of the payload when aligned, else tuples).
+
+    Raises:
+        CdrError: Not little-endian plain CDR (XCDR1), or shorter than its own lengths.
+    """
+    if len(raw) < 16 or raw[0] != 0 or raw[1] != 1:
+        raise CdrError("not little-endian plain CDR")
+    view = memoryview(raw)[4:]
+    end = len(view)
+    try:
+        sec, nanosec, length = _HEAD.unpack_from(view, 0)
+        offset = 12 + length
+        offset = (offset + 3) & ~3
+        (count,) = _U32.unpack_from(view, offset)
+        offset += 4
+        if count > end:
+            raise CdrError("name count beyond the message")
+        names = []
+        for _ in range(count):
+            offset = (offset + 3) & ~3
+            (length,) = _U32.unpack_from(view, offset)
+            offset += 4
+            if length == 0 or offset + length > end:
+                raise CdrError("name beyond the message")
+            names.append(bytes(view[offset : offset + length - 1]).decode())
+            offset += length
+        arrays = []
+        for _ in range(3):
+            offset = (offset + 3) & ~3
+            (count,) = _U32.unpack_from(view, offset)
+            offset += 4
+            if count:
+                offset = (offset + 7) & ~7
+            stop = offset + 8 * count
+            if stop > end:
+                raise CdrError("array beyond the message")
+            arrays.append(struct.unpack_from(f"<{count}d", view, offset) if count else ())
+            offset = stop
+    except struct.error as error:
+        raise CdrError(f"truncated: {error}") from None
+    except UnicodeDecodeError as error:
+        raise CdrError(f"joint name is not UTF-8: {error}") from None
+    return sec, nanosec, names, arrays[0], arrays[1], arrays[2]
+
+
+_ENCAPSULATION = b"\x00\x01\x00\x00"  # little-endian plain CDR
+_STAMP = struct.Struct("<iI")
+_WRENCH = struct.Struct("<6d")
+_DOUBLE = struct.Struct("<d")
+
+
+def _cdr_pad(buf: bytearray, size: int) -> None:
+    buf.extend(b"\0" * (-(len(buf) - 4) % size))
+
+
+def _cdr_string(buf: bytearray, text: str) -> None:
+    _cdr_pad(buf, 4)
+    data = text.encode() + b"\0"
+    buf.extend(_U32.pack(len(data)) + data)
+
+
+class _StampedCdr:
+    """Serialized messages with a header: everything but the stamp and the numbers is fixed.
+
+    ``JointState`` with fixed names and ``WrenchStamped`` with a fixed ``frame_id`` are
+    written by concatenating pre-serialized parts (plain CDR, as rclpy would serialize them;
+    ``tests/test_ros_bridge.py`` deserializes them back), so an output costs no message objects.
+    """
+
+    def __init__(self, frame_id: str, names: tuple[str, ...] | None, n_values: int = 0):
+        buf = bytearray(_ENCAPSULATION) + bytearray(8)
+        _cdr_string(buf, frame_id)
+        if names is None:  # WrenchStamped: force and torque, 6 doubles
+            _cdr_pad(buf, 8)
+            self.parts = (bytes(buf[12:]),)
+            return
+        buf.extend(b"")
+        _cdr_pad(buf, 4)
+        buf.extend(_U32.pack(len(names)))
+        for name in names:
+            _cdr_string(buf, name)
+        parts = []
+        start = 12
+        for _ in range(2):  # position, velocity
+            _cdr_pad(buf, 4)
+            buf.extend(_U32.pack(n_values))
+            if n_values:
+                _cdr_pad(buf, 8)
+            parts.append(bytes(buf[start:]))
+            buf.extend(bytes(8 * n_values))
+            start = len(buf)
+        _cdr_pad(buf, 4)
+        buf.extend(_U32.pack(0))  # effort: empty
+        parts.append(bytes(buf[start:]))
+        self.parts = tuple(parts)
+
+    def joint_state(self, sec: int, nanosec: int, positions: Any, velocities: Any) -> bytes:
+        """Serialized JointState (positions, velocities: float64 arrays of ``n_values``)."""
+        head, middle, tail = self.parts
+        return b"".join(
+            (
+                _ENCAPSULATION,
+                _STAMP.pack(sec, nanosec),
+                head,
+                positions.tobytes(),
+                middle,
+                velocities.tobytes(),
+                tail,
+            )
+        )
+
+    def wrench(self, sec: int, nanosec: int, force: Any) -> bytes:
+        """Serialized WrenchStamped with force (x, y, z) [N] and zero torque."""
+        return b"".join(
+            (
+                _ENCAPSULATION,
+                _STAMP.pack(sec, nanosec),
+                self.parts[0],
+                _WRENCH.pack(float(force[0]), float(force[1]), float(force[2]), 0.0, 0.0, 0.0),
+            )
+        )
+
+
+def float64_cdr(value: float) -> bytes:
+    """Serialized ``std_msgs/Float64``."""
+    return _ENCAPSULATION + _DOUBLE.pack(value)
 
 
 def stamp_to_seconds(stamp: Any) -> float:
@@ -330,6 +481,8 @@ class MirrorBridge:
         cfg = config or BridgeConfig()
         self.stats = BridgeStats()
         self._cpu_start = time.process_time()
+        self._cpu_first: float | None = None
+        self._cpu_last: tuple[float, int] | None = None
         self._stats_lock = threading.Lock()
         self._last_sequence: int | None = None
         self.node = Node(
@@ -398,6 +551,10 @@ class MirrorBridge:
             wrench_message(np.zeros(3), frame, TimeMsg())
             for frame in (self._tip_frame, *self._cuff_frames)
         ]
+        self._joint_cdr = _StampedCdr("", tuple(mirror.joint_names), len(mirror.joint_names))
+        self._wrench_cdr = [
+            _StampedCdr(frame, None) for frame in (self._tip_frame, *self._cuff_frames)
+        ]
         self._residual_msg = Float64()
         self._torque_msg = Float64()
         self._output_pubs = (
@@ -425,7 +582,7 @@ class MirrorBridge:
                 incompatible_type=lambda event: self._on_type_event("device", device),
             ),
         )
-        self._admitted_stamp: TimeMsg | None = None
+        self._admitted_stamp: tuple[int, int] | None = None
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
@@ -470,21 +627,34 @@ class MirrorBridge:
             del self.stats.qos_events[:-20]
         self.node.get_logger().error(f"incompatible type: {text}")
 
-    def _on_device(self, msg: JointState, info: Any) -> None:
-        """One device message: counted and validated (the twin runs in :meth:`_output`)."""
+    def _on_device(self, msg: Any, info: Any) -> None:
+        """One device message (serialized or a ``JointState``): counted and validated (the
+        twin runs in :meth:`_output`)."""
         try:
             sequence = self._count_transport(info)
+            if isinstance(msg, bytes | bytearray | memoryview):
+                try:
+                    sec, nanosec, names, positions, velocities, efforts = parse_joint_state(msg)
+                except CdrError:
+                    from rclpy.serialization import deserialize_message
+
+                    msg = deserialize_message(bytes(msg), JointState)
+            if not isinstance(msg, bytes | bytearray | memoryview):
+                stamp = msg.header.stamp
+                sec, nanosec = stamp.sec, stamp.nanosec
+                names, positions = msg.name, msg.position
+                velocities, efforts = msg.velocity, msg.effort
             admitted = self.mirror.admit_joint_state(
-                stamp_to_seconds(msg.header.stamp),
-                msg.name,
-                msg.position,
-                msg.velocity,
-                msg.effort,
+                sec + nanosec * 1e-9,
+                names,
+                positions,
+                velocities,
+                efforts,
                 self._crank,
                 sequence,
             )
             if admitted:
-                self._admitted_stamp = msg.header.stamp
+                self._admitted_stamp = (sec, nanosec)
                 if self._output_period == 0.0:
                     self._output(time.perf_counter())
         except Exception as error:  # the node must survive anything a message can cause
@@ -502,18 +672,18 @@ class MirrorBridge:
 
     def _output(self, received: float) -> None:
         """Evaluate the newest accepted sample and publish its outputs."""
-        stamp, self._admitted_stamp = self._admitted_stamp, None
-        if stamp is None:
+        admitted, self._admitted_stamp = self._admitted_stamp, None
+        if admitted is None:
             return
         try:
             state = self.mirror.evaluate_latest()
             if state is None:
                 return
-            self._publish(state, stamp)
+            self._publish(state, TimeMsg(sec=admitted[0], nanosec=admitted[1]))
             done = time.perf_counter()
             if self._output_period:
                 upcoming = self._next_output + self._output_period
-                self._next_output = upcoming if upcoming > done else done + self._output_period
+                self._next_output = upcoming if upcoming > done - self._output_period else done
             with self._stats_lock:
                 self.stats.published += 1
                 self.stats.processing.append(done - received)
@@ -539,6 +709,8 @@ class MirrorBridge:
     def _count_transport(self, info: Any) -> int | None:
         with self._stats_lock:
             self.stats.messages += 1
+            if self.stats.messages == 1:
+                self._cpu_first = time.process_time()
             if not isinstance(info, dict):
                 return None
             source = info.get("source_timestamp")
@@ -571,42 +743,36 @@ class MirrorBridge:
 
     def _publish(self, state: MirrorState, stamp: TimeMsg) -> None:
         # Outputs nobody subscribes to are not serialised (a reader that matches starts
-        # getting them within 0.1 s). Messages are reused (names and frame ids set once);
-        # arrays go in as array('d'), which the generated setters take without checks.
+        # getting them within 0.1 s). Every output is published pre-serialized (_StampedCdr:
+        # fixed parts built once), so no message objects are made per output.
         joint_on, *wrench_on, residual_on, torque_on = self._listened()
+        sec, nanosec = stamp.sec, stamp.nanosec
         if joint_on:
-            joint = self._joint_msg
-            joint.header.stamp = stamp
-            joint.position = array.array("d", state.joint_positions.tobytes())
-            joint.velocity = array.array("d", state.joint_velocities.tobytes())
-            self.joint_pub.publish(joint)
-        for on, pub, msg, force in zip(
+            positions = np.ascontiguousarray(state.joint_positions, dtype="<f8")
+            velocities = np.ascontiguousarray(state.joint_velocities, dtype="<f8")
+            self.joint_pub.publish(self._joint_cdr.joint_state(sec, nanosec, positions, velocities))
+        for on, pub, cdr, force in zip(
             wrench_on,
             (self.tip_pub, *self.cuff_pubs),
-            self._wrench_msgs,
+            self._wrench_cdr,
             (state.fingertip_force_local, *state.cuff_forces_local),
             strict=False,
         ):
-            if not on:
-                continue
-            msg.header.stamp = stamp
-            f = msg.wrench.force
-            f.x, f.y, f.z = float(force[0]), float(force[1]), float(force[2])
-            pub.publish(msg)
+            if on:
+                pub.publish(cdr.wrench(sec, nanosec, force))
         if residual_on:
-            self._residual_msg.data = float(state.closure_residual)
-            self.residual_pub.publish(self._residual_msg)
+            self.residual_pub.publish(float64_cdr(float(state.closure_residual)))
         if torque_on:
-            self._torque_msg.data = float(state.torque_error)
-            self.torque_pub.publish(self._torque_msg)
+            self.torque_pub.publish(float64_cdr(float(state.torque_error)))
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
         """Mirror counters plus the bridge's own statistics (JSON-ready).
 
         ``bridge.cpu_ms_per_message`` is the process CPU time (all threads, DDS included)
-        since the node was created, per device message: what one sample costs, whatever
-        the machine's load.
+        since the node was created, per device message; ``cpu_ms_per_message_active`` the
+        same from the first device message to the last status tick that saw new ones
+        (idle start-up and tail excluded): what one sample costs, whatever the machine's load.
         """
         with self._stats_lock:
             bridge = self.stats.summary()
@@ -615,12 +781,26 @@ class MirrorBridge:
         bridge["cpu_ms_per_message"] = (
             cpu * 1e3 / bridge["messages"] if bridge["messages"] else None
         )
+        # the same while messages flow: first message → the last status tick with new ones
+        first, last = self._cpu_first, self._cpu_last
+        bridge["cpu_ms_per_message_active"] = (
+            (last[0] - first) * 1e3 / (last[1] - 1)
+            if first is not None and last is not None and last[1] > 1
+            else None
+        )
         bridge["output_rate_hz"] = self.config.output_rate
         bridge["device_reliability"] = self.config.device_reliability
         return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
 
+    def _sample_cpu(self) -> None:
+        """Note the process CPU time while messages flow (status timer; cheap there)."""
+        messages = self.stats.messages
+        if messages and (self._cpu_last is None or messages > self._cpu_last[1]):
+            self._cpu_last = (time.process_time(), messages)
+
     def publish_status(self) -> None:
         """Publish :meth:`status` as JSON on ``mirror_status``."""
+        self._sample_cpu()
         try:
             self.status_pub.publish(String(data=json.dumps(self.status(), allow_nan=False)))
         except Exception as error:
@@ -636,6 +816,7 @@ class MirrorBridge:
                 self._on_device,
                 self._batch_done,
                 self._output_due,
+                self._output_period,
             )
             self._device_loop.start()
 
@@ -703,7 +884,10 @@ class _DeviceLoop:
         handler: Any,
         batch_done: Any = None,
         output_due: Any = None,
+        batch_period: float = 0.0,
     ):
+        self._batch_period = batch_period
+        self.raw = True  # serialized messages: the handler parses them (parse_joint_state)
         self._context = context
         self._subscription = subscription
         self._handler = handler
@@ -769,13 +953,20 @@ class _DeviceLoop:
                     received = time.perf_counter()
                     taken = 0
                     while not self._stop.is_set():
-                        message = handle.take_message(msg_type, False)
+                        message = handle.take_message(msg_type, self.raw)
                         if message is None:
                             break
                         self._handler(*message)
                         taken += 1
                     if self._batch_done is not None:
                         self._batch_done(taken, received)
+                if taken and self._batch_period:
+                    # Outputs are decimated: let the next batch gather until the next output
+                    # is due (a blocking wait, woken at once by stop()) — one wake-up per
+                    # output instead of one per message; the newest sample, published right
+                    # after it is taken, is never older than one device period.
+                    due = self._output_due(time.perf_counter()) if self._output_due else None
+                    self._stop.wait(self._batch_period if due is None else due)
             except InvalidHandle:
                 return  # node destroyed
             except Exception:
