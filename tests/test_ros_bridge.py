@@ -393,3 +393,208 @@ def test_sigterm_stops_the_mirror_command_cleanly(context):
             bridge.communicate()
     assert bridge.returncode == 0, err[-2000:]
     assert json.loads(out.strip().splitlines()[-1])["mirror"]["received"] == 0
+
+
+# ------------------------------------------------------------------ a device that misbehaves
+class DeviceEmulator:
+    """A device that stamps each message with its own clock at the moment it publishes it.
+
+    Under CPU contention it runs late and then catches up, publishing back to back with
+    stamps microseconds apart — what the project's fixed-schedule stand-in never does. The
+    crank follows θ(t) = 0.6 + 0.3 sin(πt) with the matching velocity, evaluated at the
+    stamp, so every clean message is consistent with its neighbours whatever the lateness.
+    """
+
+    def __init__(self, node, topic: str, reliability: str):
+        from app.live.ros_bridge import device_qos
+
+        self.publisher = node.create_publisher(JointState, topic, device_qos(reliability, 1000))
+        self.clean = 0
+        self.faults: list[tuple[str, float]] = []  # (kind, device stamp it happened at)
+        self.clock_offset = 0.0  # device clock = time.time() + offset
+
+    @staticmethod
+    def angle(t: float) -> float:
+        return 0.6 + 0.3 * math.sin(math.pi * (t % 1000.0))
+
+    @staticmethod
+    def velocity(t: float) -> float:
+        return 0.3 * math.pi * math.cos(math.pi * (t % 1000.0))
+
+    def now(self) -> float:
+        return time.time() + self.clock_offset
+
+    def send(self, stamp: float, angle=None, velocity=None, names=("crank",)) -> None:
+        angle = self.angle(stamp) if angle is None else angle
+        velocity = self.velocity(stamp) if velocity is None else velocity
+        n = len(names)
+        self.publisher.publish(_msg(stamp, names, [angle] * n, [velocity] * n, [0.01] * n))
+
+    def clean_for(self, seconds: float, rate: float = 1000.0) -> None:
+        """Clean messages on a 1 kHz schedule, each stamped when actually published."""
+        start = time.perf_counter()
+        for k in range(round(seconds * rate)):
+            delay = start + k / rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self.send(self.now())
+            self.clean += 1
+
+    def fault(self, kind: str, **fields) -> None:
+        stamp = self.now()
+        self.faults.append((kind, stamp))
+        self.send(fields.pop("stamp", stamp), **fields)
+
+
+@pytest.mark.parametrize("reliability", ["reliable", "best_effort"])
+def test_a_real_device_under_load_with_every_fault_is_mirrored(context, reliability):
+    mech = Mechanism.from_urdf(URDF)
+    mirror = Mirror(mech, ReducedDynamics(mech))
+    ns, device_topic = f"/emulated_{reliability}", f"/emulated_{reliability}_device/joint_states"
+    bridge = MirrorBridge(
+        mirror, BridgeConfig(device_topic=device_topic, namespace=ns), context=context
+    )
+    lines: list[str] = []
+    mirror.set_log(lines.append)
+    evaluated: list[float] = []
+    mirror.subscribe(lambda state: evaluated.append(state.stamp))
+    bridge.start()
+    node = rclpy.create_node(f"emulated_{reliability}", context=context)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])  # a busy neighbour
+    try:
+        device = DeviceEmulator(node, device_topic, reliability)
+        deadline = time.monotonic() + 10
+        while device.publisher.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        device.clean_for(0.5)
+        t = device.now()
+        device.fault("future_stamp", stamp=t + 3600.0)  # one stamp an hour ahead
+        device.clean_for(0.3)
+        device.fault("non_finite", angle=math.nan)
+        device.clean_for(0.01)
+        device.fault("non_finite", velocity=math.inf)
+        device.clean_for(0.2)
+        device.fault("missing_joint", names=("mcp", "pip"))  # wrong names
+        device.clean_for(0.2)
+        t = device.now()
+        device.fault("spike", angle=min(device.angle(t) + 1.0, 1.8))  # inside the range
+        device.clean_for(0.3)
+        t0 = device.now()  # a 10 kHz burst: 100 clean samples 0.1 ms apart, back to back
+        for k in range(100):
+            device.send(t0 + k * 1e-4)
+        device.clean += 100
+        time.sleep(0.011)
+        device.clean_for(0.3)
+        time.sleep(2.0)  # the device is silent for 2 s
+        device.faults.append(("gap", device.now()))
+        device.clean_for(0.4)
+        device.clock_offset = 1000.0 - time.time()  # the device reboots: its clock restarts
+        device.faults.append(("clock_reset", device.now()))
+        device.clean_for(0.8)
+        assert wait_until(lambda: mirror.counters().received >= device.clean + 5, 10)
+        time.sleep(0.3)
+    finally:
+        busy.kill()
+        busy.wait()
+        node.destroy_node()
+        bridge.close()
+
+    c = mirror.counters()
+    clean = device.clean
+    assert c.received == clean + 5 and c.dropped == 0
+    assert c.accepted >= 0.99 * clean, (c.accepted, clean, c.rejected)
+    assert c.rejected == {
+        "future_stamp": 1,
+        "non_finite": 2,
+        "missing_joint": 1,
+        "spike": 1,
+        "out_of_order": 2,  # the reset device's first two stamps, while confirming it
+    }
+    assert c.resyncs == 1 and c.gaps >= 1
+    assert bridge.stats.internal_errors == 0
+    # one log line per fault (the second non-finite is summarised later, rate-limited)
+    for kind, words in {
+        "future_stamp": "ahead of the device clock",
+        "non_finite": "non_finite",
+        "missing_joint": "missing_joint",
+        "spike": "spike",
+        "clock_reset": "re-anchored",
+        "gap": "silent for",
+    }.items():
+        assert sum(words in line for line in lines) == 1, (kind, lines)
+    # the mirror is back within 0.5 s of device time after each fault (outputs at 100 Hz)
+    evaluated_ = np.array(evaluated)
+    for kind, stamp in device.faults:
+        after = evaluated_[(evaluated_ > stamp) & (evaluated_ <= stamp + 0.5)]
+        assert after.size, f"no output within 0.5 s after the {kind} at {stamp:.3f} s"
+    assert evaluated_[-1] > 1000.5  # mirroring on the rebooted device's clock
+
+
+def test_an_incompatible_device_is_reported_and_nothing_spins(context):
+    mech = Mechanism.from_urdf(URDF)
+    mirror = Mirror(mech, ReducedDynamics(mech))
+    ns, device_topic = "/qos_test", "/qos_test_device/joint_states"
+    bridge = MirrorBridge(
+        mirror,
+        BridgeConfig(device_topic=device_topic, namespace=ns, device_reliability="reliable"),
+        context=context,
+    )
+    bridge.start()
+    node = rclpy.create_node("qos_device", context=context)
+    try:
+        DevicePlayer(node, device_topic, reliability="best_effort")  # never matches
+        from rclpy.qos import DurabilityPolicy, QoSProfile
+
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(JointState, f"{ns}/joint_states", lambda _: None, latched)
+        assert wait_until(lambda: bridge.stats.qos_event_count >= 2, 10)
+        events = bridge.status()["bridge"]["qos"]["events"]
+        peers = {(e["peer"], e["policy"]) for e in events}
+        assert ("device", "RELIABILITY") in peers and ("subscriber", "DURABILITY") in peers
+        assert any("device_reliability:=best_effort" in e["text"] for e in events)
+        # every wait blocks: the device thread wakes for its 0.1 s timeout only, not in a loop
+        before = bridge._device_loop.wakeups
+        time.sleep(1.0)
+        assert bridge._device_loop.wakeups - before <= 30
+    finally:
+        node.destroy_node()
+        bridge.close()
+    assert mirror.counters().received == 0
+
+
+def test_serialized_messages_in_and_out_match_rclpy():
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64
+
+    from app.live.ros_bridge import (
+        CdrError,
+        _StampedCdr,
+        float64_cdr,
+        parse_joint_state,
+    )
+
+    msg = _msg(1_700_000_000.25, ["a", "crank", "ünï"], [0.1, 0.2, 0.3], [1.0, 2.0, 3.0], [])
+    raw = serialize_message(msg)
+    sec, nanosec, names, positions, velocities, efforts = parse_joint_state(raw)
+    assert (sec, nanosec) == (msg.header.stamp.sec, msg.header.stamp.nanosec)
+    assert names == ["a", "crank", "ünï"] and positions == (0.1, 0.2, 0.3)
+    assert velocities == (1.0, 2.0, 3.0) and efforts == ()
+    for cut in (3, 10, 20, len(raw) - 5):
+        with pytest.raises(CdrError):
+            parse_joint_state(raw[:cut])
+    joints = ("crank", "mcp", "coupler1_joint")
+    q, v = np.array([0.1, -0.2, 0.3]), np.array([1.5, 0.0, -2.5])
+    out = deserialize_message(_StampedCdr("", joints, 3).joint_state(12, 345, q, v), JointState)
+    assert (out.header.stamp.sec, out.header.stamp.nanosec, out.header.frame_id) == (12, 345, "")
+    assert tuple(out.name) == joints and list(out.position) == list(q)
+    assert list(out.velocity) == list(v) and len(out.effort) == 0
+    for frame in ("fingertip", "loop1_b", "x"):
+        w = deserialize_message(
+            _StampedCdr(frame, None).wrench(7, 8, (1.0, 2.0, 3.0)), WrenchStamped
+        )
+        assert w.header.frame_id == frame and (w.header.stamp.sec, w.header.stamp.nanosec) == (7, 8)
+        assert (w.wrench.force.x, w.wrench.force.y, w.wrench.force.z) == (1.0, 2.0, 3.0)
+        assert (w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z) == (0.0, 0.0, 0.0)
+    assert deserialize_message(float64_cdr(-0.125), Float64).data == -0.125
