@@ -94,7 +94,8 @@ def test_replay_matches_the_twin(bag, session):
     assert report.crank_rmse < math.radians(0.05)  # zero-order hold vs the smooth profile
     assert report.time_shift == 0.0
     assert report.max_closure_residual <= 1e-9
-    assert report.compared == len(session)
+    assert report.compared == len(session) and report.open_loop_compared == len(session)
+    assert report.open_loop_rmse < math.radians(0.05) and report.prediction_note == ""
     assert report.peak_cuff_forces.keys() == {"loop1", "loop2", "loop3"}
     assert all(value > 0 for value in report.peak_cuff_forces.values())
     # the twin's torque for the measured θ̈ ≈ the recorded torque (finite-difference error)
@@ -126,7 +127,7 @@ def test_a_lagging_device_shows_as_a_time_shift(session, tmp_path):
     ]
     report = replay_bag(write_joint_states(tmp_path / "lagging", shifted), fresh_mirror()).report
     assert report.time_shift == pytest.approx(lag, abs=1.5e-3)
-    assert report.crank_rmse_shifted < report.crank_rmse / 5
+    assert report.crank_rmse_shifted < report.open_loop_rmse / 5
 
 
 def test_bad_messages_in_a_bag_are_counted(session, tmp_path):
@@ -196,7 +197,8 @@ def _serialize(store, rec: JointStateRecord) -> memoryview:
 def test_cli_table_json_and_errors(bag, tmp_path, capsys):
     assert main(["replay", str(bag)]) == 0
     out = capsys.readouterr().out
-    assert "crank angle RMSE (measured vs twin)" in out and "messages / accepted" in out
+    assert "crank angle RMSE (measured vs twin, re-anchored every 0.5 s)" in out
+    assert "messages / accepted" in out
     assert main(["replay", str(bag), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["accepted"] == report["messages"] == 1501
@@ -226,3 +228,62 @@ def test_cli_replay_with_a_stored_patient(bag, tmp_path, capsys):
     assert report["accepted"] > 0 and report["max_closure_residual"] <= 1e-9
     assert main(["replay", str(bag), "--patient", "NOBODY", "--database-url", url]) == 2
     assert "NOBODY" in capsys.readouterr().err
+
+
+def min_jerk_session(dyn: ReducedDynamics, seconds: float = 10.0, amplitude: float = 0.9):
+    """Flex 0 → 0.9 rad and back in 4 s, then hold still at 0: torque = the twin's inverse
+    dynamics of that motion (θ̈ is affine in the motor torque)."""
+    t = np.arange(round(seconds * 1000) + 1) * 1e-3
+    period = 2.0
+
+    def shape(s):
+        s = np.clip(s, 0.0, 1.0)
+        return (
+            10 * s**3 - 15 * s**4 + 6 * s**5,
+            (30 * s**2 - 60 * s**3 + 30 * s**4),
+            (60 * s - 180 * s**2 + 120 * s**3),
+        )
+
+    up, up_d, up_dd = shape(t / period)
+    down, down_d, down_dd = shape((t - period) / period)
+    first = t < period
+    second = (t >= period) & (t < 2 * period)
+    theta = amplitude * np.where(first, up, np.where(second, 1 - down, 0.0))
+    theta_dot = amplitude / period * np.where(first, up_d, np.where(second, -down_d, 0.0))
+    theta_ddot = amplitude / period**2 * np.where(first, up_dd, np.where(second, -down_dd, 0.0))
+    records = []
+    for time_, a, v, acc in zip(t, theta, theta_dot, theta_ddot, strict=True):
+        a0 = dyn.acceleration(float(a), float(v), 0.0)
+        a1 = dyn.acceleration(float(a), float(v), 1.0)
+        torque = (acc - a0) / (a1 - a0)
+        records.append(JointStateRecord.crank(1_700_000_000.0 + time_, a, v, torque))
+    return records
+
+
+def test_a_twin_generated_session_held_still_replays_within_a_tenth_of_a_degree(tmp_path):
+    # the nominal device without a passive finger: holding still at θ = 0 is an unstable
+    # equilibrium, so the open-loop prediction leaves it and reaches an end stop
+    mech = Mechanism.from_urdf(URDF)
+    records = min_jerk_session(ReducedDynamics(mech))
+    fresh = Mechanism.from_urdf(URDF)
+    result = replay_bag(
+        write_joint_states(tmp_path / "held", records), Mirror(fresh, ReducedDynamics(fresh))
+    )
+    report = result.report
+    assert report.accepted == len(records) == 10001
+    assert report.compared == len(records)  # every sample, not a fragment
+    assert report.crank_rmse <= math.radians(0.1)
+    assert report.crank_max_error <= math.radians(0.5)
+    assert report.horizons == 20
+    # the open-loop prediction stops early and the report says so instead of an RMSE
+    assert math.isnan(report.open_loop_rmse) and math.isnan(report.time_shift)
+    assert report.open_loop_compared < len(records)
+    assert "open-loop prediction from the first sample stopped" in report.prediction_note
+    assert "end stop" in report.prediction_note
+    text = format_report(report)
+    (shift_row,) = [line for line in text.splitlines() if line.startswith("best time shift")]
+    assert shift_row.split()[-1] == "n/a"  # no "0.000 ms" beside an n/a
+    assert f"n/a: stopped after {report.open_loop_compared} of 10001 samples" in text
+    # the plotted prediction is increasing in time and spans the session
+    assert np.all(np.diff(result.predicted_time) > 0)
+    assert result.predicted_time[-1] == pytest.approx(10.0, abs=2e-3)

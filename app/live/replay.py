@@ -6,15 +6,26 @@ A recorded session is a rosbag2 bag whose device topic carries ``sensor_msgs/Joi
 
 :func:`replay_bag` feeds every message, in bag order, through
 :meth:`app.live.mirror.Mirror.feed_joint_state` — the exact path of the live bridge — and then
-compares measured with predicted: the twin simulated forward (:func:`twin.simulate`) from the
-first accepted sample under the recorded motor torques (zero-order hold, as a motor driver
-holds its command between samples). The :class:`ReplayReport` holds the RMSE of the crank
-angle, the best time shift between the two, the recording's timing (rate, jitter, gaps) and
-the mirror's own cost per sample. SI units inside; the printed table uses degrees and ms.
+compares measured with predicted: the twin simulated forward (:func:`twin.simulate`) under the
+recorded motor torques (zero-order hold, as a motor driver holds its command between
+samples), re-anchored on the measured crank state every ``horizon`` seconds (default 0.5 s).
+An open-loop prediction of a whole session is not a measure of the twin: a device that holds
+the finger still without a passive model around it (or any unstable equilibrium) diverges
+from any tiny error and reaches an end stop — the re-anchored prediction compares what the
+twin says over each horizon. The open-loop prediction from the first sample is still run:
+its RMSE and the best time shift between measured and predicted are reported when it covers
+the whole session, and refused in words (where and why it stopped) when it does not. The
+:class:`ReplayReport` also holds the recording's timing (rate, jitter, gaps) and the mirror's
+own cost per sample. SI units inside; the printed table uses degrees and ms.
+
+Damaged bags (corrupt or truncated MCAP, header-only files, truncated CDR payloads, empty
+bags) raise :class:`BagError` with one line saying what is wrong and what to try
+(``mcap recover``, ``ros2 bag reindex``).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Iterable, Sequence
@@ -34,12 +45,14 @@ if TYPE_CHECKING:
 __all__ = [
     "JOINT_STATE_TYPE",
     "BagError",
+    "HorizonPrediction",
     "JointStateRecord",
     "ReplayReport",
     "ReplayResult",
     "format_report",
     "mirror_records",
     "predict_crank_angle",
+    "predict_horizons",
     "read_joint_states",
     "replay_bag",
     "session_from_trajectory",
@@ -350,6 +363,91 @@ def predict_crank_angle(
     return np.asarray(trajectory.time), np.asarray(trajectory.crank_angle), note
 
 
+@dataclass(frozen=True)
+class HorizonPrediction:
+    """The twin re-anchored on the measured state every horizon.
+
+    Attributes:
+        time: Prediction time axis from the first accepted sample [s] (increasing; each
+            horizon's own points).
+        angle: Predicted crank angle [rad], same length.
+        error: Measured − predicted at every sample [rad] (NaN where no horizon covered it:
+            its prediction stopped early).
+        horizons: Number of horizons.
+        stopped: Notes of the horizons whose prediction stopped early.
+    """
+
+    time: np.ndarray
+    angle: np.ndarray
+    error: np.ndarray
+    horizons: int
+    stopped: tuple[str, ...]
+
+
+def predict_horizons(
+    dyn: ReducedDynamics,
+    times: np.ndarray,
+    angles: np.ndarray,
+    velocities: np.ndarray,
+    torques: np.ndarray,
+    horizon: float = 0.5,
+    dt: float = 1e-3,
+) -> HorizonPrediction:
+    """Simulate the twin from the measured state at the start of every horizon.
+
+    Args:
+        dyn: Reduced dynamics.
+        times: Sample times from the first sample [s], increasing, ``times[0] == 0``.
+        angles: Measured crank angles [rad].
+        velocities: Measured crank velocities [rad/s].
+        torques: Recorded motor torques [N·m] (zero-order hold).
+        horizon: Length of each horizon [s] (> 0).
+        dt: Integration step [s].
+
+    Returns:
+        The concatenated prediction and the per-sample error.
+    """
+    if not horizon > 0:
+        raise ValueError(f"prediction horizon {horizon} s; must be > 0")
+    n = len(times)
+    error = np.full(n, np.nan)
+    pieces_t, pieces_a, stopped = [], [], []
+    starts = [0]
+    for k in range(1, n):
+        if times[k] - times[starts[-1]] >= horizon - 1e-12:
+            starts.append(k)
+    if len(starts) > 1 and starts[-1] == n - 1:
+        starts.pop()  # a lone last sample belongs to the horizon before it
+    bounds = [*starts, n]
+    for h, (i, j) in enumerate(itertools.pairwise(bounds)):
+        last = min(j, n - 1)  # each horizon runs to the next one's first sample
+        if last == i:
+            error[i] = 0.0
+            pieces_t.append(times[i : i + 1])
+            pieces_a.append(angles[i : i + 1])
+            continue
+        local = times[i : last + 1] - times[i]
+        pt, pa, note = predict_crank_angle(
+            dyn, local, torques[i : last + 1], float(angles[i]), float(velocities[i]), dt
+        )
+        inside = local <= pt[-1] + 1e-12
+        if note or not inside[: j - i].all():
+            stopped.append(f"horizon {h + 1} (t = {times[i]:.3f} s): {note or 'stopped early'}")
+        seg = slice(i, j)
+        covered = inside[: j - i]
+        error[seg] = np.where(covered, angles[seg] - np.interp(local[: j - i], pt, pa), np.nan)
+        keep = times[i] + pt < (times[j] if j < n else math.inf)
+        pieces_t.append(times[i] + pt[keep])
+        pieces_a.append(pa[keep])
+    return HorizonPrediction(
+        time=np.concatenate(pieces_t),
+        angle=np.concatenate(pieces_a),
+        error=error,
+        horizons=len(starts),
+        stopped=tuple(stopped),
+    )
+
+
 @dataclass
 class ReplayReport:
     """Measured vs predicted for one recorded session (SI units).
@@ -364,13 +462,21 @@ class ReplayReport:
         duration: First to last accepted stamp [s].
         rate: Median sample rate [Hz].
         jitter_p95: 95th percentile of |Δt − median Δt| [s].
-        crank_rmse: RMSE of measured vs predicted crank angle [rad].
-        crank_max_error: Largest |measured − predicted| [rad].
-        time_shift: Shift of the prediction that minimises the RMSE [s] (positive: the
-            device lags the twin).
-        crank_rmse_shifted: RMSE at that shift [rad].
-        compared: Samples inside the prediction's time span.
-        prediction_note: Non-empty if the prediction stopped early.
+        crank_rmse: RMSE of measured vs predicted crank angle [rad], the twin re-anchored on
+            the measured state every ``horizon`` (over the samples a horizon covered).
+        crank_max_error: Largest |measured − predicted| [rad], same prediction.
+        time_shift: Shift of the open-loop prediction that minimises its RMSE [s]
+            (positive: the device lags the twin); NaN when the open-loop prediction did not
+            cover the session.
+        crank_rmse_shifted: Open-loop RMSE at that shift [rad] (NaN likewise).
+        compared: Samples covered by the re-anchored prediction.
+        prediction_note: What stopped early (horizons, the open-loop prediction), in words;
+            empty when nothing did.
+        horizon: Length of the re-anchoring horizon [s].
+        horizons: Number of horizons.
+        open_loop_rmse: RMSE of the prediction from the first sample alone [rad]; NaN when it
+            stopped before the end of the session (see ``prediction_note``).
+        open_loop_compared: Samples the open-loop prediction reached.
         max_closure_residual: Largest loop gap of the mirrored states [m].
         torque_error_rms: RMS of the predicted-vs-commanded torque error [N·m].
         peak_fingertip_force: Largest fingertip force norm [N].
@@ -402,6 +508,10 @@ class ReplayReport:
     mirror_time_p50: float = math.nan
     mirror_time_p95: float = math.nan
     wall_time: float = math.nan
+    horizon: float = math.nan
+    horizons: int = 0
+    open_loop_rmse: float = math.nan
+    open_loop_compared: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready copy (NaN → ``None``)."""
@@ -492,6 +602,7 @@ def replay_bag(
     crank_joint: str | None = None,
     dt: float = 1e-3,
     max_shift: float = 0.1,
+    horizon: float = 0.5,
 ) -> ReplayResult:
     """Replay a recorded session through the mirror and compare it with the twin's prediction.
 
@@ -502,9 +613,10 @@ def replay_bag(
         crank_joint: Crank name in the messages (default: the mechanism's independent joint).
         dt: Integration step of the prediction [s].
         max_shift: Largest time shift searched [s].
+        horizon: The prediction is re-anchored on the measured state this often [s].
 
     Returns:
-        States, prediction and report.
+        States, prediction (the re-anchored one) and report.
 
     Raises:
         BagError: The bag cannot be read, or no sample was accepted.
@@ -527,19 +639,49 @@ def replay_bag(
     )
     t = (stamps_ns - stamps_ns[0]) * 1e-9
     measured = np.array([s.crank_angle for s in states])
-    torques = [s.motor_torque for s in states]
+    velocity = np.array([s.crank_velocity for s in states])
+    torques = np.array([s.motor_torque for s in states])
+    notes = []
     if len(states) > 1:
-        pt, pa, note = predict_crank_angle(
-            mirror.dyn, t, torques, states[0].crank_angle, states[0].crank_velocity, dt
+        anchored = predict_horizons(mirror.dyn, t, measured, velocity, torques, horizon, dt)
+        pt, pa = anchored.time, anchored.angle
+        covered = np.isfinite(anchored.error)
+        err = anchored.error[covered]
+        if anchored.stopped:
+            shown = "; ".join(anchored.stopped[:3])
+            more = len(anchored.stopped) - 3
+            notes.append(
+                f"the re-anchored prediction stopped early in {len(anchored.stopped)} of "
+                f"{anchored.horizons} horizons ({shown}{f'; {more} more' if more > 0 else ''}); "
+                f"RMSE over the {int(covered.sum())} of {len(t)} samples they reached"
+            )
+        ot, oa, open_note = predict_crank_angle(
+            mirror.dyn, t, torques, float(measured[0]), float(velocity[0]), dt
         )
+        reached = t <= ot[-1] + 1e-12
+        open_err = measured[reached] - np.interp(t[reached], ot, oa)
+        if reached.all() and not open_note:
+            open_rmse = float(np.sqrt(np.mean(open_err**2)))
+            shift, rmse_shifted = (
+                _best_shift(t, measured, ot, oa, max_shift) if len(ot) > 3 else (0.0, open_rmse)
+            )
+        else:
+            open_rmse = shift = rmse_shifted = math.nan
+            notes.append(
+                f"the open-loop prediction from the first sample stopped at t = {ot[-1]:.3f} s "
+                f"after {int(reached.sum())} of {len(t)} samples "
+                f"({open_note or 'stopped early'}): no whole-session RMSE or time shift"
+            )
+        horizons = anchored.horizons
     else:
-        pt, pa, note = np.array([0.0]), measured.copy(), "single sample: nothing to predict"
-    inside = t <= pt[-1] + 1e-12
-    err = measured[inside] - np.interp(t[inside], pt, pa)
+        pt, pa = np.array([0.0]), measured.copy()
+        err, covered = np.zeros(0), np.zeros(1, dtype=bool)
+        open_rmse = shift = rmse_shifted = math.nan
+        reached = covered
+        horizons = 0
+        notes.append("single sample: nothing to predict")
     rmse = float(np.sqrt(np.mean(err**2))) if err.size else math.nan
-    shift, rmse_shifted = (
-        _best_shift(t, measured, pt, pa, max_shift) if len(pt) > 3 else (0.0, rmse)
-    )
+    note = "; ".join(notes)
     intervals = np.diff(stamps_ns) * 1e-9
     median_dt = float(np.median(intervals)) if intervals.size else math.nan
     jitter = float(np.percentile(np.abs(intervals - median_dt), 95)) if intervals.size else math.nan
@@ -564,7 +706,7 @@ def replay_bag(
         crank_max_error=float(np.max(np.abs(err))) if err.size else math.nan,
         time_shift=shift,
         crank_rmse_shifted=rmse_shifted,
-        compared=int(inside.sum()),
+        compared=int(covered.sum()),
         prediction_note=note,
         max_closure_residual=float(max(s.closure_residual for s in states)),
         torque_error_rms=(
@@ -575,6 +717,10 @@ def replay_bag(
         mirror_time_p50=float(np.percentile(compute, 50)),
         mirror_time_p95=float(np.percentile(compute, 95)),
         wall_time=time.perf_counter() - started,
+        horizon=horizon,
+        horizons=horizons,
+        open_loop_rmse=open_rmse,
+        open_loop_compared=int(reached.sum()),
     )
     return ReplayResult(states=states, predicted_time=pt, predicted_angle=pa, report=report)
 
@@ -605,11 +751,23 @@ def format_report(report: ReplayReport) -> str:
         ("duration", f"{report.duration:.3f} s"),
         ("sample rate (median)", f"{report.rate:.1f} Hz" if math.isfinite(report.rate) else "n/a"),
         ("stamp jitter p95", ms(report.jitter_p95)),
-        ("crank angle RMSE (measured vs twin)", deg(report.crank_rmse)),
+        (
+            f"crank angle RMSE (measured vs twin, re-anchored every {report.horizon:g} s)",
+            deg(report.crank_rmse),
+        ),
         ("crank angle max error", deg(report.crank_max_error)),
-        ("best time shift", ms(report.time_shift)),
-        ("crank angle RMSE at that shift", deg(report.crank_rmse_shifted)),
-        ("samples compared", str(report.compared)),
+        ("samples compared", f"{report.compared} of {report.accepted}"),
+        (
+            "open-loop RMSE (from the first sample)",
+            deg(report.open_loop_rmse)
+            if math.isfinite(report.open_loop_rmse)
+            else f"n/a: stopped after {report.open_loop_compared} of {report.accepted} samples",
+        ),
+        (
+            "best time shift (open loop)",
+            ms(report.time_shift) if math.isfinite(report.time_shift) else "n/a",
+        ),
+        ("open-loop RMSE at that shift", deg(report.crank_rmse_shifted)),
         ("max closure residual", f"{report.max_closure_residual * 1e6:.3g} µm"),
         (
             "torque error RMS (twin − commanded)",
