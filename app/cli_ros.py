@@ -159,9 +159,23 @@ def _run_replay(args: argparse.Namespace) -> int:
 
     try:
         mirror = _mirror_from_args(args)
-        result = replay_bag(args.bag, mirror, topic=args.topic, crank_joint=args.joint, dt=args.dt)
+        result = replay_bag(
+            args.bag,
+            mirror,
+            topic=args.topic,
+            crank_joint=args.joint,
+            dt=args.dt,
+            horizon=args.horizon,
+        )
     except (BagError, TwinError, PatientError) as error:
         print(f"exotwin replay: {error}", file=sys.stderr)
+        return 2
+    except Exception as error:  # anything a damaged file can still raise: one line, no trace
+        print(
+            f"exotwin replay: cannot replay {args.bag} ({type(error).__name__}: {error}); "
+            "if the bag is damaged try `mcap recover` on its .mcap or `ros2 bag reindex`",
+            file=sys.stderr,
+        )
         return 2
     if args.json:
         print(json.dumps(result.report.to_dict(), indent=2))
@@ -243,6 +257,12 @@ def register(subparsers: Any) -> None:
         type=float,
         default=1e-3,
         help="integration step of the prediction [s] (default 1e-3)",
+    )
+    replay.add_argument(
+        "--horizon",
+        type=float,
+        default=0.5,
+        help="re-anchor the prediction on the measured state this often [s] (default 0.5)",
     )
     replay.add_argument("--json", action="store_true", help="print the report as JSON (SI units)")
     replay.set_defaults(func=_run_replay)

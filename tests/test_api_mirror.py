@@ -242,6 +242,16 @@ def test_bad_uploads_are_refused_and_nothing_is_left_running(client, auth, tmp_p
     corrupt = refused(pid, b"\x89MCAP0\r\n" + b"garbage" * 10, "file")
     assert "cannot" in corrupt and "uploaded file" in corrupt and "/tmp" not in corrupt
     assert "0 JointState topics" in refused(pid, _string_only_bag(tmp_path), "file")
+    # damaged and empty recordings: the same words as `exotwin replay`, 422 on `file`
+    from test_replay import _DAMAGE_WORDS, damaged_bags
+
+    for name, path in damaged_bags(ramp(0.4), tmp_path / "damaged").items():
+        if name == "zero_bytes":
+            continue  # not even the MCAP magic: refused as "not an MCAP file" above
+        content = path.read_bytes() if path.is_file() else next(path.glob("*.mcap")).read_bytes()
+        words = refused(pid, content, "file")
+        assert all(w in words for w in _DAMAGE_WORDS[name][:2]), (name, words)
+        assert "/tmp" not in words and "Traceback" not in words
     assert "/nope" in refused({**pid, "topic": "/nope"}, good, "topic")
     refused({**pid, "speed": "0"}, good, "speed")
     refused({**pid, "speed": "11"}, good, "speed")

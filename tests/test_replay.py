@@ -287,3 +287,78 @@ def test_a_twin_generated_session_held_still_replays_within_a_tenth_of_a_degree(
     # the plotted prediction is increasing in time and spans the session
     assert np.all(np.diff(result.predicted_time) > 0)
     assert result.predicted_time[-1] == pytest.approx(10.0, abs=2e-3)
+
+
+def damaged_bags(session: list[JointStateRecord], root: Path) -> dict[str, Path]:
+    """Every way a recording arrives broken: (name → bag path)."""
+    root.mkdir(parents=True, exist_ok=True)
+    good = write_joint_states(root / "good", session[:300])
+    data = next(good.glob("*.mcap")).read_bytes()
+    header_length = int.from_bytes(data[9:17], "little")
+    out = {}
+    for name, content in {
+        "corrupt": data[:300] + bytes((b * 7 + 13) % 256 for b in data[300:900]) + data[900:],
+        "truncated": data[: len(data) // 2],
+        "header_only": data[: 8 + 9 + header_length],
+        "magic_only": data[:8],
+        "zero_bytes": b"",
+    }.items():
+        path = root / f"{name}.mcap"
+        path.write_bytes(content)
+        out[name] = path
+    store = get_typestore(Stores.ROS2_JAZZY)
+    path = root / "truncated_payload"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection(
+            "/device/joint_states", "sensor_msgs/msg/JointState", typestore=store
+        )
+        for i, rec in enumerate(session[:20]):
+            raw = bytes(_serialize(store, rec))
+            writer.write(connection, 1000 + i, raw[:30] if i == 7 else raw)
+    out["truncated_payload"] = path
+    path = root / "empty"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        writer.add_connection("/device/joint_states", "sensor_msgs/msg/JointState", typestore=store)
+    out["empty"] = path
+    return out
+
+
+_DAMAGE_WORDS = {
+    "corrupt": ("damaged", "mcap recover"),
+    "truncated": ("truncated", "mcap recover"),
+    "header_only": ("ends after its header", "mcap recover"),
+    "magic_only": ("ends after its header", "mcap recover"),
+    "zero_bytes": ("empty (0 bytes)", "record the session again"),
+    "truncated_payload": ("message 8", "truncated or corrupt payload", "ros2 bag reindex"),
+    "empty": ("no messages on '/device/joint_states'", "ros2 bag info"),
+}
+
+
+def test_damaged_and_empty_bags_exit_2_with_one_line_and_no_traceback(session, tmp_path):
+    import subprocess
+    import sys
+
+    bags = damaged_bags(session, tmp_path)
+    assert bags.keys() == _DAMAGE_WORDS.keys()
+    for name, path in bags.items():
+        with pytest.raises(BagError) as caught:
+            read_joint_states(path)
+        message = str(caught.value)
+        assert "\n" not in message
+        for words in _DAMAGE_WORDS[name]:
+            assert words in message, (name, message)
+    # the command itself, as a user runs it: exit 2, one line on stderr, no traceback
+    repo = Path(__file__).resolve().parents[1]
+    for name in ("corrupt", "truncated_payload", "header_only", "empty"):
+        result = subprocess.run(
+            [sys.executable, "-m", "app.cli", "replay", str(bags[name])],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert result.returncode == 2, (name, result.stderr)
+        assert "Traceback" not in result.stderr and result.stdout == ""
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("exotwin replay: "), result.stderr
+        assert _DAMAGE_WORDS[name][0] in lines[0]

@@ -25,6 +25,7 @@ bags) raise :class:`BagError` with one line saying what is wrong and what to try
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
@@ -66,7 +67,53 @@ _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
 class BagError(ValueError):
-    """A bag cannot be read as a device session (missing, no or ambiguous JointState topic)."""
+    """A bag cannot be read as a device session: missing, damaged (corrupt, truncated,
+    header-only, a truncated message payload), empty, or no / an ambiguous JointState topic.
+
+    The message is one line: what is wrong, and what to try.
+    """
+
+
+def _repair_hint(bag: Path) -> str:
+    """What to try on a damaged bag, for its storage."""
+    if bag.is_dir() or bag.suffix == ".db3":
+        where = bag if bag.is_dir() else bag.parent
+        mcaps = sorted(where.glob("*.mcap")) if where.is_dir() else []
+        if mcaps:
+            return (
+                f"try `mcap recover {mcaps[0].name} -o recovered.mcap` (the mcap CLI) on the "
+                f"storage file, or `ros2 bag reindex {where.name}` to rebuild the bag's metadata"
+            )
+        return f"try `ros2 bag reindex {where.name}` to rebuild the bag's metadata"
+    return (
+        f"try `mcap recover {bag.name} -o recovered.mcap` (the mcap CLI) and replay the "
+        "recovered file"
+    )
+
+
+_EMPTY_BAG_BYTES = 8192
+"""Storage larger than this with no readable message is damaged, not empty [bytes] (an empty
+MCAP with a JointState channel and its schema is about 2 kB)."""
+
+
+def _storage_bytes(bag: Path) -> int:
+    if bag.is_file():
+        return bag.stat().st_size
+    return sum(f.stat().st_size for f in bag.iterdir() if f.suffix in (".mcap", ".db3"))
+
+
+def _open_failure(bag: Path, error: Exception) -> BagError:
+    text = str(error)
+    if "seems to be empty" in text or (bag.is_file() and bag.stat().st_size == 0):
+        what = "the file is empty (0 bytes): nothing was recorded"
+        return BagError(f"cannot read bag {bag}: {what}; record the session again")
+    if "ord() expected" in text or (bag.is_file() and bag.stat().st_size < 64):
+        what = "the MCAP file ends after its header (the recording stopped before any data)"
+    elif "end magic" in text.lower() or "truncated" in text.lower():
+        what = "the MCAP file is truncated (no end magic: the recorder did not close it)"
+    else:
+        what = f"the file is corrupt ({type(error).__name__}: {text})"
+    return BagError(f"cannot read bag {bag}: {what}; {_repair_hint(bag)}")
 
 
 @dataclass(frozen=True)
@@ -222,15 +269,15 @@ def read_joint_states(
         ``(topic, records)`` in bag (log-time) order.
 
     Raises:
-        BagError: Missing bag, topic not in the bag, or no / several JointState topics and no
-            ``topic`` given.
+        BagError: Missing, damaged or empty bag, topic not in the bag, or no / several
+            JointState topics and no ``topic`` given — one line saying what to try.
     """
     bag = _bag_path(path)
     try:
         reader = Reader(bag)
         reader.open()
     except Exception as error:
-        raise BagError(f"cannot open bag {bag}: {error}") from error
+        raise _open_failure(bag, error) from error
     try:
         candidates = sorted({c.topic for c in reader.connections if c.msgtype == JOINT_STATE_TYPE})
         if topic is None:
@@ -246,11 +293,48 @@ def read_joint_states(
             c for c in reader.connections if c.topic == topic and c.msgtype == JOINT_STATE_TYPE
         ]
         records = []
-        for connection, log_time, raw in reader.messages(connections=connections):
-            msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-            records.append(JointStateRecord.from_message(msg, log_time))
+        expected = sum(int(getattr(c, "msgcount", 0) or 0) for c in connections)
+        messages = reader.messages(connections=connections)
+        while True:
+            try:
+                item = next(messages, None)
+            except Exception as error:  # a damaged chunk or record
+                raise BagError(
+                    f"bag {bag} is damaged after message {len(records)} on {topic!r} "
+                    f"({type(error).__name__}: {error}); {_repair_hint(bag)}"
+                ) from error
+            if item is None:
+                break
+            connection, log_time, raw = item
+            try:
+                msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+                records.append(JointStateRecord.from_message(msg, log_time))
+            except Exception as error:  # a truncated or corrupt CDR payload
+                raise BagError(
+                    f"message {len(records) + 1} on {topic!r} in {bag} (log time {log_time} ns) "
+                    f"is not a readable JointState: truncated or corrupt payload "
+                    f"({type(error).__name__}: {error}); {_repair_hint(bag)}, or cut the bag "
+                    "before it (`ros2 bag convert` with an end time)"
+                ) from error
     finally:
-        reader.close()
+        with contextlib.suppress(Exception):
+            reader.close()
+    if not records:
+        size = _storage_bytes(bag)
+        if size > _EMPTY_BAG_BYTES:
+            raise BagError(
+                f"bag {bag} has no readable message on {topic!r} although its storage holds "
+                f"{size} bytes: it is damaged; {_repair_hint(bag)}"
+            )
+        raise BagError(
+            f"bag {bag} has no messages on {topic!r} (an empty recording); check "
+            "`ros2 bag info` and record while the device publishes"
+        )
+    if expected and len(records) < expected:
+        raise BagError(
+            f"bag {bag} is damaged: {len(records)} of the {expected} messages on {topic!r} "
+            f"its index lists could be read; {_repair_hint(bag)}"
+        )
     return topic, records
 
 
