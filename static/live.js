@@ -88,7 +88,12 @@ function showLiveStatus(info) {
   const c = info.counters;
   const rej = Object.entries(c.rejected).map(([k, v]) => `${k} ${v}`).join(", ") || "none";
   const behind = src.behind_ms_p95 != null ? ` · fed behind real time p50/p95 ${src.behind_ms_p50.toFixed(1)}/${src.behind_ms_p95.toFixed(1)} ms` : "";
-  $("live-counters").textContent = `Mirror: received ${c.received} · accepted ${c.accepted} · rejected ${c.rejected_total} (${rej}) · gaps ${c.gaps}${behind}`;
+  const clock = c.resyncs ? ` · clock resyncs ${c.resyncs}` : "";
+  const dropped = c.dropped ? ` · dropped (mirror behind) ${c.dropped}` : "";
+  const bridge = src.bridge || {};
+  const qos = (bridge.qos && bridge.qos.incompatible)
+    ? ` · ⚠ incompatible QoS: ${bridge.qos.events[bridge.qos.events.length - 1].text}` : "";
+  $("live-counters").textContent = `Mirror: received ${c.received} · accepted ${c.accepted} · rejected ${c.rejected_total} (${rej}) · gaps ${c.gaps}${clock}${dropped}${behind}${qos}`;
 }
 
 function connectLive() {

@@ -409,6 +409,36 @@ def test_live_ros_device_through_the_bridge(client, auth):
     info = client.get(f"{API}/mirror/live", headers=auth).json()["session"]
     assert info["counters"]["accepted"] >= 1400 and info["counters"]["rejected_total"] == 0
     assert info["source"]["bridge"]["messages"] >= 1400
+    assert info["counters"]["resyncs"] == 0 and info["counters"]["dropped"] == 0
+    assert info["source"]["bridge"]["qos"]["incompatible"] == 0
     r = client.post(f"{API}/mirror/live/stop", headers=auth)
     assert r.json()["stopped"] is True
     assert [t for t in threading.enumerate() if t.name.startswith("exotwin-mirror")] == []
+
+    # a reliable session against a best-effort device: nothing can arrive, and the status
+    # (what the page's live panel shows) says why
+    r = client.post(
+        f"{API}/mirror/live/ros",
+        json={"patient_id": patient["id"], "device_topic": topic, "reliability": "reliable"},
+        headers=auth,
+    )
+    assert r.status_code == 201, r.text
+    context = Context()
+    rclpy.init(context=context)
+    node = Node("apitest_best_effort_device", context=context)
+    try:
+        DevicePlayer(node, topic, reliability="best_effort")
+        deadline = time.monotonic() + 15
+        qos: dict = {}
+        while time.monotonic() < deadline:
+            session = client.get(f"{API}/mirror/live", headers=auth).json()["session"]
+            qos = session["source"].get("bridge", {}).get("qos", {})
+            if qos.get("incompatible"):
+                break
+            time.sleep(0.2)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    assert qos.get("incompatible", 0) >= 1, qos
+    assert "device_reliability:=best_effort" in qos["events"][-1]["text"]
+    assert client.post(f"{API}/mirror/live/stop", headers=auth).json()["stopped"] is True
