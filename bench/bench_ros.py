@@ -8,7 +8,9 @@ stops the bridge with SIGINT and prints one row per case:
 - bridge CPU per message: the bridge process's CPU time (all threads, DDS included) per
   device message — the load-independent cost (target ≤ 0.1 ms at 1 kHz);
 - bridge lag: header stamp → all outputs of the published sample published, p50 / p95 /
-  max (the bridge's clock, same host; target p95 ≤ 5 ms);
+  max (the bridge's clock, same host); it contains the stand-in device's own lateness;
+- publish → out: the device's DDS write of that sample → its outputs published, p50 / p95
+  / max — the lag the mirror adds (target p95 ≤ 5 ms);
 - drops: device messages the bridge never saw (sent − received) plus those it counted from
   the publisher's sequence numbers; rejected (should be 0: the ramp is clean);
 - device lateness p95: header stamp → the stand-in actually published (part of every lag).
@@ -180,6 +182,9 @@ def run(
         "bridge_lag_ms_p50": final["bridge"]["lag_ms_p50"],
         "bridge_lag_ms_p95": final["bridge"]["lag_ms_p95"],
         "bridge_lag_ms_max": final["bridge"]["lag_ms_max"],
+        "pipeline_ms_p50": final["bridge"]["pipeline_ms_p50"],
+        "pipeline_ms_p95": final["bridge"]["pipeline_ms_p95"],
+        "pipeline_ms_max": final["bridge"]["pipeline_ms_max"],
         "end_to_end_lag_ms_p50": float(np.percentile(lag, 50)) if lag.size else None,
         "end_to_end_lag_ms_p95": float(np.percentile(lag, 95)) if lag.size else None,
         "device_late_ms_p95": float(np.percentile(late, 95)),
@@ -195,7 +200,9 @@ _COLUMNS = (
     ("bridge_lag_ms_p50", "lag p50 ms", "{:.2f}"),
     ("bridge_lag_ms_p95", "lag p95 ms", "{:.2f}"),
     ("bridge_lag_ms_max", "lag max ms", "{:.1f}"),
-    ("end_to_end_lag_ms_p95", "e2e p95 ms", "{:.2f}"),
+    ("pipeline_ms_p50", "publish→out p50 ms", "{:.2f}"),
+    ("pipeline_ms_p95", "publish→out p95 ms", "{:.2f}"),
+    ("pipeline_ms_max", "publish→out max ms", "{:.1f}"),
     ("dropped", "dropped", "{}"),
     ("rejected", "rejected", "{}"),
     ("published", "published", "{}"),

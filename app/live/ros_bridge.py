@@ -413,6 +413,9 @@ class BridgeStats:
         lag: Header stamp → outputs published, by the wall clock [s], per published sample
             (last 100 000); meaningful when the device stamps with this machine's clock
             (same host, or PTP/NTP-synchronised).
+        pipeline: The device's DDS write (source timestamp) → outputs published [s], per
+            published sample: the lag the mirror adds, without the device's own lateness in
+            publishing (same clock caveat).
     """
 
     messages: int = 0
@@ -426,6 +429,7 @@ class BridgeStats:
     processing: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     transport: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     lag: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    pipeline: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> dict[str, Any]:
         """Counts and p50/p95 of the latencies [ms]."""
@@ -448,6 +452,9 @@ class BridgeStats:
             "lag_ms_p50": pct(self.lag, 50),
             "lag_ms_p95": pct(self.lag, 95),
             "lag_ms_max": float(max(self.lag) * 1e3) if self.lag else None,
+            "pipeline_ms_p50": pct(self.pipeline, 50),
+            "pipeline_ms_p95": pct(self.pipeline, 95),
+            "pipeline_ms_max": float(max(self.pipeline) * 1e3) if self.pipeline else None,
         }
 
 
@@ -583,6 +590,7 @@ class MirrorBridge:
             ),
         )
         self._admitted_stamp: tuple[int, int] | None = None
+        self._admitted_source: float | None = None
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
@@ -655,6 +663,8 @@ class MirrorBridge:
             )
             if admitted:
                 self._admitted_stamp = (sec, nanosec)
+                source = info.get("source_timestamp") if isinstance(info, dict) else None
+                self._admitted_source = source * 1e-9 if source else None
                 if self._output_period == 0.0:
                     self._output(time.perf_counter())
         except Exception as error:  # the node must survive anything a message can cause
@@ -687,7 +697,10 @@ class MirrorBridge:
             with self._stats_lock:
                 self.stats.published += 1
                 self.stats.processing.append(done - received)
-                self.stats.lag.append(time.time() - state.stamp)
+                now = time.time()
+                self.stats.lag.append(now - state.stamp)
+                if self._admitted_source is not None:
+                    self.stats.pipeline.append(now - self._admitted_source)
         except Exception as error:
             with self._stats_lock:
                 self.stats.internal_errors += 1
