@@ -598,3 +598,41 @@ def test_serialized_messages_in_and_out_match_rclpy():
         assert (w.wrench.force.x, w.wrench.force.y, w.wrench.force.z) == (1.0, 2.0, 3.0)
         assert (w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z) == (0.0, 0.0, 0.0)
     assert deserialize_message(float64_cdr(-0.125), Float64).data == -0.125
+
+
+def test_a_mirror_that_falls_behind_drops_oldest_first_and_says_so(context):
+    mech = Mechanism.from_urdf(URDF)
+    mirror = Mirror(mech, ReducedDynamics(mech))
+    ns, device_topic = "/behind_test", "/behind_test_device/joint_states"
+    bridge = MirrorBridge(
+        mirror,
+        BridgeConfig(device_topic=device_topic, namespace=ns, device_depth=10),
+        context=context,
+    )
+    lines: list[str] = []
+    mirror.set_log(lines.append)
+    bridge.start()
+    node = rclpy.create_node("behind_device", context=context)
+    try:
+        player = DevicePlayer(node, device_topic)
+        assert player.wait_for_subscribers(timeout=10)
+        t = time.time()
+        player.publish(_msg(t, ["crank"], [0.5], [0.0], [0.0]))
+        assert wait_until(lambda: mirror.counters().accepted == 1, 5)
+        bridge.stop_device_loop()  # the mirror stalls; the device goes on
+        for k in range(1, 101):
+            player.publish(_msg(t + k * 1e-3, ["crank"], [0.5], [0.0], [0.0]))
+        time.sleep(0.3)
+        bridge.start_device_loop()
+        assert wait_until(lambda: mirror.counters().received >= 11, 5)
+        time.sleep(0.2)
+    finally:
+        node.destroy_node()
+        bridge.close()
+    c = mirror.counters()
+    assert c.received == 11 and c.accepted == 11  # the newest 10 survived, in order
+    assert c.dropped == 90 and bridge.stats.sequence_drops == 90
+    assert mirror.latest().stamp == pytest.approx(t + 0.1, abs=1e-6)
+    dropped = [line for line in lines if "dropped" in line]
+    assert len(dropped) == 1 and "90 device message(s) dropped, oldest first" in dropped[0]
+    assert bridge.status()["mirror"]["dropped"] == 90
