@@ -410,3 +410,16 @@ def test_admit_then_evaluate_at_the_output_rate_matches_feed():
     for state, ref in zip(got, full[9::10], strict=True):
         np.testing.assert_allclose(state.joint_positions, ref.joint_positions, atol=1e-9)
         assert state.torque_error == pytest.approx(ref.torque_error, rel=1e-9, abs=1e-12)
+
+
+def test_a_device_without_velocity_is_held_to_the_speed_limit_only():
+    mirror, _ = logged_mirror()
+    # 100 Hz, 3 rad/s, velocity reported as 0 (no sensor): 0.03 rad steps are kept
+    for k in range(50):
+        assert mirror.feed(DeviceSample(1.0 + k * 0.01, 0.2 + 0.03 * k, 0.0, 0.0)) is not None
+    # a step beyond 20 rad/s · 10 ms + 0.05 rad is still a spike
+    assert mirror.feed(DeviceSample(1.5, 1.67 - 0.37, 0.0, 0.0)) is None
+    # with a reported velocity, a jump it does not explain is a spike
+    assert mirror.feed(DeviceSample(1.51, 1.68, 0.5, 0.0)) is not None
+    assert mirror.feed(DeviceSample(1.511, 1.62, 0.5, 0.0)) is None
+    assert mirror.counters().rejected == {"spike": 2}

@@ -154,7 +154,8 @@ class MirrorConfig:
             (smaller steps are late deliveries: rejected, never re-anchored on).
         resync_after: Consecutive mutually consistent samples that move the anchor.
         spike_tolerance: Largest |Δθ − ½(θ̇₀ + θ̇₁)·Δt| [rad] between consecutive samples
-            (and the slack on the linkage's speed limit after a gap).
+            closer than ``max_gap`` (not checked when both report θ̇ = 0: a device without a
+            velocity sensor), and the slack on the linkage's speed limit.
         speed_limit: Largest crank speed [rad/s] a jump may imply (default: the URDF's
             crank velocity limit, else ``max_velocity``).
         log_interval: Shortest time [s] between two log lines of one kind (the lines in
@@ -789,7 +790,8 @@ class Mirror:
                 f"crank jumped {step:+.4f} rad in {dt * 1e3:.3f} ms (the linkage's speed limit "
                 f"{self.speed_limit:g} rad/s allows ±{reach:.4f} rad)",
             )
-        if dt <= cfg.max_gap:
+        if dt <= cfg.max_gap and (ref_velocity != 0.0 or s.crank_velocity != 0.0):
+            # (a device without a velocity sensor reports zeros: only the speed limit then)
             expected = 0.5 * (ref_velocity + s.crank_velocity) * dt
             if abs(step - expected) > cfg.spike_tolerance:
                 return (
