@@ -265,7 +265,7 @@ class _StampedCdr:
             _cdr_pad(buf, 8)
             self.parts = (bytes(buf[12:]),)
             return
-        buf.extend(b"")
+
         _cdr_pad(buf, 4)
         buf.extend(_U32.pack(len(names)))
         for name in names:
@@ -552,18 +552,10 @@ class MirrorBridge:
         self.description_pub = publisher(String, "robot_description", DESCRIPTION_QOS)
         self.status_pub = publisher(String, "mirror_status", DESCRIPTION_QOS)
         self.description_pub.publish(String(data=urdf_xml))
-        self._joint_msg = JointState()
-        self._joint_msg.name = list(mirror.joint_names)
-        self._wrench_msgs = [
-            wrench_message(np.zeros(3), frame, TimeMsg())
-            for frame in (self._tip_frame, *self._cuff_frames)
-        ]
         self._joint_cdr = _StampedCdr("", tuple(mirror.joint_names), len(mirror.joint_names))
         self._wrench_cdr = [
             _StampedCdr(frame, None) for frame in (self._tip_frame, *self._cuff_frames)
         ]
-        self._residual_msg = Float64()
-        self._torque_msg = Float64()
         self._output_pubs = (
             self.joint_pub,
             self.tip_pub,
