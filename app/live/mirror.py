@@ -409,6 +409,9 @@ RejectCallback = Callable[[SampleError], None]
 
 
 LogSink = Callable[[str], None]
+_Pending = tuple[DeviceSample, float | None, float | None, bool, float]
+"""An admitted sample not evaluated yet: (sample, previous stamp [s], previous velocity
+[rad/s], gap before it, wall time it arrived [s])."""
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -528,8 +531,7 @@ class Mirror:
                 self._last_q: np.ndarray | None = None
                 self._anchor: _Anchor | None = None
                 self._candidates: list[tuple[DeviceSample, RejectReason, str]] = []
-                self._pending: tuple[DeviceSample, float | None, float | None, bool, float] | None
-                self._pending = None
+                self._pending: _Pending | None = None
                 self.last_rejection: SampleError | None = None
             reset_dynamics = getattr(self.dyn, "reset", None)
             if callable(reset_dynamics):
