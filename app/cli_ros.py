@@ -144,6 +144,7 @@ def _run_mirror(args: argparse.Namespace) -> int:
         crank_joint=args.joint,
         device_reliability=args.reliability,
         device_depth=args.depth,
+        output_rate=args.output_rate,
         namespace=args.namespace,
         frame_prefix=args.frame_prefix,
     )
@@ -158,9 +159,23 @@ def _run_replay(args: argparse.Namespace) -> int:
 
     try:
         mirror = _mirror_from_args(args)
-        result = replay_bag(args.bag, mirror, topic=args.topic, crank_joint=args.joint, dt=args.dt)
+        result = replay_bag(
+            args.bag,
+            mirror,
+            topic=args.topic,
+            crank_joint=args.joint,
+            dt=args.dt,
+            horizon=args.horizon,
+        )
     except (BagError, TwinError, PatientError) as error:
         print(f"exotwin replay: {error}", file=sys.stderr)
+        return 2
+    except Exception as error:  # anything a damaged file can still raise: one line, no trace
+        print(
+            f"exotwin replay: cannot replay {args.bag} ({type(error).__name__}: {error}); "
+            "if the bag is damaged try `mcap recover` on its .mcap or `ros2 bag reindex`",
+            file=sys.stderr,
+        )
         return 2
     if args.json:
         print(json.dumps(result.report.to_dict(), indent=2))
@@ -198,10 +213,18 @@ def register(subparsers: Any) -> None:
         "--reliability",
         choices=["best_effort", "reliable"],
         default="best_effort",
-        help="device subscription reliability (default best_effort: matches any publisher)",
+        help="device subscription reliability (default best_effort, sensor-data QoS: matches "
+        "reliable and best-effort devices)",
     )
     mirror.add_argument(
         "--depth", type=int, default=1000, help="device subscription queue depth (default 1000)"
+    )
+    mirror.add_argument(
+        "--output-rate",
+        type=float,
+        default=100.0,
+        help="rate of the outputs [Hz]: the newest accepted sample is evaluated and published "
+        "(default 100; 0 = every accepted sample, at the device rate)",
     )
     mirror.add_argument(
         "--frame-prefix",
@@ -234,6 +257,12 @@ def register(subparsers: Any) -> None:
         type=float,
         default=1e-3,
         help="integration step of the prediction [s] (default 1e-3)",
+    )
+    replay.add_argument(
+        "--horizon",
+        type=float,
+        default=0.5,
+        help="re-anchor the prediction on the measured state this often [s] (default 0.5)",
     )
     replay.add_argument("--json", action="store_true", help="print the report as JSON (SI units)")
     replay.set_defaults(func=_run_replay)

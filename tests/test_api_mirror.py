@@ -242,6 +242,16 @@ def test_bad_uploads_are_refused_and_nothing_is_left_running(client, auth, tmp_p
     corrupt = refused(pid, b"\x89MCAP0\r\n" + b"garbage" * 10, "file")
     assert "cannot" in corrupt and "uploaded file" in corrupt and "/tmp" not in corrupt
     assert "0 JointState topics" in refused(pid, _string_only_bag(tmp_path), "file")
+    # damaged and empty recordings: the same words as `exotwin replay`, 422 on `file`
+    from test_replay import _DAMAGE_WORDS, damaged_bags
+
+    for name, path in damaged_bags(ramp(0.4), tmp_path / "damaged").items():
+        if name == "zero_bytes":
+            continue  # not even the MCAP magic: refused as "not an MCAP file" above
+        content = path.read_bytes() if path.is_file() else next(path.glob("*.mcap")).read_bytes()
+        words = refused(pid, content, "file")
+        assert all(w in words for w in _DAMAGE_WORDS[name][:2]), (name, words)
+        assert "/tmp" not in words and "Traceback" not in words
     assert "/nope" in refused({**pid, "topic": "/nope"}, good, "topic")
     refused({**pid, "speed": "0"}, good, "speed")
     refused({**pid, "speed": "11"}, good, "speed")
@@ -399,6 +409,36 @@ def test_live_ros_device_through_the_bridge(client, auth):
     info = client.get(f"{API}/mirror/live", headers=auth).json()["session"]
     assert info["counters"]["accepted"] >= 1400 and info["counters"]["rejected_total"] == 0
     assert info["source"]["bridge"]["messages"] >= 1400
+    assert info["counters"]["resyncs"] == 0 and info["counters"]["dropped"] == 0
+    assert info["source"]["bridge"]["qos"]["incompatible"] == 0
     r = client.post(f"{API}/mirror/live/stop", headers=auth)
     assert r.json()["stopped"] is True
     assert [t for t in threading.enumerate() if t.name.startswith("exotwin-mirror")] == []
+
+    # a reliable session against a best-effort device: nothing can arrive, and the status
+    # (what the page's live panel shows) says why
+    r = client.post(
+        f"{API}/mirror/live/ros",
+        json={"patient_id": patient["id"], "device_topic": topic, "reliability": "reliable"},
+        headers=auth,
+    )
+    assert r.status_code == 201, r.text
+    context = Context()
+    rclpy.init(context=context)
+    node = Node("apitest_best_effort_device", context=context)
+    try:
+        DevicePlayer(node, topic, reliability="best_effort")
+        deadline = time.monotonic() + 15
+        qos: dict = {}
+        while time.monotonic() < deadline:
+            session = client.get(f"{API}/mirror/live", headers=auth).json()["session"]
+            qos = session["source"].get("bridge", {}).get("qos", {})
+            if qos.get("incompatible"):
+                break
+            time.sleep(0.2)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    assert qos.get("incompatible", 0) >= 1, qos
+    assert "device_reliability:=best_effort" in qos["events"][-1]["text"]
+    assert client.post(f"{API}/mirror/live/stop", headers=auth).json()["stopped"] is True

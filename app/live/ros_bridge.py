@@ -2,8 +2,9 @@
 
 A node (default name ``exotwin_mirror`` in namespace ``/exotwin``) subscribes to the device's
 ``sensor_msgs/JointState`` (crank position θ [rad], velocity θ̇ [rad/s], effort = commanded
-motor torque τ [N·m]), feeds every message to :class:`app.live.mirror.Mirror` at the device rate
-and publishes, for every accepted sample, with the device's header stamp:
+motor torque τ [N·m]), validates every message with :class:`app.live.mirror.Mirror` at the
+device rate and publishes, at the output rate (``output_rate``, default 100 Hz; 0 = every
+accepted sample), the newest accepted sample's reconstruction with the device's header stamp:
 
 ===============================  ==========================  ==================================
 topic (relative to namespace)    type                        content
@@ -28,8 +29,14 @@ QoS: outputs are RELIABLE / VOLATILE / KEEP_LAST 1000 (matches both robot_state_
 best-effort ``SensorDataQoS`` joint-state subscription and reliable subscribers; the depth
 lets a slow reliable reader such as a recorder fall 1 s behind at 1 kHz without loss);
 ``robot_description`` is RELIABLE / TRANSIENT_LOCAL / depth 1 like robot_state_publisher's
-own; the device subscription is BEST_EFFORT by default (compatible with any publisher),
-KEEP_LAST 1000 so bursts are absorbed rather than silently overwritten.
+own; the device subscription is sensor-data QoS by default (BEST_EFFORT / VOLATILE: it
+matches reliable and best-effort devices alike), KEEP_LAST 1000 so bursts are absorbed; when
+the queue overflows anyway DDS drops the oldest messages, and the bridge counts them from the
+publisher's sequence numbers (``dropped`` in ``mirror_status``, one rate-limited log line).
+Incompatible-QoS events (e.g. ``device_reliability=reliable`` against a best-effort device,
+or a subscriber asking more than an output offers) are taken from rclpy's event handlers,
+logged once per new incompatible peer and reported in ``mirror_status`` (``qos``) and on the
+web page's live panel.
 
 The node also offers the URDF as its read-only ``robot_description`` parameter. Malformed
 messages are counted by reason (see :class:`app.live.mirror.RejectReason`); no exception in a
@@ -37,10 +44,12 @@ callback stops the node. Outputs nobody subscribes to are not serialised (checke
 0.1 s).
 
 Threads: the device subscription sits on a helper node (``<name>_input``) that no executor
-spins; one thread waits on it alone and runs the mirror for every queued message
-(:class:`_DeviceLoop`: about 25 % less CPU per message than rclpy's executor, which
-rebuilds its wait set on every wake-up). The main node (parameters, status timer) spins in
-an ordinary ``SingleThreadedExecutor``.
+spins; one thread waits on it — and on its QoS event handlers — alone, takes every queued
+message (a batch), validates each and evaluates/publishes the newest when an output is due
+(:class:`_DeviceLoop`; rclpy's executor rebuilds its wait set on every wake-up). Every wait
+blocks: an untaken QoS event keeps a DDS wait set triggered, which is why the handlers are in
+the loop's wait set. The main node (parameters, status timer, output QoS events) spins in an
+ordinary ``SingleThreadedExecutor``.
 
 Setup: the ``ros-jazzy-*`` wheels from PyPI (``pip install -e '.[ros]'``). Their bootstrap
 (``ros_wheels_bootstrapper.pth``) sets ``LD_LIBRARY_PATH`` and re-executes the interpreter
@@ -51,10 +60,10 @@ machine.
 
 from __future__ import annotations
 
-import array
 import contextlib
 import json
 import signal
+import struct
 import threading
 import time
 from collections import deque
@@ -67,12 +76,19 @@ from builtin_interfaces.msg import Time as TimeMsg
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.context import Context
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_policy_name_from_kind,
+)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
@@ -83,6 +99,7 @@ __all__ = [
     "OUTPUT_QOS",
     "BridgeConfig",
     "BridgeStats",
+    "CdrError",
     "DevicePlayer",
     "MirrorBridge",
     "MirrorListener",
@@ -90,7 +107,9 @@ __all__ = [
     "ReceivedWrench",
     "Spinner",
     "device_qos",
+    "float64_cdr",
     "joint_state_message",
+    "parse_joint_state",
     "record_message",
     "run_bridge",
     "seconds_to_stamp",
@@ -148,6 +167,154 @@ def device_qos(reliability: str = "best_effort", depth: int = 1000) -> QoSProfil
         reliability=policies[reliability],
         durability=DurabilityPolicy.VOLATILE,
     )
+
+
+_U32 = struct.Struct("<I")
+_HEAD = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id length
+
+
+class CdrError(ValueError):
+    """A serialized JointState that is not little-endian plain CDR, or truncated."""
+
+
+def parse_joint_state(raw: bytes) -> tuple[int, int, list[str], Any, Any, Any]:
+    """Read a serialized ``sensor_msgs/JointState`` (plain CDR, as Fast DDS sends it).
+
+    About ten times cheaper than rclpy's deserialisation into a message object (no
+    ``JointState``/``Header``/``Time`` objects per message); the bridge takes raw messages
+    and falls back to rclpy for anything this does not read.
+
+    Args:
+        raw: The serialized message, encapsulation header included.
+
+    Returns:
+        ``(sec, nanosec, names, positions, velocities, efforts)``; the arrays are read-only
+        ``float`` sequences (memoryview casts of the payload when aligned, else tuples).
+
+    Raises:
+        CdrError: Not little-endian plain CDR (XCDR1), or shorter than its own lengths.
+    """
+    if len(raw) < 16 or raw[0] != 0 or raw[1] != 1:
+        raise CdrError("not little-endian plain CDR")
+    view = memoryview(raw)[4:]
+    end = len(view)
+    try:
+        sec, nanosec, length = _HEAD.unpack_from(view, 0)
+        offset = 12 + length
+        offset = (offset + 3) & ~3
+        (count,) = _U32.unpack_from(view, offset)
+        offset += 4
+        if count > end:
+            raise CdrError("name count beyond the message")
+        names = []
+        for _ in range(count):
+            offset = (offset + 3) & ~3
+            (length,) = _U32.unpack_from(view, offset)
+            offset += 4
+            if length == 0 or offset + length > end:
+                raise CdrError("name beyond the message")
+            names.append(bytes(view[offset : offset + length - 1]).decode())
+            offset += length
+        arrays = []
+        for _ in range(3):
+            offset = (offset + 3) & ~3
+            (count,) = _U32.unpack_from(view, offset)
+            offset += 4
+            if count:
+                offset = (offset + 7) & ~7
+            stop = offset + 8 * count
+            if stop > end:
+                raise CdrError("array beyond the message")
+            arrays.append(struct.unpack_from(f"<{count}d", view, offset) if count else ())
+            offset = stop
+    except struct.error as error:
+        raise CdrError(f"truncated: {error}") from None
+    except UnicodeDecodeError as error:
+        raise CdrError(f"joint name is not UTF-8: {error}") from None
+    return sec, nanosec, names, arrays[0], arrays[1], arrays[2]
+
+
+_ENCAPSULATION = b"\x00\x01\x00\x00"  # little-endian plain CDR
+_STAMP = struct.Struct("<iI")
+_WRENCH = struct.Struct("<6d")
+_DOUBLE = struct.Struct("<d")
+
+
+def _cdr_pad(buf: bytearray, size: int) -> None:
+    buf.extend(b"\0" * (-(len(buf) - 4) % size))
+
+
+def _cdr_string(buf: bytearray, text: str) -> None:
+    _cdr_pad(buf, 4)
+    data = text.encode() + b"\0"
+    buf.extend(_U32.pack(len(data)) + data)
+
+
+class _StampedCdr:
+    """Serialized messages with a header: everything but the stamp and the numbers is fixed.
+
+    ``JointState`` with fixed names and ``WrenchStamped`` with a fixed ``frame_id`` are
+    written by concatenating pre-serialized parts (plain CDR, as rclpy would serialize them;
+    ``tests/test_ros_bridge.py`` deserializes them back), so an output costs no message objects.
+    """
+
+    def __init__(self, frame_id: str, names: tuple[str, ...] | None, n_values: int = 0):
+        buf = bytearray(_ENCAPSULATION) + bytearray(8)
+        _cdr_string(buf, frame_id)
+        if names is None:  # WrenchStamped: force and torque, 6 doubles
+            _cdr_pad(buf, 8)
+            self.parts = (bytes(buf[12:]),)
+            return
+
+        _cdr_pad(buf, 4)
+        buf.extend(_U32.pack(len(names)))
+        for name in names:
+            _cdr_string(buf, name)
+        parts = []
+        start = 12
+        for _ in range(2):  # position, velocity
+            _cdr_pad(buf, 4)
+            buf.extend(_U32.pack(n_values))
+            if n_values:
+                _cdr_pad(buf, 8)
+            parts.append(bytes(buf[start:]))
+            buf.extend(bytes(8 * n_values))
+            start = len(buf)
+        _cdr_pad(buf, 4)
+        buf.extend(_U32.pack(0))  # effort: empty
+        parts.append(bytes(buf[start:]))
+        self.parts = tuple(parts)
+
+    def joint_state(self, sec: int, nanosec: int, positions: Any, velocities: Any) -> bytes:
+        """Serialized JointState (positions, velocities: float64 arrays of ``n_values``)."""
+        head, middle, tail = self.parts
+        return b"".join(
+            (
+                _ENCAPSULATION,
+                _STAMP.pack(sec, nanosec),
+                head,
+                positions.tobytes(),
+                middle,
+                velocities.tobytes(),
+                tail,
+            )
+        )
+
+    def wrench(self, sec: int, nanosec: int, force: Any) -> bytes:
+        """Serialized WrenchStamped with force (x, y, z) [N] and zero torque."""
+        return b"".join(
+            (
+                _ENCAPSULATION,
+                _STAMP.pack(sec, nanosec),
+                self.parts[0],
+                _WRENCH.pack(float(force[0]), float(force[1]), float(force[2]), 0.0, 0.0, 0.0),
+            )
+        )
+
+
+def float64_cdr(value: float) -> bytes:
+    """Serialized ``std_msgs/Float64``."""
+    return _ENCAPSULATION + _DOUBLE.pack(value)
 
 
 def stamp_to_seconds(stamp: Any) -> float:
@@ -212,6 +379,8 @@ class BridgeConfig:
         frame_prefix: Prefix of the wrench ``frame_id`` values (as robot_state_publisher's
             ``frame_prefix``).
         status_period: Period of ``mirror_status`` [s].
+        output_rate: Rate of the outputs [Hz] (the newest accepted sample is evaluated and
+            published; 0 = every accepted sample, at the device rate).
     """
 
     device_topic: str = "/device/joint_states"
@@ -222,6 +391,7 @@ class BridgeConfig:
     namespace: str = "/exotwin"
     frame_prefix: str = ""
     status_period: float = 1.0
+    output_rate: float = 100.0
 
 
 @dataclass
@@ -233,21 +403,33 @@ class BridgeStats:
         published: Accepted samples whose outputs were published.
         internal_errors: Exceptions caught in the callback outside the mirror's validation.
         sequence_drops: Messages missing in the publisher's sequence numbers (assumes one
-            device publisher; a restart or a second publisher resets the count base).
+            device publisher; a restart or a second publisher resets the count base): lost
+            in transport or dropped oldest-first by a full device queue.
+        batches: Wake-ups of the device thread that took at least one message.
+        max_batch: Most messages taken in one wake-up (a backlog being worked off).
+        qos_events: Incompatible-QoS (and incompatible-type) events, newest last (≤ 20).
         processing: Receive → outputs published [s], per published sample (last 100 000).
         transport: DDS source timestamp → reception [s], per message (last 100 000).
         lag: Header stamp → outputs published, by the wall clock [s], per published sample
             (last 100 000); meaningful when the device stamps with this machine's clock
             (same host, or PTP/NTP-synchronised).
+        pipeline: The device's DDS write (source timestamp) → outputs published [s], per
+            published sample: the lag the mirror adds, without the device's own lateness in
+            publishing (same clock caveat).
     """
 
     messages: int = 0
     published: int = 0
     internal_errors: int = 0
     sequence_drops: int = 0
+    batches: int = 0
+    max_batch: int = 0
+    qos_events: list[dict[str, Any]] = field(default_factory=list)
+    qos_event_count: int = 0
     processing: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     transport: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     lag: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    pipeline: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> dict[str, Any]:
         """Counts and p50/p95 of the latencies [ms]."""
@@ -260,6 +442,9 @@ class BridgeStats:
             "published": self.published,
             "internal_errors": self.internal_errors,
             "sequence_drops": self.sequence_drops,
+            "batches": self.batches,
+            "max_batch": self.max_batch,
+            "qos": {"incompatible": self.qos_event_count, "events": list(self.qos_events)},
             "processing_ms_p50": pct(self.processing, 50),
             "processing_ms_p95": pct(self.processing, 95),
             "transport_ms_p50": pct(self.transport, 50),
@@ -267,6 +452,9 @@ class BridgeStats:
             "lag_ms_p50": pct(self.lag, 50),
             "lag_ms_p95": pct(self.lag, 95),
             "lag_ms_max": float(max(self.lag) * 1e3) if self.lag else None,
+            "pipeline_ms_p50": pct(self.pipeline, 50),
+            "pipeline_ms_p95": pct(self.pipeline, 95),
+            "pipeline_ms_max": float(max(self.pipeline) * 1e3) if self.pipeline else None,
         }
 
 
@@ -300,6 +488,8 @@ class MirrorBridge:
         cfg = config or BridgeConfig()
         self.stats = BridgeStats()
         self._cpu_start = time.process_time()
+        self._cpu_first: float | None = None
+        self._cpu_last: tuple[float, int] | None = None
         self._stats_lock = threading.Lock()
         self._last_sequence: int | None = None
         self.node = Node(
@@ -316,6 +506,9 @@ class MirrorBridge:
         reliability = node.declare_parameter("device_reliability", cfg.device_reliability).value
         depth = node.declare_parameter("device_depth", cfg.device_depth).value
         prefix = node.declare_parameter("frame_prefix", cfg.frame_prefix).value
+        output_rate = float(node.declare_parameter("output_rate", float(cfg.output_rate)).value)
+        if not (output_rate >= 0.0 and output_rate < float("inf")):
+            raise ValueError(f"output_rate {output_rate} Hz; must be ≥ 0 (0 = every sample)")
         urdf_xml = mirror.mech.urdf_xml
         node.declare_parameter(
             "robot_description",
@@ -331,30 +524,38 @@ class MirrorBridge:
             namespace=cfg.namespace,
             frame_prefix=str(prefix),
             status_period=cfg.status_period,
+            output_rate=output_rate,
         )
+        self._output_period = 1.0 / output_rate if output_rate > 0 else 0.0
+        self._next_output = 0.0
         self._crank = str(crank)
+        log = node.get_logger()
+        mirror.set_log(log.warning)
         self._tip_frame = prefix + (mirror.fingertip_frame or "")
         self._cuff_frames = [prefix + f for f in mirror.cuff_frames]
 
-        self.joint_pub = node.create_publisher(JointState, "joint_states", OUTPUT_QOS)
-        self.tip_pub = node.create_publisher(WrenchStamped, "fingertip_wrench", OUTPUT_QOS)
+        def publisher(kind: Any, topic: str, qos: QoSProfile) -> Any:
+            events = PublisherEventCallbacks(
+                incompatible_qos=lambda event: self._on_qos_event("subscriber", topic, event),
+                incompatible_type=lambda event: self._on_type_event("subscriber", topic),
+            )
+            return node.create_publisher(kind, topic, qos, event_callbacks=events)
+
+        self.joint_pub = publisher(JointState, "joint_states", OUTPUT_QOS)
+        self.tip_pub = publisher(WrenchStamped, "fingertip_wrench", OUTPUT_QOS)
         self.cuff_pubs = [
-            node.create_publisher(WrenchStamped, f"cuff_wrench/{name}", OUTPUT_QOS)
+            publisher(WrenchStamped, f"cuff_wrench/{name}", OUTPUT_QOS)
             for name in mirror.loop_names
         ]
-        self.residual_pub = node.create_publisher(Float64, "closure_residual", OUTPUT_QOS)
-        self.torque_pub = node.create_publisher(Float64, "torque_error", OUTPUT_QOS)
-        self.description_pub = node.create_publisher(String, "robot_description", DESCRIPTION_QOS)
-        self.status_pub = node.create_publisher(String, "mirror_status", DESCRIPTION_QOS)
+        self.residual_pub = publisher(Float64, "closure_residual", OUTPUT_QOS)
+        self.torque_pub = publisher(Float64, "torque_error", OUTPUT_QOS)
+        self.description_pub = publisher(String, "robot_description", DESCRIPTION_QOS)
+        self.status_pub = publisher(String, "mirror_status", DESCRIPTION_QOS)
         self.description_pub.publish(String(data=urdf_xml))
-        self._joint_msg = JointState()
-        self._joint_msg.name = list(mirror.joint_names)
-        self._wrench_msgs = [
-            wrench_message(np.zeros(3), frame, TimeMsg())
-            for frame in (self._tip_frame, *self._cuff_frames)
+        self._joint_cdr = _StampedCdr("", tuple(mirror.joint_names), len(mirror.joint_names))
+        self._wrench_cdr = [
+            _StampedCdr(frame, None) for frame in (self._tip_frame, *self._cuff_frames)
         ]
-        self._residual_msg = Float64()
-        self._torque_msg = Float64()
         self._output_pubs = (
             self.joint_pub,
             self.tip_pub,
@@ -369,37 +570,95 @@ class MirrorBridge:
         self.input_node = Node(
             f"{cfg.node_name}_input", namespace=cfg.namespace, context=node.context
         )
+        device = self.config.device_topic
         self.subscription = self.input_node.create_subscription(
             JointState,
-            self.config.device_topic,
+            device,
             self._on_device,
             device_qos(self.config.device_reliability, self.config.device_depth),
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=lambda event: self._on_qos_event("device", device, event),
+                incompatible_type=lambda event: self._on_type_event("device", device),
+            ),
         )
+        self._admitted_stamp: tuple[int, int] | None = None
+        self._admitted_source: float | None = None
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ callbacks
-    def _on_device(self, msg: JointState, info: Any) -> None:
-        received = time.perf_counter()
+    def _on_qos_event(self, peer: str, topic: str, event: Any) -> None:
+        """An incompatible-QoS event (rclpy event handler): log it, keep it for the status."""
         try:
-            self._count_transport(info)
-            state = self.mirror.feed_joint_state(
-                stamp_to_seconds(msg.header.stamp),
-                msg.name,
-                msg.position,
-                msg.velocity,
-                msg.effort,
-                self._crank,
+            policy = qos_policy_name_from_kind(event.last_policy_kind)
+        except Exception:
+            policy = str(getattr(event, "last_policy_kind", "?"))
+        total = int(getattr(event, "total_count", 0))
+        if peer == "device":
+            ours = self.config.device_reliability
+            text = (
+                f"a device publisher on {topic} offers QoS incompatible with this subscription "
+                f"(policy {policy}; subscription {ours}): none of its messages arrive. "
+                "Use device_reliability:=best_effort (the default, matches any device)"
             )
-            if state is not None:
-                self._publish(state, msg.header.stamp)
-                done = time.perf_counter()
-                with self._stats_lock:
-                    self.stats.published += 1
-                    self.stats.processing.append(done - received)
-                    self.stats.lag.append(time.time() - state.stamp)
+        else:
+            text = (
+                f"a subscriber of {self.node.get_namespace().rstrip('/')}/{topic} requests QoS "
+                f"this output does not offer (policy {policy}): it receives nothing. Outputs "
+                "are RELIABLE / VOLATILE; subscribe with those or weaker (best effort)"
+            )
+        with self._stats_lock:
+            self.stats.qos_event_count += 1
+            self.stats.qos_events.append(
+                {"peer": peer, "topic": topic, "policy": policy, "total": total, "text": text}
+            )
+            del self.stats.qos_events[:-20]
+        self.node.get_logger().error(f"incompatible QoS: {text}")
+
+    def _on_type_event(self, peer: str, topic: str) -> None:
+        text = f"a {peer} on {topic} uses another message type: nothing is exchanged with it"
+        with self._stats_lock:
+            self.stats.qos_event_count += 1
+            self.stats.qos_events.append(
+                {"peer": peer, "topic": topic, "policy": "TYPE", "total": 1, "text": text}
+            )
+            del self.stats.qos_events[:-20]
+        self.node.get_logger().error(f"incompatible type: {text}")
+
+    def _on_device(self, msg: Any, info: Any) -> None:
+        """One device message (serialized or a ``JointState``): counted and validated (the
+        twin runs in :meth:`_output`)."""
+        try:
+            sequence = self._count_transport(info)
+            if isinstance(msg, bytes | bytearray | memoryview):
+                try:
+                    sec, nanosec, names, positions, velocities, efforts = parse_joint_state(msg)
+                except CdrError:
+                    from rclpy.serialization import deserialize_message
+
+                    msg = deserialize_message(bytes(msg), JointState)
+            if not isinstance(msg, bytes | bytearray | memoryview):
+                stamp = msg.header.stamp
+                sec, nanosec = stamp.sec, stamp.nanosec
+                names, positions = msg.name, msg.position
+                velocities, efforts = msg.velocity, msg.effort
+            admitted = self.mirror.admit_joint_state(
+                sec + nanosec * 1e-9,
+                names,
+                positions,
+                velocities,
+                efforts,
+                self._crank,
+                sequence,
+            )
+            if admitted:
+                self._admitted_stamp = (sec, nanosec)
+                source = info.get("source_timestamp") if isinstance(info, dict) else None
+                self._admitted_source = source * 1e-9 if source else None
+                if self._output_period == 0.0:
+                    self._output(time.perf_counter())
         except Exception as error:  # the node must survive anything a message can cause
             with self._stats_lock:
                 self.stats.internal_errors += 1
@@ -407,21 +666,75 @@ class MirrorBridge:
                 f"device message dropped: {error!r}", throttle_duration_sec=1.0
             )
 
-    def _count_transport(self, info: Any) -> None:
+    def _output_due(self, now: float) -> float | None:
+        """Seconds until the pending sample's outputs are due (``None``: nothing pending)."""
+        if self._admitted_stamp is None:
+            return None
+        return max(0.0, self._next_output - now)
+
+    def _output(self, received: float) -> None:
+        """Evaluate the newest accepted sample and publish its outputs."""
+        admitted, self._admitted_stamp = self._admitted_stamp, None
+        if admitted is None:
+            return
+        try:
+            state = self.mirror.evaluate_latest()
+            if state is None:
+                return
+            self._publish(state, TimeMsg(sec=admitted[0], nanosec=admitted[1]))
+            done = time.perf_counter()
+            if self._output_period:
+                upcoming = self._next_output + self._output_period
+                self._next_output = upcoming if upcoming > done - self._output_period else done
+            with self._stats_lock:
+                self.stats.published += 1
+                self.stats.processing.append(done - received)
+                now = time.time()
+                self.stats.lag.append(now - state.stamp)
+                if self._admitted_source is not None:
+                    self.stats.pipeline.append(now - self._admitted_source)
+        except Exception as error:
+            with self._stats_lock:
+                self.stats.internal_errors += 1
+            self.node.get_logger().error(
+                f"outputs not published: {error!r}", throttle_duration_sec=1.0
+            )
+
+    def _batch_done(self, taken: int, received: float) -> None:
+        """After a wake-up's messages were taken: publish if an output is due."""
+        if taken:
+            with self._stats_lock:
+                self.stats.batches += 1
+                if taken > self.stats.max_batch:
+                    self.stats.max_batch = taken
+        due = self._output_due(time.perf_counter())
+        if due is not None and due <= 0.0:
+            self._output(received)
+
+    def _count_transport(self, info: Any) -> int | None:
         with self._stats_lock:
             self.stats.messages += 1
+            if self.stats.messages == 1:
+                self._cpu_first = time.process_time()
             if not isinstance(info, dict):
-                return
+                return None
             source = info.get("source_timestamp")
             arrival = info.get("received_timestamp")
             if source and arrival:
                 self.stats.transport.append((arrival - source) * 1e-9)
             seq = info.get("publication_sequence_number")
-            if isinstance(seq, int):
-                last = self._last_sequence
-                if last is not None and seq > last + 1:
-                    self.stats.sequence_drops += seq - last - 1
-                self._last_sequence = seq
+            if not isinstance(seq, int) or seq <= 0 or seq >= 2**63:
+                return None  # the RMW does not report sequence numbers
+            last = self._last_sequence
+            self._last_sequence = seq
+            lost = seq - last - 1 if last is not None and seq > last + 1 else 0
+            if lost:
+                self.stats.sequence_drops += lost
+        if lost:
+            self.mirror.count_dropped(
+                lost, f"publisher sequence {last} → {seq}: device queue overflow or transport loss"
+            )
+        return seq
 
     def _listened(self) -> tuple[bool, ...]:
         """Which outputs have a matched subscription (re-checked every 0.1 s)."""
@@ -435,42 +748,36 @@ class MirrorBridge:
 
     def _publish(self, state: MirrorState, stamp: TimeMsg) -> None:
         # Outputs nobody subscribes to are not serialised (a reader that matches starts
-        # getting them within 0.1 s). Messages are reused (names and frame ids set once);
-        # arrays go in as array('d'), which the generated setters take without checks.
+        # getting them within 0.1 s). Every output is published pre-serialized (_StampedCdr:
+        # fixed parts built once), so no message objects are made per output.
         joint_on, *wrench_on, residual_on, torque_on = self._listened()
+        sec, nanosec = stamp.sec, stamp.nanosec
         if joint_on:
-            joint = self._joint_msg
-            joint.header.stamp = stamp
-            joint.position = array.array("d", state.joint_positions.tobytes())
-            joint.velocity = array.array("d", state.joint_velocities.tobytes())
-            self.joint_pub.publish(joint)
-        for on, pub, msg, force in zip(
+            positions = np.ascontiguousarray(state.joint_positions, dtype="<f8")
+            velocities = np.ascontiguousarray(state.joint_velocities, dtype="<f8")
+            self.joint_pub.publish(self._joint_cdr.joint_state(sec, nanosec, positions, velocities))
+        for on, pub, cdr, force in zip(
             wrench_on,
             (self.tip_pub, *self.cuff_pubs),
-            self._wrench_msgs,
+            self._wrench_cdr,
             (state.fingertip_force_local, *state.cuff_forces_local),
             strict=False,
         ):
-            if not on:
-                continue
-            msg.header.stamp = stamp
-            f = msg.wrench.force
-            f.x, f.y, f.z = float(force[0]), float(force[1]), float(force[2])
-            pub.publish(msg)
+            if on:
+                pub.publish(cdr.wrench(sec, nanosec, force))
         if residual_on:
-            self._residual_msg.data = float(state.closure_residual)
-            self.residual_pub.publish(self._residual_msg)
+            self.residual_pub.publish(float64_cdr(float(state.closure_residual)))
         if torque_on:
-            self._torque_msg.data = float(state.torque_error)
-            self.torque_pub.publish(self._torque_msg)
+            self.torque_pub.publish(float64_cdr(float(state.torque_error)))
 
     # ------------------------------------------------------------------ status
     def status(self) -> dict[str, Any]:
         """Mirror counters plus the bridge's own statistics (JSON-ready).
 
         ``bridge.cpu_ms_per_message`` is the process CPU time (all threads, DDS included)
-        since the node was created, per device message: what one sample costs, whatever
-        the machine's load.
+        since the node was created, per device message; ``cpu_ms_per_message_active`` the
+        same from the first device message to the last status tick that saw new ones
+        (idle start-up and tail excluded): what one sample costs, whatever the machine's load.
         """
         with self._stats_lock:
             bridge = self.stats.summary()
@@ -479,10 +786,26 @@ class MirrorBridge:
         bridge["cpu_ms_per_message"] = (
             cpu * 1e3 / bridge["messages"] if bridge["messages"] else None
         )
+        # the same while messages flow: first message → the last status tick with new ones
+        first, last = self._cpu_first, self._cpu_last
+        bridge["cpu_ms_per_message_active"] = (
+            (last[0] - first) * 1e3 / (last[1] - 1)
+            if first is not None and last is not None and last[1] > 1
+            else None
+        )
+        bridge["output_rate_hz"] = self.config.output_rate
+        bridge["device_reliability"] = self.config.device_reliability
         return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+
+    def _sample_cpu(self) -> None:
+        """Note the process CPU time while messages flow (status timer; cheap there)."""
+        messages = self.stats.messages
+        if messages and (self._cpu_last is None or messages > self._cpu_last[1]):
+            self._cpu_last = (time.process_time(), messages)
 
     def publish_status(self) -> None:
         """Publish :meth:`status` as JSON on ``mirror_status``."""
+        self._sample_cpu()
         try:
             self.status_pub.publish(String(data=json.dumps(self.status(), allow_nan=False)))
         except Exception as error:
@@ -492,7 +815,14 @@ class MirrorBridge:
     def start_device_loop(self) -> None:
         """Start taking device messages (the thread that runs the mirror)."""
         if self._device_loop is None:
-            self._device_loop = _DeviceLoop(self.node.context, self.subscription, self._on_device)
+            self._device_loop = _DeviceLoop(
+                self.node.context,
+                self.subscription,
+                self._on_device,
+                self._batch_done,
+                self._output_due,
+                self._output_period,
+            )
             self._device_loop.start()
 
     def stop_device_loop(self, timeout: float = 5.0) -> None:
@@ -541,20 +871,37 @@ class MirrorBridge:
 
 
 class _DeviceLoop:
-    """Waits on the device subscription alone and takes every queued message.
+    """Waits on the device subscription (and its QoS events) alone; takes every queued message.
 
     rclpy's Python executors rebuild their wait set for every wake-up (a few hundred µs of
     CPU); at a 1 kHz device rate that is a large share of a core. This loop keeps one wait
-    set with the subscription and a wake-up guard condition, and after each wake takes
-    messages until the queue is empty, so a backlog is worked off at the mirror's own speed.
+    set with the subscription, its QoS event handlers and a wake-up guard condition; after
+    each wake it takes events and then messages until the queue is empty (one batch, worked
+    off at the mirror's own speed), then lets the bridge publish if an output is due. The
+    wait blocks until a message, an event, the wake-up or the next due output — never a
+    poll: a QoS event left untaken would keep the DDS wait set triggered (a busy loop).
     """
 
-    def __init__(self, context: Context, subscription: Any, handler: Any):
+    def __init__(
+        self,
+        context: Context,
+        subscription: Any,
+        handler: Any,
+        batch_done: Any = None,
+        output_due: Any = None,
+        batch_period: float = 0.0,
+    ):
+        self._batch_period = batch_period
+        self.raw = True  # serialized messages: the handler parses them (parse_joint_state)
         self._context = context
         self._subscription = subscription
         self._handler = handler
+        self._batch_done = batch_done
+        self._output_due = output_due
+        self._events = list(getattr(subscription, "event_handlers", ()))
         self._wake = GuardCondition(None, None, context)
         self._stop = threading.Event()
+        self.wakeups = 0
         self.thread = threading.Thread(target=self._run, name="exotwin-device", daemon=True)
 
     def start(self) -> None:
@@ -570,24 +917,61 @@ class _DeviceLoop:
         with contextlib.suppress(Exception):
             self._wake.destroy()
 
+    def _timeout_ns(self) -> int:
+        due = self._output_due(time.perf_counter()) if self._output_due is not None else None
+        if due is None:
+            return _WAIT_TIMEOUT_NS
+        return max(1, min(_WAIT_TIMEOUT_NS, int(due * 1e9)))
+
+    def _take_events(self, wait_set: Any) -> None:
+        for event in self._events:
+            if event.is_ready(wait_set):
+                data = event.take_data()
+                if data:
+                    with contextlib.suppress(Exception):  # the callbacks log their own
+                        event.callback(data)
+
     def _run(self) -> None:
         context, handle = self._context, self._subscription.handle
         msg_type = self._subscription.msg_type
         wait_set = None
+        events = self._events
         while not self._stop.is_set() and context.ok():
             try:
-                with context.handle, handle, self._wake.handle:
+                with contextlib.ExitStack() as stack:
+                    stack.enter_context(context.handle)
+                    stack.enter_context(handle)
+                    stack.enter_context(self._wake.handle)
+                    for event in events:
+                        stack.enter_context(event)
                     if wait_set is None:
-                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
+                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), context.handle)
                     wait_set.clear_entities()
                     wait_set.add_subscription(handle)
                     wait_set.add_guard_condition(self._wake.handle)
-                    wait_set.wait(_WAIT_TIMEOUT_NS)
+                    for event in events:
+                        event.add_to_wait_set(wait_set)
+                    wait_set.wait(self._timeout_ns())
+                    self.wakeups += 1
+                    if events:
+                        self._take_events(wait_set)
+                    received = time.perf_counter()
+                    taken = 0
                     while not self._stop.is_set():
-                        taken = handle.take_message(msg_type, False)
-                        if taken is None:
+                        message = handle.take_message(msg_type, self.raw)
+                        if message is None:
                             break
-                        self._handler(*taken)
+                        self._handler(*message)
+                        taken += 1
+                    if self._batch_done is not None:
+                        self._batch_done(taken, received)
+                if taken and self._batch_period:
+                    # Outputs are decimated: let the next batch gather until the next output
+                    # is due (a blocking wait, woken at once by stop()) — one wake-up per
+                    # output instead of one per message; the newest sample, published right
+                    # after it is taken, is never older than one device period.
+                    due = self._output_due(time.perf_counter()) if self._output_due else None
+                    self._stop.wait(self._batch_period if due is None else due)
             except InvalidHandle:
                 return  # node destroyed
             except Exception:
