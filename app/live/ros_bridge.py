@@ -992,6 +992,17 @@ def run_bridge(mirror: Mirror, config: BridgeConfig, ros_args: list[str] | None 
     Returns:
         Process exit code (0).
     """
+    # SIGTERM is taken from the very start: the bridge announces itself (latched
+    # robot_description) while it is being built, and a supervisor may stop it at once.
+    stop_requested = threading.Event()
+    spinning = False
+
+    def terminate(_signum: int, _frame: Any) -> None:
+        stop_requested.set()
+        if spinning:
+            raise KeyboardInterrupt  # SIGTERM ends the run like Ctrl-C (counters still printed)
+
+    previous = signal.signal(signal.SIGTERM, terminate)
     context = Context()
     rclpy.init(args=["exotwin-mirror", *(ros_args or [])], context=context)
     bridge = MirrorBridge(mirror, config, context=context)
@@ -1004,13 +1015,11 @@ def run_bridge(mirror: Mirror, config: BridgeConfig, ros_args: list[str] | None 
         f"{bridge.node.get_namespace()}/joint_states"
     )
 
-    def terminate(_signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt  # SIGTERM ends the run like Ctrl-C (counters still printed)
-
-    previous = signal.signal(signal.SIGTERM, terminate)
     bridge.start_device_loop()
     try:
-        executor.spin()  # SIGINT: rclpy's handler shuts the context down
+        spinning = True
+        if not stop_requested.is_set():
+            executor.spin()  # SIGINT: rclpy's handler shuts the context down
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
