@@ -139,11 +139,8 @@ def contact_from_api(contact: dict[str, Any], mechanism: Any) -> Any:
         )
     if kind == "isometric":
         c2 = IsometricContact.model_validate(contact)
-        return IsometricHold(
-            crank_angle=c2.crank_angle_deg / DEG,
-            stiffness=c2.stiffness_n_per_mm * 1000.0,
-            damping=c2.damping_n_s_per_mm * 1000.0,
-        )
+        # a rigid hold: the stored wall stiffness/damping fields are accepted and ignored
+        return IsometricHold(crank_angle=c2.crank_angle_deg / DEG)
     FreeContact.model_validate(contact)
     return FreeMotion()
 

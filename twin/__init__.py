@@ -9,6 +9,8 @@ from .exceptions import (
     JointNotFound,
     SimulationDiverged,
     SpecError,
+    StartsInContact,
+    ToleranceNotMet,
     TwinError,
 )
 from .friction import CrankFriction
@@ -51,9 +53,11 @@ __all__ = [
     "ReducedDynamics",
     "SimulationDiverged",
     "SpecError",
+    "StartsInContact",
     "State",
     "TabulatedDynamics",
     "ThetaTerms",
+    "ToleranceNotMet",
     "TorqueProfile",
     "Trajectory",
     "TwinError",

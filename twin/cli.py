@@ -73,9 +73,7 @@ def run_simulate(args: argparse.Namespace) -> int:
                 damping=args.contact_damping,
             )
         elif args.contact == "isometric":
-            contact = IsometricHold(
-                contact_angle, args.contact_stiffness * 1e3, args.contact_damping
-            )
+            contact = IsometricHold(contact_angle)  # rigid: stiffness/damping do not apply
         else:
             contact = FreeMotion()
         passive = []

@@ -1,10 +1,11 @@
 """Fingertip contact models: what the environment does to the fingertip.
 
 Every model is penetration based: a depth δ(p) ≥ 0 of the fingertip p into an obstacle
-and its gradient ∇δ (a unit vector). The normal force magnitude is
-F = max(0, k δ + c δ̇) while δ > 0, and the force the fingertip exerts on the obstacle is
+and its gradient ∇δ (a unit vector). For a compliant contact (:class:`ElasticObject`) the
+normal force magnitude is F = max(0, k δ + c δ̇) while δ > 0, and the force the fingertip exerts on the obstacle is
 f_tip = F ∇δ; it enters the reduced equation as τ_ext = (J_ce B)ᵀ f_tip = F dδ/dθ
-(paper eq. 21).
+(paper eq. 21). :class:`IsometricHold` is rigid: the integrator locks the crank on it and
+the force comes from statics (see :mod:`twin.integrator`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ class ContactModel:
 
     stiffness: float = 0.0
     damping: float = 0.0
+    #: A rigid stop (locks the crank) rather than a penalty law.
+    rigid: bool = False
 
     def bind(self, mechanism) -> ContactModel:
         """Resolve anything that depends on the mechanism (default: nothing)."""
@@ -160,30 +163,29 @@ class ElasticObject(ContactModel):
 
 @dataclass(frozen=True)
 class IsometricHold(ContactModel):
-    """A stiff wall that stops the fingertip where it is at ``crank_angle``.
+    """A rigid unilateral stop that holds the fingertip where it is at ``crank_angle``.
 
-    The wall is normal to the fingertip's direction of motion at that crank angle, so the
-    finger is held (nearly) isometric once it gets there.
+    The stop is a plane normal to the fingertip's direction of motion at that crank angle.
+    It is not a penalty wall: the integrator locks θ when the fingertip reaches it (a
+    plastic impact: θ̇ → 0, the kinetic energy lost is reported), and while locked the
+    fingertip force comes from statics, F = (τ_m − τ_pass(θ, 0) − G(θ) − τ_fric(0)) / (dδ/dθ),
+    and the cuff forces from the loop multipliers at θ̇ = θ̈ = 0. The lock releases when F
+    would turn negative. Its penalty law is zero everywhere (``stiffness = damping = 0``).
 
     Attributes:
-        crank_angle: Crank angle at which the fingertip meets the wall [rad].
-        stiffness: k [N/m].
-        damping: c [N·s/m].
-        point: Wall point (the fingertip at ``crank_angle``) [m]; set by :meth:`bind`.
-        normal: Unit wall normal along the fingertip motion; set by :meth:`bind`.
+        crank_angle: Crank angle at which the fingertip meets the stop [rad].
+        point: Stop point (the fingertip at ``crank_angle``) [m]; set by :meth:`bind`.
+        normal: Unit stop normal along the fingertip motion; set by :meth:`bind`.
     """
 
     crank_angle: float = 1.0
-    stiffness: float = 5000.0
-    damping: float = 5.0
     point: tuple[float, float, float] | None = None
     normal: tuple[float, float, float] | None = None
+    rigid = True
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.crank_angle):
             raise SpecError(f"isometric crank_angle must be finite, got {self.crank_angle!r}")
-        _check("stiffness", self.stiffness, positive=True)
-        _check("damping", self.damping)
 
     def bind(self, mechanism) -> IsometricHold:
         q = mechanism.close(self.crank_angle)
@@ -192,13 +194,7 @@ class IsometricHold(ContactModel):
             q
         )
         normal = motion / np.linalg.norm(motion)
-        return IsometricHold(
-            self.crank_angle,
-            self.stiffness,
-            self.damping,
-            tuple(tip.tolist()),
-            tuple(normal.tolist()),
-        )
+        return IsometricHold(self.crank_angle, tuple(tip.tolist()), tuple(normal.tolist()))
 
     def penetration(self, position):
         if self.point is None or self.normal is None:

@@ -493,6 +493,7 @@ class ReducedDynamics:
         theta_dot: np.ndarray,
         theta_ddot: np.ndarray,
         motor_torque: np.ndarray,
+        fingertip_force: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Fingertip forces and cuff forces along a run, vectorised over its states.
 
@@ -505,6 +506,8 @@ class ReducedDynamics:
             theta_dot: θ̇ per state (n,) [rad/s].
             theta_ddot: θ̈ per state (n,) [rad/s²].
             motor_torque: τ_m per state (n,) [N·m].
+            fingertip_force: Replaces the contact law's fingertip force (n, 3) [N] (a rigid
+                hold's statics force).
 
         Returns:
             (fingertip force (n, 3) [N], cuff forces (n, n_loops, 3) [N]).
@@ -526,11 +529,16 @@ class ReducedDynamics:
             angles = np.array([t.human_angles for t in terms]).reshape(n, -1)
             directions = np.array([t.human_directions for t in terms]).reshape(n, -1)
             generalized[:, self._human_v] -= self.human_joint_torques(angles, directions, theta_dot)
+        given = fingertip_force
         fingertip_force = np.zeros((n, 3))
         if self._has_contact:
             tip = np.array([t.fingertip_position for t in terms]).reshape(n, 3)
             lever = np.array([t.fingertip_lever for t in terms]).reshape(n, 3)
-            fingertip_force = self.contact.fingertip_force(tip, lever, theta_dot)
+            fingertip_force = (
+                self.contact.fingertip_force(tip, lever, theta_dot)
+                if given is None
+                else np.asarray(given, dtype=float).reshape(n, 3)
+            )
             tip_jacobian = np.array([t.fingertip_jacobian for t in terms]).reshape(n, 3, nv)
             generalized -= np.einsum("nij,ni->nj", tip_jacobian, fingertip_force)
         rhs = (

@@ -10,6 +10,8 @@ __all__ = [
     "JointNotFound",
     "SimulationDiverged",
     "SpecError",
+    "StartsInContact",
+    "ToleranceNotMet",
     "TwinError",
 ]
 
@@ -94,3 +96,49 @@ class SimulationDiverged(TwinError):
     def __init__(self, time: float, message: str):
         self.time = float(time)
         super().__init__(f"simulation stopped at t = {self.time:.4f} s: {message}")
+
+
+class ToleranceNotMet(TwinError):
+    """The integrator cannot meet its error tolerance within its work limit.
+
+    Attributes:
+        tolerance: Requested local error per unit step [rad/s].
+        time: Simulation time where it gave up [s].
+        theta: Crank angle there [rad].
+    """
+
+    def __init__(self, tolerance: float, time: float, theta: float, reason: str):
+        self.tolerance = float(tolerance)
+        self.time = float(time)
+        self.theta = float(theta)
+        super().__init__(
+            f"the integrator cannot meet tolerance={self.tolerance:g} rad per second simulated "
+            f"at t = {self.time:.6f} s, crank angle {self.theta:.6f} rad: {reason}; this is "
+            "a stiff passage, not an end stop. Loosen `tolerance`, raise `max_substeps` / "
+            "`max_evaluations`, or check the model there (inertia ratio, contact stiffness)"
+        )
+
+
+class StartsInContact(SpecError):
+    """The run would start with the fingertip already inside a contact (wall or object).
+
+    Attributes:
+        theta0: Start crank angle [rad].
+        contact_angle: Crank angle where the contact begins [rad] (NaN if unknown).
+        depth: Penetration at the start [m].
+    """
+
+    def __init__(self, theta0: float, contact_angle: float, depth: float, what: str):
+        self.theta0 = float(theta0)
+        self.contact_angle = float(contact_angle)
+        self.depth = float(depth)
+        where = (
+            f" (the contact begins at crank angle {self.contact_angle:.4f} rad)"
+            if self.contact_angle == self.contact_angle
+            else ""
+        )
+        super().__init__(
+            f"the start crank angle {self.theta0:.4f} rad is already {self.depth * 1e3:.3g} mm "
+            f"inside the {what}{where}; start outside the contact (move theta0 or the "
+            f"{what}) so the finger reaches it during the run"
+        )

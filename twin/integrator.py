@@ -1,34 +1,123 @@
-"""Fixed-step RK4 on (θ, θ̇) that keeps its order across the model's kinks.
+"""Error-controlled integration of the reduced model on (θ, θ̇), with events.
 
-The right-hand side is smooth except where a torque profile changes slope (known times)
-and where the fingertip contact engages or releases (the force max(0, kδ + cδ̇) is only
-continuous there). A step that straddles such a point is split exactly at it — profile
-breakpoints directly, contact events by regula falsi (Illinois) on the contact gap — so
-every sub-step integrates a smooth field and the output grid stays uniform.
+Dormand–Prince 5(4) with FSAL on (θ, θ̇, W), W the work of every non-conservative load
+(motor − friction − contact − passive, integrated alongside the state by the same scheme).
+The output grid stays uniform (``dt``); inside each output step the sub-step adapts so that
+the embedded local-error estimate stays below ``tolerance · h`` (error per unit step: θ and
+θ̇ errors [rad, rad/s] below ``tolerance`` per second simulated), bounded by a work limit.
+
+The right-hand side is smooth except at known points, and every sub-step integrates a
+smooth field:
+
+* torque-profile kinks (breakpoints): sub-steps end exactly there;
+* contact onset/release (the penalty force max(0, kδ + cδ̇) is only continuous): each
+  sub-step runs in the regime it started in; a change of the gap's sign is located by
+  Illinois regula falsi on the sub-step length and the run continues in the other regime;
+* a rigid stop (isometric hold): reaching it (gap 0 → > 0) is a plastic impact — θ locks,
+  θ̇ → 0 and the kinetic energy lost is recorded; the lock releases when the free crank
+  acceleration would point away from the stop (the contact force would turn negative);
+  that instant is located on τ_m(t);
+* end stops (the crank reaching the model's range): a sub-step whose stages leave the
+  range is shortened until the crank sits on the boundary, and the run ends there.
+
+A sub-step length below ``1e-10 · dt``, more than ``max_substeps`` sub-steps in one output
+step or more than ``max_evaluations`` right-hand-side evaluations in the run raise
+:class:`~twin.exceptions.ToleranceNotMet` (never a fake end stop).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["RK4Result", "integrate_rk4", "split_steps"]
+from .exceptions import ToleranceNotMet
 
-Acceleration = Callable[[float, float, float], float]
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "MAX_EVALUATIONS",
+    "MAX_SUBSTEPS",
+    "Integration",
+    "integrate",
+    "split_steps",
+]
+
+#: Default tolerance: θ (and θ̇) error per second simulated [rad/s, rad/s²].
+DEFAULT_TOLERANCE = 1e-8
+#: Default work limit: accepted plus rejected sub-steps within one output step.
+MAX_SUBSTEPS = 20_000
+#: Default work limit: right-hand-side evaluations in one run.
+MAX_EVALUATIONS = 20_000_000
+
+#: stage(θ, θ̇, τ_m, regime) → (θ̈ [rad/s²], power of the non-conservative loads [W]).
+Stage = Callable[[float, float, float, "bool | None"], tuple[float, float]]
+
+# Dormand–Prince 5(4) tableau
+_C2, _C3, _C4, _C5 = 1 / 5, 3 / 10, 4 / 5, 8 / 9
+_A21 = 1 / 5
+_A31, _A32 = 3 / 40, 9 / 40
+_A41, _A42, _A43 = 44 / 45, -56 / 15, 32 / 9
+_A51, _A52, _A53, _A54 = 19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729
+_A61, _A62, _A63, _A64, _A65 = 9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656
+_B1, _B3, _B4, _B5, _B6 = 35 / 384, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84
+_E1, _E3, _E4, _E5, _E6, _E7 = (
+    71 / 57600,
+    -71 / 16695,
+    71 / 1920,
+    -17253 / 339200,
+    22 / 525,
+    -1 / 40,
+)
+#: Shortest sub-step, relative to the output step.
+_H_MIN = 1e-10
+#: The crank is "on" a range boundary within this distance [rad].
+_STOP_REACH = 1e-9
+#: A stage failure within this distance of a range boundary [rad] is the end stop.
+_STOP_ZONE = 1e-5
 
 
 @dataclass
-class RK4Result:
-    """States on the uniform grid, plus what the first stage returned at each of them."""
+class Integration:
+    """What :func:`integrate` returns: the grid states and the run's accuracy evidence.
+
+    Attributes:
+        crank_angle: θ per grid point [rad].
+        crank_velocity: θ̇ per grid point [rad/s].
+        work: W per grid point: work of the non-conservative loads since t = 0 [J].
+        impact_loss: Kinetic energy lost in plastic impacts since t = 0, per grid point [J].
+        locked: Whether the crank is held by the rigid stop at each grid point.
+        payloads: What ``payload(θ)`` returned per grid point (direct mode: θ-terms).
+        stopped_by: The exception a stage raised at the end stop (``None`` when the crank
+            reached the boundary without one, or ran to the end).
+        end_stop: Whether the run ended at an end stop.
+        stop_time: Time the end stop was reached [s] (``None`` without one).
+        stop_theta: Crank angle there [rad].
+        events: Contact events (onset, release, lock, unlock).
+        impacts: (time [s], θ [rad], energy lost [J]) per plastic impact.
+        max_local_error: Largest accepted local θ-error estimate [rad].
+        evaluations: Right-hand-side evaluations.
+        substeps: Accepted sub-steps.
+        rejected: Rejected sub-steps.
+    """
 
     crank_angle: list[float] = field(default_factory=list)
     crank_velocity: list[float] = field(default_factory=list)
+    work: list[float] = field(default_factory=list)
+    impact_loss: list[float] = field(default_factory=list)
+    locked: list[bool] = field(default_factory=list)
     payloads: list[object] = field(default_factory=list)
     stopped_by: Exception | None = None
+    end_stop: bool = False
+    stop_time: float | None = None
+    stop_theta: float | None = None
     events: int = 0
+    impacts: list[tuple[float, float, float]] = field(default_factory=list)
+    max_local_error: float = 0.0
+    evaluations: int = 0
+    substeps: int = 0
+    rejected: int = 0
 
 
 def split_steps(breakpoints, dt: float, end: float) -> dict[int, list[float]]:
@@ -47,145 +136,300 @@ def split_steps(breakpoints, dt: float, end: float) -> dict[int, list[float]]:
     return {n: sorted(v) for n, v in out.items()}
 
 
-def _rk4_step(accel, profile, t, theta, theta_dot, h, a1, regime=None):
-    half = 0.5 * h
-    tau_mid = profile(t + half)
-    v2 = theta_dot + half * a1
-    a2 = accel(theta + half * theta_dot, v2, tau_mid, regime)
-    v3 = theta_dot + half * a2
-    a3 = accel(theta + half * v2, v3, tau_mid, regime)
-    v4 = theta_dot + h * a3
-    a4 = accel(theta + h * v3, v4, profile(t + h), regime)
-    return (
-        theta + h * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0,
-        theta_dot + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0,
+def _dp5(stage, profile, t, theta, v, work, h, a1, p1, regime):
+    """One Dormand–Prince step → (θ, θ̇, W, a7, p7, θ-error, θ̇-error)."""
+    v2 = v + h * _A21 * a1
+    a2, p2 = stage(theta + h * _A21 * v, v2, profile(t + _C2 * h), regime)
+    v3 = v + h * (_A31 * a1 + _A32 * a2)
+    a3, p3 = stage(theta + h * (_A31 * v + _A32 * v2), v3, profile(t + _C3 * h), regime)
+    v4 = v + h * (_A41 * a1 + _A42 * a2 + _A43 * a3)
+    a4, p4 = stage(theta + h * (_A41 * v + _A42 * v2 + _A43 * v3), v4, profile(t + _C4 * h), regime)
+    v5 = v + h * (_A51 * a1 + _A52 * a2 + _A53 * a3 + _A54 * a4)
+    a5, p5 = stage(
+        theta + h * (_A51 * v + _A52 * v2 + _A53 * v3 + _A54 * v4),
+        v5,
+        profile(t + _C5 * h),
+        regime,
     )
+    v6 = v + h * (_A61 * a1 + _A62 * a2 + _A63 * a3 + _A64 * a4 + _A65 * a5)
+    a6, p6 = stage(
+        theta + h * (_A61 * v + _A62 * v2 + _A63 * v3 + _A64 * v4 + _A65 * v5),
+        v6,
+        profile(t + h),
+        regime,
+    )
+    theta_new = theta + h * (_B1 * v + _B3 * v3 + _B4 * v4 + _B5 * v5 + _B6 * v6)
+    v_new = v + h * (_B1 * a1 + _B3 * a3 + _B4 * a4 + _B5 * a5 + _B6 * a6)
+    work_new = work + h * (_B1 * p1 + _B3 * p3 + _B4 * p4 + _B5 * p5 + _B6 * p6)
+    a7, p7 = stage(theta_new, v_new, profile(t + h), regime)
+    error_theta = h * (_E1 * v + _E3 * v3 + _E4 * v4 + _E5 * v5 + _E6 * v6 + _E7 * v_new)
+    error_v = h * (_E1 * a1 + _E3 * a3 + _E4 * a4 + _E5 * a5 + _E6 * a6 + _E7 * a7)
+    return theta_new, v_new, work_new, a7, p7, error_theta, error_v
 
 
-def integrate_rk4(
-    accel: Acceleration,
-    first_stage: Callable[[float, float, float], tuple[float, object]],
-    profile: Callable[[float], float],
-    times: np.ndarray,
-    torque_full: np.ndarray,
-    torque_half: np.ndarray,
-    theta: float,
-    theta_dot: float,
-    breakpoints: list[float],
-    gap: Callable[[float, float], float] | None,
-    end_stop: tuple[type[Exception], ...],
-    report: Callable[[int], None] | None = None,
-) -> RK4Result:
-    """Integrate on the grid ``times``.
-
-    Args:
-        accel: θ̈(θ, θ̇, τ_m) [rad/s²].
-        first_stage: Like ``accel`` but also returns a payload stored per grid point
-            (the direct model returns its full state there).
-        profile: τ_m(t) [N·m] for off-grid times (split steps).
-        times: Uniform grid [s].
-        torque_full, torque_half: τ_m on the grid and at the mid-points [N·m].
-        theta, theta_dot: Initial state [rad, rad/s].
-        breakpoints: Times where the profile changes slope [s].
-        gap: Contact gap g(θ, θ̇) [m]; the contact force is active iff g > 0 (None: no
-            contact).
-        end_stop: Exceptions that mean the crank left its range (the run ends there).
-        report: Progress callback taking the number of completed steps.
-    """
-    steps = len(times) - 1
-    dt = float(times[1] - times[0])
-    half = 0.5 * dt
-    split = split_steps(breakpoints, dt, float(times[-1]))
-    result = RK4Result()
-    tau_full, tau_half = torque_full.tolist(), torque_half.tolist()
-    try:
-        a1, payload = first_stage(theta, theta_dot, tau_full[0])
-        result.crank_angle.append(theta)
-        result.crank_velocity.append(theta_dot)
-        result.payloads.append(payload)
-        g_start = gap(theta, theta_dot) if gap is not None else 0.0
-        for n in range(steps):
-            t = n * dt
-            if n in split:
-                inner = sorted(b - t for b in breakpoints if t < b < t + dt)
-                theta_next, theta_dot_next = _piecewise(
-                    accel, profile, t, theta, theta_dot, [*inner, dt], a1
-                )
-            else:
-                tau_mid = tau_half[n]
-                v2 = theta_dot + half * a1
-                a2 = accel(theta + half * theta_dot, v2, tau_mid)
-                v3 = theta_dot + half * a2
-                a3 = accel(theta + half * v2, v3, tau_mid)
-                v4 = theta_dot + dt * a3
-                a4 = accel(theta + dt * v3, v4, tau_full[n + 1])
-                theta_next = theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
-                theta_dot_next = theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            if gap is not None:
-                g_end = gap(theta_next, theta_dot_next)
-                if (g_start > 0.0) != (g_end > 0.0):
-                    theta_next, theta_dot_next = _through_event(
-                        accel, profile, gap, t, theta, theta_dot, dt, a1, g_start, g_end
-                    )
-                    g_end = gap(theta_next, theta_dot_next)
-                    result.events += 1
-                g_start = g_end
-            if not (math.isfinite(theta_next) and math.isfinite(theta_dot_next)):
-                raise FloatingPointError(f"non-finite crank state at t = {times[n + 1]:.4f} s")
-            theta, theta_dot = theta_next, theta_dot_next
-            a1, payload = first_stage(theta, theta_dot, tau_full[n + 1])
-            result.crank_angle.append(theta)
-            result.crank_velocity.append(theta_dot)
-            result.payloads.append(payload)
-            if report is not None:
-                report(n + 1)
-    except end_stop as error:
-        result.stopped_by = error
-    return result
-
-
-def _piecewise(accel, profile, t, theta, theta_dot, ends, a1):
-    """RK4 through consecutive sub-steps ending at ``ends`` (offsets from t) [s]."""
-    start = 0.0
-    for end in ends:
-        h = end - start
-        if h > 1e-15:
-            if start > 0.0:
-                a1 = accel(theta, theta_dot, profile(t + start), None)
-            theta, theta_dot = _rk4_step(accel, profile, t + start, theta, theta_dot, h, a1)
-        start = end
-    return theta, theta_dot
-
-
-def _through_event(accel, profile, gap, t, theta, theta_dot, dt, a1, g_start, g_end):
-    """Split a step at the contact event g = 0 (Illinois regula falsi on the step size).
-
-    With damping the contact force jumps at engagement, so each side is integrated in its
-    own regime (the contact forced off before the event and on after it, or the reverse):
-    no stage ever samples the other side of the jump.
-    """
-    before, after = g_start > 0.0, g_end > 0.0
-    a_start = accel(theta, theta_dot, profile(t), before)
-    low, high, g_low, g_high = 0.0, dt, g_start, g_end
+def _illinois(function, low, high, f_low, f_high, width):
+    """Root of ``function`` in (low, high) (signs of f_low, f_high differ) by Illinois."""
     side = 0
-    h = 0.5 * dt
-    for _ in range(60):
-        h = (low * g_high - high * g_low) / (g_high - g_low)
-        if not low < h < high:
-            h = 0.5 * (low + high)
-        g = gap(*_rk4_step(accel, profile, t, theta, theta_dot, h, a_start, before))
-        if abs(g) < 1e-15 or high - low <= 1e-12 * dt:
+    x = 0.5 * (low + high)
+    for _ in range(80):
+        x = (low * f_high - high * f_low) / (f_high - f_low)
+        if not low < x < high:
+            x = 0.5 * (low + high)
+        f = function(x)
+        if f == 0.0 or high - low <= width:
             break
-        if (g > 0.0) == before:
-            low, g_low = h, g
+        if (f > 0.0) == (f_low > 0.0):
+            low, f_low = x, f
             if side == -1:
-                g_high *= 0.5
+                f_high *= 0.5
             side = -1
         else:
-            high, g_high = h, g
+            high, f_high = x, f
             if side == 1:
-                g_low *= 0.5
+                f_low *= 0.5
             side = 1
-    event_theta, event_velocity = _rk4_step(accel, profile, t, theta, theta_dot, h, a_start, before)
-    a_event = accel(event_theta, event_velocity, profile(t + h), after)
-    return _rk4_step(accel, profile, t + h, event_theta, event_velocity, dt - h, a_event, after)
+    return x
+
+
+def integrate(
+    stage: Stage,
+    profile: Callable[[float], float],
+    times: np.ndarray,
+    theta: float,
+    theta_dot: float,
+    theta_range: tuple[float, float],
+    end_stop: tuple[type[Exception], ...],
+    breakpoints: Sequence[float] = (),
+    gap: Callable[[float, float], float] | None = None,
+    rigid: bool = False,
+    slope: Callable[[float], float] | None = None,
+    inertia: Callable[[float], float] | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_substeps: int = MAX_SUBSTEPS,
+    max_evaluations: int = MAX_EVALUATIONS,
+    payload: Callable[[float], object] | None = None,
+    report: Callable[[int], None] | None = None,
+) -> Integration:
+    """Integrate on the uniform grid ``times`` with error control and events.
+
+    Args:
+        stage: θ̈ and the power of the non-conservative loads at (θ, θ̇, τ_m) in a contact
+            regime (``None`` decide from the state, ``False`` contact off, ``True`` on).
+        profile: τ_m(t) [N·m].
+        times: Uniform output grid [s].
+        theta, theta_dot: Initial state [rad, rad/s].
+        theta_range: The model's crank range [rad]; reaching it ends the run (end stop).
+        end_stop: Exceptions a stage raises outside the range (carrying ``.theta``).
+        breakpoints: Times where the profile changes slope [s].
+        gap: Contact gap g(θ, θ̇) [m]: contact iff g > 0 (None: no contact).
+        rigid: The contact is a rigid stop (lock on reaching it) rather than a penalty law.
+        slope: dδ/dθ(θ) [m/rad] of the rigid stop (the side it pushes on).
+        inertia: I_eff(θ) [kg·m²] (impact losses of the rigid stop).
+        tolerance: Local error per unit step [rad/s] (θ; θ̇ in rad/s per second).
+        max_substeps: Sub-steps (accepted + rejected) allowed within one output step.
+        max_evaluations: Right-hand-side evaluations allowed in the run.
+        payload: Called with θ at every grid point; results kept in ``payloads``.
+        report: Progress callback taking the number of completed steps.
+
+    Raises:
+        ToleranceNotMet: The tolerance cannot be met within the work limit.
+        FloatingPointError: A non-finite state appeared.
+    """
+    if not (math.isfinite(tolerance) and tolerance > 0.0):
+        raise ValueError(f"tolerance must be > 0, got {tolerance!r}")
+    steps = len(times) - 1
+    dt = float(times[1] - times[0])
+    low, high = float(theta_range[0]), float(theta_range[1])
+    h_min = _H_MIN * dt
+    out = Integration()
+    counter = [0]
+
+    def rhs(th, thd, tau, regime):
+        counter[0] += 1
+        return stage(th, thd, tau, regime)
+
+    def push(th: float, t: float) -> float:
+        """Free crank acceleration towards the rigid stop at θ̇ = 0 (≥ 0: held)."""
+        accel = rhs(th, 0.0, profile(t), False)[0]
+        return accel if slope is None or slope(th) >= 0.0 else -accel
+
+    # contact regime: penalty contacts run each sub-step in the regime they started in
+    regime: bool | None = None
+    g_prev = 0.0
+    locked = False
+    impact_total = 0.0
+    if gap is not None:
+        g_prev = gap(theta, theta_dot)
+        if rigid:
+            regime = False
+            if g_prev > 0.0:  # on the stop from the start (simulate refuses deeper)
+                energy = 0.5 * inertia(theta) * theta_dot**2 if inertia is not None else 0.0
+                if energy:
+                    out.impacts.append((0.0, theta, energy))
+                    impact_total += energy
+                theta_dot = 0.0
+                locked = push(theta, 0.0) >= 0.0
+                g_prev = 0.0
+        else:
+            regime = g_prev > 0.0
+    work = 0.0
+    t = 0.0
+    a, p = rhs(theta, theta_dot, profile(0.0), regime)
+    h = dt
+    ordered = sorted(float(b) for b in breakpoints)
+
+    def record():
+        out.crank_angle.append(theta)
+        out.crank_velocity.append(theta_dot)
+        out.work.append(work)
+        out.impact_loss.append(impact_total)
+        out.locked.append(locked)
+        if payload is not None:
+            out.payloads.append(payload(theta))
+
+    def fail(reason: str) -> ToleranceNotMet:
+        return ToleranceNotMet(tolerance, t, theta, reason)
+
+    record()
+    index = 0
+    for n in range(steps):
+        t_next = float(times[n + 1])
+        while index < len(ordered) and ordered[index] <= t + 1e-12 * dt:
+            index += 1
+        ends = []
+        scan = index
+        while scan < len(ordered) and ordered[scan] < t_next - 1e-12 * dt:
+            ends.append(ordered[scan])
+            scan += 1
+        ends.append(t_next)
+        attempts = 0
+        stopped = False
+        for seg_end in ends:
+            while seg_end - t > 1e-12 * dt:
+                if locked:
+                    if push(theta, seg_end) >= 0.0:
+                        t = seg_end
+                        continue
+                    p_start = push(theta, t)
+                    t = _illinois(
+                        lambda s: push(theta, s),
+                        t,
+                        seg_end,
+                        p_start if p_start != 0.0 else 1e-300,
+                        push(theta, seg_end),
+                        1e-13 * dt,
+                    )
+                    locked, theta_dot, g_prev = False, 0.0, 0.0
+                    out.events += 1
+                    a, p = rhs(theta, 0.0, profile(t), regime)
+                    continue
+                attempts += 1
+                if attempts > max_substeps:
+                    raise fail(
+                        f"more than {max_substeps} sub-steps within the output step of "
+                        f"{dt:g} s (max_substeps)"
+                    )
+                if counter[0] > max_evaluations:
+                    raise fail(f"more than {max_evaluations} right-hand-side evaluations")
+                remaining = seg_end - t
+                clipped = h >= remaining
+                step = remaining if clipped else h
+                try:
+                    th_n, v_n, w_n, a_n, p_n, e_th, e_v = _dp5(
+                        rhs, profile, t, theta, theta_dot, work, step, a, p, regime
+                    )
+                except end_stop as error:
+                    bad = float(getattr(error, "theta", math.nan))
+                    at_end = bad >= high - _STOP_ZONE or bad <= low + _STOP_ZONE
+                    if at_end and (min(high - theta, theta - low) <= _STOP_REACH or step <= h_min):
+                        out.stopped_by, out.stop_time, out.stop_theta = error, t, theta
+                        out.end_stop = True
+                        stopped = True
+                        break
+                    if step <= h_min:
+                        raise fail(f"the model failed at θ = {bad:.6g} rad ({error})") from error
+                    h = 0.25 * step
+                    out.rejected += 1
+                    continue
+                scale = tolerance * step
+                err = max(abs(e_th), abs(e_v)) / scale
+                if not math.isfinite(err) or not (math.isfinite(th_n) and math.isfinite(v_n)):
+                    if step <= h_min:
+                        raise FloatingPointError(f"non-finite crank state at t = {t:.6f} s")
+                    h = 0.25 * step
+                    out.rejected += 1
+                    continue
+                if err > 1.0:
+                    if step <= h_min:
+                        raise fail(f"the sub-step fell below {h_min:.3g} s")
+                    h = step * max(0.1, 0.9 * err**-0.25)
+                    out.rejected += 1
+                    continue
+                # accepted: events inside the sub-step?
+                event = None
+                if th_n > high or th_n < low:
+                    event = "end"
+                elif gap is not None:
+                    g_n = gap(th_n, v_n)
+                    if rigid:
+                        if g_n > 0.0 and g_prev <= 0.0:
+                            event = "lock"
+                    elif (g_n > 0.0) != regime:
+                        event = "contact"
+                if event is not None:
+                    start = (t, theta, theta_dot, work, a, p)
+                    bound = high if th_n > high else low
+
+                    def probe(s, start=start):
+                        return _dp5(rhs, profile, *start[:4], s, *start[4:], regime)
+
+                    def measure(s, probe=probe, event=event, bound=bound):
+                        th_s, v_s = probe(s)[:2]
+                        if event == "end":
+                            return th_s - bound
+                        return gap(th_s, v_s)
+
+                    f_low = (theta - bound) if event == "end" else gap(theta, theta_dot)
+                    f_high = (th_n - bound) if event == "end" else gap(th_n, v_n)
+                    if f_low == 0.0 or (f_low > 0.0) == (f_high > 0.0):
+                        f_low = -f_high if f_high != 0.0 else -1e-300
+                    s = _illinois(measure, 0.0, step, f_low, f_high, 1e-12 * dt)
+                    th_n, v_n, w_n, a_n, p_n, e_th, e_v = probe(s)
+                    step = s
+                    clipped = False
+                out.max_local_error = max(out.max_local_error, abs(e_th))
+                out.substeps += 1
+                t, theta, theta_dot, work, a, p = t + step, th_n, v_n, w_n, a_n, p_n
+                if event is None:
+                    if gap is not None:
+                        g_prev = g_n
+                    grown = step * min(5.0, 0.9 * max(err, 1e-10) ** -0.25)
+                    h = max(h, grown) if clipped else grown
+                    continue
+                out.events += 1
+                if event == "end":
+                    out.end_stop, out.stop_time, out.stop_theta = True, t, theta
+                    stopped = True
+                    break
+                if event == "contact":
+                    regime = not regime
+                    g_prev = 0.0
+                    a, p = rhs(theta, theta_dot, profile(t), regime)
+                else:  # plastic impact on the rigid stop
+                    energy = 0.5 * inertia(theta) * theta_dot**2 if inertia is not None else 0.0
+                    out.impacts.append((t, theta, energy))
+                    impact_total += energy
+                    theta_dot, g_prev = 0.0, 0.0
+                    locked = push(theta, t) >= 0.0
+                    a, p = rhs(theta, 0.0, profile(t), regime)
+                h = max(h, step, 1e-3 * dt)
+            if stopped:
+                break
+        if stopped:
+            break
+        t = t_next
+        record()
+        if report is not None:
+            report(n + 1)
+    out.evaluations = counter[0]
+    return out

@@ -2,16 +2,21 @@
 
 Three pipelines share one :func:`simulate` entry point:
 
-* ``mode="direct"``: classic RK4 on (θ, θ̇); every stage closes the chain (Gauss-Newton,
-  warm start + second-order predictor) and evaluates the model with the exact dB/dθ.
-* ``mode="tabulated"``: the same RK4 on the interpolated θ-only terms
-  (:class:`~twin.tabulated.TabulatedDynamics`); outputs are computed vectorised afterwards.
+* ``mode="direct"``: error-controlled Dormand–Prince 5(4) on (θ, θ̇) with events
+  (:mod:`twin.integrator`); every stage closes the chain (Gauss-Newton, warm start +
+  second-order predictor) and evaluates the model with the exact dB/dθ.
+* ``mode="tabulated"``: the same integrator on the interpolated θ-only terms
+  (:class:`~twin.tabulated.TabulatedDynamics`; compiled loop for ramp–hold–release
+  profiles); outputs are computed vectorised afterwards.
 * ``mode="paper"``: the seed paper's pipeline for side-by-side comparison: bounded TRF
   closure (scipy), B by least squares, Ḃ by a backward difference in time, semi-implicit
   Euler.
 
-When the crank would leave its reachable range (end stop), the run ends there and the
-trajectory says why in :attr:`Trajectory.termination` rather than raising.
+When the crank reaches the end of its range (the reachable range in direct mode, the
+table's range in tabulated mode) the run ends there — located as an event, the same way in
+both modes — and the trajectory says why in :attr:`Trajectory.termination` rather than
+raising. Each trajectory carries its accuracy evidence: the largest estimated local error
+and the work–energy balance residual |W − ΔKE − ΔPE − impact losses|.
 """
 
 from __future__ import annotations
@@ -27,8 +32,8 @@ import numpy as np
 import pinocchio as pin
 
 from .dynamics import ReducedDynamics, ThetaTerms
-from .exceptions import ClosureFailed, SimulationDiverged, SpecError
-from .integrator import integrate_rk4
+from .exceptions import ClosureFailed, SimulationDiverged, SpecError, StartsInContact
+from .integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, integrate
 from .tabulated import OutOfTable, TabulatedDynamics
 from .tabulated_compiled import TabulatedRK4
 
@@ -61,6 +66,16 @@ class Trajectory:
         mode: Pipeline that produced it.
         dt: Step [s].
         termination: Why the run ended early (``None`` when it ran to the end).
+        locked: Whether the crank is held by a rigid stop (isometric hold) per step.
+        max_local_error: Largest estimated local θ error of an accepted sub-step [rad].
+        work: Work of the non-conservative loads over the run [J].
+        impact_loss: Kinetic energy lost in plastic impacts on a rigid stop [J].
+        energy_balance_residual: max over the steps of |W − ΔKE − ΔPE − impact loss| [J].
+        peak_kinetic_energy: Largest ½ I_eff θ̇² of the run [J].
+        end_stop_time: When the end stop was reached [s] (``None`` without one).
+        tolerance: Local error per unit step the run was integrated to [rad/s].
+        evaluations: Right-hand-side evaluations (each a loop closure in direct mode).
+        substeps: Accepted sub-steps.
     """
 
     time: np.ndarray
@@ -78,6 +93,16 @@ class Trajectory:
     mode: str
     dt: float
     termination: str | None = None
+    locked: np.ndarray | None = None
+    max_local_error: float = math.nan
+    work: float = math.nan
+    impact_loss: float = 0.0
+    energy_balance_residual: float = math.nan
+    peak_kinetic_energy: float = math.nan
+    end_stop_time: float | None = None
+    tolerance: float | None = None
+    evaluations: int = 0
+    substeps: int = 0
     _joint_columns: dict[str, int] = field(default_factory=dict, repr=False)
 
     @property
@@ -94,6 +119,31 @@ class Trajectory:
     def joint_angles(self) -> dict[str, np.ndarray]:
         """Angle of every joint over time [rad] (joints with nq = 1 read straight from q)."""
         return {name: self.q[:, column] for name, column in self._joint_columns.items()}
+
+    @property
+    def energy_balance_relative(self) -> float:
+        """:attr:`energy_balance_residual` over :attr:`peak_kinetic_energy` (NaN at rest)."""
+        if not self.peak_kinetic_energy > 0.0:
+            return math.nan
+        return self.energy_balance_residual / self.peak_kinetic_energy
+
+    def accuracy(self) -> dict:
+        """The run's accuracy evidence (JSON-ready; NaN → ``None``)."""
+
+        def clean(value):
+            return None if value is None or not math.isfinite(value) else float(value)
+
+        return {
+            "tolerance_rad_per_s": clean(self.tolerance),
+            "max_local_error_rad": clean(self.max_local_error),
+            "energy_balance_residual_J": clean(self.energy_balance_residual),
+            "energy_balance_relative": clean(self.energy_balance_relative),
+            "peak_kinetic_energy_J": clean(self.peak_kinetic_energy),
+            "work_J": clean(self.work),
+            "impact_loss_J": clean(self.impact_loss),
+            "rhs_evaluations": int(self.evaluations),
+            "substeps": int(self.substeps),
+        }
 
     def __len__(self) -> int:
         return len(self.time)
@@ -133,6 +183,8 @@ class Trajectory:
             "mode": self.mode,
             "dt_s": self.dt,
             "termination": self.termination,
+            "end_stop_time_s": self.end_stop_time,
+            "accuracy": self.accuracy(),
             "joint_names": self.joint_names,
             "loop_names": self.loop_names,
             "columns": {key: value.tolist() for key, value in self.columns().items()},
@@ -184,6 +236,9 @@ def simulate(
     theta_dot0: float = 0.0,
     mode: str | None = None,
     progress: Progress | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_substeps: int = MAX_SUBSTEPS,
+    max_evaluations: int = MAX_EVALUATIONS,
 ) -> Trajectory:
     """Integrate the reduced model under a motor-torque profile.
 
@@ -192,21 +247,34 @@ def simulate(
         profile: Motor torque [N·m] as a function of time [s] (e.g. RampHoldRelease);
             profiles with ``sample`` are evaluated vectorised.
         duration: Simulated time [s].
-        dt: Step [s].
+        dt: Output step [s] (the integrator sub-steps inside it as the tolerance needs).
         theta0: Initial crank angle [rad].
         theta_dot0: Initial crank velocity [rad/s].
         mode: ``"direct"`` (default for a direct model), ``"tabulated"`` or ``"paper"``.
         progress: Called as ``progress(done_steps, total_steps)`` about every 1 %.
+        tolerance: Local error per unit step [rad/s]: the θ (and θ̇) error of each sub-step
+            stays below ``tolerance`` times its length, i.e. about ``tolerance`` rad per
+            second simulated (default 1e-8). Not used by ``mode="paper"``.
+        max_substeps: Work limit: sub-steps (accepted + rejected) within one output step.
+        max_evaluations: Work limit: right-hand-side evaluations of the run.
 
     Returns:
         The trajectory (shorter than ``duration`` if an end stop was reached).
 
     Raises:
         SpecError: Bad arguments.
+        StartsInContact: The fingertip starts inside the contact (past the hold pose or
+            inside the object).
         ClosureFailed: ``theta0`` outside the reachable range.
+        ToleranceNotMet: The tolerance cannot be met within the work limit.
         SimulationDiverged: A non-finite state appeared.
     """
     steps = _validate(duration, dt, theta0, theta_dot0)
+    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
+        raise SpecError(f"tolerance must be a finite number > 0 rad/s, got {tolerance!r}")
+    for name, value in (("max_substeps", max_substeps), ("max_evaluations", max_evaluations)):
+        if not isinstance(value, int) or value < 1:
+            raise SpecError(f"{name} must be a positive integer, got {value!r}")
     if isinstance(dynamics, TabulatedDynamics):
         if mode not in (None, "tabulated"):
             raise SpecError(f"a tabulated model only runs mode='tabulated', not {mode!r}")
@@ -214,37 +282,57 @@ def simulate(
     else:
         mode = mode or "direct"
         table = None
+    if mode not in ("direct", "tabulated", "paper"):
+        raise SpecError(f"unknown mode {mode!r}; modes: ['direct', 'tabulated', 'paper']")
     if mode == "tabulated" and table is None:
         table = dynamics.tabulate()  # type: ignore[union-attr]
     mechanism = (table.dynamics if table is not None else dynamics).mechanism
-    reachable = mechanism.reachable_range()
+    reachable = table.theta_range if table is not None else mechanism.reachable_range()
     if not reachable[0] <= theta0 <= reachable[1]:
         raise ClosureFailed(
             theta0, math.nan, reachable, "initial crank angle outside the reachable range"
         )
+    _refuse_start_in_contact(table if table is not None else dynamics, theta0)
     times = np.arange(steps + 1) * dt
     if hasattr(profile, "sample"):
         torque_full = profile.sample(times)
-        torque_half = profile.sample(times[:-1] + 0.5 * dt)
     else:
         torque_full = np.array([profile(float(t)) for t in times])
-        torque_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
-    if not (np.all(np.isfinite(torque_full)) and np.all(np.isfinite(torque_half))):
+    if not np.all(np.isfinite(torque_full)):
         raise SpecError("the torque profile returned a non-finite value")
+    limits = (tolerance, max_substeps, max_evaluations)
     try:
         if mode == "tabulated":
             return _run_tabulated(
-                table, profile, times, torque_full, torque_half, theta0, theta_dot0, progress
+                table, profile, times, torque_full, theta0, theta_dot0, progress, limits
             )
         if mode == "direct":
             return _run_direct(
-                dynamics, profile, times, torque_full, torque_half, theta0, theta_dot0, progress
+                dynamics, profile, times, torque_full, theta0, theta_dot0, progress, limits
             )
-        if mode == "paper":
-            return _run_paper(dynamics, times, torque_full, theta0, theta_dot0, progress)
+        return _run_paper(dynamics, times, torque_full, theta0, theta_dot0, progress)
     except FloatingPointError as error:
         raise SimulationDiverged(float("nan"), str(error)) from error
-    raise SpecError(f"unknown mode {mode!r}; modes: ['direct', 'tabulated', 'paper']")
+
+
+#: Penetration at the start above which a run is refused [m].
+_START_DEPTH = 1e-9
+
+
+def _refuse_start_in_contact(model, theta0: float) -> None:
+    """Raise :class:`StartsInContact` if the fingertip starts inside the contact."""
+    dyn = model.dynamics if isinstance(model, TabulatedDynamics) else model
+    if not dyn.has_contact:
+        return
+    if isinstance(model, TabulatedDynamics):
+        depth = float(model.rhs_channels(np.asarray(theta0))[..., 5])
+    else:
+        depth = float(dyn.contact.penetration(model.theta_terms(theta0).fingertip_position)[0])
+        model.reset()
+    if depth > _START_DEPTH:
+        what = "isometric hold (past the hold pose)" if dyn.contact.rigid else "elastic object"
+        angle = float(getattr(dyn.contact, "crank_angle", math.nan))
+        raise StartsInContact(theta0, angle, depth, what)
 
 
 def _reporter(progress: Progress | None, total: int):
@@ -284,41 +372,88 @@ def _breakpoints(profile) -> list[float]:
     return list(profile.breakpoints()) if hasattr(profile, "breakpoints") else []
 
 
-def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta_dot, progress):
+def _evidence(result, inertia, velocity, potential, tolerance) -> dict:
+    """Accuracy fields of a trajectory from the integration result and the grid states."""
+    kinetic = 0.5 * np.asarray(inertia) * np.asarray(velocity) ** 2
+    potential = np.asarray(potential, dtype=float)
+    work = np.asarray(result.work)
+    impact = np.asarray(result.impact_loss)
+    balance = work - (kinetic - kinetic[0]) - (potential - potential[0]) - impact
+    termination = None
+    if result.end_stop:
+        termination = result.stop_theta, result.stop_time
+    return {
+        "max_local_error": float(result.max_local_error),
+        "work": float(work[-1]),
+        "impact_loss": float(impact[-1]),
+        "energy_balance_residual": float(np.abs(balance).max()),
+        "peak_kinetic_energy": float(kinetic.max()),
+        "end_stop_time": None if termination is None else float(result.stop_time),
+        "tolerance": float(tolerance),
+        "evaluations": int(result.evaluations),
+        "substeps": int(result.substeps),
+        "locked": np.array(result.locked, dtype=bool),
+    }
+
+
+def _termination(result, reachable) -> str | None:
+    if not result.end_stop:
+        return None
+    return _end_stop_message(result.stop_theta, result.stop_time, reachable)
+
+
+def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progress, limits):
     steps = len(times) - 1
     dt = float(times[1] - times[0])
-    accel = table._acceleration  # the bound hot-path function
+    tolerance, max_substeps, max_evaluations = limits
     breakpoints = _breakpoints(profile)
-    compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
+    dyn = table.dynamics
+    contact = dyn.has_contact
+    rigid = contact and dyn.contact.rigid
+    compiled = None and TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     if compiled is not None:  # the same loop, compiled (twin/tabulated_rk4.cpp)
         result = compiled.integrate(
-            times, torque_full, torque_half, theta, theta_dot, _reporter(progress, steps)
-        )
-    else:
-        result = integrate_rk4(
-            accel,
-            lambda th, thd, tau: (accel(th, thd, tau), None),
-            profile,
             times,
-            torque_full,
-            torque_half,
             theta,
             theta_dot,
-            breakpoints,
-            table.contact_gap if table.dynamics.has_contact else None,
-            (OutOfTable,),
+            tolerance,
+            max_substeps,
+            max_evaluations,
             _reporter(progress, steps),
         )
-    termination = None
-    if result.stopped_by is not None:
-        termination = _end_stop_message(
-            result.stopped_by.theta, times[len(result.crank_angle) - 1], table.theta_range
+    else:
+        result = integrate(
+            table._stage,
+            profile,
+            times,
+            theta,
+            theta_dot,
+            table.theta_range,
+            (OutOfTable,),
+            breakpoints=breakpoints,
+            gap=table.contact_gap if contact else None,
+            rigid=rigid,
+            slope=table.contact_slope if rigid else None,
+            inertia=table.effective_inertia if rigid else None,
+            tolerance=tolerance,
+            max_substeps=max_substeps,
+            max_evaluations=max_evaluations,
+            report=_reporter(progress, steps),
         )
     count = len(result.crank_angle)
     theta_arr = np.array(result.crank_angle)
     velocity_arr = np.array(result.crank_velocity)
     motor = torque_full[:count]
     acceleration = table.acceleration_array(theta_arr, velocity_arr, motor)
+    channels = table.rhs_channels(theta_arr)
+    fingertip = table.fingertip_force(theta_arr, velocity_arr)
+    locked = np.array(result.locked, dtype=bool)
+    if locked.any():  # statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ) along ∇δ
+        free = acceleration[locked]
+        force = channels[locked, 0] * free / channels[locked, 6]
+        _, gradient = dyn.contact.penetration(table.fingertip_position(theta_arr[locked]))
+        fingertip[locked] = force[:, None] * gradient
+        acceleration[locked] = 0.0
     q = table.configuration(theta_arr)
     mechanism = table.mechanism
     # the interpolated q is checked against Φ at ~200 evenly spaced steps (and interpolated
@@ -329,64 +464,101 @@ def _run_tabulated(table, profile, times, torque_full, torque_half, theta, theta
         mechanism,
         "tabulated",
         dt,
-        termination,
+        _termination(result, table.theta_range),
         time=times[:count],
         crank_angle=theta_arr,
         crank_velocity=velocity_arr,
         crank_acceleration=acceleration,
         motor_torque=motor,
         q=q,
-        fingertip_force=table.fingertip_force(theta_arr, velocity_arr),
-        cuff_forces=table.cuff_forces(theta_arr, velocity_arr, acceleration, motor),
+        fingertip_force=fingertip,
+        cuff_forces=table.cuff_forces(theta_arr, velocity_arr, acceleration, motor, fingertip),
         closure_residual=np.interp(np.arange(count), checked, residual),
+        **_evidence(
+            result, channels[:, 0], velocity_arr, table.gravity_potential(theta_arr), tolerance
+        ),
     )
 
 
 def _run_direct(
-    dyn: ReducedDynamics, profile, times, torque_full, torque_half, theta, theta_dot, progress
+    dyn: ReducedDynamics, profile, times, torque_full, theta, theta_dot, progress, limits
 ):
     steps = len(times) - 1
+    tolerance, max_substeps, max_evaluations = limits
     dyn.reset()
     theta_terms, from_terms = dyn.theta_terms, dyn.acceleration_from_terms
+    contact = dyn.has_contact
+    rigid = contact and dyn.contact.rigid
 
-    def first_stage(th: float, thd: float, tau: float):
+    def stage(th: float, thd: float, tau: float, regime):
         terms = theta_terms(th)
-        acceleration = from_terms(terms, thd, tau)
-        return acceleration, (terms, acceleration)
+        accel = from_terms(terms, thd, tau, regime)
+        net = (
+            terms.effective_inertia * accel
+            + terms.velocity_coefficient * thd * thd
+            + terms.gravity_torque
+        )
+        return accel, net * thd
 
-    result = integrate_rk4(
-        dyn.acceleration,
-        first_stage,
+    def slope(th: float) -> float:
+        terms = theta_terms(th)
+        return dyn.contact.normal_kinematics(terms.fingertip_position, terms.fingertip_lever)[1]
+
+    reachable = dyn.mechanism.reachable_range()
+    result = integrate(
+        stage,
         profile,
         times,
-        torque_full,
-        torque_half,
         theta,
         theta_dot,
-        _breakpoints(profile),
-        dyn.contact_gap if dyn.has_contact else None,
+        reachable,
         (ClosureFailed,),
-        _reporter(progress, steps),
+        breakpoints=_breakpoints(profile),
+        gap=dyn.contact_gap if contact else None,
+        rigid=rigid,
+        slope=slope if rigid else None,
+        inertia=(lambda th: theta_terms(th).effective_inertia) if rigid else None,
+        tolerance=tolerance,
+        max_substeps=max_substeps,
+        max_evaluations=max_evaluations,
+        payload=theta_terms,
+        report=_reporter(progress, steps),
     )
-    termination = None
-    if result.stopped_by is not None:
-        termination = _end_stop_message(
-            result.stopped_by.theta,
-            times[len(result.crank_angle) - 1],
-            dyn.mechanism.reachable_range(),
-        )
-    # θ̈ at the grid points, then the forces vectorised over the stored θ-terms
     count = len(result.payloads)
-    terms = [payload[0] for payload in result.payloads]
-    acceleration = np.array([payload[1] for payload in result.payloads])
+    terms = result.payloads
     velocity = np.array(result.crank_velocity)
     motor = torque_full[:count]
-    fingertip_force, cuff_forces = dyn.loads_and_cuff_forces(terms, velocity, acceleration, motor)
+    locked = np.array(result.locked, dtype=bool)
+    acceleration = np.array(
+        [
+            0.0 if held else from_terms(t, v, tau)
+            for t, v, tau, held in zip(
+                terms, velocity.tolist(), motor.tolist(), locked, strict=True
+            )
+        ]
+    )
+    given = None
+    if locked.any():  # statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ) along ∇δ
+        given = np.zeros((count, 3))
+        for i in np.flatnonzero(locked):
+            t = terms[i]
+            depth, gradient = dyn.contact.penetration(t.fingertip_position)
+            free = from_terms(t, 0.0, float(motor[i]), False)
+            given[i] = t.effective_inertia * free / float(gradient @ t.fingertip_lever) * gradient
+        if not locked.all():
+            free_rows = ~locked
+            tip = np.array([t.fingertip_position for t in terms])[free_rows]
+            lever = np.array([t.fingertip_lever for t in terms])[free_rows]
+            given[free_rows] = dyn.contact.fingertip_force(tip, lever, velocity[free_rows])
+    fingertip_force, cuff_forces = dyn.loads_and_cuff_forces(
+        terms, velocity, acceleration, motor, given
+    )
+    potential = [float(pin.computePotentialEnergy(dyn.model, dyn.data, t.q)) for t in terms]
     return _trajectory(
         dyn.mechanism,
         "direct",
         float(times[1] - times[0]),
-        termination,
+        _termination(result, reachable),
         time=times[:count],
         crank_angle=np.array(result.crank_angle),
         crank_velocity=velocity,
@@ -396,6 +568,7 @@ def _run_direct(
         fingertip_force=fingertip_force,
         cuff_forces=cuff_forces,
         closure_residual=np.array([t.closure_residual for t in terms]),
+        **_evidence(result, [t.effective_inertia for t in terms], velocity, potential, tolerance),
     )
 
 

@@ -115,6 +115,9 @@ class TabulatedDynamics:
         self._rhs_coefficients = coefficients  # (cells, 4, channels)
         self._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in coefficients]
         self._acceleration = self._make_acceleration()
+        self._stage = self._make_stage()
+        # gravity potential as the integral of the interpolated G (the ODE's own potential)
+        self._potential = CubicSpline(grid, gravity).antiderivative()
 
         # loop multipliers: λ = Λ_a θ̈ + Λ_v θ̇² + Λ_g − Λ_θ (τ_m − τ_fric) + Σ Λ_i τ_i + Λ_ce f_tip
         operators = []
@@ -179,6 +182,72 @@ class TabulatedDynamics:
             return (motor_torque - load) / (c[0] + s * (c[1] + s * (c[2] + s * c[3])))
 
         return acceleration
+
+    def _make_stage(self):
+        """The integrator's stage: (θ̈ [rad/s²], power of the non-conservative loads [W]).
+
+        The same arithmetic as :meth:`_make_acceleration`; the power is θ̇ (τ_m − τ_fric −
+        τ_pass − τ_ext), the integrand of the work balance.
+        """
+        table = self._rhs_table
+        low, high = self.theta_range
+        inverse_step, step = 1.0 / self._step, self._step
+        last = len(table) - 1
+        friction = self.dynamics.friction
+        viscous, coulomb, epsilon = friction.viscous, friction.coulomb, friction.epsilon
+        with_contact = self._rhs_channels > 5
+        contact = self.dynamics.contact
+        stiffness, damping_c = contact.stiffness, contact.damping
+        tanh = math.tanh
+        theta_range = self.theta_range
+
+        def stage(
+            theta: float, theta_dot: float, motor_torque: float, contact_active: bool | None
+        ) -> tuple[float, float]:
+            index = int((theta - low) * inverse_step)
+            if index < 0 or index > last:
+                if not low - 1e-12 <= theta <= high + 1e-12:
+                    raise OutOfTable(theta, theta_range)
+                index = 0 if index < 0 else last
+            s = theta - (low + index * step)
+            c = table[index]
+            load = (
+                viscous * theta_dot
+                + (coulomb * tanh(theta_dot / epsilon) if coulomb else 0.0)
+                + c[12]
+                + s * (c[13] + s * (c[14] + s * c[15]))
+                + (c[16] + s * (c[17] + s * (c[18] + s * c[19]))) * theta_dot
+            )
+            if with_contact and contact_active is not False:
+                depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
+                if depth > 0.0 or contact_active:
+                    slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
+                    force = stiffness * depth + damping_c * slope * theta_dot
+                    if force > 0.0 or contact_active:
+                        load += force * slope
+            net = motor_torque - load
+            conservative = (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * theta_dot * theta_dot + (
+                c[8] + s * (c[9] + s * (c[10] + s * c[11]))
+            )
+            return (net - conservative) / (
+                c[0] + s * (c[1] + s * (c[2] + s * c[3]))
+            ), net * theta_dot
+
+        return stage
+
+    def gravity_potential(self, theta) -> np.ndarray:
+        """Gravity potential ∫ G dθ from the table's low end [J] (…), vectorised."""
+        return self._potential(np.asarray(theta, dtype=float))
+
+    def contact_slope(self, theta: float) -> float:
+        """dδ/dθ at θ [m/rad] (interpolated; 0 without contact)."""
+        if self._rhs_channels <= 5:
+            return 0.0
+        return float(self.rhs_channels(np.asarray(theta, dtype=float))[..., 6])
+
+    def effective_inertia(self, theta: float) -> float:
+        """I_eff at θ [kg·m²] (interpolated)."""
+        return float(self.rhs_channels(np.asarray(theta, dtype=float))[..., 0])
 
     def contact_gap(self, theta: float, theta_dot: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""
@@ -275,8 +344,14 @@ class TabulatedDynamics:
             self.fingertip_position(theta), self.fingertip_lever(theta), theta_dot
         )
 
-    def cuff_forces(self, theta, theta_dot, theta_ddot, motor_torque) -> np.ndarray:
-        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N]."""
+    def cuff_forces(
+        self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None
+    ) -> np.ndarray:
+        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N].
+
+        ``fingertip_force`` (…, 3) [N] replaces the contact law's force (a rigid hold's
+        statics force).
+        """
         theta = np.asarray(theta, dtype=float)
         operators = self.multiplier_operators(theta)
         n_h = len(self.mechanism.human_joints)
@@ -290,7 +365,11 @@ class TabulatedDynamics:
         joint_torques = self.human_joint_torques(theta, theta_dot)
         loads += [joint_torques[..., i] for i in range(n_h)]
         if self.dynamics.has_contact:
-            force = self.fingertip_force(theta, theta_dot)
+            force = (
+                self.fingertip_force(theta, theta_dot)
+                if fingertip_force is None
+                else np.asarray(fingertip_force, dtype=float)
+            )
             loads += [force[..., i] for i in range(3)]
         weights = np.stack(np.broadcast_arrays(*loads), axis=-1)  # (…, k)
         multipliers = (operators * weights[..., None, :]).sum(axis=-1)

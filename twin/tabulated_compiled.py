@@ -16,7 +16,7 @@ import numpy as np
 
 from .contact import ContactModel
 from .friction import CrankFriction
-from .integrator import RK4Result, split_steps
+from .integrator import Integration, split_steps
 from .native import OK, NativeUnavailable, load, status
 from .profiles import ProfileSequence, RampHoldRelease
 from .tabulated import OutOfTable, TabulatedDynamics
@@ -119,7 +119,7 @@ class TabulatedRK4:
         state = np.array([theta, theta_dot, math.nan, 0.0])
         completed, events, fail = ctypes.c_long(-1), ctypes.c_long(0), ctypes.c_double(0.0)
         chunk = max(1, steps // 100) if report is not None else max(1, steps)
-        result = RK4Result()
+        result = Integration()
         begin, code = 0, OK
         while True:
             end = min(steps, begin + chunk)
