@@ -29,16 +29,17 @@ def test_touching_at_puts_the_surface_at_the_fingertip(nominal_mechanism):
     assert abs(float(depth)) < 1e-12
 
 
-def test_isometric_hold_stops_the_finger_near_its_angle(nominal_mechanism):
-    dyn = ReducedDynamics(
-        nominal_mechanism, contact=IsometricHold(0.8, stiffness=20000.0, damping=20.0)
-    )
+def test_isometric_hold_locks_the_finger_at_its_angle(nominal_mechanism):
+    dyn = ReducedDynamics(nominal_mechanism, contact=IsometricHold(0.8))
     from twin import RampHoldRelease, simulate
 
     run = simulate(dyn.tabulate(), RampHoldRelease(0.3, 0.3, 0.5, 0.2), duration=1.0)
     hold = run.time > 0.5
-    assert run.crank_angle.max() < 0.8 + 0.05
+    assert abs(run.crank_angle.max() - 0.8) <= 1e-9  # rigid: never past the hold pose
+    assert run.locked[hold & (run.time < 0.8)].all()
+    assert np.all(run.crank_velocity[run.locked] == 0.0)
     assert run.fingertip_force_norm[hold & (run.time < 0.8)].min() > 1.0
+    assert run.impact_loss > 0.0  # the plastic impact on arrival
 
 
 def test_free_motion_never_touches():
@@ -49,7 +50,7 @@ def test_free_motion_never_touches():
 def test_bad_contact_parameters_are_refused():
     with pytest.raises(SpecError, match="radius"):
         ElasticObject(radius=0.0)
-    with pytest.raises(SpecError, match="stiffness"):
-        IsometricHold(0.5, stiffness=-1.0)
+    with pytest.raises(SpecError, match="finite"):
+        IsometricHold(float("nan"))
     with pytest.raises(SpecError, match="bound"):
         IsometricHold(0.5).penetration(np.zeros(3))

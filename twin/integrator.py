@@ -3,8 +3,11 @@
 Dormand–Prince 5(4) with FSAL on (θ, θ̇, W), W the work of every non-conservative load
 (motor − friction − contact − passive, integrated alongside the state by the same scheme).
 The output grid stays uniform (``dt``); inside each output step the sub-step adapts so that
-the embedded local-error estimate stays below ``tolerance · h`` (error per unit step: θ and
-θ̇ errors [rad, rad/s] below ``tolerance`` per second simulated), bounded by a work limit.
+the embedded local-error estimate stays below ``tolerance · h`` (error per unit step: the θ
+error [rad] below ``tolerance`` per second simulated; the θ̇ error likewise in rad/s per
+second, relative to |θ̇| above 1 rad/s — the iterative loop closure makes the direct
+right-hand side noisy at ~1e-12 relative, a floor an absolute velocity test would hit at
+high accelerations), bounded by a work limit.
 
 The right-hand side is smooth except at known points, and every sub-step integrates a
 smooth field:
@@ -225,7 +228,8 @@ def integrate(
         rigid: The contact is a rigid stop (lock on reaching it) rather than a penalty law.
         slope: dδ/dθ(θ) [m/rad] of the rigid stop (the side it pushes on).
         inertia: I_eff(θ) [kg·m²] (impact losses of the rigid stop).
-        tolerance: Local error per unit step [rad/s] (θ; θ̇ in rad/s per second).
+        tolerance: Local error per unit step [rad/s] (θ; θ̇ in rad/s per second, relative
+            to |θ̇| above 1 rad/s).
         max_substeps: Sub-steps (accepted + rejected) allowed within one output step.
         max_evaluations: Right-hand-side evaluations allowed in the run.
         payload: Called with θ at every grid point; results kept in ``payloads``.
@@ -352,7 +356,7 @@ def integrate(
                     out.rejected += 1
                     continue
                 scale = tolerance * step
-                err = max(abs(e_th), abs(e_v)) / scale
+                err = max(abs(e_th), abs(e_v) / max(1.0, abs(theta_dot))) / scale
                 if not math.isfinite(err) or not (math.isfinite(th_n) and math.isfinite(v_n)):
                     if step <= h_min:
                         raise FloatingPointError(f"non-finite crank state at t = {t:.6f} s")

@@ -410,7 +410,7 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
     dyn = table.dynamics
     contact = dyn.has_contact
     rigid = contact and dyn.contact.rigid
-    compiled = None and TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
+    compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     if compiled is not None:  # the same loop, compiled (twin/tabulated_rk4.cpp)
         result = compiled.integrate(
             times,

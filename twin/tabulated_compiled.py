@@ -1,7 +1,9 @@
-"""The compiled tabulated RK4 loop (``twin/tabulated_rk4.cpp``) behind :func:`twin.simulate`.
+"""The compiled tabulated loop (``twin/tabulated_rk4.cpp``) behind :func:`twin.simulate`.
 
-The loop is :mod:`twin.integrator`'s (profile-breakpoint splits, contact events by Illinois
-regula falsi, each side in its own regime) on the right-hand side of
+The loop is :mod:`twin.integrator`'s (error-controlled Dormand–Prince 5(4), sub-steps ending
+at profile breakpoints, contact events by Illinois regula falsi with each side in its own
+regime, the rigid isometric lock, end stops as events, the work integral) on the
+right-hand side of
 :class:`~twin.tabulated.TabulatedDynamics`; it is compiled with the θ-terms stage by
 :func:`twin.native.build` and used for ramp–hold–release profiles and sequences with the
 built-in friction and contact laws (anything else runs the Python loop).
@@ -16,16 +18,36 @@ import numpy as np
 
 from .contact import ContactModel
 from .friction import CrankFriction
-from .integrator import Integration, split_steps
+from .exceptions import ToleranceNotMet
+from .integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, Integration
 from .native import OK, NativeUnavailable, load, status
 from .profiles import ProfileSequence, RampHoldRelease
 from .tabulated import OutOfTable, TabulatedDynamics
 
 __all__ = ["TabulatedRK4"]
 
+_END_STOP, _NON_FINITE, _TOLERANCE = 1, 2, 3
+
+
+def _declare(library) -> None:
+    """ctypes signature of the run configuration (the other entry points: twin.native)."""
+    if getattr(library, "_exo_tab_configured", False):
+        return
+    library.exo_tab_configure.restype = None
+    library.exo_tab_configure.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.c_double,
+        ctypes.c_long,
+        ctypes.c_long,
+        ctypes.c_double,
+        ctypes.c_double,
+    ]
+    library._exo_tab_configured = True
+
 
 class TabulatedRK4:
-    """The compiled RK4 loop of :func:`twin.integrator.integrate_rk4` for a tabulated model.
+    """The compiled loop of :func:`twin.integrator.integrate` for a tabulated model.
 
     Use :meth:`for_run`, which returns ``None`` when the run needs the Python loop: the
     library is not built, the profile is not a :class:`~twin.profiles.RampHoldRelease` or
@@ -41,8 +63,9 @@ class TabulatedRK4:
         coefficients = np.ascontiguousarray(table._rhs_coefficients.transpose(0, 2, 1))
         knot_times, knot_torques = (np.ascontiguousarray(a, dtype=float) for a in profile.knots())
         points = np.ascontiguousarray(sorted(breakpoints), dtype=float)
-        split = np.array(sorted(split_steps(breakpoints, dt, end_time)), dtype=np.int64)
+        split = np.zeros(1, dtype=np.int64)  # unused by the adaptive loop (ABI kept)
         self._keep = (coefficients, knot_times, knot_torques, points, split)
+        _declare(library)
         friction, contact = dyn.friction, dyn.contact
         self._library = library
         self._handle = ctypes.c_void_p(
@@ -64,7 +87,7 @@ class TabulatedRK4:
                 points.ctypes.data,
                 len(points),
                 split.ctypes.data,
-                len(split),
+                0,
             )
         )
         self.table = table
@@ -100,57 +123,76 @@ class TabulatedRK4:
     def integrate(
         self,
         times: np.ndarray,
-        torque_full: np.ndarray,
-        torque_half: np.ndarray,
         theta: float,
         theta_dot: float,
+        tolerance: float = DEFAULT_TOLERANCE,
+        max_substeps: int = MAX_SUBSTEPS,
+        max_evaluations: int = MAX_EVALUATIONS,
         report=None,
-    ):
-        """Like :func:`~twin.integrator.integrate_rk4` (same arguments, same result type).
+    ) -> Integration:
+        """Like :func:`~twin.integrator.integrate` on this table (same result type).
 
         Raises:
+            ToleranceNotMet: The tolerance cannot be met within the work limit.
             FloatingPointError: A non-finite state appeared.
         """
         steps = len(times) - 1
         dt = float(times[1] - times[0])
-        full = np.ascontiguousarray(torque_full, dtype=float)
-        half = np.ascontiguousarray(torque_half, dtype=float)
-        out_theta, out_theta_dot = np.empty(steps + 1), np.empty(steps + 1)
-        state = np.array([theta, theta_dot, math.nan, 0.0])
-        completed, events, fail = ctypes.c_long(-1), ctypes.c_long(0), ctypes.c_double(0.0)
+        library = self._library
+        rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
+        library.exo_tab_configure(
+            self._handle, int(rigid), tolerance, max_substeps, max_evaluations, theta, theta_dot
+        )
+        outputs = [np.zeros(steps + 1) for _ in range(5)]
+        info = np.zeros(12)
+        completed, events = ctypes.c_long(-1), ctypes.c_long(0)
         chunk = max(1, steps // 100) if report is not None else max(1, steps)
-        result = Integration()
-        begin, code = 0, OK
+        end, code = 0, OK
         while True:
-            end = min(steps, begin + chunk)
-            code = self._library.exo_tab_run(
+            end = min(steps, end + chunk)
+            code = library.exo_tab_run(
                 self._handle,
                 dt,
-                begin,
+                steps,
                 end,
-                full.ctypes.data,
-                half.ctypes.data,
-                state.ctypes.data,
-                out_theta.ctypes.data,
-                out_theta_dot.ctypes.data,
+                *[out.ctypes.data for out in outputs],
                 ctypes.byref(completed),
                 ctypes.byref(events),
-                ctypes.byref(fail),
+                info.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
             )
             if code != OK or end == steps:
                 break
-            begin = end
             if report is not None:
                 report(completed.value)
         count = completed.value + 1
-        result.crank_angle = out_theta[:count].tolist()
-        result.crank_velocity = out_theta_dot[:count].tolist()
-        result.payloads = [None] * count
-        result.events = events.value
-        if code == 1:
-            result.stopped_by = OutOfTable(fail.value, self.table.theta_range)
-        elif code == 2:
-            raise FloatingPointError(f"non-finite crank state at t = {fail.value:.4f} s")
+        theta_out, velocity, work, impact, locked = (out[:count] for out in outputs)
+        result = Integration(
+            crank_angle=theta_out.tolist(),
+            crank_velocity=velocity.tolist(),
+            work=work.tolist(),
+            impact_loss=impact.tolist(),
+            locked=(locked > 0.5).tolist(),
+            events=events.value,
+            max_local_error=float(info[3]),
+            evaluations=int(info[2]),
+            substeps=int(info[0]),
+            rejected=int(info[1]),
+        )
+        if code == _END_STOP:
+            result.end_stop = True
+            result.stop_time, result.stop_theta = float(info[4]), float(info[5])
+            result.stopped_by = OutOfTable(float(info[5]), self.table.theta_range)
+        elif code == _NON_FINITE:
+            raise FloatingPointError(f"non-finite crank state at t = {info[6]:.6f} s")
+        elif code == _TOLERANCE:
+            reason = {
+                1: f"more than {max_substeps} sub-steps within the output step of {dt:g} s "
+                "(max_substeps)",
+                2: f"more than {max_evaluations} right-hand-side evaluations",
+                3: f"the sub-step fell below {1e-10 * dt:.3g} s",
+                4: f"the model failed at θ = {info[9]:.6g} rad (outside the tabulated range)",
+            }[int(info[8])]
+            raise ToleranceNotMet(tolerance, float(info[6]), float(info[7]), reason)
         elif report is not None:
             report(steps)
         return result

@@ -1,29 +1,65 @@
-// Fixed-step RK4 on the tabulated reduced model, compiled (loaded by twin/native.py).
+// Error-controlled integration of the tabulated reduced model, compiled (loaded by
+// twin/native.py, driven by twin/tabulated_compiled.py).
 //
-// The same algorithm as twin/integrator.py — classic RK4 on (θ, θ̇), steps split exactly at
-// torque-profile breakpoints, contact events located by Illinois regula falsi and each side
-// integrated in its own contact regime — with the right-hand side of
-// TabulatedDynamics._make_acceleration (piecewise cubics in θ). Only the table, the friction
-// and contact constants and the piecewise-linear torque profile cross the boundary; the
-// integration runs in chunks so Python can report progress between them.
-// tests/test_native.py checks it against the Python integrator.
+// The same algorithm as twin/integrator.py, statement for statement: Dormand–Prince 5(4)
+// with FSAL on (θ, θ̇, W), adaptive sub-steps inside each output step (local error below
+// tolerance · h), sub-steps ending exactly at torque-profile breakpoints, penalty-contact
+// events located by Illinois regula falsi (each side integrated in its own regime), the
+// rigid stop of an isometric hold (plastic impact, lock, release located on τ_m(t)), end
+// stops as events at the table's range, and a work limit. The right-hand side is
+// TabulatedDynamics._make_stage (piecewise cubics in θ), written in the same order of
+// operations. The run state lives in the handle, so Python can drive it in chunks and
+// report progress between them. tests/test_native.py checks it against the Python loop.
 //
-// Units: SI throughout (rad, rad/s, s, N·m, m).
+// Units: SI throughout (rad, rad/s, s, N·m, m, J).
 
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <vector>
 
 namespace {
 
 enum Status : int {
   kDone = 0,
-  kOutOfTable = 1,  // a stage left the tabulated range (θ in the fail value)
-  kNonFinite = 2,   // a non-finite state appeared (time in the fail value)
+  kEndStop = 1,        // the crank reached the table's range (stop time/θ in info)
+  kNonFinite = 2,      // a non-finite state appeared (time in info)
+  kToleranceNotMet = 3 // the work limit was hit (time, θ and reason code in info)
 };
+
+enum Reason : int { kSubsteps = 1, kEvaluations = 2, kShortStep = 3, kModelFailed = 4 };
 
 struct OutOfTable {
   double theta;
+};
+
+constexpr double kC2 = 1.0 / 5, kC3 = 3.0 / 10, kC4 = 4.0 / 5, kC5 = 8.0 / 9;
+constexpr double kA21 = 1.0 / 5;
+constexpr double kA31 = 3.0 / 40, kA32 = 9.0 / 40;
+constexpr double kA41 = 44.0 / 45, kA42 = -56.0 / 15, kA43 = 32.0 / 9;
+constexpr double kA51 = 19372.0 / 6561, kA52 = -25360.0 / 2187, kA53 = 64448.0 / 6561,
+                 kA54 = -212.0 / 729;
+constexpr double kA61 = 9017.0 / 3168, kA62 = -355.0 / 33, kA63 = 46732.0 / 5247,
+                 kA64 = 49.0 / 176, kA65 = -5103.0 / 18656;
+constexpr double kB1 = 35.0 / 384, kB3 = 500.0 / 1113, kB4 = 125.0 / 192, kB5 = -2187.0 / 6784,
+                 kB6 = 11.0 / 84;
+constexpr double kE1 = 71.0 / 57600, kE3 = -71.0 / 16695, kE4 = 71.0 / 1920,
+                 kE5 = -17253.0 / 339200, kE6 = 22.0 / 525, kE7 = -1.0 / 40;
+constexpr double kHMin = 1e-10;      // shortest sub-step relative to dt
+constexpr double kStopReach = 1e-9;  // "on" a range boundary [rad]
+constexpr double kStopZone = 1e-5;   // a stage failure this close to a boundary is the stop
+
+struct Run {
+  bool started = false;
+  long n = 0;  // grid index reached
+  double t = 0.0, theta = 0.0, v = 0.0, work = 0.0, a = 0.0, p = 0.0, h = 0.0;
+  int regime = -1;  // −1 no contact, 0 off, 1 on (penalty); rigid runs always pass 0
+  double g_prev = 0.0;
+  bool locked = false;
+  double impact_total = 0.0;
+  std::size_t bp_index = 0;
+  long events = 0, substeps = 0, rejected = 0, evaluations = 0;
+  double max_error = 0.0;
 };
 
 struct Tabulated {
@@ -36,14 +72,19 @@ struct Tabulated {
   double stiffness, damping;         // contact k [N/m], c [N·s/m]
   std::vector<double> knot_times, knot_torques;  // piecewise-linear τ_m(t)
   std::vector<double> breakpoints;               // sorted [s]
-  std::vector<long> split_steps;                 // sorted step indices holding a breakpoint
+  bool rigid = false;
+  double tolerance = 1e-8;
+  long max_substeps = 20000, max_evaluations = 20000000;
+  Run run;
 };
 
-inline double cubic(const double* c, double s) { return c[0] + s * (c[1] + s * (c[2] + s * c[3])); }
+struct Eval {
+  double a, p;
+};
 
-// regime: −1 decide from the state, 0 contact forced off, 1 forced on.
-double acceleration(const Tabulated& T, double theta, double theta_dot, double motor_torque,
-                    int regime) {
+// TabulatedDynamics._make_stage. regime: −1 decide from the state, 0 off, 1 on.
+Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
+  T.run.evaluations += 1;
   const double x = (theta - T.low) * T.inverse_step;
   if (!(std::fabs(x) < 1e15)) throw OutOfTable{theta};
   long index = static_cast<long>(x);  // truncation toward zero, as Python's int()
@@ -54,32 +95,51 @@ double acceleration(const Tabulated& T, double theta, double theta_dot, double m
   }
   const double s = theta - (T.low + index * T.step);
   const double* c = T.coefficients + 4 * T.channels * index;
-  double load = T.viscous * theta_dot +
-                (T.coulomb != 0.0 ? T.coulomb * std::tanh(theta_dot / T.epsilon) : 0.0) +
-                cubic(c + 4, s) * theta_dot * theta_dot + cubic(c + 8, s) + cubic(c + 12, s) +
-                cubic(c + 16, s) * theta_dot;
+  double load = T.viscous * v + (T.coulomb != 0.0 ? T.coulomb * std::tanh(v / T.epsilon) : 0.0) +
+                c[12] + s * (c[13] + s * (c[14] + s * c[15])) +
+                (c[16] + s * (c[17] + s * (c[18] + s * c[19]))) * v;
   if (T.with_contact && regime != 0) {
-    const double depth = cubic(c + 20, s);
+    const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
     if (depth > 0.0 || regime == 1) {
-      const double slope = cubic(c + 24, s);
-      const double force = T.stiffness * depth + T.damping * slope * theta_dot;
+      const double slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]));
+      const double force = T.stiffness * depth + T.damping * slope * v;
       if (force > 0.0 || regime == 1) load += force * slope;
     }
   }
-  return (motor_torque - load) / cubic(c, s);
+  const double net = tau - load;
+  const double conservative =
+      (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * v * v + (c[8] + s * (c[9] + s * (c[10] + s * c[11])));
+  return {(net - conservative) / (c[0] + s * (c[1] + s * (c[2] + s * c[3]))), net * v};
+}
+
+const double* cell(const Tabulated& T, double theta, double* s) {
+  long index = static_cast<long>((theta - T.low) / T.step);
+  index = std::min(std::max(index, 0L), T.cells - 1);
+  *s = theta - (T.low + index * T.step);
+  return T.coefficients + 4 * T.channels * index;
 }
 
 // Contact gap g = min(δ, δ + (c/k) δ̇) [m] (ContactModel.gap); −1 without contact.
-double gap(const Tabulated& T, double theta, double theta_dot) {
+double gap(const Tabulated& T, double theta, double v) {
   if (!T.with_contact) return -1.0;
-  long index = static_cast<long>((theta - T.low) / T.step);
-  index = std::min(std::max(index, 0L), T.cells - 1);
-  const double s = theta - (T.low + index * T.step);
-  const double* c = T.coefficients + 4 * T.channels * index;
-  const double depth = cubic(c + 20, s);
-  const double rate = cubic(c + 24, s) * theta_dot;
+  double s;
+  const double* c = cell(T, theta, &s);
+  const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
+  const double rate = (c[24] + s * (c[25] + s * (c[26] + s * c[27]))) * v;
   if (T.stiffness <= 0.0) return depth;
   return std::min(depth, depth + T.damping / T.stiffness * rate);
+}
+
+double slope_at(const Tabulated& T, double theta) {
+  double s;
+  const double* c = cell(T, theta, &s);
+  return c[24] + s * (c[25] + s * (c[26] + s * c[27]));
+}
+
+double inertia_at(const Tabulated& T, double theta) {
+  double s;
+  const double* c = cell(T, theta, &s);
+  return c[0] + s * (c[1] + s * (c[2] + s * c[3]));
 }
 
 // τ_m(t) [N·m] from the knots (np.interp with zero outside; ties take the right value).
@@ -92,70 +152,66 @@ double profile(const Tabulated& T, double t) {
   return slope * (t - x[j]) + T.knot_torques[j];
 }
 
-struct State {
-  double theta, theta_dot;
+struct Step {
+  double theta, v, work, a, p, e_theta, e_v;
 };
 
-State rk4_step(const Tabulated& T, double t, double theta, double theta_dot, double h, double a1,
-               int regime) {
-  const double half = 0.5 * h;
-  const double tau_mid = profile(T, t + half);
-  const double v2 = theta_dot + half * a1;
-  const double a2 = acceleration(T, theta + half * theta_dot, v2, tau_mid, regime);
-  const double v3 = theta_dot + half * a2;
-  const double a3 = acceleration(T, theta + half * v2, v3, tau_mid, regime);
-  const double v4 = theta_dot + h * a3;
-  const double a4 = acceleration(T, theta + h * v3, v4, profile(T, t + h), regime);
-  return {theta + h * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0,
-          theta_dot + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0};
+Step dp5(Tabulated& T, double t, double theta, double v, double work, double h, double a1,
+         double p1, int regime) {
+  const double v2 = v + h * kA21 * a1;
+  const Eval k2 = stage(T, theta + h * kA21 * v, v2, profile(T, t + kC2 * h), regime);
+  const double v3 = v + h * (kA31 * a1 + kA32 * k2.a);
+  const Eval k3 = stage(T, theta + h * (kA31 * v + kA32 * v2), v3, profile(T, t + kC3 * h), regime);
+  const double v4 = v + h * (kA41 * a1 + kA42 * k2.a + kA43 * k3.a);
+  const Eval k4 = stage(T, theta + h * (kA41 * v + kA42 * v2 + kA43 * v3), v4,
+                        profile(T, t + kC4 * h), regime);
+  const double v5 = v + h * (kA51 * a1 + kA52 * k2.a + kA53 * k3.a + kA54 * k4.a);
+  const Eval k5 = stage(T, theta + h * (kA51 * v + kA52 * v2 + kA53 * v3 + kA54 * v4), v5,
+                        profile(T, t + kC5 * h), regime);
+  const double v6 = v + h * (kA61 * a1 + kA62 * k2.a + kA63 * k3.a + kA64 * k4.a + kA65 * k5.a);
+  const Eval k6 =
+      stage(T, theta + h * (kA61 * v + kA62 * v2 + kA63 * v3 + kA64 * v4 + kA65 * v5), v6,
+            profile(T, t + h), regime);
+  Step out;
+  out.theta = theta + h * (kB1 * v + kB3 * v3 + kB4 * v4 + kB5 * v5 + kB6 * v6);
+  out.v = v + h * (kB1 * a1 + kB3 * k3.a + kB4 * k4.a + kB5 * k5.a + kB6 * k6.a);
+  out.work = work + h * (kB1 * p1 + kB3 * k3.p + kB4 * k4.p + kB5 * k5.p + kB6 * k6.p);
+  const Eval k7 = stage(T, out.theta, out.v, profile(T, t + h), regime);
+  out.a = k7.a;
+  out.p = k7.p;
+  out.e_theta = h * (kE1 * v + kE3 * v3 + kE4 * v4 + kE5 * v5 + kE6 * v6 + kE7 * out.v);
+  out.e_v = h * (kE1 * a1 + kE3 * k3.a + kE4 * k4.a + kE5 * k5.a + kE6 * k6.a + kE7 * k7.a);
+  return out;
 }
 
-State piecewise(const Tabulated& T, double t, double theta, double theta_dot,
-                const std::vector<double>& ends, double a1) {
-  double start = 0.0;
-  for (const double end : ends) {
-    const double h = end - start;
-    if (h > 1e-15) {
-      if (start > 0.0) a1 = acceleration(T, theta, theta_dot, profile(T, t + start), -1);
-      const State next = rk4_step(T, t + start, theta, theta_dot, h, a1, -1);
-      theta = next.theta;
-      theta_dot = next.theta_dot;
-    }
-    start = end;
-  }
-  return {theta, theta_dot};
-}
-
-State through_event(const Tabulated& T, double t, double theta, double theta_dot, double dt,
-                    double g_start, double g_end) {
-  const bool before = g_start > 0.0, after = g_end > 0.0;
-  const int regime_before = before ? 1 : 0, regime_after = after ? 1 : 0;
-  const double a_start = acceleration(T, theta, theta_dot, profile(T, t), regime_before);
-  double low = 0.0, high = dt, g_low = g_start, g_high = g_end;
+// integrator._illinois
+double illinois(const std::function<double(double)>& f, double low, double high, double f_low,
+                double f_high, double width) {
   int side = 0;
-  double h = 0.5 * dt;
-  for (int iteration = 0; iteration < 60; ++iteration) {
-    h = (low * g_high - high * g_low) / (g_high - g_low);
-    if (!(low < h && h < high)) h = 0.5 * (low + high);
-    const State probe = rk4_step(T, t, theta, theta_dot, h, a_start, regime_before);
-    const double g = gap(T, probe.theta, probe.theta_dot);
-    if (std::fabs(g) < 1e-15 || high - low <= 1e-12 * dt) break;
-    if ((g > 0.0) == before) {
-      low = h;
-      g_low = g;
-      if (side == -1) g_high *= 0.5;
+  double x = 0.5 * (low + high);
+  for (int iteration = 0; iteration < 80; ++iteration) {
+    x = (low * f_high - high * f_low) / (f_high - f_low);
+    if (!(low < x && x < high)) x = 0.5 * (low + high);
+    const double fx = f(x);
+    if (fx == 0.0 || high - low <= width) break;
+    if ((fx > 0.0) == (f_low > 0.0)) {
+      low = x;
+      f_low = fx;
+      if (side == -1) f_high *= 0.5;
       side = -1;
     } else {
-      high = h;
-      g_high = g;
-      if (side == 1) g_low *= 0.5;
+      high = x;
+      f_high = fx;
+      if (side == 1) f_low *= 0.5;
       side = 1;
     }
   }
-  const State event = rk4_step(T, t, theta, theta_dot, h, a_start, regime_before);
-  const double a_event =
-      acceleration(T, event.theta, event.theta_dot, profile(T, t + h), regime_after);
-  return rk4_step(T, t + h, event.theta, event.theta_dot, dt - h, a_event, regime_after);
+  return x;
+}
+
+double push(Tabulated& T, double theta, double t) {
+  const double accel = stage(T, theta, 0.0, profile(T, t), 0).a;
+  return slope_at(T, theta) >= 0.0 ? accel : -accel;
 }
 
 }  // namespace
@@ -166,7 +222,7 @@ void* exo_tab_create(const double* coefficients, long cells, int channels, doubl
                      double high, double step, double viscous, double coulomb, double epsilon,
                      double stiffness, double damping, const double* knot_times,
                      const double* knot_torques, long n_knots, const double* breakpoints,
-                     long n_breakpoints, const long* split_steps, long n_split) {
+                     long n_breakpoints, const long* /*split_steps*/, long /*n_split*/) {
   Tabulated* T = new Tabulated;
   T->coefficients = coefficients;
   T->cells = cells;
@@ -185,91 +241,255 @@ void* exo_tab_create(const double* coefficients, long cells, int channels, doubl
   T->knot_torques.assign(knot_torques, knot_torques + n_knots);
   T->breakpoints.assign(breakpoints, breakpoints + n_breakpoints);
   std::sort(T->breakpoints.begin(), T->breakpoints.end());
-  T->split_steps.assign(split_steps, split_steps + n_split);
-  std::sort(T->split_steps.begin(), T->split_steps.end());
   return T;
 }
 
 void exo_tab_destroy(void* handle) { delete static_cast<Tabulated*>(handle); }
 
-// Integrate grid steps [n_begin, n_end) of width dt. `state` holds θ, θ̇, the first-stage
-// acceleration a1 and the contact gap at the current grid point (in and out); at n_begin = 0
-// pass a1 = NaN to have it (and the gap) computed. Grid states n_begin + 1 … are written to
-// out_theta / out_theta_dot at their step index (state 0 as well when n_begin = 0).
-// Returns a Status; *completed is the last grid index reached; *events counts contact
-// events; *fail_value is θ (out of table) or t (non-finite).
-int exo_tab_run(void* handle, double dt, long n_begin, long n_end, const double* torque_full,
-                const double* torque_half, double* state, double* out_theta,
-                double* out_theta_dot, long* completed, long* events, double* fail_value) {
-  const Tabulated& T = *static_cast<Tabulated*>(handle);
-  double theta = state[0], theta_dot = state[1], a1 = state[2], g_start = state[3];
-  const double half = 0.5 * dt;
-  long n = n_begin;
-  *completed = n_begin - 1;
+// Settings of the next run (and a reset): rigid stop, tolerance [rad/s], work limits, and
+// the initial state θ0 [rad], θ̇0 [rad/s].
+void exo_tab_configure(void* handle, int rigid, double tolerance, long max_substeps,
+                       long max_evaluations, double theta0, double theta_dot0) {
+  Tabulated& T = *static_cast<Tabulated*>(handle);
+  T.rigid = rigid != 0;
+  T.tolerance = tolerance;
+  T.max_substeps = max_substeps;
+  T.max_evaluations = max_evaluations;
+  T.run = Run();
+  T.run.theta = theta0;
+  T.run.v = theta_dot0;
+}
+
+// Integrate output steps up to grid index n_end (of `steps`, width dt), continuing the
+// configured run. Grid states are written at their index to out_theta, out_v, out_work,
+// out_impact (cumulative impact loss) and out_locked (1.0 / 0.0). *completed is the last
+// grid index reached, *events the contact events. info (in/out, 12 doubles): substeps,
+// rejected, evaluations, max local error, stop time, stop θ, fail time, fail θ, fail
+// reason, fail stage θ, impacts, —. Returns a Status.
+int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_theta, double* out_v,
+                double* out_work, double* out_impact, double* out_locked, long* completed,
+                long* events, double* info) {
+  Tabulated& T = *static_cast<Tabulated*>(handle);
+  Run& R = T.run;
+  const double low = T.low, high = T.high, h_min = kHMin * dt;
+  int status = kDone;
+  auto record = [&]() {
+    out_theta[R.n] = R.theta;
+    out_v[R.n] = R.v;
+    out_work[R.n] = R.work;
+    out_impact[R.n] = R.impact_total;
+    out_locked[R.n] = R.locked ? 1.0 : 0.0;
+    *completed = R.n;
+  };
+  auto finish = [&](int code) {
+    info[0] = static_cast<double>(R.substeps);
+    info[1] = static_cast<double>(R.rejected);
+    info[2] = static_cast<double>(R.evaluations);
+    info[3] = R.max_error;
+    *events = R.events;
+    return code;
+  };
+  auto fail = [&](int reason, double bad) {
+    info[6] = R.t;
+    info[7] = R.theta;
+    info[8] = reason;
+    info[9] = bad;
+    return finish(kToleranceNotMet);
+  };
   try {
-    if (std::isnan(a1)) {
-      a1 = acceleration(T, theta, theta_dot, torque_full[n_begin], -1);
-      out_theta[n_begin] = theta;
-      out_theta_dot[n_begin] = theta_dot;
-      g_start = T.with_contact ? gap(T, theta, theta_dot) : 0.0;
-    }
-    *completed = n_begin;
-    auto split = std::lower_bound(T.split_steps.begin(), T.split_steps.end(), n_begin);
-    for (; n < n_end; ++n) {
-      const double t = n * dt;
-      State next;
-      while (split != T.split_steps.end() && *split < n) ++split;
-      if (split != T.split_steps.end() && *split == n) {
-        std::vector<double> ends;
-        for (const double b : T.breakpoints)
-          if (t < b && b < t + dt) ends.push_back(b - t);
-        std::sort(ends.begin(), ends.end());
-        ends.push_back(dt);
-        next = piecewise(T, t, theta, theta_dot, ends, a1);
-      } else {
-        const double tau_mid = torque_half[n];
-        const double v2 = theta_dot + half * a1;
-        const double a2 = acceleration(T, theta + half * theta_dot, v2, tau_mid, -1);
-        const double v3 = theta_dot + half * a2;
-        const double a3 = acceleration(T, theta + half * v2, v3, tau_mid, -1);
-        const double v4 = theta_dot + dt * a3;
-        const double a4 = acceleration(T, theta + dt * v3, v4, torque_full[n + 1], -1);
-        next = {theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0,
-                theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0};
-      }
+    if (!R.started) {
+      R.started = true;
+      R.regime = -1;
       if (T.with_contact) {
-        double g_end = gap(T, next.theta, next.theta_dot);
-        if ((g_start > 0.0) != (g_end > 0.0)) {
-          next = through_event(T, t, theta, theta_dot, dt, g_start, g_end);
-          g_end = gap(T, next.theta, next.theta_dot);
-          *events += 1;
+        R.g_prev = gap(T, R.theta, R.v);
+        if (T.rigid) {
+          R.regime = 0;
+          if (R.g_prev > 0.0) {
+            const double energy = 0.5 * inertia_at(T, R.theta) * R.v * R.v;
+            if (energy != 0.0) {
+              R.impact_total += energy;
+              info[10] += 1.0;
+            }
+            R.v = 0.0;
+            R.locked = push(T, R.theta, 0.0) >= 0.0;
+            R.g_prev = 0.0;
+          }
+        } else {
+          R.regime = R.g_prev > 0.0 ? 1 : 0;
         }
-        g_start = g_end;
       }
-      if (!(std::isfinite(next.theta) && std::isfinite(next.theta_dot))) {
-        *fail_value = (n + 1) * dt;
-        return kNonFinite;
+      const Eval first = stage(T, R.theta, R.v, profile(T, 0.0), R.regime);
+      R.a = first.a;
+      R.p = first.p;
+      R.h = dt;
+      R.n = 0;
+      R.t = 0.0;
+      record();
+    }
+    const std::vector<double>& bp = T.breakpoints;
+    std::vector<double> ends;
+    for (; R.n < n_end && R.n < steps; ) {
+      const double t_next = static_cast<double>(R.n + 1) * dt;
+      while (R.bp_index < bp.size() && bp[R.bp_index] <= R.t + 1e-12 * dt) ++R.bp_index;
+      ends.clear();
+      for (std::size_t scan = R.bp_index; scan < bp.size() && bp[scan] < t_next - 1e-12 * dt;
+           ++scan)
+        ends.push_back(bp[scan]);
+      ends.push_back(t_next);
+      long attempts = 0;
+      bool stopped = false;
+      for (const double seg_end : ends) {
+        while (seg_end - R.t > 1e-12 * dt) {
+          if (R.locked) {
+            if (push(T, R.theta, seg_end) >= 0.0) {
+              R.t = seg_end;
+              continue;
+            }
+            const double p_start = push(T, R.theta, R.t);
+            const double theta = R.theta;
+            R.t = illinois([&](double s) { return push(T, theta, s); }, R.t, seg_end,
+                           p_start != 0.0 ? p_start : 1e-300, push(T, R.theta, seg_end),
+                           1e-13 * dt);
+            R.locked = false;
+            R.v = 0.0;
+            R.g_prev = 0.0;
+            R.events += 1;
+            const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
+            R.a = k.a;
+            R.p = k.p;
+            continue;
+          }
+          attempts += 1;
+          if (attempts > T.max_substeps) return fail(kSubsteps, NAN);
+          if (R.evaluations > T.max_evaluations) return fail(kEvaluations, NAN);
+          const double remaining = seg_end - R.t;
+          bool clipped = R.h >= remaining;
+          double h = clipped ? remaining : R.h;
+          Step next;
+          try {
+            next = dp5(T, R.t, R.theta, R.v, R.work, h, R.a, R.p, R.regime);
+          } catch (const OutOfTable& error) {
+            const double bad = error.theta;
+            const bool at_end = bad >= high - kStopZone || bad <= low + kStopZone;
+            if (at_end && (std::min(high - R.theta, R.theta - low) <= kStopReach || h <= h_min)) {
+              info[4] = R.t;
+              info[5] = R.theta;
+              stopped = true;
+              status = kEndStop;
+              break;
+            }
+            if (h <= h_min) return fail(kModelFailed, bad);
+            R.h = 0.25 * h;
+            R.rejected += 1;
+            continue;
+          }
+          const double scale = T.tolerance * h;
+          const double err =
+              std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) /
+              scale;
+          if (!std::isfinite(err) || !(std::isfinite(next.theta) && std::isfinite(next.v))) {
+            if (h <= h_min) {
+              info[6] = R.t;
+              return finish(kNonFinite);
+            }
+            R.h = 0.25 * h;
+            R.rejected += 1;
+            continue;
+          }
+          if (err > 1.0) {
+            if (h <= h_min) return fail(kShortStep, NAN);
+            R.h = h * std::max(0.1, 0.9 * std::pow(err, -0.25));
+            R.rejected += 1;
+            continue;
+          }
+          // accepted: events inside the sub-step? 0 none, 1 end, 2 contact, 3 lock
+          int event = 0;
+          double g_n = 0.0;
+          if (next.theta > high || next.theta < low) {
+            event = 1;
+          } else if (T.with_contact) {
+            g_n = gap(T, next.theta, next.v);
+            if (T.rigid) {
+              if (g_n > 0.0 && R.g_prev <= 0.0) event = 3;
+            } else if ((g_n > 0.0) != (R.regime == 1)) {
+              event = 2;
+            }
+          }
+          if (event != 0) {
+            const double t0 = R.t, th0 = R.theta, v0 = R.v, w0 = R.work, a0 = R.a, p0 = R.p;
+            const int regime = R.regime;
+            const double bound = next.theta > high ? high : low;
+            auto probe = [&](double s) { return dp5(T, t0, th0, v0, w0, s, a0, p0, regime); };
+            auto measure = [&](double s) {
+              const Step q = probe(s);
+              if (event == 1) return q.theta - bound;
+              return gap(T, q.theta, q.v);
+            };
+            double f_low = event == 1 ? th0 - bound : gap(T, th0, v0);
+            const double f_high = event == 1 ? next.theta - bound : gap(T, next.theta, next.v);
+            if (f_low == 0.0 || (f_low > 0.0) == (f_high > 0.0))
+              f_low = f_high != 0.0 ? -f_high : -1e-300;
+            const double s = illinois(measure, 0.0, h, f_low, f_high, 1e-12 * dt);
+            next = probe(s);
+            h = s;
+            clipped = false;
+          }
+          R.max_error = std::max(R.max_error, std::fabs(next.e_theta));
+          R.substeps += 1;
+          R.t = R.t + h;
+          R.theta = next.theta;
+          R.v = next.v;
+          R.work = next.work;
+          R.a = next.a;
+          R.p = next.p;
+          if (event == 0) {
+            if (T.with_contact) R.g_prev = g_n;
+            const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
+            R.h = clipped ? std::max(R.h, grown) : grown;
+            continue;
+          }
+          R.events += 1;
+          if (event == 1) {
+            info[4] = R.t;
+            info[5] = R.theta;
+            stopped = true;
+            status = kEndStop;
+            break;
+          }
+          if (event == 2) {
+            R.regime = R.regime == 1 ? 0 : 1;
+            R.g_prev = 0.0;
+            const Eval k = stage(T, R.theta, R.v, profile(T, R.t), R.regime);
+            R.a = k.a;
+            R.p = k.p;
+          } else {
+            const double energy = 0.5 * inertia_at(T, R.theta) * R.v * R.v;
+            R.impact_total += energy;
+            info[10] += 1.0;
+            R.v = 0.0;
+            R.g_prev = 0.0;
+            R.locked = push(T, R.theta, R.t) >= 0.0;
+            const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
+            R.a = k.a;
+            R.p = k.p;
+          }
+          R.h = std::max(std::max(R.h, h), 1e-3 * dt);
+        }
+        if (stopped) break;
       }
-      theta = next.theta;
-      theta_dot = next.theta_dot;
-      a1 = acceleration(T, theta, theta_dot, torque_full[n + 1], -1);
-      out_theta[n + 1] = theta;
-      out_theta_dot[n + 1] = theta_dot;
-      *completed = n + 1;
-      state[0] = theta;
-      state[1] = theta_dot;
-      state[2] = a1;
-      state[3] = g_start;
+      if (stopped) return finish(status);
+      R.t = t_next;
+      R.n += 1;
+      record();
     }
   } catch (const OutOfTable& error) {
-    *fail_value = error.theta;
-    return kOutOfTable;
+    info[6] = R.t;
+    info[7] = R.theta;
+    info[8] = kModelFailed;
+    info[9] = error.theta;
+    return finish(kToleranceNotMet);
   }
-  state[0] = theta;
-  state[1] = theta_dot;
-  state[2] = a1;
-  state[3] = g_start;
-  return kDone;
+  return finish(kDone);
 }
 
 }  // extern "C"
