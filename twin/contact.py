@@ -2,8 +2,9 @@
 
 Every model is penetration based: a depth δ(p) ≥ 0 of the fingertip p into an obstacle
 and its gradient ∇δ (a unit vector). For a compliant contact (:class:`ElasticObject`) the
-normal force magnitude is F = max(0, k δ + c δ̇) while δ > 0, and the force the fingertip exerts on the obstacle is
-f_tip = F ∇δ; it enters the reduced equation as τ_ext = (J_ce B)ᵀ f_tip = F dδ/dθ
+normal force magnitude is F = max(0, k δ + c δ̇) while δ > 0, and the force the
+fingertip exerts on the obstacle is f_tip = F ∇δ; it enters the reduced equation as
+τ_ext = (J_ce B)ᵀ f_tip = F dδ/dθ
 (paper eq. 21). :class:`IsometricHold` is rigid: the integrator locks the crank on it and
 the force comes from statics (see :mod:`twin.integrator`).
 """

@@ -142,7 +142,7 @@ def split_steps(breakpoints, dt: float, end: float) -> dict[int, list[float]]:
 def _dp5(stage, profile, t, theta, v, work, h, a1, p1, regime):
     """One Dormand–Prince step → (θ, θ̇, W, a7, p7, θ-error, θ̇-error)."""
     v2 = v + h * _A21 * a1
-    a2, p2 = stage(theta + h * _A21 * v, v2, profile(t + _C2 * h), regime)
+    a2, _ = stage(theta + h * _A21 * v, v2, profile(t + _C2 * h), regime)
     v3 = v + h * (_A31 * a1 + _A32 * a2)
     a3, p3 = stage(theta + h * (_A31 * v + _A32 * v2), v3, profile(t + _C3 * h), regime)
     v4 = v + h * (_A41 * a1 + _A42 * a2 + _A43 * a3)
@@ -316,7 +316,7 @@ def integrate(
                         continue
                     p_start = push(theta, t)
                     t = _illinois(
-                        lambda s: push(theta, s),
+                        lambda s, held=theta: push(held, s),
                         t,
                         seg_end,
                         p_start if p_start != 0.0 else 1e-300,
@@ -384,8 +384,8 @@ def integrate(
                     start = (t, theta, theta_dot, work, a, p)
                     bound = high if th_n > high else low
 
-                    def probe(s, start=start):
-                        return _dp5(rhs, profile, *start[:4], s, *start[4:], regime)
+                    def probe(s, start=start, side=regime):
+                        return _dp5(rhs, profile, *start[:4], s, *start[4:], side)
 
                     def measure(s, probe=probe, event=event, bound=bound):
                         th_s, v_s = probe(s)[:2]

@@ -542,7 +542,7 @@ def _run_direct(
         given = np.zeros((count, 3))
         for i in np.flatnonzero(locked):
             t = terms[i]
-            depth, gradient = dyn.contact.penetration(t.fingertip_position)
+            _, gradient = dyn.contact.penetration(t.fingertip_position)
             free = from_terms(t, 0.0, float(motor[i]), False)
             given[i] = t.effective_inertia * free / float(gradient @ t.fingertip_lever) * gradient
         if not locked.all():

@@ -12,13 +12,12 @@ built-in friction and contact laws (anything else runs the Python loop).
 from __future__ import annotations
 
 import ctypes
-import math
 
 import numpy as np
 
 from .contact import ContactModel
-from .friction import CrankFriction
 from .exceptions import ToleranceNotMet
+from .friction import CrankFriction
 from .integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, Integration
 from .native import OK, NativeUnavailable, load, status
 from .profiles import ProfileSequence, RampHoldRelease
