@@ -240,33 +240,35 @@ def test_section_timing_counts_every_evaluation(nominal_mechanism):
 
 # ---------------------------------------------------------------- compiled tabulated RK4
 def _both_loops(table, profile, duration, dt=1e-3, theta0=0.0, theta_dot0=0.0):
-    """(compiled, Python) RK4 results of the same tabulated run."""
-    from twin.integrator import integrate_rk4
+    """(compiled, Python) results of the same tabulated run (same adaptive algorithm)."""
+    from twin.integrator import integrate
     from twin.tabulated import OutOfTable
     from twin.tabulated_compiled import TabulatedRK4
 
     steps = round(duration / dt)
     times = np.arange(steps + 1) * dt
-    full, half = profile.sample(times), profile.sample(times[:-1] + 0.5 * dt)
     breakpoints = list(profile.breakpoints())
     compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     assert compiled is not None
     reports: list[int] = []
-    fast = compiled.integrate(times, full, half, theta0, theta_dot0, reports.append)
-    slow = integrate_rk4(
-        table._acceleration,
-        lambda th, thd, tau: (table._acceleration(th, thd, tau), None),
+    fast = compiled.integrate(times, theta0, theta_dot0, report=reports.append)
+    contact = table.dynamics.has_contact
+    rigid = contact and table.dynamics.contact.rigid
+    slow = integrate(
+        table._stage,
         profile,
         times,
-        full,
-        half,
         theta0,
         theta_dot0,
-        breakpoints,
-        table.contact_gap if table.dynamics.has_contact else None,
+        table.theta_range,
         (OutOfTable,),
+        breakpoints=breakpoints,
+        gap=table.contact_gap if contact else None,
+        rigid=rigid,
+        slope=table.contact_slope if rigid else None,
+        inertia=table.effective_inertia if rigid else None,
     )
-    if fast.stopped_by is None:  # progress reached the last step
+    if not fast.end_stop:  # progress reached the last step
         assert reports and reports[-1] == len(fast.crank_angle) - 1
     assert reports == sorted(reports)
     return fast, slow
@@ -291,9 +293,13 @@ def test_compiled_tabulated_loop_matches_python_through_contact_events(object_ta
     fast, slow = _both_loops(object_table, profile, profile.duration)
     assert fast.events == slow.events >= 2
     assert len(fast.crank_angle) == len(slow.crank_angle)
+    # the same adaptive step sequence: same work, same states to round-off
+    assert fast.substeps == slow.substeps and fast.evaluations == slow.evaluations
     np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
     np.testing.assert_allclose(fast.crank_velocity, slow.crank_velocity, rtol=0, atol=1e-8)
-    assert fast.stopped_by is None and slow.stopped_by is None
+    np.testing.assert_allclose(fast.work, slow.work, rtol=0, atol=1e-12)
+    assert fast.max_local_error == pytest.approx(slow.max_local_error, rel=1e-6)
+    assert not fast.end_stop and not slow.end_stop
 
 
 def test_compiled_tabulated_loop_stops_at_the_table_end_like_python(object_table):
@@ -302,10 +308,34 @@ def test_compiled_tabulated_loop_stops_at_the_table_end_like_python(object_table
     low = object_table.theta_range[0]
     profile = RampHoldRelease(-0.4, 0.1, 2.0, 0.1)  # drives the crank to its extension stop
     fast, slow = _both_loops(object_table, profile, 2.2, theta0=low + 0.05)
-    assert isinstance(fast.stopped_by, OutOfTable) and isinstance(slow.stopped_by, OutOfTable)
+    assert fast.end_stop and slow.end_stop
+    assert isinstance(fast.stopped_by, OutOfTable)
     assert len(fast.crank_angle) == len(slow.crank_angle)
-    assert fast.stopped_by.theta == pytest.approx(slow.stopped_by.theta, abs=1e-9)
+    assert fast.stop_theta == pytest.approx(slow.stop_theta, abs=1e-9)
+    assert abs(fast.stop_theta - low) <= 1e-8  # on the boundary, located as an event
+    assert fast.stop_time == pytest.approx(slow.stop_time, abs=1e-12)
     np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
+
+
+def test_compiled_loop_matches_python_through_the_rigid_hold(nominal_mechanism):
+    dyn = ReducedDynamics(
+        nominal_mechanism,
+        friction=CrankFriction(viscous=1e-3, coulomb=2e-3),
+        passive=healthy_index_passive(damping=5e-3),
+        contact=IsometricHold(0.7),
+    )
+    # gravity and the passive finger keep it on the stop at zero torque: a negative torque
+    # pulls it off, and it falls back onto the stop (lock, release, lock, release, lock)
+    profile = ProfileSequence(
+        [RampHoldRelease(0.25, 0.3, 0.5, 0.3, rest=0.2), RampHoldRelease(-0.15, 0.2, 0.2, 0.2)],
+        repetitions=2,
+    )
+    fast, slow = _both_loops(dyn.tabulate(), profile, profile.duration)
+    assert fast.events == slow.events >= 4  # lock and release, twice
+    assert any(fast.locked) and fast.locked == slow.locked
+    np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fast.impact_loss, slow.impact_loss, rtol=1e-9, atol=1e-15)
+    assert fast.impact_loss[-1] > 0.0
 
 
 def test_tabulated_simulation_uses_the_compiled_loop_and_keeps_its_outputs(object_table):
