@@ -42,7 +42,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--duration", type=float, default=None, help="simulated time [s] (default: the plan's)"
     )
-    parser.add_argument("--dt", type=float, default=1e-3, help="integration step [s]")
+    parser.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
+    parser.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="integrator local error per unit step [rad/s] (default 1e-8: θ error ≤ 1e-8 rad "
+        "per second simulated; the step adapts inside each output step)",
+    )
     parser.add_argument("--mode", choices=["direct", "tabulated", "paper"], default="direct")
     parser.add_argument(
         "--contact",
@@ -60,7 +67,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--object-radius-mm", type=float, default=20.0, help="elastic object radius [mm]"
     )
     parser.add_argument(
-        "--contact-stiffness", type=float, default=2.5, help="object or wall stiffness [N/mm]"
+        "--contact-stiffness",
+        type=float,
+        default=2.5,
+        help="object stiffness [N/mm] (the isometric hold is rigid)",
     )
     parser.add_argument(
         "--contact-damping", type=float, default=2.0, help="contact damping [N·s/m]"

@@ -256,7 +256,12 @@ class ElasticContact(BaseModel):
 
 
 class IsometricContact(BaseModel):
-    """Isometric hold: a stiff virtual wall keeps the fingertip where it is at a crank angle."""
+    """Isometric hold: a rigid stop keeps the fingertip where it is at a crank angle.
+
+    The hold is a rigid unilateral constraint (the crank locks on reaching the pose; forces
+    from statics). ``stiffness_n_per_mm`` and ``damping_n_s_per_mm`` are kept so that plans
+    stored with them still load; they are accepted and ignored.
+    """
 
     model_config = ConfigDict(extra="forbid")
     kind: Literal["isometric"] = "isometric"
@@ -270,10 +275,14 @@ class IsometricContact(BaseModel):
         default=20.0,
         ge=LIMITS["stiffness_n_per_mm_min"],
         le=LIMITS["stiffness_n_per_mm_max"],
-        description="Wall stiffness, N/mm.",
+        description="Accepted and ignored (kept so stored plans load): the hold is rigid, "
+        "a locked crank with forces from statics, not a compliant wall. N/mm.",
     )
     damping_n_s_per_mm: float = PField(
-        default=0.05, ge=0.0, le=1.0, description="Wall damping, N·s/mm."
+        default=0.05,
+        ge=0.0,
+        le=1.0,
+        description="Accepted and ignored (kept so stored plans load): the hold is rigid. N·s/mm.",
     )
 
 

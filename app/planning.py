@@ -153,6 +153,32 @@ class TwinInputError(ValueError):
         super().__init__(message)
 
 
+def _starts_in_contact(
+    error: Any, contact: dict[str, Any], initial_crank_angle_deg: float | None
+) -> TwinInputError:
+    """The therapist's words for a plan whose start pose is already inside the contact."""
+    start = error.theta0 * DEG
+    where = (
+        f"the run would start at the chosen crank angle {start:.1f}°"
+        if initial_crank_angle_deg is not None
+        else f"the finger rests at crank angle {start:.1f}°"
+    )
+    if contact.get("kind") == "isometric":
+        hold = float(contact.get("crank_angle_deg", error.contact_angle * DEG))
+        return TwinInputError(
+            "contact.crank_angle_deg",
+            f"{where}, which is already past the hold pose at {hold:.1f}°; choose a hold "
+            f"angle above {start:.1f}° (the finger must reach the hold pose during the plan)",
+        )
+    angle = contact.get("contact_crank_angle_deg")
+    return TwinInputError(
+        "contact.contact_crank_angle_deg",
+        f"{where}, where the fingertip is already {error.depth * 1e3:.1f} mm inside the "
+        f"object (contact at {float(angle):.1f}°); choose a contact angle above {start:.1f}° "
+        "or a smaller object so the finger starts free and reaches it during the plan",
+    )
+
+
 def rest_angle(table: Any) -> float:
     """Crank angle of the stable rest pose at zero motor torque [rad].
 
@@ -445,7 +471,7 @@ class Planner:
         Raises:
             twin.TwinError: the twin refused the plan (e.g. closure failed).
         """
-        from twin import simulate
+        from twin import StartsInContact, simulate
 
         t0 = time.perf_counter()
         fitted = self.fitted(patient)
@@ -467,14 +493,17 @@ class Planner:
                         f"initial crank angle {initial_crank_angle_deg:g}° is outside the "
                         f"fitted device's crank range {low * DEG:.1f}° to {high * DEG:.1f}°",
                     )
-            traj = simulate(
-                table,
-                profile,
-                duration,
-                dt=dt_s,
-                theta0=theta0,
-                mode="tabulated",
-            )
+            try:
+                traj = simulate(
+                    table,
+                    profile,
+                    duration,
+                    dt=dt_s,
+                    theta0=theta0,
+                    mode="tabulated",
+                )
+            except StartsInContact as error:
+                raise _starts_in_contact(error, contact, initial_crank_angle_deg) from error
             outcome = self._outcome(fitted, traj, output_points, duration, hit)
         outcome.compute_ms = (time.perf_counter() - t0) * 1000.0
         return outcome
@@ -539,6 +568,7 @@ class Planner:
             "crank_range_deg": [float(theta_deg.min()), float(theta_deg.max())],
             "max_closure_residual_m": _f(np.max(traj.closure_residual)) if n else 0.0,
             "termination": traj.termination,
+            "accuracy": traj.accuracy(),
             "planned_duration_s": duration,
             "usable_crank_range_deg": list(fitted.usable_crank_range_deg or ()),
         }

@@ -129,6 +129,7 @@ def report_png(
         f"Peak fingertip force {summary['peak_fingertip_force_n']:.2f} N · peak cuff force "
         f"{summary['peak_cuff_force_n']:.2f} N · peak crank speed "
         f"{summary['peak_crank_speed_deg_s']:.0f} deg/s",
+        _accuracy_line(summary),
         "Predicted ranges: "
         + ", ".join(
             f"{j.upper()} {r['min']:.0f}–{r['max']:.0f}°"
@@ -143,3 +144,19 @@ def report_png(
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
+
+
+def _accuracy_line(summary: dict[str, Any]) -> str:
+    """The run's accuracy evidence in one line (older stored runs have none)."""
+    accuracy = summary.get("accuracy") or {}
+    if not accuracy:
+        return "Accuracy evidence: not recorded for this run (simulated before it was added)."
+    relative = accuracy.get("energy_balance_relative")
+    share = f" ({relative:.1e} of the peak kinetic energy)" if relative is not None else ""
+    impact = accuracy.get("impact_loss_J") or 0.0
+    return (
+        f"Accuracy: largest local error {accuracy.get('max_local_error_rad') or 0.0:.1e} rad "
+        f"(tolerance {accuracy.get('tolerance_rad_per_s') or 0.0:.0e} rad/s); energy balance "
+        f"residual {accuracy.get('energy_balance_residual_J') or 0.0:.1e} J{share}; "
+        f"impact loss at the hold {impact * 1e3:.3g} mJ"
+    )

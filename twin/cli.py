@@ -91,7 +91,13 @@ def run_simulate(args: argparse.Namespace) -> int:
         duration = args.duration if args.duration is not None else profile.duration
         started = time.perf_counter()
         trajectory = simulate(
-            dynamics, profile, duration, args.dt, mode=args.mode, progress=_ProgressBar()
+            dynamics,
+            profile,
+            duration,
+            args.dt,
+            mode=args.mode,
+            progress=_ProgressBar(),
+            **({"tolerance": args.tolerance} if getattr(args, "tolerance", None) else {}),
         )
         elapsed = time.perf_counter() - started
     except TwinError as error:
@@ -126,6 +132,16 @@ def run_simulate(args: argparse.Namespace) -> int:
     )
     if summary:
         print(f"joint ranges: {summary}")
+    accuracy = trajectory.accuracy()
+    if accuracy["max_local_error_rad"] is not None:
+        relative = accuracy["energy_balance_relative"]
+        print(
+            f"accuracy: largest local error {accuracy['max_local_error_rad']:.1e} rad "
+            f"(tolerance {accuracy['tolerance_rad_per_s']:.0e} rad/s), energy balance "
+            f"residual {accuracy['energy_balance_residual_J']:.1e} J"
+            + (f" ({relative:.1e} of peak KE)" if relative is not None else "")
+            + f", impact loss {accuracy['impact_loss_J']:.3g} J"
+        )
     if trajectory.termination:
         print(f"note: {trajectory.termination}")
     print(f"wrote {', '.join(str(args.out / name) for name in written)}")
