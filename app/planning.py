@@ -562,9 +562,13 @@ class Planner:
             "steps": n,
             "mode": "tabulated",
             "tabulation_cache_hit": cache_hit,
-            "peak_fingertip_force_n": _f(tip_n.max()) if n else 0.0,
-            "peak_cuff_force_n": _f(largest_cuff.max()) if n else 0.0,
-            "peak_crank_speed_deg_s": _f(np.abs(omega_deg).max()) if n else 0.0,
+            # peaks over every integrator sub-step (a stiff contact transient can fall
+            # between two output steps), never below the grid's own
+            "peak_fingertip_force_n": _f(max(tip_n.max(), traj.peak_fingertip_force)) if n else 0.0,
+            "peak_cuff_force_n": _f(max(largest_cuff.max(), traj.peak_cuff_force)) if n else 0.0,
+            "peak_crank_speed_deg_s": _f(max(np.abs(omega_deg).max(), traj.peak_crank_speed * DEG))
+            if n
+            else 0.0,
             "crank_range_deg": [float(theta_deg.min()), float(theta_deg.max())],
             "max_closure_residual_m": _f(np.max(traj.closure_residual)) if n else 0.0,
             "termination": traj.termination,

@@ -173,15 +173,22 @@ class IsometricHold(ContactModel):
     and the cuff forces from the loop multipliers at θ̇ = θ̈ = 0. The lock releases when F
     would turn negative. Its penalty law is zero everywhere (``stiffness = damping = 0``).
 
+    The plane gives the force direction; whether the hold is reached is decided along the
+    path, by the crank angle (:meth:`crank_depth`): the fingertip's path curves, so far from
+    the hold pose it can lie on either side of the plane.
+
     Attributes:
         crank_angle: Crank angle at which the fingertip meets the stop [rad].
         point: Stop point (the fingertip at ``crank_angle``) [m]; set by :meth:`bind`.
         normal: Unit stop normal along the fingertip motion; set by :meth:`bind`.
+        reach: |J_ce B| at ``crank_angle`` [m/rad] (fingertip travel per crank angle); set
+            by :meth:`bind`.
     """
 
     crank_angle: float = 1.0
     point: tuple[float, float, float] | None = None
     normal: tuple[float, float, float] | None = None
+    reach: float | None = None
     rigid = True
 
     def __post_init__(self) -> None:
@@ -194,8 +201,19 @@ class IsometricHold(ContactModel):
         motion = mechanism.frame_jacobian(q, mechanism.contact_frame) @ mechanism.motion_direction(
             q
         )
-        normal = motion / np.linalg.norm(motion)
-        return IsometricHold(self.crank_angle, tuple(tip.tolist()), tuple(normal.tolist()))
+        reach = float(np.linalg.norm(motion))
+        normal = motion / reach
+        return IsometricHold(self.crank_angle, tuple(tip.tolist()), tuple(normal.tolist()), reach)
+
+    def crank_depth(self, theta):
+        """How far past the hold pose the crank is, (θ − θ_hold)·|J_ce B|_hold [m] (…).
+
+        The gap of the rigid stop: positive past the hold pose (the fingertip moves along
+        the stop normal as θ grows there), equal to the plane's depth to first order.
+        """
+        if self.reach is None:
+            raise SpecError("IsometricHold must be bound to a mechanism (ReducedDynamics does it)")
+        return (np.asarray(theta, dtype=float) - self.crank_angle) * self.reach
 
     def penetration(self, position):
         if self.point is None or self.normal is None:

@@ -99,6 +99,9 @@ class Integration:
         stop_theta: Crank angle there [rad].
         events: Contact events (onset, release, lock, unlock).
         impacts: (time [s], θ [rad], energy lost [J]) per plastic impact.
+        samples: (t [s], θ [rad], θ̇ [rad/s]) at every accepted sub-step end that is not a
+            grid point, and just before every plastic impact: where peaks between grid
+            points are read (the output grid may step over a short contact transient).
         max_local_error: Largest accepted local θ-error estimate [rad].
         evaluations: Right-hand-side evaluations.
         substeps: Accepted sub-steps.
@@ -117,6 +120,7 @@ class Integration:
     stop_theta: float | None = None
     events: int = 0
     impacts: list[tuple[float, float, float]] = field(default_factory=list)
+    samples: list[tuple[float, float, float]] = field(default_factory=list)
     max_local_error: float = 0.0
     evaluations: int = 0
     substeps: int = 0
@@ -404,6 +408,8 @@ def integrate(
                 out.max_local_error = max(out.max_local_error, abs(e_th))
                 out.substeps += 1
                 t, theta, theta_dot, work, a, p = t + step, th_n, v_n, w_n, a_n, p_n
+                if event is not None or seg_end != t_next or not clipped:
+                    out.samples.append((t, theta, theta_dot))
                 if event is None:
                     if gap is not None:
                         g_prev = g_n

@@ -73,9 +73,14 @@ class Trajectory:
         energy_balance_residual: max over the steps of |W − ΔKE − ΔPE − impact loss| [J].
         peak_kinetic_energy: Largest ½ I_eff θ̇² of the run [J].
         end_stop_time: When the end stop was reached [s] (``None`` without one).
+        end_stop_angle: Crank angle there [rad] (on the range boundary).
         tolerance: Local error per unit step the run was integrated to [rad/s].
         evaluations: Right-hand-side evaluations (each a loop closure in direct mode).
         substeps: Accepted sub-steps.
+        peak_fingertip_force: Largest |f_tip| over every step and integrator sub-step [N]
+            (a stiff contact transient can fall between two output steps).
+        peak_cuff_force: Largest cuff force over every step and sub-step [N].
+        peak_crank_speed: Largest |θ̇| over every step and sub-step [rad/s].
     """
 
     time: np.ndarray
@@ -100,9 +105,13 @@ class Trajectory:
     energy_balance_residual: float = math.nan
     peak_kinetic_energy: float = math.nan
     end_stop_time: float | None = None
+    end_stop_angle: float | None = None
     tolerance: float | None = None
     evaluations: int = 0
     substeps: int = 0
+    peak_fingertip_force: float = math.nan
+    peak_cuff_force: float = math.nan
+    peak_crank_speed: float = math.nan
     _joint_columns: dict[str, int] = field(default_factory=dict, repr=False)
 
     @property
@@ -143,6 +152,9 @@ class Trajectory:
             "impact_loss_J": clean(self.impact_loss),
             "rhs_evaluations": int(self.evaluations),
             "substeps": int(self.substeps),
+            "peak_fingertip_force_N": clean(self.peak_fingertip_force),
+            "peak_cuff_force_N": clean(self.peak_cuff_force),
+            "peak_crank_speed_rad_s": clean(self.peak_crank_speed),
         }
 
     def __len__(self) -> int:
@@ -184,6 +196,7 @@ class Trajectory:
             "dt_s": self.dt,
             "termination": self.termination,
             "end_stop_time_s": self.end_stop_time,
+            "end_stop_angle_rad": self.end_stop_angle,
             "accuracy": self.accuracy(),
             "joint_names": self.joint_names,
             "loop_names": self.loop_names,
@@ -327,8 +340,12 @@ def _refuse_start_in_contact(model, theta0: float) -> None:
     if isinstance(model, TabulatedDynamics):
         depth = float(model.rhs_channels(np.asarray(theta0))[..., 5])
     else:
-        depth = float(dyn.contact.penetration(model.theta_terms(theta0).fingertip_position)[0])
-        model.reset()
+        if dyn.contact.rigid:
+            depth = float(dyn.contact.crank_depth(theta0))
+        else:
+            terms = model.theta_terms(theta0)
+            depth = float(dyn.contact.penetration(terms.fingertip_position)[0])
+            model.reset()
     if depth > _START_DEPTH:
         what = "isometric hold (past the hold pose)" if dyn.contact.rigid else "elastic object"
         angle = float(getattr(dyn.contact, "crank_angle", math.nan))
@@ -389,11 +406,38 @@ def _evidence(result, inertia, velocity, potential, tolerance) -> dict:
         "energy_balance_residual": float(np.abs(balance).max()),
         "peak_kinetic_energy": float(kinetic.max()),
         "end_stop_time": None if termination is None else float(result.stop_time),
+        "end_stop_angle": None if termination is None else float(result.stop_theta),
         "tolerance": float(tolerance),
         "evaluations": int(result.evaluations),
         "substeps": int(result.substeps),
         "locked": np.array(result.locked, dtype=bool),
     }
+
+
+def _peaks(fingertip, cuffs, velocity, sample_tip, sample_cuffs, sample_velocity) -> dict:
+    """Peak loads and speed over the grid rows and the integrator's sub-step samples."""
+
+    def peak(grid, extra):
+        values = [np.max(grid)] if np.size(grid) else []
+        if np.size(extra):
+            values.append(np.max(extra))
+        return float(max(values)) if values else 0.0
+
+    cuff = np.linalg.norm(cuffs, axis=-1) if np.size(cuffs) else np.zeros(0)
+    sample_cuff = np.linalg.norm(sample_cuffs, axis=-1) if np.size(sample_cuffs) else np.zeros(0)
+    return {
+        "peak_fingertip_force": peak(
+            np.linalg.norm(fingertip, axis=-1), np.linalg.norm(sample_tip, axis=-1)
+        ),
+        "peak_cuff_force": peak(cuff, sample_cuff),
+        "peak_crank_speed": peak(np.abs(velocity), np.abs(sample_velocity)),
+    }
+
+
+def _profile_at(profile, times: np.ndarray) -> np.ndarray:
+    if hasattr(profile, "sample"):
+        return np.asarray(profile.sample(times), dtype=float)
+    return np.array([profile(float(t)) for t in times])
 
 
 def _termination(result, reachable) -> str | None:
@@ -454,6 +498,15 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
         _, gradient = dyn.contact.penetration(table.fingertip_position(theta_arr[locked]))
         fingertip[locked] = force[:, None] * gradient
         acceleration[locked] = 0.0
+    cuffs = table.cuff_forces(theta_arr, velocity_arr, acceleration, motor, fingertip)
+    samples = np.array(result.samples, dtype=float).reshape(-1, 3)
+    sample_tip = sample_cuffs = np.zeros((0, 3))
+    if len(samples):
+        s_theta, s_velocity = samples[:, 1], samples[:, 2]
+        s_motor = _profile_at(profile, samples[:, 0])
+        s_acceleration = table.acceleration_array(s_theta, s_velocity, s_motor)
+        sample_tip = table.fingertip_force(s_theta, s_velocity)
+        sample_cuffs = table.cuff_forces(s_theta, s_velocity, s_acceleration, s_motor, sample_tip)
     q = table.configuration(theta_arr)
     mechanism = table.mechanism
     # the interpolated q is checked against Φ at ~200 evenly spaced steps (and interpolated
@@ -472,11 +525,12 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
         motor_torque=motor,
         q=q,
         fingertip_force=fingertip,
-        cuff_forces=table.cuff_forces(theta_arr, velocity_arr, acceleration, motor, fingertip),
+        cuff_forces=cuffs,
         closure_residual=np.interp(np.arange(count), checked, residual),
         **_evidence(
             result, channels[:, 0], velocity_arr, table.gravity_potential(theta_arr), tolerance
         ),
+        **_peaks(fingertip, cuffs, velocity_arr, sample_tip, sample_cuffs, samples[:, 2]),
     )
 
 
@@ -514,7 +568,9 @@ def _run_direct(
         reachable,
         (ClosureFailed,),
         breakpoints=_breakpoints(profile),
-        gap=dyn.contact_gap if contact else None,
+        gap=(lambda th, thd: float(dyn.contact.crank_depth(th)))
+        if rigid
+        else (dyn.contact_gap if contact else None),
         rigid=rigid,
         slope=slope if rigid else None,
         inertia=(lambda th: theta_terms(th).effective_inertia) if rigid else None,
@@ -554,6 +610,21 @@ def _run_direct(
         terms, velocity, acceleration, motor, given
     )
     potential = [float(pin.computePotentialEnergy(dyn.model, dyn.data, t.q)) for t in terms]
+    samples = np.array(result.samples, dtype=float).reshape(-1, 3)
+    sample_tip = sample_cuffs = np.zeros((0, 3))
+    if len(samples):
+        s_terms = [theta_terms(float(th)) for th in samples[:, 1]]
+        s_velocity = samples[:, 2]
+        s_motor = _profile_at(profile, samples[:, 0])
+        s_acceleration = np.array(
+            [
+                from_terms(t, v, tau)
+                for t, v, tau in zip(s_terms, s_velocity.tolist(), s_motor.tolist(), strict=True)
+            ]
+        )
+        sample_tip, sample_cuffs = dyn.loads_and_cuff_forces(
+            s_terms, s_velocity, s_acceleration, s_motor
+        )
     return _trajectory(
         dyn.mechanism,
         "direct",
@@ -569,6 +640,7 @@ def _run_direct(
         cuff_forces=cuff_forces,
         closure_residual=np.array([t.closure_residual for t in terms]),
         **_evidence(result, [t.effective_inertia for t in terms], velocity, potential, tolerance),
+        **_peaks(fingertip_force, cuff_forces, velocity, sample_tip, sample_cuffs, samples[:, 2]),
     )
 
 

@@ -99,6 +99,8 @@ class TabulatedDynamics:
         channels = [inertia, gamma, gravity, elastic, damping]
         if dyn.has_contact:
             depth, gradient = dyn.contact.penetration(tip)
+            if dyn.contact.rigid:  # the rigid stop's gap runs along the path (crank angle)
+                depth = dyn.contact.crank_depth(grid)
             channels += [depth, (gradient * lever).sum(axis=1)]
         self._rhs_channels = len(channels)
 

@@ -41,6 +41,8 @@ def _declare(library) -> None:
         ctypes.c_long,
         ctypes.c_double,
         ctypes.c_double,
+        ctypes.c_void_p,
+        ctypes.c_long,
     ]
     library._exo_tab_configured = True
 
@@ -135,12 +137,40 @@ class TabulatedRK4:
             ToleranceNotMet: The tolerance cannot be met within the work limit.
             FloatingPointError: A non-finite state appeared.
         """
+        capacity = 4 * (len(times) - 1) + 1000
+        while True:
+            result, needed = self._integrate(
+                times,
+                theta,
+                theta_dot,
+                tolerance,
+                max_substeps,
+                max_evaluations,
+                report,
+                capacity,
+            )
+            if needed <= capacity:
+                return result
+            capacity = needed  # a stiff run: again, with room for every sub-step sample
+
+    def _integrate(
+        self, times, theta, theta_dot, tolerance, max_substeps, max_evaluations, report, capacity
+    ):
         steps = len(times) - 1
         dt = float(times[1] - times[0])
         library = self._library
         rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
+        samples = np.zeros((capacity, 3))
         library.exo_tab_configure(
-            self._handle, int(rigid), tolerance, max_substeps, max_evaluations, theta, theta_dot
+            self._handle,
+            int(rigid),
+            tolerance,
+            max_substeps,
+            max_evaluations,
+            theta,
+            theta_dot,
+            samples.ctypes.data,
+            capacity,
         )
         outputs = [np.zeros(steps + 1) for _ in range(5)]
         info = np.zeros(12)
@@ -176,6 +206,7 @@ class TabulatedRK4:
             evaluations=int(info[2]),
             substeps=int(info[0]),
             rejected=int(info[1]),
+            samples=[tuple(row) for row in samples[: min(int(info[11]), capacity)].tolist()],
         )
         if code == _END_STOP:
             result.end_stop = True
@@ -194,4 +225,4 @@ class TabulatedRK4:
             raise ToleranceNotMet(tolerance, float(info[6]), float(info[7]), reason)
         elif report is not None:
             report(steps)
-        return result
+        return result, int(info[11])

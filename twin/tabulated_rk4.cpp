@@ -58,7 +58,7 @@ struct Run {
   bool locked = false;
   double impact_total = 0.0;
   std::size_t bp_index = 0;
-  long events = 0, substeps = 0, rejected = 0, evaluations = 0;
+  long events = 0, substeps = 0, rejected = 0, evaluations = 0, samples = 0;
   double max_error = 0.0;
 };
 
@@ -75,6 +75,8 @@ struct Tabulated {
   bool rigid = false;
   double tolerance = 1e-8;
   long max_substeps = 20000, max_evaluations = 20000000;
+  double* samples = nullptr;  // (capacity, 3): t, θ, θ̇ at sub-step ends off the grid
+  long capacity = 0;
   Run run;
 };
 
@@ -246,11 +248,15 @@ void* exo_tab_create(const double* coefficients, long cells, int channels, doubl
 
 void exo_tab_destroy(void* handle) { delete static_cast<Tabulated*>(handle); }
 
-// Settings of the next run (and a reset): rigid stop, tolerance [rad/s], work limits, and
-// the initial state θ0 [rad], θ̇0 [rad/s].
+// Settings of the next run (and a reset): rigid stop, tolerance [rad/s], work limits, the
+// initial state θ0 [rad], θ̇0 [rad/s], and the buffer for sub-step samples (capacity rows of
+// t, θ, θ̇; the count is reported in info[11], rows past the capacity are dropped).
 void exo_tab_configure(void* handle, int rigid, double tolerance, long max_substeps,
-                       long max_evaluations, double theta0, double theta_dot0) {
+                       long max_evaluations, double theta0, double theta_dot0, double* samples,
+                       long capacity) {
   Tabulated& T = *static_cast<Tabulated*>(handle);
+  T.samples = samples;
+  T.capacity = capacity;
   T.rigid = rigid != 0;
   T.tolerance = tolerance;
   T.max_substeps = max_substeps;
@@ -265,7 +271,7 @@ void exo_tab_configure(void* handle, int rigid, double tolerance, long max_subst
 // out_impact (cumulative impact loss) and out_locked (1.0 / 0.0). *completed is the last
 // grid index reached, *events the contact events. info (in/out, 12 doubles): substeps,
 // rejected, evaluations, max local error, stop time, stop θ, fail time, fail θ, fail
-// reason, fail stage θ, impacts, —. Returns a Status.
+// reason, fail stage θ, impacts, samples. Returns a Status.
 int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_theta, double* out_v,
                 double* out_work, double* out_impact, double* out_locked, long* completed,
                 long* events, double* info) {
@@ -286,6 +292,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
     info[1] = static_cast<double>(R.rejected);
     info[2] = static_cast<double>(R.evaluations);
     info[3] = R.max_error;
+    info[11] = static_cast<double>(R.samples);
     *events = R.events;
     return code;
   };
@@ -442,6 +449,14 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
           R.work = next.work;
           R.a = next.a;
           R.p = next.p;
+          if (event != 0 || seg_end != t_next || !clipped) {
+            if (R.samples < T.capacity) {
+              T.samples[3 * R.samples] = R.t;
+              T.samples[3 * R.samples + 1] = R.theta;
+              T.samples[3 * R.samples + 2] = R.v;
+            }
+            R.samples += 1;
+          }
           if (event == 0) {
             if (T.with_contact) R.g_prev = g_n;
             const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
