@@ -23,8 +23,10 @@ smooth field:
 * end stops (the crank reaching the model's range): a sub-step whose stages leave the
   range is shortened until the crank sits on the boundary, and the run ends there.
 
-A sub-step length below ``1e-10 · dt``, more than ``max_substeps`` sub-steps in one output
-step or more than ``max_evaluations`` right-hand-side evaluations in the run raise
+A torque jump without a declared breakpoint is passed by a vanishing sub-step (its error
+bounded by the tolerance of one output step). A sub-step that still fails below
+``1e-10 · dt``, more than ``max_substeps`` sub-steps in one output step or more than
+``max_evaluations`` right-hand-side evaluations in the run raise
 :class:`~twin.exceptions.ToleranceNotMet` (never a fake end stop).
 """
 
@@ -106,6 +108,8 @@ class Integration:
         evaluations: Right-hand-side evaluations.
         substeps: Accepted sub-steps.
         rejected: Rejected sub-steps.
+        jumps: Vanishing sub-steps passed over a jump of τ_m(t) (profiles that jump
+            without declaring breakpoints).
     """
 
     crank_angle: list[float] = field(default_factory=list)
@@ -125,6 +129,7 @@ class Integration:
     evaluations: int = 0
     substeps: int = 0
     rejected: int = 0
+    jumps: int = 0
 
 
 def split_steps(breakpoints, dt: float, end: float) -> dict[int, list[float]]:
@@ -368,11 +373,16 @@ def integrate(
                     out.rejected += 1
                     continue
                 if err > 1.0:
-                    if step <= h_min:
+                    if step > h_min:
+                        h = step * max(0.1, 0.9 * err**-0.25)
+                        out.rejected += 1
+                        continue
+                    # a vanishing sub-step still over the tolerance per unit step: a jump of
+                    # τ_m(t) at its start (a profile without breakpoints); passed if its
+                    # error is within the tolerance of a whole output step
+                    if max(abs(e_th), abs(e_v) / max(1.0, abs(theta_dot))) > tolerance * dt:
                         raise fail(f"the sub-step fell below {h_min:.3g} s")
-                    h = step * max(0.1, 0.9 * err**-0.25)
-                    out.rejected += 1
-                    continue
+                    out.jumps += 1
                 # accepted: events inside the sub-step?
                 event = None
                 if th_n > high or th_n < low:

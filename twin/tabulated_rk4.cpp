@@ -404,10 +404,16 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
             continue;
           }
           if (err > 1.0) {
-            if (h <= h_min) return fail(kShortStep, NAN);
-            R.h = h * std::max(0.1, 0.9 * std::pow(err, -0.25));
-            R.rejected += 1;
-            continue;
+            if (h > h_min) {
+              R.h = h * std::max(0.1, 0.9 * std::pow(err, -0.25));
+              R.rejected += 1;
+              continue;
+            }
+            // a vanishing sub-step over a jump of τ_m(t): passed within one output step's
+            // tolerance (the knot profiles declare their kinks, so this is rare here)
+            if (std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) >
+                T.tolerance * dt)
+              return fail(kShortStep, NAN);
           }
           // accepted: events inside the sub-step? 0 none, 1 end, 2 contact, 3 lock
           int event = 0;
