@@ -337,3 +337,30 @@ def test_bad_tolerances_are_refused(nominal_mechanism):
             simulate(dyn, RampHoldRelease(0.1, 0.1, 0.1, 0.1), 0.1, tolerance=bad)
     with pytest.raises(SpecError, match="max_substeps"):
         simulate(dyn, RampHoldRelease(0.1, 0.1, 0.1, 0.1), 0.1, max_substeps=0)
+
+
+def test_the_batch_holds_the_rigid_hold_like_simulate(nominal_mechanism):
+    from twin.analysis.batch import BatchParameters, simulate_batch
+
+    dyn = ReducedDynamics(
+        nominal_mechanism,
+        friction=CrankFriction(1e-3, 2e-3),
+        passive=healthy_index_passive(damping=5e-3),
+        contact=IsometricHold(0.7),
+    )
+    table = dyn.tabulate()
+    profile = ProfileSequence(
+        [RampHoldRelease(0.25, 0.3, 0.5, 0.3, rest=0.2), RampHoldRelease(-0.15, 0.2, 0.2, 0.2)]
+    )
+    serial = simulate(table, profile, profile.duration)
+    params = BatchParameters.nominal(table, 2).replace(torque_scale=[1.0, 0.5])
+    run = simulate_batch(table, profile, profile.duration, params)
+    assert serial.locked.any()
+    held = run.crank_angle[:, 0] == 0.7
+    # the same hold: locked at the pose while serial is locked (release to one sub-step)
+    assert np.mean(held == serial.locked) > 0.995
+    assert np.abs(run.crank_angle[:, 0] - serial.crank_angle).max() <= 1e-3
+    # the held force is statics at the hold pose: the same peak, and half the torque less
+    assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-6)
+    assert run.peak_fingertip_force[1] < run.peak_fingertip_force[0]
+    assert run.crank_angle.max() <= 0.7 + 1e-12  # never through the hold
