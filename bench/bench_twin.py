@@ -171,38 +171,48 @@ def compiled_breakdown(dyn: ReducedDynamics, steps: int) -> tuple[list[tuple[str
 
 
 def tabulated_loops(table, steps: int) -> tuple[float | None, float]:
-    """Per-step cost [s] of the tabulated RK4 loop alone: compiled (None if not built), Python."""
-    from twin.integrator import integrate_rk4
+    """Per-step cost [s] of the tabulated integration loop alone: compiled (None if not
+    built), Python — the same error-controlled Dormand–Prince loop with events."""
+    from twin.integrator import integrate
     from twin.tabulated import OutOfTable
     from twin.tabulated_compiled import TabulatedRK4
 
     times = np.arange(steps + 1) * 1e-3
-    full, half = PROFILE.sample(times), PROFILE.sample(times[:-1] + 0.5e-3)
     breakpoints = list(PROFILE.breakpoints())
-    accel = table._acceleration
 
     def python_loop() -> None:
-        integrate_rk4(
-            accel,
-            lambda th, thd, tau: (accel(th, thd, tau), None),
+        integrate(
+            table._stage,
             PROFILE,
             times,
-            full,
-            half,
             0.0,
             0.0,
-            breakpoints,
-            table.contact_gap,
+            table.theta_range,
             (OutOfTable,),
+            breakpoints=breakpoints,
+            gap=table.contact_gap,
         )
 
     compiled = TabulatedRK4.for_run(table, PROFILE, 1e-3, breakpoints, float(times[-1]))
     compiled_step = None
     if compiled is not None:
-        compiled_step = wall_per_step(
-            lambda: compiled.integrate(times, full, half, 0.0, 0.0), steps, repeat=7
+        compiled_step = wall_per_step(lambda: compiled.integrate(times, 0.0, 0.0), steps, repeat=7)
+    return compiled_step, wall_per_step(python_loop, steps, repeat=3)
+
+
+def tolerance_sweep(table, reference) -> list[tuple[float, float, float, float, float]]:
+    """(tolerance, max |θ − θ_ref| [rad], evaluations per output step, energy residual
+    relative to peak KE, wall time [s]) of the tabulated 3 s run at Δt = 1 ms."""
+    rows = []
+    for tolerance in (1e-4, 1e-6, 1e-8, 1e-10):
+        start = time.perf_counter()
+        run = simulate(table, PROFILE, DURATION, 1e-3, tolerance=tolerance)
+        wall = time.perf_counter() - start
+        error = float(np.abs(run.crank_angle - reference.crank_angle[::100][: len(run)]).max())
+        rows.append(
+            (tolerance, error, run.evaluations / (len(run) - 1), run.energy_balance_relative, wall)
         )
-    return compiled_step, wall_per_step(python_loop, steps, repeat=5)
+    return rows
 
 
 def rms_relative(run, reference, stride: int) -> float:
@@ -250,7 +260,7 @@ def main() -> None:
     )
     stage = "compiled θ-terms stage" if dyn.uses_native else "Python stage: compiled one NOT built"
     print(
-        f"| ours, direct (Gauss-Newton, exact Ḃ, RK4 = 4 closures/step; {stage}) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+        f"| ours, direct (Gauss-Newton, exact Ḃ, DP5(4) error control: {direct_run.evaluations / steps:.1f} closures/step; {stage}) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
     )
     python_run = simulate(python_dyn, PROFILE, DURATION, 1e-3, mode="direct")
     print(
@@ -260,7 +270,7 @@ def main() -> None:
         dyn.mechanism.closure_residual(q) for q in simulate(table, PROFILE, DURATION, 1e-3).q
     )
     print(
-        f"| ours, tabulated (RK4 on interpolated θ-terms; whole run with every output) | {tabulated_step * 1e6:8.1f} µs | {paper_step / tabulated_step:.0f}× | {tab_residual:.1e} m |"
+        f"| ours, tabulated (DP5(4) on interpolated θ-terms; whole run with every output) | {tabulated_step * 1e6:8.1f} µs | {paper_step / tabulated_step:.0f}× | {tab_residual:.1e} m |"
     )
     compiled_loop, python_loop = tabulated_loops(table, steps)
     if compiled_loop is not None:
@@ -297,10 +307,10 @@ def main() -> None:
         print()
 
     # 2. Δt sweep
-    reference = simulate(table, PROFILE, DURATION, 1e-5)
+    reference = simulate(table, PROFILE, DURATION, 1e-5, tolerance=1e-11)
     dts = [1e-4, 5e-4, 1e-3, 2e-3]
     print(
-        "## Δt sweep: relative RMS error of θ against a converged reference (tabulated RK4, Δt = 0.01 ms)\n"
+        "## Δt sweep: relative RMS error of θ against a converged reference (tabulated, Δt = 0.01 ms, tolerance 1e-11)\n"
     )
     print("| Δt | ours, tabulated | ours, direct | paper pipeline | paper vs its own 0.1 ms |")
     print("|---:|---:|---:|---:|---:|")
@@ -326,6 +336,18 @@ def main() -> None:
         )
         print(
             f"| {dt * 1e3:.1f} ms | {tab_error * 100:.2e} % | {direct_error * 100:.2e} % | {paper_error * 100:.2e} % | {own_error * 100:.2e} % |"
+        )
+    print()
+
+    # 2b. cost of error control
+    print("## Cost of error control: tabulated 3 s run at Δt = 1 ms against the same reference\n")
+    print(
+        "| tolerance [rad/s] | max θ error | RHS evaluations per output step | energy residual / peak KE | wall |"
+    )
+    print("|---:|---:|---:|---:|---:|")
+    for tolerance, error, per_step, energy, wall in tolerance_sweep(table, reference):
+        print(
+            f"| {tolerance:.0e} | {error:.1e} rad | {per_step:.1f} | {energy:.1e} | {wall * 1e3:.1f} ms |"
         )
     print()
 
