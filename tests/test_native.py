@@ -332,7 +332,7 @@ def test_compiled_loop_matches_python_through_the_rigid_hold(nominal_mechanism):
     )
     fast, slow = _both_loops(dyn.tabulate(), profile, profile.duration)
     assert fast.events == slow.events >= 4  # lock and release, twice
-    assert any(fast.locked) and fast.locked == slow.locked
+    assert any(fast.locked) and np.array_equal(fast.locked, slow.locked)
     np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-10)
     np.testing.assert_allclose(fast.impact_loss, slow.impact_loss, rtol=1e-9, atol=1e-15)
     assert fast.impact_loss[-1] > 0.0

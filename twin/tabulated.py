@@ -374,7 +374,7 @@ class TabulatedDynamics:
             )
             loads += [force[..., i] for i in range(3)]
         weights = np.stack(np.broadcast_arrays(*loads), axis=-1)  # (…, k)
-        multipliers = (operators * weights[..., None, :]).sum(axis=-1)
+        multipliers = np.matmul(operators, weights[..., None])[..., 0]
         return -multipliers.reshape(*theta.shape, -1, 3)
 
 

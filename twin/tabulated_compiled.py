@@ -195,18 +195,18 @@ class TabulatedRK4:
                 report(completed.value)
         count = completed.value + 1
         theta_out, velocity, work, impact, locked = (out[:count] for out in outputs)
-        result = Integration(
-            crank_angle=theta_out.tolist(),
-            crank_velocity=velocity.tolist(),
-            work=work.tolist(),
-            impact_loss=impact.tolist(),
-            locked=(locked > 0.5).tolist(),
+        result = Integration(  # arrays where the Python loop has lists (same values)
+            crank_angle=theta_out,
+            crank_velocity=velocity,
+            work=work,
+            impact_loss=impact,
+            locked=locked > 0.5,
             events=events.value,
             max_local_error=float(info[3]),
             evaluations=int(info[2]),
             substeps=int(info[0]),
             rejected=int(info[1]),
-            samples=[tuple(row) for row in samples[: min(int(info[11]), capacity)].tolist()],
+            samples=samples[: min(int(info[11]), capacity)],
         )
         if code == _END_STOP:
             result.end_stop = True
