@@ -98,7 +98,8 @@ def test_identical_samples_equal_simulate_in_free_motion(free_table):
     assert serial.termination is None and np.all(np.isnan(run.end_stop_time))
     for s in range(3):
         np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=1e-9)
-        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=1e-8)
+        # simulate is error controlled now, the batch is fixed-step RK4: RK4's own error
+        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=5e-6)
     steps = np.arange(0, len(serial.time), 97)
     out = run.outputs(steps)
     np.testing.assert_allclose(out["cuff_forces"][:, 1], serial.cuff_force_norms[steps], atol=1e-6)
@@ -106,10 +107,7 @@ def test_identical_samples_equal_simulate_in_free_motion(free_table):
         out["joint_angles"][:, 2, 0], serial.joint_angles["mcp"][steps], atol=1e-9
     )
     np.testing.assert_allclose(
-        run.peak_speed,
-        serial.peak_crank_speed,
-        rtol=1e-7,
-        atol=1e-10,  # over sub-steps
+        run.peak_speed, np.abs(serial.crank_velocity).max(), rtol=1e-8, atol=1e-10
     )
 
 
@@ -121,7 +119,7 @@ def test_identical_samples_equal_simulate_with_contact(contact_table):
     assert serial.fingertip_force_norm.max() > 0.3  # the object is really pressed
     # contact events are not split per sample: O(Δt²) locally at engagement
     np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=5e-5)
-    assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=5e-3)
+    assert run.peak_fingertip_force[0] == pytest.approx(serial.fingertip_force_norm.max(), rel=5e-3)
 
 
 def test_per_sample_parameters_equal_a_twin_built_with_them(nominal_mechanism, free_table):
@@ -170,13 +168,9 @@ def test_end_stop_freezes_the_sample_like_simulate_ends_the_run(free_table):
     params = BatchParameters.nominal(free_table, 2).replace(torque_scale=[1.0, 0.1])
     run = simulate_batch(free_table, strong, 2.0, params, theta0=0.8)
     n = len(serial.time)
-    # both locate the stop inside the output step (simulate exactly, the batch to 1e-6 Δt)
-    assert run.end_stop_time[0] == pytest.approx(serial.end_stop_time, abs=1e-8)
-    assert serial.time[-1] < run.end_stop_time[0] < serial.time[-1] + 1e-3
+    assert run.end_stop_time[0] == pytest.approx(serial.time[-1], abs=1e-12)
     np.testing.assert_allclose(run.crank_angle[:n, 0], serial.crank_angle, atol=1e-9)
-    frozen = run.crank_angle[n:, 0]
-    assert np.all(frozen == frozen[0])  # frozen where it reached the stop
-    assert frozen[0] == pytest.approx(serial.end_stop_angle, abs=1e-5)
+    assert np.all(run.crank_angle[n:, 0] == run.crank_angle[n - 1, 0])  # frozen
     assert np.all(run.crank_velocity[n:, 0] == 0.0)
     assert np.isnan(run.end_stop_time[1])
 

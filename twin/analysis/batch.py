@@ -13,16 +13,19 @@ per-sample parameters are the ones a patient and a session are uncertain about:
 * contact stiffness k [N/m] and damping c [N·s/m] (the geometry is the table's);
 * a scale on the motor-torque profile (dimensionless), for sweeps over the peak torque.
 
-The integrator is the error-controlled Dormand–Prince 5(4) of :func:`twin.simulate`,
-vectorised: one common sub-step for all samples, adapted to the worst sample's local error
-estimate (the tolerance of :func:`twin.simulate`), sub-steps ending exactly at the profile's
-breakpoints. Penalty-contact engagement is not split per sample: the error control shrinks
-the common sub-step there instead. The rigid isometric hold locks each sample when it
-reaches the hold pose (the common sub-step shrinks until the earliest arrival is met to
-1e-9 rad) and releases it when its statics force would turn negative (checked at every
-sub-step end, so to within one sub-step). A sample that leaves the table (an end stop) is
-frozen at its last state, like :func:`twin.simulate` ends its run there (its stop time to
-within 1e-6 Δt).
+The integrator is the classic RK4 of :func:`twin.simulate`, with steps split exactly at the
+profile's breakpoints (common to all samples). Contact engagement is not split per sample
+(the serial integrator locates each event by regula falsi): across an engagement step the
+local error is O(Δt²) instead of O(Δt⁵). A sample that leaves the table (an end stop) is
+frozen at its last state, like :func:`twin.simulate` ends its run there.
+
+Unlike :func:`twin.simulate` this loop is not error controlled (issue 10 item 6 is open):
+at Δt = 1 ms it agrees with the converged serial run to ~1e-9 rad in free motion and
+~5e-5 rad through contact (tests/test_batch.py). The rigid isometric hold is modelled per
+sample at the grid points: a sample that reaches the hold angle within a step locks there
+(θ = θ_hold, θ̇ = 0), its force is the statics at the hold pose, and it releases at the
+first grid point where that force would turn negative (lock and release to within one
+step).
 """
 
 from __future__ import annotations
@@ -33,34 +36,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..exceptions import SpecError, StartsInContact, ToleranceNotMet
-from ..integrator import DEFAULT_TOLERANCE, MAX_SUBSTEPS
+from ..exceptions import SpecError, StartsInContact
+from ..integrator import split_steps
 from ..passive import DoubleExponentialPassive, ExponentialPassive
 from ..tabulated import TabulatedDynamics
 
 __all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
-
-# Dormand–Prince 5(4) (the tableau of twin.integrator): a21, a31, a32, a41..a43, a51..a54,
-# then c2..c5; the sixth stage row, the 5th-order weights and the error weights
-_DP5 = (
-    1 / 5,
-    3 / 40,
-    9 / 40,
-    44 / 45,
-    -56 / 15,
-    32 / 9,
-    19372 / 6561,
-    -25360 / 2187,
-    64448 / 6561,
-    -212 / 729,
-    1 / 5,
-    3 / 10,
-    4 / 5,
-    8 / 9,
-)
-_DP5_A6 = (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656)
-_DP5_B = (35 / 384, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
-_DP5_E = (71 / 57600, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40)
 
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
@@ -498,8 +479,6 @@ def simulate_batch(
     theta_dot0: float | np.ndarray = 0.0,
     passive: Sequence | None = None,
     dynamics: BatchDynamics | None = None,
-    tolerance: float = DEFAULT_TOLERANCE,
-    max_substeps: int = MAX_SUBSTEPS,
 ) -> BatchTrajectory:
     """Integrate every sample of ``params`` under one motor-torque profile.
 
@@ -513,21 +492,13 @@ def simulate_batch(
         theta_dot0: Initial crank velocity [rad/s] (scalar or (S,)).
         passive: Base passive models (default: the table's).
         dynamics: A prebuilt :class:`BatchDynamics` of this table (skips the set-up).
-        tolerance: Local error per unit step [rad/s] of the worst sample (the sub-step is
-            common to all samples), as in :func:`twin.simulate`.
-        max_substeps: Work limit: sub-steps within one output step.
 
     Returns:
         The batch trajectory.
 
     Raises:
         SpecError: Bad arguments (the initial angle outside the table included).
-        StartsInContact: A sample starts past the isometric hold pose.
-        ToleranceNotMet: The tolerance cannot be met within the work limit.
     """
-    tolerance_limits = (max_substeps,)
-    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
-        raise SpecError(f"tolerance must be a finite number > 0 rad/s, got {tolerance!r}")
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
         raise SpecError(f"duration must be a finite number > 0 s, got {duration!r}")
     if not (isinstance(dt, int | float) and 0 < dt <= 0.05):
@@ -549,167 +520,117 @@ def simulate_batch(
         tau_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
     if not (np.all(np.isfinite(tau_full)) and np.all(np.isfinite(tau_half))):
         raise SpecError("the torque profile returned a non-finite value")
+    splits = split_steps(
+        profile.breakpoints() if hasattr(profile, "breakpoints") else [], dt, times[-1]
+    )
     rhs = dyn.make_rhs(params)
     low, high = dyn.low - 1e-12, dyn.high + 1e-12
     contact = table.dynamics.contact if table.dynamics.has_contact else None
     rigid = contact is not None and contact.rigid
     hold = float(contact.crank_angle) if rigid else math.inf
+    locked = np.zeros(S, dtype=bool)
     if rigid:
+        if np.any(theta > hold + 1e-12):
+            first = float(theta[theta > hold + 1e-12][0])
+            raise StartsInContact(
+                first,
+                hold,
+                float(contact.crank_depth(first)),
+                "isometric hold (past the hold pose)",
+            )
         hold_inertia, hold_slope = table.effective_inertia(hold), table.contact_slope(hold)
-    if rigid and np.any(theta > hold + 1e-12):
-        first = float(theta[theta > hold + 1e-12][0])
-        raise StartsInContact(
-            first, hold, float(contact.crank_depth(first)), "isometric hold (past the hold pose)"
-        )
-    breakpoints = sorted(
-        float(b)
-        for b in (profile.breakpoints() if hasattr(profile, "breakpoints") else [])
-        if 0.0 < b < times[-1]
-    )
 
     angles = np.empty((steps + 1, S))
     velocities = np.empty((steps + 1, S))
     alive = np.ones(S, dtype=bool)
-    locked = np.zeros(S, dtype=bool)
     stop_time = np.full(S, np.nan)
     a1, force, q = rhs(theta, theta_dot, tau_full[0])
-    if rigid:  # on the hold pose at the start: held if the finger pushes on it
-        on = (theta >= hold - 1e-12) & (a1 >= 0.0)
-        locked |= on
-        theta_dot = np.where(on, 0.0, theta_dot)
-        a1 = np.where(on, 0.0, a1)
     peak_speed = np.abs(theta_dot)
     peak_force = force.copy() if force is not None else np.zeros(S)
+
+    def lock_and_release(theta, theta_dot, a_grid, motor_index):
+        """The rigid hold at a grid point: lock arrivals, release pulls, statics force."""
+        arrive = alive & ~locked & (theta >= hold)
+        locked[arrive] = True
+        theta = np.where(arrive, hold, theta)
+        theta_dot = np.where(locked, 0.0, theta_dot)
+        a_free = rhs(theta, np.zeros(S), tau_full[motor_index])[0]
+        release = locked & ~arrive & (a_free < 0.0)
+        locked[release] = False
+        held = np.where(locked, hold_inertia * a_free / hold_slope, 0.0)
+        np.maximum(peak_force, held, out=peak_force)
+        return theta, theta_dot, np.where(locked, 0.0, np.where(release, a_free, a_grid))
+
+    if rigid:
+        theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, 0)
     joint_min, joint_max = q.copy(), q.copy()
     angles[0], velocities[0] = theta, theta_dot
-    h = dt
-    h_min = 1e-10 * dt
-    index = 0
+    half = 0.5 * dt
 
-    def dp5(t, th, thd, step, a_start):
-        """Vectorised Dormand–Prince step → (θ, θ̇, a7, force, q, error, stage out of range)."""
-        c = _DP5
-        v2 = thd + step * c[0] * a_start
-        t2 = th + step * c[0] * thd
-        a2 = rhs(t2, v2, profile(t + c[10] * step))[0]
-        v3 = thd + step * (c[1] * a_start + c[2] * a2)
-        t3 = th + step * (c[1] * thd + c[2] * v2)
-        a3 = rhs(t3, v3, profile(t + c[11] * step))[0]
-        v4 = thd + step * (c[3] * a_start + c[4] * a2 + c[5] * a3)
-        t4 = th + step * (c[3] * thd + c[4] * v2 + c[5] * v3)
-        a4 = rhs(t4, v4, profile(t + c[12] * step))[0]
-        v5 = thd + step * (c[6] * a_start + c[7] * a2 + c[8] * a3 + c[9] * a4)
-        t5 = th + step * (c[6] * thd + c[7] * v2 + c[8] * v3 + c[9] * v4)
-        a5 = rhs(t5, v5, profile(t + c[13] * step))[0]
-        A6 = _DP5_A6
-        v6 = thd + step * (A6[0] * a_start + A6[1] * a2 + A6[2] * a3 + A6[3] * a4 + A6[4] * a5)
-        t6 = th + step * (A6[0] * thd + A6[1] * v2 + A6[2] * v3 + A6[3] * v4 + A6[4] * v5)
-        a6 = rhs(t6, v6, profile(t + step))[0]
-        B = _DP5_B
-        th_n = th + step * (B[0] * thd + B[1] * v3 + B[2] * v4 + B[3] * v5 + B[4] * v6)
-        v_n = thd + step * (B[0] * a_start + B[1] * a3 + B[2] * a4 + B[3] * a5 + B[4] * a6)
-        a7, f7, q7 = rhs(th_n, v_n, profile(t + step))
-        E = _DP5_E
-        e_th = step * (E[0] * thd + E[1] * v3 + E[2] * v4 + E[3] * v5 + E[4] * v6 + E[5] * v_n)
-        e_v = step * (E[0] * a_start + E[1] * a3 + E[2] * a4 + E[3] * a5 + E[4] * a6 + E[5] * a7)
-        error = np.maximum(np.abs(e_th), np.abs(e_v) / np.maximum(1.0, np.abs(thd)))
-        out = np.zeros(S, dtype=bool)
-        for stage in (t2, t3, t4, t5, t6, th_n):
-            out |= (stage < low) | (stage > high) | ~np.isfinite(stage)
-        return th_n, v_n, a7, f7, q7, error, out
+    def rk4(t, th, thd, h, a_start):
+        tm = profile(t + 0.5 * h)
+        v2 = thd + 0.5 * h * a_start
+        t2 = th + 0.5 * h * thd
+        a2 = rhs(t2, v2, tm)[0]
+        v3 = thd + 0.5 * h * a2
+        t3 = th + 0.5 * h * v2
+        a3 = rhs(t3, v3, tm)[0]
+        v4 = thd + h * a3
+        t4 = th + h * v3
+        a4 = rhs(t4, v4, profile(t + h))[0]
+        out = (t2 < low) | (t2 > high) | (t3 < low) | (t3 > high) | (t4 < low) | (t4 > high)
+        return (
+            th + h * (thd + 2.0 * v2 + 2.0 * v3 + v4) / 6.0,
+            thd + h * (a_start + 2.0 * a2 + 2.0 * a3 + a4) / 6.0,
+            out,
+        )
 
-    t = 0.0
     for n in range(steps):
-        t_next = float(times[n + 1])
-        while index < len(breakpoints) and breakpoints[index] <= t + 1e-12 * dt:
-            index += 1
-        ends = [b for b in breakpoints[index:] if b < t_next - 1e-12 * dt] + [t_next]
-        attempts = 0
-        for seg_end in ends:
-            while seg_end - t > 1e-12 * dt:
-                free = alive & ~locked
-                if not free.any():  # every sample held or stopped: only releases to check
-                    step = seg_end - t
-                    t = seg_end
-                    if rigid and locked.any():
-                        a_free = rhs(theta, np.zeros(S), profile(t))[0]
-                        release = locked & (a_free < 0.0)
-                        locked &= ~release
-                        a1 = np.where(release, a_free, a1)
-                        held = np.where(locked, hold_inertia * a_free / hold_slope, 0.0)
-                        np.maximum(peak_force, held, out=peak_force)
-                    continue
-                attempts += 1
-                if attempts > tolerance_limits[0]:
-                    raise ToleranceNotMet(
-                        tolerance,
-                        t,
-                        float(theta[free][0]),
-                        f"more than {tolerance_limits[0]} sub-steps within one output step (batch)",
-                    )
-                remaining = seg_end - t
-                clipped = h >= remaining
-                step = remaining if clipped else h
-                th_n, v_n, a_n, f_n, q_n, error, out = dp5(t, theta, theta_dot, step, a1)
-                leaving = out & free
-                if leaving.any() and step > 1e-6 * dt:
-                    h = 0.25 * step  # approach the end stop (like simulate, to ~1e-6 dt)
-                    continue
-                err = float(np.max(error[free & ~leaving], initial=0.0)) / (tolerance * step)
-                if not math.isfinite(err) or err > 1.0:
-                    if step > h_min:
-                        h = step * max(0.1, 0.9 * err**-0.25) if math.isfinite(err) else 0.25 * step
-                        continue
-                    if not np.max(error[free & ~leaving], initial=0.0) <= tolerance * dt:
-                        raise ToleranceNotMet(
-                            tolerance,
-                            t,
-                            float(theta[free][0]),
-                            f"the batch sub-step fell below {h_min:.3g} s",
-                        )
-                if rigid:
-                    crossing = free & ~leaving & (th_n > hold)
-                    overshoot = float(np.max(th_n[crossing] - hold, initial=0.0))
-                    if overshoot > 1e-9 and step > h_min:
-                        # shrink to the earliest crossing (secant on θ − θ_hold), then lock
-                        fraction = np.min(
-                            (hold - theta[crossing]) / (th_n[crossing] - theta[crossing])
-                        )
-                        h = step * float(np.clip(fraction, 1e-3, 1.0 - 1e-9))
-                        continue
-                # accept
-                if leaving.any():
-                    alive &= ~leaving
-                    stop_time[leaving] = t
-                keep = ~alive | locked
-                th_n = np.where(keep, theta, th_n)
-                v_n = np.where(keep, 0.0, v_n)
-                a_n = np.where(keep, 0.0, a_n)
-                t += step
-                theta, theta_dot, a1 = th_n, v_n, a_n
-                if rigid:
-                    arrive = free & ~leaving & (theta >= hold - 1e-9)
-                    if arrive.any():
-                        theta = np.where(arrive, hold, theta)
-                        theta_dot = np.where(arrive, 0.0, theta_dot)
-                        locked |= arrive
-                    if locked.any():
-                        a_free = rhs(theta, np.zeros(S), profile(t))[0]
-                        release = locked & ~arrive & (a_free < 0.0)
-                        locked &= ~release
-                        a1 = np.where(locked, 0.0, np.where(release, a_free, a1))
-                        # statics of the hold: F = I_eff θ̈_free / (dδ/dθ) at the hold pose
-                        held = np.where(locked, hold_inertia * a_free / hold_slope, 0.0)
-                        np.maximum(peak_force, held, out=peak_force)
-                np.maximum(peak_speed, np.abs(theta_dot), out=peak_speed)
-                if f_n is not None:
-                    np.maximum(peak_force, np.where(alive, f_n, 0.0), out=peak_force)
-                np.minimum(joint_min, q_n, out=joint_min)
-                np.maximum(joint_max, q_n, out=joint_max)
-                grown = step * min(5.0, 0.9 * max(err, 1e-10) ** -0.25)
-                h = max(h, grown) if clipped else grown
-        t = t_next
+        if n in splits:
+            th, thd, out = theta, theta_dot, np.zeros(S, dtype=bool)
+            start, a_start = 0.0, a1
+            for end in [*splits[n], dt]:
+                h = end - start
+                if h > 1e-15:
+                    if start > 0.0:
+                        a_start = rhs(th, thd, profile(n * dt + start))[0]
+                    th, thd, bad = rk4(n * dt + start, th, thd, h, a_start)
+                    out |= bad
+                start = end
+            theta_next, theta_dot_next = th, thd
+        else:
+            tau_mid = tau_half[n]
+            v2 = theta_dot + half * a1
+            t2 = theta + half * theta_dot
+            a2 = rhs(t2, v2, tau_mid)[0]
+            v3 = theta_dot + half * a2
+            t3 = theta + half * v2
+            a3 = rhs(t3, v3, tau_mid)[0]
+            v4 = theta_dot + dt * a3
+            t4 = theta + dt * v3
+            a4 = rhs(t4, v4, tau_full[n + 1])[0]
+            theta_next = theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
+            theta_dot_next = theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
+            out = (t2 < low) | (t2 > high) | (t3 < low) | (t3 > high) | (t4 < low) | (t4 > high)
+        out |= (theta_next < low) | (theta_next > high) | ~np.isfinite(theta_next)
+        stopped = out & alive
+        if stopped.any():
+            alive &= ~stopped
+            stop_time[stopped] = times[n]
+        frozen = ~alive | locked
+        if frozen.any():
+            theta_next[frozen] = theta[frozen]
+            theta_dot_next[frozen] = 0.0
+        theta, theta_dot = theta_next, theta_dot_next
+        a1, force, q = rhs(theta, theta_dot, tau_full[n + 1])
+        if rigid:
+            theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, n + 1)
         angles[n + 1], velocities[n + 1] = theta, theta_dot
+        np.maximum(peak_speed, np.abs(theta_dot), out=peak_speed)
+        if force is not None:
+            np.maximum(peak_force, force, out=peak_force)
+        np.minimum(joint_min, q, out=joint_min)
+        np.maximum(joint_max, q, out=joint_max)
 
     return BatchTrajectory(
         time=times,
