@@ -132,13 +132,22 @@ class StartsInContact(SpecError):
         self.theta0 = float(theta0)
         self.contact_angle = float(contact_angle)
         self.depth = float(depth)
-        where = (
-            f" (the contact begins at crank angle {self.contact_angle:.4f} rad)"
-            if self.contact_angle == self.contact_angle
-            else ""
-        )
-        super().__init__(
-            f"the start crank angle {self.theta0:.4f} rad is already {self.depth * 1e3:.3g} mm "
-            f"inside the {what}{where}; start outside the contact (move theta0 or the "
-            f"{what}) so the finger reaches it during the run"
-        )
+        if what.startswith("isometric"):
+            message = (
+                f"the start crank angle {self.theta0:.4f} rad is already past the isometric "
+                f"hold pose at crank angle {self.contact_angle:.4f} rad "
+                f"({self.depth * 1e3:.3g} mm of fingertip travel); start below the hold "
+                "angle (move theta0 or the hold) so the finger reaches it during the run"
+            )
+        else:
+            where = (
+                f" (the contact begins at crank angle {self.contact_angle:.4f} rad)"
+                if self.contact_angle == self.contact_angle
+                else ""
+            )
+            message = (
+                f"the start crank angle {self.theta0:.4f} rad is already "
+                f"{self.depth * 1e3:.3g} mm inside the {what}{where}; start outside it "
+                f"(move theta0 or the {what}) so the finger reaches it during the run"
+            )
+        super().__init__(message)
