@@ -139,11 +139,8 @@ def contact_from_api(contact: dict[str, Any], mechanism: Any) -> Any:
         )
     if kind == "isometric":
         c2 = IsometricContact.model_validate(contact)
-        return IsometricHold(
-            crank_angle=c2.crank_angle_deg / DEG,
-            stiffness=c2.stiffness_n_per_mm * 1000.0,
-            damping=c2.damping_n_s_per_mm * 1000.0,
-        )
+        # a rigid hold: the stored wall stiffness/damping fields are accepted and ignored
+        return IsometricHold(crank_angle=c2.crank_angle_deg / DEG)
     FreeContact.model_validate(contact)
     return FreeMotion()
 
@@ -154,6 +151,32 @@ class TwinInputError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         self.field = field
         super().__init__(message)
+
+
+def _starts_in_contact(
+    error: Any, contact: dict[str, Any], initial_crank_angle_deg: float | None
+) -> TwinInputError:
+    """The therapist's words for a plan whose start pose is already inside the contact."""
+    start = error.theta0 * DEG
+    where = (
+        f"the run would start at the chosen crank angle {start:.1f}°"
+        if initial_crank_angle_deg is not None
+        else f"the finger rests at crank angle {start:.1f}°"
+    )
+    if contact.get("kind") == "isometric":
+        hold = float(contact.get("crank_angle_deg", error.contact_angle * DEG))
+        return TwinInputError(
+            "contact.crank_angle_deg",
+            f"{where}, which is already past the hold pose at {hold:.1f}°; choose a hold "
+            f"angle above {start:.1f}° (the finger must reach the hold pose during the plan)",
+        )
+    angle = contact.get("contact_crank_angle_deg")
+    return TwinInputError(
+        "contact.contact_crank_angle_deg",
+        f"{where}, where the fingertip is already {error.depth * 1e3:.1f} mm inside the "
+        f"object (contact at {float(angle):.1f}°); choose a contact angle above {start:.1f}° "
+        "or a smaller object so the finger starts free and reaches it during the plan",
+    )
 
 
 def rest_angle(table: Any) -> float:
@@ -448,7 +471,7 @@ class Planner:
         Raises:
             twin.TwinError: the twin refused the plan (e.g. closure failed).
         """
-        from twin import simulate
+        from twin import StartsInContact, simulate
 
         t0 = time.perf_counter()
         fitted = self.fitted(patient)
@@ -470,14 +493,17 @@ class Planner:
                         f"initial crank angle {initial_crank_angle_deg:g}° is outside the "
                         f"fitted device's crank range {low * DEG:.1f}° to {high * DEG:.1f}°",
                     )
-            traj = simulate(
-                table,
-                profile,
-                duration,
-                dt=dt_s,
-                theta0=theta0,
-                mode="tabulated",
-            )
+            try:
+                traj = simulate(
+                    table,
+                    profile,
+                    duration,
+                    dt=dt_s,
+                    theta0=theta0,
+                    mode="tabulated",
+                )
+            except StartsInContact as error:
+                raise _starts_in_contact(error, contact, initial_crank_angle_deg) from error
             outcome = self._outcome(fitted, traj, output_points, duration, hit)
         outcome.compute_ms = (time.perf_counter() - t0) * 1000.0
         return outcome
@@ -536,12 +562,17 @@ class Planner:
             "steps": n,
             "mode": "tabulated",
             "tabulation_cache_hit": cache_hit,
-            "peak_fingertip_force_n": _f(tip_n.max()) if n else 0.0,
-            "peak_cuff_force_n": _f(largest_cuff.max()) if n else 0.0,
-            "peak_crank_speed_deg_s": _f(np.abs(omega_deg).max()) if n else 0.0,
+            # peaks over every integrator sub-step (a stiff contact transient can fall
+            # between two output steps), never below the grid's own
+            "peak_fingertip_force_n": _f(max(tip_n.max(), traj.peak_fingertip_force)) if n else 0.0,
+            "peak_cuff_force_n": _f(max(largest_cuff.max(), traj.peak_cuff_force)) if n else 0.0,
+            "peak_crank_speed_deg_s": _f(max(np.abs(omega_deg).max(), traj.peak_crank_speed * DEG))
+            if n
+            else 0.0,
             "crank_range_deg": [float(theta_deg.min()), float(theta_deg.max())],
             "max_closure_residual_m": _f(np.max(traj.closure_residual)) if n else 0.0,
             "termination": traj.termination,
+            "accuracy": traj.accuracy(),
             "planned_duration_s": duration,
             "usable_crank_range_deg": list(fitted.usable_crank_range_deg or ()),
         }

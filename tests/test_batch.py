@@ -98,7 +98,8 @@ def test_identical_samples_equal_simulate_in_free_motion(free_table):
     assert serial.termination is None and np.all(np.isnan(run.end_stop_time))
     for s in range(3):
         np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=1e-9)
-        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=1e-8)
+        # simulate is error controlled now, the batch is fixed-step RK4: RK4's own error
+        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=5e-6)
     steps = np.arange(0, len(serial.time), 97)
     out = run.outputs(steps)
     np.testing.assert_allclose(out["cuff_forces"][:, 1], serial.cuff_force_norms[steps], atol=1e-6)

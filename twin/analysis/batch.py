@@ -18,6 +18,14 @@ profile's breakpoints (common to all samples). Contact engagement is not split p
 (the serial integrator locates each event by regula falsi): across an engagement step the
 local error is O(Δt²) instead of O(Δt⁵). A sample that leaves the table (an end stop) is
 frozen at its last state, like :func:`twin.simulate` ends its run there.
+
+Unlike :func:`twin.simulate` this loop is not error controlled (issue 10 item 6 is open):
+at Δt = 1 ms it agrees with the converged serial run to ~1e-9 rad in free motion and
+~5e-5 rad through contact (tests/test_batch.py). The rigid isometric hold is modelled per
+sample at the grid points: a sample that reaches the hold angle within a step locks there
+(θ = θ_hold, θ̇ = 0), its force is the statics at the hold pose, and it releases at the
+first grid point where that force would turn negative (lock and release to within one
+step).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..exceptions import SpecError
+from ..exceptions import SpecError, StartsInContact
 from ..integrator import split_steps
 from ..passive import DoubleExponentialPassive, ExponentialPassive
 from ..tabulated import TabulatedDynamics
@@ -517,6 +525,20 @@ def simulate_batch(
     )
     rhs = dyn.make_rhs(params)
     low, high = dyn.low - 1e-12, dyn.high + 1e-12
+    contact = table.dynamics.contact if table.dynamics.has_contact else None
+    rigid = contact is not None and contact.rigid
+    hold = float(contact.crank_angle) if rigid else math.inf
+    locked = np.zeros(S, dtype=bool)
+    if rigid:
+        if np.any(theta > hold + 1e-12):
+            first = float(theta[theta > hold + 1e-12][0])
+            raise StartsInContact(
+                first,
+                hold,
+                float(contact.crank_depth(first)),
+                "isometric hold (past the hold pose)",
+            )
+        hold_inertia, hold_slope = table.effective_inertia(hold), table.contact_slope(hold)
 
     angles = np.empty((steps + 1, S))
     velocities = np.empty((steps + 1, S))
@@ -525,6 +547,22 @@ def simulate_batch(
     a1, force, q = rhs(theta, theta_dot, tau_full[0])
     peak_speed = np.abs(theta_dot)
     peak_force = force.copy() if force is not None else np.zeros(S)
+
+    def lock_and_release(theta, theta_dot, a_grid, motor_index):
+        """The rigid hold at a grid point: lock arrivals, release pulls, statics force."""
+        arrive = alive & ~locked & (theta >= hold)
+        locked[arrive] = True
+        theta = np.where(arrive, hold, theta)
+        theta_dot = np.where(locked, 0.0, theta_dot)
+        a_free = rhs(theta, np.zeros(S), tau_full[motor_index])[0]
+        release = locked & ~arrive & (a_free < 0.0)
+        locked[release] = False
+        held = np.where(locked, hold_inertia * a_free / hold_slope, 0.0)
+        np.maximum(peak_force, held, out=peak_force)
+        return theta, theta_dot, np.where(locked, 0.0, np.where(release, a_free, a_grid))
+
+    if rigid:
+        theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, 0)
     joint_min, joint_max = q.copy(), q.copy()
     angles[0], velocities[0] = theta, theta_dot
     half = 0.5 * dt
@@ -579,13 +617,15 @@ def simulate_batch(
         if stopped.any():
             alive &= ~stopped
             stop_time[stopped] = times[n]
-        frozen = ~alive
+        frozen = ~alive | locked
         if frozen.any():
             theta_next[frozen] = theta[frozen]
             theta_dot_next[frozen] = 0.0
         theta, theta_dot = theta_next, theta_dot_next
-        angles[n + 1], velocities[n + 1] = theta, theta_dot
         a1, force, q = rhs(theta, theta_dot, tau_full[n + 1])
+        if rigid:
+            theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, n + 1)
+        angles[n + 1], velocities[n + 1] = theta, theta_dot
         np.maximum(peak_speed, np.abs(theta_dot), out=peak_speed)
         if force is not None:
             np.maximum(peak_force, force, out=peak_force)
