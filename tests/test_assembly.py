@@ -360,3 +360,16 @@ def test_a_run_may_start_turns_away_on_a_fully_rotating_crank():
     assert shifted.termination is None
     np.testing.assert_allclose(shifted.crank_angle - 4.0 * math.pi, base.crank_angle, atol=1e-9)
     np.testing.assert_allclose(shifted.crank_velocity, base.crank_velocity, atol=1e-7)
+
+
+def test_a_revolute_limit_spanning_a_whole_turn_means_it_turns_freely():
+    """Published models write ±3.14159 for a joint that turns freely (a sliver near ±π)."""
+    urdf = (TEST_URDF / "fourbar.urdf").read_text()
+    assert 'lower="-3.14159" upper="3.14159"' in urdf  # the rocker
+    mech = Mechanism.from_strings(urdf, (TEST_URDF / "fourbar.closure.yaml").read_text())
+    rocker = mech.model.joints[mech.model.getJointId("rocker")]
+    assert mech.model.lowerPositionLimit[rocker.idx_q] == -np.inf
+    assert mech.model.upperPositionLimit[rocker.idx_q] == np.inf
+    narrower = urdf.replace('lower="-3.14159" upper="3.14159"', 'lower="-3.1" upper="3.1"')
+    mech = Mechanism.from_strings(narrower, (TEST_URDF / "fourbar.closure.yaml").read_text())
+    assert mech.model.upperPositionLimit[rocker.idx_q] == pytest.approx(3.1)

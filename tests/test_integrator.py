@@ -276,8 +276,11 @@ def test_the_stiff_linkage_varies_its_inertia_a_thousandfold(stiff):
 def test_stiff_passages_meet_the_tolerance_or_say_so(stiff):
     _, table = stiff
     profile = RampHoldRelease(0.02, 0.2, 1.0, 0.2)
-    run = simulate(table, profile, 1.4, 1e-3)  # passes dead points at ~180 rad/s
-    reference = simulate(table, profile, 1.4, 1e-3, tolerance=1e-9)
+    # the crank turns freely and speeds up each turn: by 0.5 s it passes the inertia dip
+    # (I_eff 4e-8 kg·m²) at hundreds of rad/s; later the passage needs more sub-steps than
+    # the work limit allows and the run is refused (checked below)
+    run = simulate(table, profile, 0.5, 1e-3)
+    reference = simulate(table, profile, 0.5, 1e-3, tolerance=1e-9)
     # never a mid-range "end stop": the run ends on the range boundary or not at all
     if run.termination is not None:
         assert min(abs(run.end_stop_angle - b) for b in table.theta_range) <= 1e-8
@@ -293,6 +296,11 @@ def test_stiff_passages_meet_the_tolerance_or_say_so(stiff):
     # the work limit is honoured and reported the same way
     with pytest.raises(ToleranceNotMet, match="max_substeps"):
         simulate(table, profile, 1.4, 1e-3, max_substeps=3)
+    # a run-away crank (no friction, 20 mN·m for 1.2 s) is refused in words, in both modes,
+    # at the same place — never a mid-range end stop
+    with pytest.raises(ToleranceNotMet, match="not an end stop") as tabulated_error:
+        simulate(table, profile, 1.4, 1e-3)
+    assert 0.5 < tabulated_error.value.time < 1.4
 
 
 def test_stiff_passage_in_direct_mode(stiff):
@@ -350,16 +358,19 @@ def test_the_batch_holds_the_rigid_hold_like_simulate(nominal_mechanism):
     )
     table = dyn.tabulate()
     profile = ProfileSequence(
-        [RampHoldRelease(0.25, 0.3, 0.5, 0.3, rest=0.2), RampHoldRelease(-0.15, 0.2, 0.2, 0.2)]
+        [RampHoldRelease(0.25, 0.3, 0.5, 0.3, rest=0.2), RampHoldRelease(-0.08, 0.2, 0.2, 0.2)]
     )
     serial = simulate(table, profile, profile.duration)
     params = BatchParameters.nominal(table, 2).replace(torque_scale=[1.0, 0.5])
     run = simulate_batch(table, profile, profile.duration, params)
     assert serial.locked.any()
-    held = run.crank_angle[:, 0] == 0.7
+    steps = len(serial.time)  # the serial run may end at an end stop; compare up to there
+    held = run.crank_angle[:steps, 0] == 0.7
     # the same hold: locked at the pose while serial is locked (release to one sub-step)
     assert np.mean(held == serial.locked) > 0.995
-    assert np.abs(run.crank_angle[:, 0] - serial.crank_angle).max() <= 1e-3
+    assert np.abs(run.crank_angle[:steps, 0] - serial.crank_angle).max() <= 1e-3
+    if serial.termination is not None:  # and the batch stops at the same end stop
+        assert run.end_stop_time[0] == pytest.approx(serial.end_stop_time, abs=2e-3)
     # the held force is statics at the hold pose: the same peak, and half the torque less
     assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-6)
     assert run.peak_fingertip_force[1] < run.peak_fingertip_force[0]

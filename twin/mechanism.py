@@ -34,6 +34,9 @@ from .urdf_check import UrdfFacts, check_urdf
 
 __all__ = ["CLOSURE_TOLERANCE", "MAX_CONDITION", "Kinematics", "Mechanism"]
 
+#: A revolute joint whose URDF limits span at least this much [rad] turns freely (2π − 1e-4).
+FULL_TURN_LIMIT = 2.0 * math.pi - 1e-4
+
 #: Acceptance threshold on the largest loop gap ‖p_a − p_b‖ [m].
 CLOSURE_TOLERANCE = 1e-10
 #: Largest cond(A_red) inside the reachable range: beyond it the chain is close to a dead
@@ -129,6 +132,17 @@ class Mechanism:
                     == model.upperPositionLimit[joint.idx_q]
                     == 0.0
                 ):
+                    model.lowerPositionLimit[joint.idx_q] = -np.inf
+                    model.upperPositionLimit[joint.idx_q] = np.inf
+        for joint in model.joints[1:]:
+            # a revolute limit spanning a whole turn (published models write ±3.14159 for
+            # "turns freely") does not bound the angle modulo 2π: with angles wrapped it would
+            # only leave a sliver around ±π that a sweep cannot see, so it means unbounded
+            kind = joint.shortname()
+            prismatic = kind.startswith("JointModelP")
+            if joint.nq == 1 and not prismatic:
+                span = model.upperPositionLimit[joint.idx_q] - model.lowerPositionLimit[joint.idx_q]
+                if np.isfinite(span) and span >= FULL_TURN_LIMIT:
                     model.lowerPositionLimit[joint.idx_q] = -np.inf
                     model.upperPositionLimit[joint.idx_q] = np.inf
         self.model = model

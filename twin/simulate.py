@@ -232,6 +232,13 @@ def _validate(duration: float, dt: float, theta0: float, theta_dot0: float) -> i
     return max(steps, 1)
 
 
+def _table_bounds(table: TabulatedDynamics) -> tuple[float, float]:
+    """Crank interval a tabulated run may cover [rad]: unbounded for a periodic table."""
+    if getattr(table, "periodic", False):
+        return (-math.inf, math.inf)
+    return table.theta_range
+
+
 def _end_stop_message(theta: float, time: float, reachable: tuple[float, float]) -> str:
     end = "flexion" if theta > 0.5 * (reachable[0] + reachable[1]) else "extension"
     return (
@@ -300,7 +307,7 @@ def simulate(
     if mode == "tabulated" and table is None:
         table = dynamics.tabulate()  # type: ignore[union-attr]
     mechanism = (table.dynamics if table is not None else dynamics).mechanism
-    reachable = table.theta_range if table is not None else mechanism.reachable_range()
+    reachable = _table_bounds(table) if table is not None else mechanism.reachable_range()
     if not reachable[0] <= theta0 <= reachable[1]:
         raise ClosureFailed(
             theta0, math.nan, reachable, "initial crank angle outside the reachable range"
@@ -472,7 +479,7 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
             times,
             theta,
             theta_dot,
-            table.theta_range,
+            _table_bounds(table),
             (OutOfTable,),
             breakpoints=breakpoints,
             gap=table.contact_gap if contact else None,

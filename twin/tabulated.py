@@ -233,7 +233,10 @@ class TabulatedDynamics:
         last = len(table) - 1
         friction = self.dynamics.friction
         viscous, coulomb, epsilon = friction.viscous, friction.coulomb, friction.epsilon
-        with_contact = self._rhs_channels > 5
+        with_contact = self._with_contact
+        joint_friction = [(4 * channel, f) for channel, f in self._friction_channels]
+        inverse_epsilon = 1.0 / epsilon
+        period = self._period
         contact = self.dynamics.contact
         stiffness, damping_c = contact.stiffness, contact.damping
         tanh = math.tanh
@@ -242,6 +245,8 @@ class TabulatedDynamics:
         def stage(
             theta: float, theta_dot: float, motor_torque: float, contact_active: bool | None
         ) -> tuple[float, float]:
+            if period and not low <= theta < high:
+                theta = low + (theta - low) % period
             index = int((theta - low) * inverse_step)
             if index < 0 or index > last:
                 if not low - 1e-12 <= theta <= high + 1e-12:
@@ -263,6 +268,9 @@ class TabulatedDynamics:
                     force = stiffness * depth + damping_c * slope * theta_dot
                     if force > 0.0 or contact_active:
                         load += force * slope
+            for k, f in joint_friction:
+                b = c[k] + s * (c[k + 1] + s * (c[k + 2] + s * c[k + 3]))
+                load += b * f * tanh(b * theta_dot * inverse_epsilon)
             net = motor_torque - load
             conservative = (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * theta_dot * theta_dot + (
                 c[8] + s * (c[9] + s * (c[10] + s * c[11]))
@@ -275,11 +283,11 @@ class TabulatedDynamics:
 
     def gravity_potential(self, theta) -> np.ndarray:
         """Gravity potential ∫ G dθ from the table's low end [J] (…), vectorised."""
-        return self._potential(np.asarray(theta, dtype=float))
+        return self._potential(self._wrap(np.asarray(theta, dtype=float)))
 
     def contact_slope(self, theta: float) -> float:
         """dδ/dθ at θ [m/rad] (interpolated; 0 without contact)."""
-        if self._rhs_channels <= 5:
+        if not self._with_contact:
             return 0.0
         return float(self.rhs_channels(np.asarray(theta, dtype=float))[..., 6])
 
