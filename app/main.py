@@ -19,12 +19,15 @@ from pathlib import Path
 
 import anyio
 from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
 from app.core.config import REPO_ROOT, Settings, get_settings
-from app.core.security import LoginRateLimiter
+from app.core.guard import RequestGuard, json_safe
+from app.core.security import DbLoginLimiter, PasswordHashPool
 from app.docs import DOCS_CSP, DOCS_PATHS, install_offline_docs
 from app.planning import Planner
 from patients.errors import (
@@ -62,9 +65,49 @@ def _error(status: int, detail: object) -> JSONResponse:
     return JSONResponse(status_code=status, content={"detail": detail})
 
 
+#: Refusals written to the audit log (401 is not: every page load without a session is one).
+AUDITED_STATUSES = frozenset({403, 404, 413, 429})
+
+
+async def _audit_refusal(request: Request, status: int, reason: str) -> None:
+    engine = getattr(request.app.state, "engine", None)
+    if engine is None or not request.url.path.startswith(API_PREFIX):
+        return
+    from app.audit import record_refusal
+
+    try:
+        await anyio.to_thread.run_sync(record_refusal, engine, request, status, reason)
+    except Exception as exc:  # pragma: no cover - the refusal itself must still be answered
+        log.warning("audit of a refusal failed: %s", exc)
+
+
 def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code in AUDITED_STATUSES:
+            await _audit_refusal(request, exc.status_code, str(exc.detail)[:300])
+        headers = getattr(exc, "headers", None)
+        if exc.status_code in (204, 304):
+            return Response(status_code=exc.status_code, headers=headers)
+        return JSONResponse(
+            status_code=exc.status_code,
+            content={"detail": json_safe(exc.detail)},
+            headers=headers,
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # JSON-safe echo: NaN/Infinity and unpaired surrogates in `input` must not turn the
+        # 422 into a 500 (the JSON renderer refuses them).
+        errors = []
+        for error in exc.errors():
+            item = {k: v for k, v in error.items() if k in ("loc", "msg", "type", "input", "ctx")}
+            errors.append(json_safe(item))
+        return _error(422, errors)
+
     @app.exception_handler(PatientNotFound)
-    async def _not_found(_: Request, exc: PatientNotFound) -> JSONResponse:
+    async def _not_found(request: Request, exc: PatientNotFound) -> JSONResponse:
+        await _audit_refusal(request, 404, str(exc))
         return _error(404, str(exc))
 
     @app.exception_handler(VersionConflict)
@@ -111,7 +154,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         url = settings.resolved_database_url()
         if settings.migrate_on_startup:
             await anyio.to_thread.run_sync(run_migrations, url)
-        app.state.engine = make_engine(url)
+        # Handler threads and database pool sized together (issue 11: 80 concurrent
+        # requests used to exhaust a 15-connection pool held by 40 threads).
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        app.state.engine = make_engine(
+            url, pool_size=settings.db_pool_size(), max_overflow=4, pool_timeout=60
+        )
+        app.state.login_limiter = DbLoginLimiter(
+            app.state.engine, settings.login_max_attempts, settings.login_window_seconds
+        )
+        app.state.hash_pool = PasswordHashPool(
+            settings.login_hash_concurrency, settings.login_queue_max
+        )
         app.state.planner = Planner(settings)
         app.state.viewer = None
         if settings.viewer_enabled:
@@ -132,6 +186,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if app.state.viewer is not None:
                 await anyio.to_thread.run_sync(app.state.viewer.stop)
             await anyio.to_thread.run_sync(app.state.planner.close)
+            app.state.hash_pool.close()
             app.state.engine.dispose()
 
     app = FastAPI(
@@ -149,9 +204,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_offline_docs(app, f"{API_PREFIX}/openapi.json")
     app.state.settings = settings
-    app.state.login_limiter = LoginRateLimiter(
-        settings.login_max_attempts, settings.login_window_seconds
-    )
     app.state.viewer = None
     _install_error_handlers(app)
     app.include_router(api_router, prefix=API_PREFIX)
@@ -186,4 +238,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return FileResponse(plotly_js_path(), media_type="text/javascript")
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    async def _guard_refused(scope: dict, status: int, reason: str) -> None:
+        await _audit_refusal(Request(scope), status, reason)  # type: ignore[arg-type]
+
+    # Outermost of the app's own middleware: before routing, body parsing and sign-in.
+    app.add_middleware(
+        RequestGuard,  # type: ignore[arg-type]
+        max_json_body_bytes=settings.max_json_body_bytes,
+        max_upload_body_bytes=settings.max_upload_body_bytes,
+        on_refused=_guard_refused,
+    )
     return app

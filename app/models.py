@@ -20,15 +20,20 @@ from sqlmodel import Field, SQLModel
 
 __all__ = [
     "LIMITS",
+    "ROLES",
+    "AdminUserUpdate",
     "AuditLog",
     "AuditLogPublic",
     "AuthSession",
+    "AuthSessionPublic",
     "ContactScenario",
     "ElasticContact",
     "FreeContact",
     "IsometricContact",
+    "LoginAttempt",
     "LoginRequest",
     "Message",
+    "PasswordReset",
     "Plan",
     "PlanCreate",
     "PlanPublic",
@@ -48,6 +53,7 @@ __all__ = [
     "UserPublic",
     "UserUpdate",
     "UsersPublic",
+    "check_password_policy",
     "utcnow",
 ]
 
@@ -89,6 +95,46 @@ class Message(BaseModel):
 # users and sessions
 
 
+#: Roles of the role model (see README "Roles"): ``admin`` manages accounts, reads the
+#: audit log and may archive/delete anything; ``therapist`` creates and changes patients,
+#: plans and simulations (archives/deletes their own plans); ``readonly`` (e.g. a
+#: supervisor) reads every patient, plan and simulation and changes nothing.
+ROLES: tuple[str, ...] = ("admin", "therapist", "readonly")
+Role = Literal["admin", "therapist", "readonly"]
+#: Shortest password accepted, characters.
+PASSWORD_MIN_LENGTH = 10
+#: zxcvbn score (0–4) a password must reach.
+PASSWORD_MIN_SCORE = 3
+
+
+def check_password_policy(password: str, user_inputs: list[str] | None = None) -> str:
+    """The password if it satisfies the policy, else ``ValueError`` saying what to change.
+
+    Policy: at least :data:`PASSWORD_MIN_LENGTH` characters, not only spaces, no control
+    characters, and a zxcvbn strength score ≥ :data:`PASSWORD_MIN_SCORE` (rejects common
+    passwords, keyboard walks, repeats, the username).
+    """
+    if len(password) < PASSWORD_MIN_LENGTH:
+        raise ValueError(
+            f"password too short: {len(password)} characters, at least {PASSWORD_MIN_LENGTH}"
+        )
+    if not password.strip():
+        raise ValueError("password must not be only spaces")
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in password):
+        raise ValueError("password must not contain control characters")
+    from zxcvbn import zxcvbn
+
+    result = zxcvbn(password[:100], user_inputs=[u for u in (user_inputs or []) if u])
+    if result["score"] < PASSWORD_MIN_SCORE:
+        hint = result["feedback"].get("warning") or "too easy to guess"
+        tips = " ".join(result["feedback"].get("suggestions") or [])
+        raise ValueError(
+            f"password too weak (strength {result['score']}/4, need {PASSWORD_MIN_SCORE}): "
+            f"{hint}. {tips}".strip()
+        )
+    return password
+
+
 class UserBase(SQLModel):
     """Fields shared by the user schemas."""
 
@@ -101,7 +147,9 @@ class UserBase(SQLModel):
     )
     full_name: str | None = Field(default=None, max_length=255)
     is_active: bool = True
+    #: Kept for API compatibility: ``True`` exactly when ``role == "admin"``.
     is_superuser: bool = False
+    role: str = Field(default="therapist", max_length=16)
 
 
 class User(UserBase, table=True):
@@ -112,19 +160,67 @@ class User(UserBase, table=True):
     id: int | None = Field(default=None, primary_key=True)
     hashed_password: str
     created_at: datetime = Field(default_factory=utcnow, sa_type=_TZ)
+    password_changed_at: datetime | None = Field(default=None, sa_type=_TZ)
 
 
-class UserCreate(UserBase):
-    """Create a user: password 8–128 characters."""
+class UserCreate(SQLModel):
+    """Create a user. ``role`` defaults to ``admin`` when ``is_superuser`` else ``therapist``;
+    the password must pass :func:`check_password_policy`."""
 
-    password: str = Field(min_length=8, max_length=128)
+    model_config = ConfigDict(extra="forbid")  # type: ignore[assignment]
+
+    username: str = PField(min_length=3, max_length=64, pattern=r"^[A-Za-z0-9_.@-]+$")
+    full_name: str | None = PField(default=None, max_length=255)
+    is_active: bool = True
+    is_superuser: bool = False
+    role: Role | None = None
+    password: str = PField(min_length=1, max_length=128)
+
+    @field_validator("password")
+    @classmethod
+    def _policy(cls, v: str) -> str:
+        return check_password_policy(v)
 
 
 class UserUpdate(SQLModel):
-    """Partial user update (own account: full name and password)."""
+    """Partial update of your own account: full name; a new password needs the current one
+    (``current_password``) and signs out every other session of the account."""
 
-    full_name: str | None = Field(default=None, max_length=255)
-    password: str | None = Field(default=None, min_length=8, max_length=128)
+    model_config = ConfigDict(extra="forbid")  # type: ignore[assignment]
+
+    full_name: str | None = PField(default=None, max_length=255)
+    password: str | None = PField(default=None, min_length=1, max_length=128)
+    current_password: str | None = PField(default=None, min_length=1, max_length=128)
+
+    @field_validator("password")
+    @classmethod
+    def _policy(cls, v: str | None) -> str | None:
+        return None if v is None else check_password_policy(v)
+
+
+class AdminUserUpdate(BaseModel):
+    """An admin's change to an account: role, active flag, full name.
+
+    Deactivating signs the account out everywhere."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    role: Role | None = None
+    is_active: bool | None = None
+    full_name: str | None = PField(default=None, max_length=255)
+
+
+class PasswordReset(BaseModel):
+    """An admin sets a new password for an account (its sessions are revoked)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    new_password: str = PField(min_length=1, max_length=128)
+
+    @field_validator("new_password")
+    @classmethod
+    def _policy(cls, v: str) -> str:
+        return check_password_policy(v)
 
 
 class UserPublic(UserBase):
@@ -132,6 +228,7 @@ class UserPublic(UserBase):
 
     id: int
     created_at: datetime
+    password_changed_at: datetime | None = None
 
 
 class UsersPublic(SQLModel):
@@ -153,6 +250,27 @@ class AuthSession(SQLModel, table=True):
     created_at: datetime = Field(default_factory=utcnow, sa_type=_TZ)
     expires_at: datetime = Field(sa_type=_TZ)
     client_ip: str | None = Field(default=None, max_length=64)
+
+
+class AuthSessionPublic(BaseModel):
+    """A sign-in session of an account (never its token)."""
+
+    id: int
+    user_id: int
+    created_at: datetime
+    expires_at: datetime
+    client_ip: str | None
+    current: bool = False
+
+
+class LoginAttempt(SQLModel, table=True):
+    """One failed (or in-flight) sign-in, for the rate limit shared by every worker."""
+
+    __tablename__: ClassVar[str] = "login_attempt"  # type: ignore[misc]
+
+    id: int | None = Field(default=None, primary_key=True)
+    key: str = Field(max_length=200, index=True)
+    at: datetime = Field(default_factory=utcnow, sa_type=_TZ, index=True)
 
 
 class LoginRequest(BaseModel):
@@ -200,7 +318,7 @@ class Segment(BaseModel):
     Positive torque flexes the finger.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     peak_torque_nm: float = PField(
         ge=-LIMITS["peak_torque_nm_abs_max"],
@@ -221,7 +339,7 @@ class Segment(BaseModel):
 class FreeContact(BaseModel):
     """No contact: the finger moves freely."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: Literal["free"] = "free"
 
 
@@ -232,7 +350,7 @@ class ElasticContact(BaseModel):
     ``contact_crank_angle_deg``, on the side the fingertip moves toward.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: Literal["elastic"] = "elastic"
     size_mm: float = PField(
         ge=LIMITS["object_size_mm_min"],
@@ -258,7 +376,7 @@ class ElasticContact(BaseModel):
 class IsometricContact(BaseModel):
     """Isometric hold: a stiff virtual wall keeps the fingertip where it is at a crank angle."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: Literal["isometric"] = "isometric"
     crank_angle_deg: float = PField(
         default=20.0,
@@ -291,7 +409,7 @@ def _check_segments(segments: list[Segment]) -> list[Segment]:
 class PlanBase(BaseModel):
     """Fields shared by the plan schemas."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     name: str = PField(min_length=1, max_length=120)
     segments: list[Segment] = PField(
@@ -316,7 +434,7 @@ class PlanCreate(PlanBase):
 class PlanUpdate(BaseModel):
     """Update a plan; ``version`` must equal the stored one (else 409)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     version: int = PField(ge=1, le=2**31)
     name: str | None = PField(default=None, min_length=1, max_length=120)
@@ -348,6 +466,9 @@ class Plan(SQLModel, table=True):
     owner_id: int = Field(foreign_key="app_user.id", index=True)
     created_at: datetime = Field(default_factory=utcnow, sa_type=_TZ)
     updated_at: datetime = Field(default_factory=utcnow, sa_type=_TZ)
+    #: Set when archived (hidden from lists unless asked; restorable; deletable by its
+    #: owner or an admin only once archived).
+    archived_at: datetime | None = Field(default=None, sa_type=_TZ)
 
 
 class PlanPublic(PlanBase):
@@ -361,6 +482,7 @@ class PlanPublic(PlanBase):
     duration_s: float = PField(description="Total plan duration, s.")
     created_at: datetime
     updated_at: datetime
+    archived_at: datetime | None = None
 
 
 class PlansPublic(BaseModel):
@@ -377,7 +499,7 @@ class PlansPublic(BaseModel):
 class SimulationCreate(BaseModel):
     """Simulate a stored plan for a patient (the patient's current version)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     patient_id: str = PField(min_length=1, max_length=64, description="Patient id.")
     plan_id: int = PField(ge=1, le=2**62)

@@ -7,10 +7,11 @@ Use the ``Annotated`` aliases in route signatures::
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import AsyncGenerator
 from datetime import UTC, datetime
 from typing import Annotated
 
+import anyio
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 from sqlmodel import Session, select
@@ -30,6 +31,7 @@ __all__ = [
     "CurrentAuth",
     "CurrentSuperuser",
     "CurrentUser",
+    "CurrentWriter",
     "OptionalAuth",
     "SessionDep",
     "SettingsDep",
@@ -38,9 +40,11 @@ __all__ = [
     "get_current_auth",
     "get_current_superuser",
     "get_current_user",
+    "get_current_writer",
     "get_db",
     "get_optional_auth",
     "get_settings_dep",
+    "is_admin",
 ]
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
@@ -56,17 +60,31 @@ def as_utc(value: datetime) -> datetime:
 
 
 def client_ip(request: Request) -> str:
-    """The peer address of the request (no proxy headers are trusted)."""
+    """The client address of the request: the peer, or — only when the peer is a proxy
+    listed in ``EXOTWIN_FORWARDED_ALLOW_IPS`` — what uvicorn took from ``X-Forwarded-For``."""
     return request.client.host if request.client else "unknown"
 
 
-def get_db(request: Request) -> Generator[Session, None, None]:
-    """One SQLModel session per request on the app's engine."""
-    with Session(request.app.state.engine, expire_on_commit=False) as session:
+#: Threads that close request sessions: separate from the handler threads so that giving a
+#: connection back never waits for a handler thread (the pool-deadlock of issue 11).
+_CLOSE_LIMITER = anyio.CapacityLimiter(4)
+
+
+async def get_db(request: Request) -> AsyncGenerator[Session, None]:
+    """One SQLModel session per request on the app's engine.
+
+    An async dependency: the session is closed (its connection returned to the pool) on a
+    small thread pool of its own, not on one of the request-handler threads that may all be
+    waiting for a connection.
+    """
+    session = Session(request.app.state.engine, expire_on_commit=False)
+    try:
         yield session
+    finally:
+        await anyio.to_thread.run_sync(session.close, limiter=_CLOSE_LIMITER)
 
 
-SessionDep = Annotated[Session, Depends(get_db)]
+SessionDep = Annotated[Session, Depends(get_db, scope="function")]
 
 
 def get_settings_dep(request: Request) -> Settings:
@@ -125,9 +143,11 @@ def get_current_auth(
     user = session.get(User, row.user_id)
     if user is None or not user.is_active:
         raise _unauthorized("User inactive")
+    request.state.user = user  # for the audit entry of a later refusal (403/404/429)
     if via_cookie and request.method not in _SAFE_METHODS:
         sent = request.headers.get(CSRF_HEADER, "")
         if not sent or not constant_time_equal(sent, row.csrf_token):
+            session.commit()
             raise HTTPException(
                 status_code=status.HTTP_403_FORBIDDEN,
                 detail=f"Missing or wrong {CSRF_HEADER} header for a cookie-authenticated write",
@@ -163,11 +183,35 @@ def get_current_user(auth: CurrentAuth) -> User:
 CurrentUser = Annotated[User, Depends(get_current_user)]
 
 
+def is_admin(user: User) -> bool:
+    """``True`` for the admin role (or a legacy superuser flag)."""
+    return user.role == "admin" or bool(user.is_superuser)
+
+
 def get_current_superuser(user: CurrentUser) -> User:
-    """The signed-in user, who must be a superuser (else 403)."""
-    if not user.is_superuser:
-        raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail="Superuser only")
+    """The signed-in user, who must be an admin (else 403)."""
+    if not is_admin(user):
+        raise HTTPException(
+            status_code=status.HTTP_403_FORBIDDEN,
+            detail=f"admins only (you are {user.username!r}, role {user.role!r})",
+        )
     return user
 
 
 CurrentSuperuser = Annotated[User, Depends(get_current_superuser)]
+
+
+def get_current_writer(user: CurrentUser) -> User:
+    """The signed-in user, who may change data: a therapist or an admin (read-only: 403)."""
+    if user.role not in ("admin", "therapist") and not user.is_superuser:
+        raise HTTPException(
+            status_code=status.HTTP_403_FORBIDDEN,
+            detail=(
+                f"role {user.role!r} is read-only: it may read patients, plans and "
+                "simulations but not change them (ask an admin for the therapist role)"
+            ),
+        )
+    return user
+
+
+CurrentWriter = Annotated[User, Depends(get_current_writer)]

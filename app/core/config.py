@@ -45,6 +45,34 @@ class Settings(BaseSettings):
     #: Patient-fitted tabulations kept in memory (LRU), one per patient version + contact.
     tabulation_cache_size: int = 32
 
+    # --- hardening (issue 11) -------------------------------------------------------------
+    #: Comma-separated addresses of reverse proxies whose ``X-Forwarded-For`` /
+    #: ``X-Forwarded-Proto`` headers are trusted (``*`` = any). Empty (default): none, the
+    #: peer address is the client address (rate limits and the audit log use it).
+    forwarded_allow_ips: str = ""
+    #: Largest request body that is not a multipart upload (JSON, forms), bytes.
+    max_json_body_bytes: int = 1_000_000
+    #: Largest ``multipart/form-data`` body (bag and dataset uploads), bytes.
+    max_upload_body_bytes: int = 40_000_000
+    #: Threads that run the (synchronous) API handlers per process; further requests wait
+    #: on the event loop. The database pool is sized from it: ``request_threads +
+    #: simulation_workers + 4`` connections, so a handler thread never waits for a
+    #: connection that only another (queued) request could give back.
+    request_threads: int = 32
+    #: Sign-in password hashes (argon2id, 64 MiB each) computed at once per process; further
+    #: sign-ins wait in their own queue without holding a request slot.
+    login_hash_concurrency: int = 2
+    #: Sign-ins allowed to wait for a hash slot; beyond this the answer is 503 + Retry-After.
+    login_queue_max: int = 64
+
+    def forwarded_ips(self) -> list[str]:
+        """The trusted proxy addresses (empty: none)."""
+        return [ip.strip() for ip in self.forwarded_allow_ips.split(",") if ip.strip()]
+
+    def db_pool_size(self) -> int:
+        """Connections of the database pool per process (see ``request_threads``)."""
+        return self.request_threads + max(1, self.simulation_workers) + 4
+
     def resolved_database_url(self) -> str:
         """The database URL in use (the SQLite default when none is set)."""
         if self.database_url:

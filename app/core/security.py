@@ -10,17 +10,27 @@
 * Cookie-authenticated requests that change state must also carry the session's CSRF token
   in the ``X-CSRF-Token`` header (synchroniser token; bearer requests are not exposed to
   CSRF because browsers never attach them on their own).
-* Failed sign-ins are rate-limited per (username, client IP) in a sliding window.
+* Failed sign-ins are rate-limited per (username, client IP) in a sliding window kept in
+  the database (:class:`DbLoginLimiter`, table ``login_attempt``): atomic (an attempt is
+  counted *before* its password is checked, under a write lock), shared by every worker
+  process, and kept across restarts.
+* Sign-in hashing runs on its own small thread pool (:class:`PasswordHashPool`) with a
+  bounded queue, so a burst of sign-ins (64 MiB of argon2 memory each) cannot starve the
+  rest of the API; past the queue the answer is 503 with ``Retry-After``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import secrets
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
@@ -28,7 +38,10 @@ from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatc
 __all__ = [
     "CSRF_HEADER",
     "SESSION_COOKIE",
+    "DbLoginLimiter",
+    "HashQueueFull",
     "LoginRateLimiter",
+    "PasswordHashPool",
     "constant_time_equal",
     "dummy_verify",
     "hash_password",
@@ -131,3 +144,147 @@ class LoginRateLimiter:
         """Forget the failures of a (username, IP) pair after a successful sign-in."""
         with self._lock:
             self._failures.pop(self._key(username, ip), None)
+
+
+def _limiter_key(username: str, ip: str) -> str:
+    """Stored key of a (username, IP) pair: a digest, so no typed username is kept."""
+    return hashlib.sha256(f"{username.strip().lower()}\x00{ip}".encode()).hexdigest()
+
+
+class DbLoginLimiter:
+    """Sliding-window limiter of sign-ins per (username, client IP) in the database.
+
+    :meth:`reserve` counts the attempt before the password is checked, inside one write
+    transaction (``BEGIN IMMEDIATE`` on SQLite, a per-key advisory lock on PostgreSQL), so
+    40 simultaneous wrong passwords give exactly ``max_attempts`` answers 401 and the rest
+    429, whichever worker process answers; :meth:`reset` forgets a pair after a success.
+
+    Args:
+        engine: SQLAlchemy engine of the service database (table ``login_attempt``).
+        max_attempts: attempts allowed inside the window; the next one is refused.
+        window_seconds: length of the window, s.
+    """
+
+    def __init__(self, engine: Any, max_attempts: int = 5, window_seconds: float = 900.0) -> None:
+        self.engine = engine
+        self.max_attempts = int(max_attempts)
+        self.window_seconds = float(window_seconds)
+
+    def reserve(self, username: str, ip: str) -> float:
+        """Count one attempt unless the pair is over the limit.
+
+        Returns:
+            0 when the attempt may go on (it is counted), else the seconds until the next
+            attempt is allowed (nothing counted).
+        """
+        from sqlalchemy import delete, func, select
+        from sqlmodel import Session
+
+        from app.core.writes import begin_write
+        from app.models import LoginAttempt
+
+        key = _limiter_key(username, ip)
+        now = datetime.now(UTC)
+        start = now - timedelta(seconds=self.window_seconds)
+        with Session(self.engine) as session:
+            begin_write(session)
+            if self.engine.dialect.name == "postgresql":
+                session.execute(
+                    select(func.pg_advisory_xact_lock(int(key[:15], 16)))  # 60-bit lock id
+                )
+            session.execute(
+                delete(LoginAttempt).where(LoginAttempt.key == key, LoginAttempt.at < start)
+            )
+            rows = session.execute(
+                select(LoginAttempt.at).where(LoginAttempt.key == key).order_by(LoginAttempt.at)
+            ).all()
+            if len(rows) >= self.max_attempts:
+                session.commit()
+                oldest = rows[0][0]
+                oldest = oldest.replace(tzinfo=UTC) if oldest.tzinfo is None else oldest
+                return max(1.0, self.window_seconds - (now - oldest).total_seconds())
+            session.add(LoginAttempt(key=key, at=now))
+            session.commit()
+        return 0.0
+
+    def retry_after(self, username: str, ip: str) -> float:
+        """Seconds until the next attempt is allowed (0 when allowed now); counts nothing."""
+        from sqlalchemy import func, select
+        from sqlmodel import Session
+
+        from app.models import LoginAttempt
+
+        key = _limiter_key(username, ip)
+        now = datetime.now(UTC)
+        start = now - timedelta(seconds=self.window_seconds)
+        with Session(self.engine) as session:
+            count, oldest = session.execute(
+                select(func.count(), func.min(LoginAttempt.at)).where(
+                    LoginAttempt.key == key, LoginAttempt.at >= start
+                )
+            ).one()
+        if count < self.max_attempts or oldest is None:
+            return 0.0
+        oldest = oldest.replace(tzinfo=UTC) if oldest.tzinfo is None else oldest
+        return max(1.0, self.window_seconds - (now - oldest).total_seconds())
+
+    def reset(self, username: str, ip: str) -> None:
+        """Forget the attempts of a (username, IP) pair after a successful sign-in."""
+        from sqlalchemy import delete
+        from sqlmodel import Session
+
+        from app.core.writes import begin_write
+        from app.models import LoginAttempt
+
+        with Session(self.engine) as session:
+            begin_write(session)
+            session.execute(
+                delete(LoginAttempt).where(LoginAttempt.key == _limiter_key(username, ip))
+            )
+            session.commit()
+
+
+class HashQueueFull(RuntimeError):
+    """More sign-ins are waiting for a hash slot than the queue allows."""
+
+
+class PasswordHashPool:
+    """argon2 verification and hashing on a few threads of their own, with a bounded queue.
+
+    Args:
+        workers: hashes computed at once (each takes 64 MiB and ~50 ms of one core).
+        queue_max: sign-ins allowed to wait; one more raises :class:`HashQueueFull`.
+    """
+
+    def __init__(self, workers: int = 2, queue_max: int = 64) -> None:
+        self.workers = max(1, int(workers))
+        self.queue_max = max(1, int(queue_max))
+        self._executor = ThreadPoolExecutor(self.workers, thread_name_prefix="exotwin-argon2")
+        self._pending = 0
+        self._lock = threading.Lock()
+
+    async def _run(self, fn: Any, *args: Any) -> Any:
+        with self._lock:
+            if self._pending >= self.queue_max + self.workers:
+                raise HashQueueFull(f"{self._pending} sign-ins already waiting")
+            self._pending += 1
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        finally:
+            with self._lock:
+                self._pending -= 1
+
+    async def verify(self, password: str, password_hash: str | None) -> bool:
+        """:func:`verify_password` (or :func:`dummy_verify` without a hash) on the pool."""
+        if password_hash is None:
+            await self._run(dummy_verify, password)
+            return False
+        return bool(await self._run(verify_password, password, password_hash))
+
+    async def hash(self, password: str) -> str:
+        """:func:`hash_password` on the pool."""
+        return str(await self._run(hash_password, password))
+
+    def close(self) -> None:
+        """Stop the threads."""
+        self._executor.shutdown(wait=False, cancel_futures=True)

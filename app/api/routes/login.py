@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 from datetime import UTC, datetime, timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
 from sqlmodel import Session, delete, select
+from starlette.concurrency import run_in_threadpool
 
 from app import audit
 from app.api.deps import (
@@ -29,12 +30,10 @@ from app.api.deps import (
 from app.core.config import Settings
 from app.core.security import (
     SESSION_COOKIE,
-    dummy_verify,
-    hash_password,
+    HashQueueFull,
     hash_token,
     needs_rehash,
     new_token,
-    verify_password,
 )
 from app.core.writes import begin_write
 from app.models import (
@@ -55,68 +54,108 @@ router = APIRouter(tags=["login"])
 _AUTH_RESPONSES = {
     401: {"description": "Wrong username or password"},
     429: {"description": "Too many failed attempts for this username from this address"},
+    503: {"description": "Too many sign-ins at once (retry after the Retry-After seconds)"},
 }
 
 
-def authenticate(
-    request: Request, session: Session, settings: Settings, username: str, password: str
-) -> User:
-    """Check credentials under the rate limit.
+def _lookup(engine: Any, username: str) -> tuple[int, str, bool] | None:
+    with Session(engine) as session:
+        user = session.exec(select(User).where(User.username == username)).first()
+        return None if user is None else (user.id or 0, user.hashed_password, user.is_active)
+
+
+def _refused(request: Request, status_code: int, detail: str, headers: dict[str, str]):
+    return HTTPException(status_code=status_code, detail=detail, headers=headers)
+
+
+def _log_failure(engine: Any, request: Request, username: str, known: bool) -> None:
+    with Session(engine) as session:
+        audit.record(
+            session,
+            request,
+            None,
+            "login.failed",
+            username=username if known else audit.unknown_username(username),
+        )
+
+
+def _finish(engine: Any, user_id: int, new_hash: str | None) -> User:
+    with Session(engine, expire_on_commit=False) as session:
+        if new_hash is not None:
+            begin_write(session)
+        user = session.get(User, user_id)
+        if user is None:  # pragma: no cover - deleted between lookup and now
+            raise HTTPException(status_code=401, detail="Wrong username or password")
+        if new_hash is not None:
+            user.hashed_password = new_hash
+            session.add(user)
+        session.commit()
+        return user
+
+
+async def authenticate(request: Request, settings: Settings, username: str, password: str) -> User:
+    """Check credentials under the rate limit, hashing on the sign-in pool.
+
+    The attempt is counted first (atomically, in the database), then the password is
+    verified on :class:`app.core.security.PasswordHashPool` without holding a request
+    thread or a database connection.
 
     Raises:
-        HTTPException: 429 when rate-limited, 401 on wrong credentials or inactive user.
+        HTTPException: 429 when rate-limited, 503 when too many sign-ins wait for a hash
+            slot, 401 on wrong credentials or an inactive user.
     """
+    engine = request.app.state.engine
     limiter = request.app.state.login_limiter
     ip = client_ip(request)
-    wait = limiter.retry_after(username, ip)
+    wait = await run_in_threadpool(limiter.reserve, username, ip)
     if wait > 0:
-        raise HTTPException(
-            status_code=status.HTTP_429_TOO_MANY_REQUESTS,
-            detail=f"Too many failed sign-ins; retry in {math.ceil(wait)} s",
-            headers={"Retry-After": str(math.ceil(wait))},
+        raise _refused(
+            request,
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            f"Too many failed sign-ins; retry in {math.ceil(wait)} s",
+            {"Retry-After": str(math.ceil(wait))},
         )
-    user = session.exec(select(User).where(User.username == username)).first()
-    if user is None:
-        dummy_verify(password)
-        ok = False
-    else:
-        ok = verify_password(password, user.hashed_password) and user.is_active
-    if not ok or user is None:
-        limiter.record_failure(username, ip)
-        audit.record(session, request, None, "login.failed", username=username)
+    found = await run_in_threadpool(_lookup, engine, username)
+    pool = request.app.state.hash_pool
+    try:
+        ok = await pool.verify(password, found[1] if found else None)
+    except HashQueueFull:
+        raise _refused(
+            request,
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            "Too many sign-ins at once; retry in a few seconds",
+            {"Retry-After": "2"},
+        ) from None
+    if not ok or found is None or not found[2]:
+        await run_in_threadpool(_log_failure, engine, request, username, found is not None)
         raise HTTPException(
             status_code=status.HTTP_401_UNAUTHORIZED,
             detail="Wrong username or password",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    limiter.reset(username, ip)
-    if needs_rehash(user.hashed_password):
-        begin_write(session)
-        user.hashed_password = hash_password(password)
-        session.add(user)
-        session.commit()
-    return user
+    await run_in_threadpool(limiter.reset, username, ip)
+    new_hash = await pool.hash(password) if needs_rehash(found[1]) else None
+    return await run_in_threadpool(_finish, engine, found[0], new_hash)
 
 
-def _open_session(
-    request: Request, response: Response, session: Session, settings: Settings, user: User
-) -> Token:
+def _open_session(request: Request, response: Response, settings: Settings, user: User) -> Token:
     now = datetime.now(UTC)
-    begin_write(session)
-    session.exec(
-        delete(AuthSession).where(AuthSession.user_id == user.id, AuthSession.expires_at < now)
-    )
-    token = new_token()
-    row = AuthSession(
-        token_hash=hash_token(token),
-        csrf_token=new_token(),
-        user_id=user.id or 0,
-        expires_at=now + timedelta(minutes=settings.session_ttl_minutes),
-        client_ip=client_ip(request),
-    )
-    session.add(row)
-    audit.record(session, request, user, "login", commit=False)
-    session.commit()
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
+        begin_write(session)
+        session.exec(
+            delete(AuthSession).where(AuthSession.user_id == user.id, AuthSession.expires_at < now)
+        )
+        token = new_token()
+        row = AuthSession(
+            token_hash=hash_token(token),
+            csrf_token=new_token(),
+            user_id=user.id or 0,
+            expires_at=now + timedelta(minutes=settings.session_ttl_minutes),
+            client_ip=client_ip(request),
+        )
+        session.add(row)
+        audit.record(session, request, user, "login", commit=False)
+        session.commit()
     response.set_cookie(
         SESSION_COOKIE,
         token,
@@ -130,29 +169,27 @@ def _open_session(
 
 
 @router.post("/login", responses=_AUTH_RESPONSES)
-def login(
+async def login(
     body: LoginRequest,
     request: Request,
     response: Response,
-    session: SessionDep,
     settings: SettingsDep,
 ) -> Token:
     """Sign in with a JSON body; sets the session cookie and returns the bearer token."""
-    user = authenticate(request, session, settings, body.username, body.password)
-    return _open_session(request, response, session, settings, user)
+    user = await authenticate(request, settings, body.username, body.password)
+    return await run_in_threadpool(_open_session, request, response, settings, user)
 
 
 @router.post("/login/access-token", responses=_AUTH_RESPONSES)
-def login_access_token(
+async def login_access_token(
     form: Annotated[OAuth2PasswordRequestForm, Depends()],
     request: Request,
     response: Response,
-    session: SessionDep,
     settings: SettingsDep,
 ) -> Token:
     """OAuth2 password flow (form fields ``username``, ``password``), as used by ``/docs``."""
-    user = authenticate(request, session, settings, form.username[:64], form.password[:128])
-    return _open_session(request, response, session, settings, user)
+    user = await authenticate(request, settings, form.username[:64], form.password[:128])
+    return await run_in_threadpool(_open_session, request, response, settings, user)
 
 
 @router.get("/login/session", responses={401: {"description": "Not signed in"}})
