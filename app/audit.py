@@ -20,7 +20,7 @@ from app.core.guard import CONTROL_CHARS, json_safe
 from app.core.writes import begin_write
 from app.models import AuditLog, User
 
-__all__ = ["record", "record_refusal", "safe_text", "unknown_username"]
+__all__ = ["at_commit", "record", "record_refusal", "safe_text", "unknown_username"]
 
 
 def safe_text(value: str | None, limit: int) -> str | None:
@@ -96,3 +96,25 @@ def record_refusal(engine: Any, request: Request | None, status: int, reason: st
             username=None if user is not None else "anonymous",
             detail=f"{method} {path}: {reason}",
         )
+
+
+def at_commit(
+    session: Session,
+    request: Request | None,
+    user: User | None,
+    action: str,
+    *,
+    patient_id: str | None = None,
+    detail: str | None = None,
+    resolve_patient: Any = None,
+) -> None:
+    """Add the entry to whatever transaction ``session`` commits next (e.g. one that
+    :mod:`patients.store` opens and commits itself), so the change and its entry are one
+    transaction. ``resolve_patient(session)`` may find the patient id inside it."""
+    from sqlalchemy import event
+
+    def _add(sess: Session) -> None:
+        pid = patient_id if resolve_patient is None else resolve_patient(sess)
+        record(sess, request, user, action, patient_id=pid, detail=detail, commit=False)
+
+    event.listen(session, "before_commit", _add, once=True)

@@ -177,6 +177,9 @@ def test_plan_update_and_delete(client, auth):
     )
     assert r.status_code == 200 and r.json()["version"] == 2 and r.json()["duration_s"] == 30.0
     assert client.get(f"{API}/plans/", headers=auth).json()["count"] == 1
+    # archive before delete (owner or admin)
+    assert client.delete(f"{API}/plans/{plan['id']}", headers=auth).status_code == 409
+    assert client.post(f"{API}/plans/{plan['id']}/archive", headers=auth).status_code == 200
     assert client.delete(f"{API}/plans/{plan['id']}", headers=auth).status_code == 200
     assert client.get(f"{API}/plans/{plan['id']}", headers=auth).status_code == 404
 

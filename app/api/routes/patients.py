@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session
 
 from app import audit
-from app.api.deps import CurrentUser, SessionDep
+from app.api.deps import CurrentUser, CurrentWriter, SessionDep
 from patients import store
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
 
@@ -80,12 +80,19 @@ def read_patients(
     },
 )
 def create_patient(
-    body: PatientCreate, request: Request, user: CurrentUser, session: SessionDep
+    body: PatientCreate, request: Request, user: CurrentWriter, session: SessionDep
 ) -> PatientPublic:
-    """Store a new patient profile (version 1)."""
-    patient = store.create_patient(request.app.state.engine, body, changed_by=user.username)
-    audit.record(session, request, user, "patient.create", patient_id=patient.id)
-    return patient
+    """Store a new patient profile (version 1; therapists and admins)."""
+    import sqlalchemy as sa
+
+    from patients.tables import PatientRow
+
+    def _new_id(sess: Session) -> str | None:
+        return sess.execute(sa.select(PatientRow.id).where(PatientRow.code == body.code)).scalar()
+
+    session.commit()
+    audit.at_commit(session, request, user, "patient.create", resolve_patient=_new_id)
+    return store.create_patient(session, body, changed_by=user.username)
 
 
 @router.get("/{patient_id}", responses=_RESP)
@@ -154,14 +161,25 @@ async def show_patient_in_viewer(
 def update_patient(
     body: PatientEdit,
     request: Request,
-    user: CurrentUser,
+    user: CurrentWriter,
     session: SessionDep,
     patient_id: str = PatientId,
 ) -> PatientPublic:
-    """Save a change as a new version if ``version`` is still the latest (else 409)."""
+    """Save a change as a new version if ``version`` is still the latest (else 409;
+    therapists and admins). The audit entry is written in the same transaction."""
+    session.commit()
+    audit.at_commit(
+        session,
+        request,
+        user,
+        "patient.update",
+        patient_id=patient_id,
+        detail=f"v{body.version} -> v{body.version + 1}: "
+        + ", ".join(sorted(body.changes.model_fields_set)),
+    )
     try:
-        patient = store.update_patient(
-            request.app.state.engine,
+        return store.update_patient(
+            session,
             patient_id,
             body.changes,
             expected_version=body.version,
@@ -170,13 +188,3 @@ def update_patient(
         )
     except ValidationError as exc:
         raise _unprocessable(exc, ("body", "changes")) from exc
-    audit.record(
-        session,
-        request,
-        user,
-        "patient.update",
-        patient_id=patient_id,
-        detail=f"v{body.version} -> v{patient.version}: "
-        + ", ".join(sorted(body.changes.model_fields_set)),
-    )
-    return patient

@@ -2,17 +2,24 @@
 
 Times in s, torque in N·m, object size in mm, stiffness in N/mm, crank angles in degrees.
 Edits carry the ``version`` they are based on; a stale version answers 409.
+
+Roles: every signed-in user reads every plan (clinic-wide sharing); therapists and admins
+create plans; a plan is edited, archived, restored and deleted by its owner or an admin
+only; deleting needs the plan archived first (``POST /plans/{id}/archive``; archived plans
+are hidden from the list unless ``archived=true`` and can be restored). Every change is
+audited in the same transaction.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from sqlalchemy import update
 from sqlmodel import func, select
 
-from app.api.deps import CurrentUser, SessionDep
+from app import audit
+from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
 from app.core.writes import begin_write
 from app.models import (
     LIMITS,
@@ -24,6 +31,7 @@ from app.models import (
     PlanUpdate,
     Segment,
     Simulation,
+    User,
     utcnow,
 )
 
@@ -82,6 +90,7 @@ def plan_public(plan: Plan) -> PlanPublic:
             "duration_s": plan_duration_s(plan.segments, plan.repetitions),
             "created_at": plan.created_at,
             "updated_at": plan.updated_at,
+            "archived_at": plan.archived_at,
         }
     )
 
@@ -96,17 +105,34 @@ def get_plan_or_404(session: SessionDep, plan_id: int) -> Plan:
     return plan
 
 
+def _check_owner(plan: Plan, user: User, what: str) -> None:
+    if plan.owner_id != user.id and not is_admin(user):
+        raise HTTPException(
+            status_code=status.HTTP_403_FORBIDDEN,
+            detail=(
+                f"only the plan's owner (user {plan.owner_id}) or an admin may {what} "
+                f"plan {plan.id}"
+            ),
+        )
+
+
 @router.get("/", responses={401: {"description": "Not signed in"}})
 def read_plans(
     _: CurrentUser,
     session: SessionDep,
     skip: int = Query(default=0, ge=0, le=1_000_000),
     limit: int = Query(default=100, ge=1, le=500),
+    archived: bool = Query(default=False, description="list the archived plans instead"),
 ) -> PlansPublic:
-    """List plans, newest first."""
-    count = session.exec(select(func.count()).select_from(Plan)).one()
-    rows = session.exec(select(Plan).order_by(Plan.id.desc()).offset(skip).limit(limit)).all()  # type: ignore[union-attr]
-    return PlansPublic(data=[plan_public(p) for p in rows], count=count)
+    """List plans, newest first (active ones, or the archived ones with ``archived=true``)."""
+    where = Plan.archived_at.is_not(None) if archived else Plan.archived_at.is_(None)  # type: ignore[union-attr]
+    count = session.exec(select(func.count()).select_from(Plan).where(where)).one()
+    rows = session.exec(
+        select(Plan).where(where).order_by(Plan.id.desc()).offset(skip).limit(limit)  # type: ignore[union-attr]
+    ).all()
+    out = PlansPublic(data=[plan_public(p) for p in rows], count=count)
+    session.commit()  # end the read transaction: no connection held past the handler
+    return out
 
 
 @router.post(
@@ -114,8 +140,10 @@ def read_plans(
     status_code=status.HTTP_201_CREATED,
     responses={401: {"description": "Not signed in"}, 422: {"description": "Bad plan"}},
 )
-def create_plan(body: PlanCreate, user: CurrentUser, session: SessionDep) -> PlanPublic:
-    """Store a new plan (version 1)."""
+def create_plan(
+    body: PlanCreate, request: Request, user: CurrentWriter, session: SessionDep
+) -> PlanPublic:
+    """Store a new plan (version 1; therapists and admins)."""
     _check_duration(body.segments, body.repetitions)
     begin_write(session)
     plan = Plan(
@@ -127,15 +155,21 @@ def create_plan(body: PlanCreate, user: CurrentUser, session: SessionDep) -> Pla
         owner_id=user.id or 0,
     )
     session.add(plan)
+    session.flush()
+    audit.record(session, request, user, "plan.create", detail=f"plan {plan.id} v1", commit=False)
     session.commit()
     session.refresh(plan)
-    return plan_public(plan)
+    out = plan_public(plan)
+    session.commit()
+    return out
 
 
 @router.get("/{plan_id}", responses=_RESP)
 def read_plan(_: CurrentUser, session: SessionDep, plan_id: int = PlanId) -> PlanPublic:
     """One plan."""
-    return plan_public(get_plan_or_404(session, plan_id))
+    out = plan_public(get_plan_or_404(session, plan_id))
+    session.commit()
+    return out
 
 
 @router.patch(
@@ -143,11 +177,17 @@ def read_plan(_: CurrentUser, session: SessionDep, plan_id: int = PlanId) -> Pla
     responses={**_RESP, 409: {"description": "Edited by someone else (stale version)"}},
 )
 def update_plan(
-    body: PlanUpdate, _: CurrentUser, session: SessionDep, plan_id: int = PlanId
+    body: PlanUpdate,
+    request: Request,
+    user: CurrentWriter,
+    session: SessionDep,
+    plan_id: int = PlanId,
 ) -> PlanPublic:
-    """Edit a plan; ``version`` must be the stored one, the result gets version + 1."""
+    """Edit a plan (owner or admin); ``version`` must be the stored one, the result gets
+    version + 1."""
     begin_write(session)
     plan = get_plan_or_404(session, plan_id)
+    _check_owner(plan, user, "edit")
     if body.version != plan.version:
         raise HTTPException(
             status_code=status.HTTP_409_CONFLICT,
@@ -192,19 +232,93 @@ def update_plan(
                 "current_version": None,
             },
         )
+    audit.record(
+        session,
+        request,
+        user,
+        "plan.update",
+        detail=f"plan {plan_id} v{body.version} -> v{body.version + 1}: "
+        + ", ".join(sorted(k for k in body.model_fields_set if k != "version")),
+        commit=False,
+    )
     session.commit()
     session.refresh(plan)
-    return plan_public(plan)
+    out = plan_public(plan)
+    session.commit()
+    return out
 
 
-@router.delete("/{plan_id}", responses=_RESP)
-def delete_plan(_: CurrentUser, session: SessionDep, plan_id: int = PlanId) -> Message:
-    """Delete a plan and its simulations."""
+def _set_archived(
+    request: Request, user: User, session: SessionDep, plan_id: int, archived: bool
+) -> PlanPublic:
     begin_write(session)
     plan = get_plan_or_404(session, plan_id)
-    for sim in session.exec(select(Simulation).where(Simulation.plan_id == plan_id)).all():
+    _check_owner(plan, user, "archive" if archived else "restore")
+    plan.archived_at = utcnow() if archived else None
+    session.add(plan)
+    audit.record(
+        session,
+        request,
+        user,
+        "plan.archive" if archived else "plan.restore",
+        detail=f"plan {plan_id}",
+        commit=False,
+    )
+    session.commit()
+    out = plan_public(plan)
+    session.commit()
+    return out
+
+
+@router.post("/{plan_id}/archive", responses={**_RESP, 403: {"description": "Not the owner"}})
+def archive_plan(
+    request: Request, user: CurrentWriter, session: SessionDep, plan_id: int = PlanId
+) -> PlanPublic:
+    """Archive a plan (owner or admin): hidden from the list, restorable, then deletable."""
+    return _set_archived(request, user, session, plan_id, True)
+
+
+@router.post("/{plan_id}/restore", responses={**_RESP, 403: {"description": "Not the owner"}})
+def restore_plan(
+    request: Request, user: CurrentWriter, session: SessionDep, plan_id: int = PlanId
+) -> PlanPublic:
+    """Restore an archived plan (owner or admin)."""
+    return _set_archived(request, user, session, plan_id, False)
+
+
+@router.delete(
+    "/{plan_id}",
+    responses={
+        **_RESP,
+        403: {"description": "Not the owner or an admin"},
+        409: {"description": "Not archived yet"},
+    },
+)
+def delete_plan(
+    request: Request, user: CurrentWriter, session: SessionDep, plan_id: int = PlanId
+) -> Message:
+    """Delete an archived plan and its simulations (owner or admin; audited)."""
+    begin_write(session)
+    plan = get_plan_or_404(session, plan_id)
+    _check_owner(plan, user, "delete")
+    if plan.archived_at is None:
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail=f"plan {plan_id} is not archived; archive it first "
+            f"(POST /api/v1/plans/{plan_id}/archive), then delete",
+        )
+    sims = session.exec(select(Simulation).where(Simulation.plan_id == plan_id)).all()
+    for sim in sims:
         session.delete(sim)
     session.flush()  # simulations first: they reference the plan
     session.delete(plan)
+    audit.record(
+        session,
+        request,
+        user,
+        "plan.delete",
+        detail=f"plan {plan_id} ({plan.name}) and {len(sims)} simulation(s)",
+        commit=False,
+    )
     session.commit()
     return Message(message=f"plan {plan_id} deleted")

@@ -13,7 +13,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, st
 from sqlmodel import Session, func, select
 
 from app import audit
-from app.api.deps import CurrentUser, SessionDep
+from app.api.deps import CurrentUser, CurrentWriter, SessionDep
 from app.api.routes.plans import plan_duration_s
 from app.core.writes import begin_write
 from app.models import (
@@ -155,7 +155,7 @@ def _run_simulation(request: Request, body: SimulationCreate, user: User) -> Sim
     },
 )
 async def create_simulation(
-    body: SimulationCreate, request: Request, user: CurrentUser
+    body: SimulationCreate, request: Request, user: CurrentWriter
 ) -> SimulationPublic:
     """Simulate a stored plan for a patient's current version; returns the results."""
     return await request.app.state.planner.run(_run_simulation, request, body, user)
@@ -181,12 +181,22 @@ def read_simulations(
         stmt = stmt.where(Simulation.plan_id == plan_id)
         count_stmt = count_stmt.where(Simulation.plan_id == plan_id)
     rows = session.exec(stmt.order_by(Simulation.id.desc()).offset(skip).limit(limit)).all()  # type: ignore[union-attr]
-    if patient_id is not None:
-        audit.record(session, request, user, "simulation.list", patient_id=patient_id)
-    return SimulationsPublic(
+    out = SimulationsPublic(
         data=[SimulationSummary.model_validate(r, from_attributes=True) for r in rows],
         count=session.exec(count_stmt).one(),
     )
+    # every listing is audited (the unfiltered one names every patient it showed)
+    shown = sorted({r.patient_id for r in rows})
+    audit.record(
+        session,
+        request,
+        user,
+        "simulation.list",
+        patient_id=patient_id,
+        detail=f"{len(rows)} simulation(s)"
+        + ("" if patient_id is not None else f"; patients {', '.join(shown)}"),
+    )
+    return out
 
 
 @router.get("/{sim_id}", responses=_RESP)
