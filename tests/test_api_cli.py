@@ -24,7 +24,7 @@ def test_users_add_reads_password_from_stdin_and_validates(tmp_path, monkeypatch
     monkeypatch.setenv("EXOTWIN_DATA_DIR", str(tmp_path))
     monkeypatch.setattr(sys, "stdin", _Lines("a long enough password\n"))
     assert main(["users", "add", "carol", "--superuser", "--password-stdin"]) == 0
-    assert "created superuser 'carol'" in capsys.readouterr().out
+    assert "created admin 'carol'" in capsys.readouterr().out
     assert (tmp_path / "exotwin.db").exists()
     monkeypatch.setattr(sys, "stdin", _Lines("short\n"))
     assert main(["users", "add", "dave", "--password-stdin"]) == 2

@@ -26,6 +26,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from app.core.archive_limits import MAX_MESSAGE_BYTES, ArchiveTooLarge, bag_budget
 from app.live.mirror import Mirror, MirrorState
 
 if TYPE_CHECKING:
@@ -34,6 +35,7 @@ if TYPE_CHECKING:
 __all__ = [
     "JOINT_STATE_TYPE",
     "BagError",
+    "BagTooLarge",
     "JointStateRecord",
     "ReplayReport",
     "ReplayResult",
@@ -54,6 +56,10 @@ _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 class BagError(ValueError):
     """A bag cannot be read as a device session (missing, no or ambiguous JointState topic)."""
+
+
+class BagTooLarge(BagError):
+    """The bag expands past a bound (decompressed chunk, total, or message size)."""
 
 
 @dataclass(frozen=True)
@@ -213,9 +219,19 @@ def read_joint_states(
             ``topic`` given.
     """
     bag = _bag_path(path)
+    with bag_budget():  # decompression bombs: bounded chunks and total (issue 11)
+        try:
+            return _read_joint_states(bag, topic)
+        except ArchiveTooLarge as error:
+            raise BagTooLarge(str(error)) from None
+
+
+def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointStateRecord]]:
     try:
         reader = Reader(bag)
         reader.open()
+    except ArchiveTooLarge:
+        raise
     except Exception as error:
         raise BagError(f"cannot open bag {bag}: {error}") from error
     try:
@@ -234,6 +250,10 @@ def read_joint_states(
         ]
         records = []
         for connection, log_time, raw in reader.messages(connections=connections):
+            if len(raw) > MAX_MESSAGE_BYTES:
+                raise BagTooLarge(
+                    f"a message on {topic!r} has {len(raw)} bytes; allowed ≤ {MAX_MESSAGE_BYTES}"
+                )
             msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
             records.append(JointStateRecord.from_message(msg, log_time))
     finally:

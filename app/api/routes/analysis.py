@@ -22,7 +22,7 @@ from collections import OrderedDict
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, Path, Request, UploadFile, status
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from sqlmodel import Session
 
 from app import audit
@@ -49,6 +49,10 @@ router = APIRouter(tags=["analysis"])
 
 #: Largest upload accepted by the identification endpoint, bytes.
 MAX_UPLOAD_BYTES = 20_000_000
+#: Largest total a dataset ``.zip`` may expand to (declared member sizes), bytes.
+MAX_ZIP_EXPANDED_BYTES = 4 * MAX_UPLOAD_BYTES
+#: Most members a dataset ``.zip`` may hold.
+MAX_ZIP_MEMBERS = 100
 #: Largest samples × steps of one uncertainty request.
 MAX_SAMPLE_STEPS = 6_000_000  # θ and θ̇ of every sample and step: ≈ 100 MB
 _IDENTIFIED_CACHE = 32
@@ -139,23 +143,42 @@ def _dataset_from_upload(raw: bytes, filename: str):
     import io
     import tempfile
     import zipfile
+    import zlib
     from pathlib import Path as FilePath
 
     from app.live.replay import BagError, read_joint_states
 
     try:
         archive = zipfile.ZipFile(io.BytesIO(raw))
-    except zipfile.BadZipFile as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError) as exc:
         raise DatasetError("missing_column", f"{filename} is not a zip archive: {exc}") from None
     with archive, tempfile.TemporaryDirectory(prefix="exotwin-bag-") as tmp:
         root = FilePath(tmp).resolve()
+
+        def clean(error: object) -> str:  # never a server path in an answer
+            return str(error).replace(str(root), filename).replace(tmp, filename)
+
         total = 0
-        for info in archive.infolist():
+        infos = archive.infolist()
+        if len(infos) > MAX_ZIP_MEMBERS:
+            raise DatasetError(
+                "missing_column", f"{filename}: {len(infos)} members; allowed ≤ {MAX_ZIP_MEMBERS}"
+            )
+        for info in infos:
             target = (root / info.filename).resolve()
-            total += info.file_size
-            if not target.is_relative_to(root) or total > 4 * MAX_UPLOAD_BYTES:
-                raise DatasetError("missing_column", f"{filename}: unsafe or oversized archive")
-        archive.extractall(root)
+            total += info.file_size  # the declared size: zipfile never extracts more
+            if not target.is_relative_to(root) or total > MAX_ZIP_EXPANDED_BYTES:
+                raise DatasetError(
+                    "missing_column",
+                    f"{filename}: unsafe or oversized archive (members must stay inside it and "
+                    f"expand to ≤ {MAX_ZIP_EXPANDED_BYTES // 1_000_000} MB in total)",
+                )
+        try:
+            archive.extractall(root)
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, OSError) as exc:
+            raise DatasetError(
+                "missing_column", f"{filename} is a damaged zip archive: {clean(exc)}"
+            ) from None
         metadata = sorted(root.rglob("metadata.yaml"))
         if len(metadata) != 1:
             raise DatasetError(
@@ -166,7 +189,11 @@ def _dataset_from_upload(raw: bytes, filename: str):
         try:
             topic, records = read_joint_states(metadata[0].parent)
         except BagError as exc:
-            raise DatasetError("missing_column", f"{filename}: {exc}") from None
+            raise DatasetError("missing_column", f"{filename}: {clean(exc)}") from None
+        except Exception as exc:  # a corrupt MCAP/SQLite file: the reader's own errors
+            raise DatasetError(
+                "missing_column", f"{filename}: cannot read the bag: {clean(exc)}"
+            ) from None
     dataset = MeasuredDataset.from_joint_states(records, source=f"{filename}:{topic}")
     return MeasuredDataset(
         dataset.time,
@@ -330,7 +357,7 @@ async def identify_patient(
 class JointAngleTarget(BaseModel):
     """Reach a flexion angle at one joint (its extreme over the run)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: Literal["joint_angle"] = "joint_angle"
     joint: Literal["mcp", "pip", "dip"]
     angle_deg: float = Field(ge=-60.0, le=130.0, description="Target flexion, deg (−60–130).")
@@ -340,7 +367,7 @@ class JointAngleTarget(BaseModel):
 class FingertipForceTarget(BaseModel):
     """Hold a fingertip force at the end of the hold (needs an object or isometric hold)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     kind: Literal["fingertip_force"] = "fingertip_force"
     force_n: float = Field(ge=0.1, le=40.0, description="Target force, N (0.1–40).")
     tolerance_n: float = Field(default=0.1, ge=0.01, le=5.0, description="N (0.01–5).")
@@ -349,7 +376,7 @@ class FingertipForceTarget(BaseModel):
 class InverseRequest(BaseModel):
     """What to reach, for which patient, in which contact scenario, with which timing."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     patient_id: str = Field(min_length=1, max_length=64)
     target: Annotated[JointAngleTarget | FingertipForceTarget, Field(discriminator="kind")]
     contact: ContactScenario = Field(default_factory=FreeContact)
@@ -474,7 +501,7 @@ async def inverse_plan(
 class UncertaintyRequest(BaseModel):
     """A plan (stored, or given inline) over parameter samples."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     patient_id: str = Field(min_length=1, max_length=64)
     plan_id: int | None = Field(default=None, ge=1, le=2**62, description="A stored plan.")
     segments: list[Segment] | None = Field(
@@ -500,6 +527,11 @@ class UncertaintyRequest(BaseModel):
     initial_crank_angle_deg: float | None = Field(
         default=None, ge=LIMITS["crank_angle_deg_min"], le=LIMITS["crank_angle_deg_max"]
     )
+
+    @field_validator("stiffness_sd_pct", "rest_shift_sd_deg", "friction_sd_pct")
+    @classmethod
+    def _no_negative_zero(cls, v: float) -> float:
+        return v + 0.0  # -0.0 → 0.0 (a σ has no sign; -0.0 used to reach the twin and 500)
 
     @model_validator(mode="after")
     def _one_plan(self) -> UncertaintyRequest:
