@@ -263,18 +263,28 @@ class RequestGuard:
     async def _streamed(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
         size = 0
         started = False
+        exceeded = False
 
         async def counted() -> Message:
-            nonlocal size
+            nonlocal size, exceeded
             message = await receive()
             if message["type"] == "http.request":
                 size += len(message.get("body", b""))
                 if size > limit:
+                    exceeded = True
                     raise BodyTooLarge(limit)
             return message
 
         async def watched(message: Message) -> None:
             nonlocal started
+            if exceeded:
+                # the framework may have turned the cut-off into its own error (400): the
+                # answer is the 413, sent once the app's response is dropped
+                if message["type"] == "http.response.body" and not message.get("more_body"):
+                    if not started:
+                        started = True
+                        await self._refuse(scope, send, 413, self._too_large(limit, True))
+                return
             if message["type"] == "http.response.start":
                 started = True
             await send(message)
@@ -284,4 +294,5 @@ class RequestGuard:
         except BodyTooLarge:
             if started:
                 raise
+            started = True
             await self._refuse(scope, send, 413, self._too_large(limit, True))
