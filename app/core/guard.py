@@ -280,10 +280,10 @@ class RequestGuard:
             if exceeded:
                 # the framework may have turned the cut-off into its own error (400): the
                 # answer is the 413, sent once the app's response is dropped
-                if message["type"] == "http.response.body" and not message.get("more_body"):
-                    if not started:
-                        started = True
-                        await self._refuse(scope, send, 413, self._too_large(limit, True))
+                last = message["type"] == "http.response.body" and not message.get("more_body")
+                if last and not started:
+                    started = True
+                    await self._refuse(scope, send, 413, self._too_large(limit, True))
                 return
             if message["type"] == "http.response.start":
                 started = True

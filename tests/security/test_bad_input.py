@@ -18,10 +18,8 @@ JSON = {"Content-Type": "application/json"}
 
 @pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e400"])
 def test_non_finite_numbers_are_422_not_500(client, auth, number):
-    raw = (
-        '{"name": "x", "segments": [{"peak_torque_nm": %s, "ramp_up_s": 1, "hold_s": 1, '
-        '"ramp_down_s": 1}], "repetitions": 1}' % number
-    )
+    segment = f'{{"peak_torque_nm": {number}, "ramp_up_s": 1, "hold_s": 1, "ramp_down_s": 1}}'
+    raw = '{"name": "x", "segments": [' + segment + '], "repetitions": 1}'
     r = client.post(f"{API}/plans/", content=raw, headers={**JSON, **auth})
     assert r.status_code == 422, r.text
     detail = r.json()["detail"][0]
