@@ -79,11 +79,7 @@ def test_admin_reset_deactivate_revoke_and_session_listing(client, auth):
     assert r.status_code == 200 and client.get(f"{API}/users/me", headers=bob).status_code == 401
     r = client.post(f"{API}/users/{bob_id}/password", json={"new_password": NEW}, headers=auth)
     assert r.status_code == 200 and _login(client, "bob", NEW).status_code == 200
-    bob = (
-        login_headers(client, "bob")
-        if False
-        else {"Authorization": "Bearer " + _login(client, "bob", NEW).json()["access_token"]}
-    )
+    bob = {"Authorization": "Bearer " + _login(client, "bob", NEW).json()["access_token"]}
     r = client.patch(f"{API}/users/{bob_id}", json={"is_active": False}, headers=auth)
     assert r.status_code == 200 and r.json()["is_active"] is False
     assert client.get(f"{API}/users/me", headers=bob).status_code == 401
