@@ -44,16 +44,17 @@ _PG_TRIGGERS = (
 
 def upgrade() -> None:
     """Add the columns, the limiter table and the audit-log triggers (data kept)."""
-    with op.batch_alter_table("app_user") as batch:
-        batch.add_column(
-            sa.Column(
-                "role", sa.String(length=16), nullable=False, server_default=sa.text("'therapist'")
-            )
-        )
-        batch.add_column(sa.Column("password_changed_at", _TZ, nullable=True))
+    # Plain ADD COLUMN (SQLite supports it): a batch rebuild would drop app_user, which the
+    # foreign keys of existing sessions, plans and simulations refuse.
+    op.add_column(
+        "app_user",
+        sa.Column(
+            "role", sa.String(length=16), nullable=False, server_default=sa.text("'therapist'")
+        ),
+    )
+    op.add_column("app_user", sa.Column("password_changed_at", _TZ, nullable=True))
     op.execute("UPDATE app_user SET role = 'admin' WHERE is_superuser")
-    with op.batch_alter_table("plan") as batch:
-        batch.add_column(sa.Column("archived_at", _TZ, nullable=True))
+    op.add_column("plan", sa.Column("archived_at", _TZ, nullable=True))
     op.create_table(
         "login_attempt",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -79,8 +80,6 @@ def downgrade() -> None:
         op.execute("DROP TRIGGER IF EXISTS audit_log_no_update")
         op.execute("DROP TRIGGER IF EXISTS audit_log_no_delete")
     op.drop_table("login_attempt")
-    with op.batch_alter_table("plan") as batch:
-        batch.drop_column("archived_at")
-    with op.batch_alter_table("app_user") as batch:
-        batch.drop_column("password_changed_at")
-        batch.drop_column("role")
+    op.drop_column("plan", "archived_at")  # SQLite ≥ 3.35 drops columns in place
+    op.drop_column("app_user", "password_changed_at")
+    op.drop_column("app_user", "role")
