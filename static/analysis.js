@@ -44,21 +44,29 @@ async function identifyUpload(ev) {
   }
 }
 
+// Text from the server (an upload's filename, warnings, names) never becomes markup.
+function esc(value) {
+  const span = document.createElement("span");
+  span.textContent = String(value);
+  return span.innerHTML;
+}
+
 function showIdentification(data) {
   const ident = data.identification;
   const rows = ident.parameters.map((q) => {
     const shift = q.name.startsWith("shift_");
     const f = (x) => (shift ? (x * 180 / Math.PI).toFixed(2) : x.toPrecision(4));
     const unit = shift ? "deg" : q.unit;
-    return `<tr><td>${q.name}</td><td>${f(q.value)}</td><td>[${f(q.low)}, ${f(q.high)}]</td><td>${unit}</td>${q.at_bound ? "<td>at bound</td>" : ""}</tr>`;
+    return `<tr><td>${esc(q.name)}</td><td>${f(q.value)}</td><td>[${f(q.low)}, ${f(q.high)}]</td><td>${esc(unit)}</td>${q.at_bound ? "<td>at bound</td>" : ""}</tr>`;
   }).join("");
   $("id-result").innerHTML =
     `<p>${data.stored ? `Stored as version ${data.patient.version} (measured, with the dataset's provenance).` : "Preview only: not stored."}
      Residual RMS ${(ident.residual_rms_nm * 1000).toFixed(2)} mN·m, R² ${ident.r_squared.toFixed(4)},
-     ${ident.dataset.samples} samples from ${ident.dataset.source}.</p>
+     ${ident.dataset.samples} samples from <span id="id-source"></span>.</p>
      <table class="id-table"><thead><tr><th>parameter</th><th>value</th><th>${Math.round(ident.confidence * 100)} % interval</th><th>unit</th></tr></thead><tbody>${rows}</tbody></table>
-     ${ident.warnings.length ? `<p class="error">${ident.warnings.join("<br>")}</p>` : ""}
-     <img id="id-report" style="max-width:100%" alt="fit report: measured vs predicted torque, residuals" src="data:image/png;base64,${data.report_png_base64}">`;
+     ${ident.warnings.length ? `<p class="error">${ident.warnings.map(esc).join("<br>")}</p>` : ""}
+     <img id="id-report" style="max-width:100%" alt="fit report: measured vs predicted torque, residuals" src="data:image/png;base64,${esc(data.report_png_base64)}">`;
+  $("id-source").textContent = ident.dataset.source; // the upload's filename: text only
 }
 
 // ---------------------------------------------------------------- inverse planning
@@ -81,7 +89,7 @@ async function inversePlan(ev) {
     const s = res.segment;
     $("inv-result").innerHTML =
       `<p class="ok">Plan: peak ${s.peak_torque_nm.toFixed(4)} N·m, ramp ${s.ramp_up_s.toFixed(2)} s, hold ${s.hold_s} s,
-       release ${s.ramp_down_s.toFixed(2)} s → reaches ${res.achieved.toFixed(2)} ${res.achieved_unit}
+       release ${s.ramp_down_s.toFixed(2)} s → reaches ${res.achieved.toFixed(2)} ${esc(res.achieved_unit)}
        (peaks: fingertip ${res.peaks.fingertip_force_n.toFixed(2)} N, cuff ${res.peaks.cuff_force_n.toFixed(2)} N,
        crank ${res.peaks.crank_speed_deg_s.toFixed(0)} deg/s; ${res.evaluations} simulations, ${res.compute_ms.toFixed(0)} ms).</p>
        <button id="inv-use" type="button">Put this plan in the plan editor</button>`;
@@ -127,11 +135,11 @@ function bandTraces(x, band, name, color) {
 function showUncertainty(res) {
   const rows = Object.entries(res.exceedance).map(([name, e]) => {
     const lim = Array.isArray(e.limit) ? `${e.limit[0].toFixed(0)}–${e.limit[1].toFixed(0)}` : (e.limit === null ? "" : Number(e.limit).toFixed(2));
-    return `<tr class="${e.probability > 0 ? "warn" : ""}"><td>${name}</td><td>${pct(e.probability)}</td>
-      <td>[${pct(e.interval[0])}, ${pct(e.interval[1])}]</td><td>${lim} ${e.unit}</td><td>${e.count}/${res.samples}</td></tr>`;
+    return `<tr class="${e.probability > 0 ? "warn" : ""}"><td>${esc(name)}</td><td>${pct(e.probability)}</td>
+      <td>[${pct(e.interval[0])}, ${pct(e.interval[1])}]</td><td>${lim} ${esc(e.unit)}</td><td>${e.count}/${res.samples}</td></tr>`;
   }).join("");
   $("unc-table").innerHTML =
-    `<p>${res.samples} samples (${res.source}) in ${res.compute_ms.toFixed(0)} ms. ${res.note}.</p>
+    `<p>${res.samples} samples (${esc(res.source)}) in ${res.compute_ms.toFixed(0)} ms. ${esc(res.note)}.</p>
      <table><thead><tr><th>limit</th><th>P(exceed)</th><th>95 % interval</th><th>limit</th><th>count</th></tr></thead><tbody>${rows}</tbody></table>`;
   if (!window.Plotly) return;
   const m = { t: 36, l: 60, r: 10, b: 40 };
