@@ -11,6 +11,8 @@ button is off, and nothing is fetched from the network.
 from __future__ import annotations
 
 import contextlib
+import hmac
+import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -19,7 +21,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["LIVE_RATE_HZ", "LiveFeed", "Viewer", "ViewerScene", "mechanism_segments"]
+__all__ = [
+    "LIVE_RATE_HZ",
+    "VIEWER_TOKEN_PARAM",
+    "LiveFeed",
+    "Viewer",
+    "ViewerScene",
+    "mechanism_segments",
+]
 
 LIVE_RATE_HZ = 40.0
 """Frame rate of the 3D view while it follows a live device [Hz]."""
@@ -78,6 +87,78 @@ def mechanism_segments(
             segs[k, i, 1] = data.oMi[b].translation
     col = np.repeat(np.asarray(colors, dtype=np.uint8)[:, None, :], 2, axis=1)
     return segs, col
+
+
+#: Query parameter carrying the viewer secret on the first page load.
+VIEWER_TOKEN_PARAM = "exotwin_viewer"
+_COOKIE = "exotwin_viewer"
+_GATE_LOCK = threading.Lock()
+_PENDING: dict[str, str] = {}
+
+
+def _cookie_token(request: Any) -> str:
+    for part in request.headers.get("Cookie", "").split(";"):
+        name, _, value = part.strip().partition("=")
+        if name == _COOKIE:
+            return value
+    return ""
+
+
+def _query_token(path: str) -> str:
+    from urllib.parse import parse_qs, urlsplit
+
+    return (parse_qs(urlsplit(path).query).get(VIEWER_TOKEN_PARAM) or [""])[0]
+
+
+def _gate(inner: Any, secret: str, host: str, port: int) -> Any:
+    """Wrap viser's HTTP handler: every request needs the server's secret (``?exotwin_viewer=``
+    on the first load, then an ``HttpOnly; SameSite=Strict`` cookie), and a websocket also
+    needs ``Origin`` to be the viewer itself — a page on another origin, or a local process
+    without the secret, gets 403 and nothing of the scene."""
+
+    def ok(token: str) -> bool:
+        return bool(token) and hmac.compare_digest(token.encode(), secret.encode())
+
+    def process_request(connection: Any, request: Any) -> Any:
+        from_query = ok(_query_token(request.path))
+        allowed = from_query or ok(_cookie_token(request))
+        if request.headers.get("Upgrade", "").lower() == "websocket":
+            origin = request.headers.get("Origin", "")
+            port_now = connection.local_address[1] if connection.local_address else port
+            origins = {f"http://{h}:{port_now}" for h in (host, "127.0.0.1", "localhost")}
+            if not allowed or origin not in origins:
+                return connection.respond(403, "the 3D view needs the planning page's sign-in\n")
+            return None
+        if not allowed:
+            return connection.respond(403, "open the 3D view from the signed-in planning page\n")
+        response = inner(connection, request) if inner is not None else None
+        if response is not None and from_query:
+            response.headers["Set-Cookie"] = (
+                f"{_COOKIE}={secret}; HttpOnly; SameSite=Strict; Path=/"
+            )
+        return response
+
+    return process_request
+
+
+def _install_gate() -> None:
+    """Make viser's websockets server use :func:`_gate` (once per process)."""
+    import websockets.asyncio.server as ws_server
+
+    if getattr(ws_server.serve, "_exotwin_gate", False):
+        return
+    original = ws_server.serve
+
+    def serve(handler: Any, host: Any = None, port: Any = None, **kwargs: Any) -> Any:
+        secret = _PENDING.get("secret")
+        if secret is not None:
+            kwargs["process_request"] = _gate(
+                kwargs.get("process_request"), secret, str(host), int(port or 0)
+            )
+        return original(handler, host, port, **kwargs)
+
+    serve._exotwin_gate = True  # type: ignore[attr-defined]
+    ws_server.serve = serve  # type: ignore[assignment]
 
 
 @dataclass
@@ -148,13 +229,22 @@ class Viewer:
         self._live: LiveFeed | None = None
         self.live_frames = 0
         """Frames drawn from the live device since the last :meth:`show_live`."""
+        self.secret = ""
+        """Per-start secret of the 3D view (in :attr:`access_url`, for signed-in users)."""
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the viser server and the animation thread."""
+        """Start the viser server (behind :func:`_gate`) and the animation thread."""
         import viser
 
-        server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        self.secret = secrets.token_urlsafe(24)
+        with _GATE_LOCK:
+            _install_gate()
+            _PENDING["secret"] = self.secret
+            try:
+                server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+            finally:
+                _PENDING.pop("secret", None)
         server.gui.configure_theme(show_share_button=False, show_logo=False, dark_mode=False)
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (0.035, -0.2, 0.02)
@@ -194,6 +284,11 @@ class Viewer:
     def port(self) -> int | None:
         """Actual port of the viser server (``None`` when stopped)."""
         return int(self._server.get_port()) if self._server is not None else None
+
+    @property
+    def access_url(self) -> str | None:
+        """The viewer page with this server's secret (handed only to signed-in users)."""
+        return f"{self.url}/?{VIEWER_TOKEN_PARAM}={self.secret}" if self.url else None
 
     @property
     def url(self) -> str | None:

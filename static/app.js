@@ -384,7 +384,8 @@ async function connectViewer() {
   try {
     const v = await api("GET", "/utils/viewer");
     if (!v.enabled) { $("viewer-status").textContent = "(disabled)"; return; }
-    if ($("viewer-frame").getAttribute("src") !== v.url) $("viewer-frame").src = v.url;
+    const src = v.access_url || v.url; // with the 3D view's secret (it refuses requests without)
+    if ($("viewer-frame").getAttribute("src") !== src) $("viewer-frame").src = src;
     $("viewer-status").textContent = `(${v.url})`;
   } catch (e) {
     $("viewer-status").textContent = "(unavailable)";

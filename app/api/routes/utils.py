@@ -68,6 +68,7 @@ def read_viewer(request: Request, _: CurrentUser) -> dict[str, Any]:
         return {
             "enabled": False,
             "url": None,
+            "access_url": None,
             "clients": 0,
             "scene_version": 0,
             "live": False,
@@ -76,6 +77,9 @@ def read_viewer(request: Request, _: CurrentUser) -> dict[str, Any]:
     return {
         "enabled": True,
         "url": viewer.url,
+        # the page to embed, with this server's secret: the 3D view refuses requests without
+        # it and websockets from other origins
+        "access_url": viewer.access_url,
         "clients": viewer.client_count(),
         "scene_version": viewer.scene_version,
         "live": viewer.live,  # following a live session (app.live)
