@@ -25,6 +25,7 @@ import math
 import re
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
+from urllib.parse import unquote
 
 from starlette.exceptions import HTTPException
 
@@ -175,6 +176,16 @@ class RequestGuard:
             await self.app(scope, receive, send)
             return
         method = scope.get("method", "GET").upper()
+        for where, text in (
+            ("path", scope.get("path", "")),
+            ("query", unquote(scope.get("query_string", b"").decode("latin-1"))),
+        ):
+            problem = _text_problem(text)
+            if problem:
+                await self._refuse(
+                    scope, send, 422, [{"loc": [where], "msg": problem, "type": "value_error"}]
+                )
+                return
         if method in _UNSAFE:
             origin = _header(scope, b"origin")
             host = (_header(scope, b"host") or "").lower()

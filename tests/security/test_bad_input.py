@@ -105,3 +105,11 @@ def test_corrupt_zip_to_identify_is_422_without_server_paths(client, auth):
     )
     assert r.status_code == 422, r.text
     assert "/tmp" not in r.text and "exotwin-bag-" not in r.text
+
+
+def test_nul_in_path_query_and_form_login_is_422(client, auth):
+    assert client.get(f"{API}/patients/a%00b", headers=auth).status_code == 422
+    r = client.get(f"{API}/simulations/?patient_id=x%00y", headers=auth)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query"]
+    r = client.post(f"{API}/login/access-token", data={"username": "a\x00b", "password": "x"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "username"]

@@ -28,6 +28,7 @@ from app.api.deps import (
     client_ip,
 )
 from app.core.config import Settings
+from app.core.guard import CONTROL_CHARS
 from app.core.security import (
     SESSION_COOKIE,
     HashQueueFull,
@@ -104,6 +105,18 @@ async def authenticate(request: Request, settings: Settings, username: str, pass
         HTTPException: 429 when rate-limited, 503 when too many sign-ins wait for a hash
             slot, 401 on wrong credentials or an inactive user.
     """
+    for field, value in (("username", username), ("password", password)):
+        if CONTROL_CHARS.search(value) or any(0xD800 <= ord(c) <= 0xDFFF for c in value):
+            raise HTTPException(
+                status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+                detail=[
+                    {
+                        "loc": ["body", field],
+                        "msg": "control characters and unpaired surrogates are not allowed",
+                        "type": "value_error",
+                    }
+                ],
+            )
     engine = request.app.state.engine
     limiter = request.app.state.login_limiter
     ip = client_ip(request)
