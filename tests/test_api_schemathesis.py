@@ -14,6 +14,7 @@ import httpx
 import pytest
 import schemathesis
 from _service_support import (
+    PASSWORD,
     PATIENT,
     PLAN,
     LiveServer,
@@ -51,6 +52,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveServe
             patient = c.post("/patients/", json=PATIENT).json()
             plan = c.post("/plans/", json=PLAN).json()
             c.post("/simulations/", json={"patient_id": patient["id"], "plan_id": plan["id"]})
+            c.post(f"/plans/{plan['id']}/archive")  # deletable (archive before delete)
+            # the account operations (reset, deactivate, revoke) target this user, not the
+            # admin whose session every other operation shares
+            target = c.post("/users/", json={"username": "target", "password": PASSWORD}).json()
+        live.app.state.fuzz_user_id = target["id"]
         yield live, headers
 
 
@@ -76,6 +82,13 @@ def test_no_server_errors(operation, server):
         case = data.draw(operation.as_strategy())
         # signing out must not end the session the other operations share
         own = http_login(live.url, "bob") if operation.label.endswith("/logout") else headers
+        if "{session_id}" in operation.label:  # never the shared session
+            case.path_parameters = {**(case.path_parameters or {}), "session_id": 10**9}
+        if "{user_id}" in operation.label:
+            case.path_parameters = {
+                **(case.path_parameters or {}),
+                "user_id": live.app.state.fuzz_user_id,
+            }
         if operation.label.endswith("/mirror/live/stream"):
             case.query = {**(case.query or {}), "max_s": 1}  # the feed streams until max_s
         response = case.call(base_url=live.url, headers=own, timeout=120)
