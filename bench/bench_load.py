@@ -183,6 +183,7 @@ def run(workers: int) -> dict[str, float]:
                 break
         return {
             "workers": workers,
+            "threads": threads,
             "read_5xx": read_5xx,
             "read_p50_ms": 1000 * statistics.median(read_t),
             "read_p95_ms": 1000 * _pct(read_t, 0.95),
@@ -214,7 +215,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['workers']} | {r['read_5xx']} | {r['read_p50_ms']:.0f} | {r['read_p95_ms']:.0f} | "
+            f"| {r['workers']} ({r['threads']}) | {r['read_5xx']} | {r['read_p50_ms']:.0f} | {r['read_p95_ms']:.0f} | "
             f"{r['reads_per_s']:.0f} | {r['sim_5xx']} | {r['cheap_p95_ms']:.0f} ({r['cheap_samples']}) | "
             f"{r['refused_at'] or 'never'} |"
         )
