@@ -104,11 +104,14 @@ def run(workers: int) -> dict[str, float]:
         conn.execute(f'CREATE DATABASE "{name}"')
     db_url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
     data = tempfile.mkdtemp(prefix="exotwin-load-")
+    # keep workers × (threads + 10) connections under PostgreSQL's max_connections (100)
+    threads = min(32, 90 // workers - 10)
     env = {
         **os.environ,
         "PYTHONPATH": str(REPO),
         "EXOTWIN_DATA_DIR": data,
         "EXOTWIN_LOGIN_MAX_ATTEMPTS": "5",
+        "EXOTWIN_REQUEST_THREADS": str(threads),
     }
     exe = [sys.executable, "-m", "app.cli"]
     port = _port()
