@@ -46,3 +46,19 @@ def test_rate_limiter_window_and_keys():
     limiter.record_failure("alice", "1.2.3.4")
     limiter.reset("alice", "1.2.3.4")
     assert limiter.retry_after("alice", "1.2.3.4") == 0
+
+
+def test_guard_finds_unsafe_json_values_and_makes_echoes_safe():
+    import json
+    import math
+
+    from app.core.guard import find_bad_json_value, json_safe
+
+    assert find_bad_json_value({"a": [1, 2.5, "ok\ttab\nline"]}) is None
+    assert find_bad_json_value({"a": [1, {"b": math.inf}]})[0] == ["a", 1, "b"]
+    assert find_bad_json_value({"x": "nul\x00"})[0] == ["x"]
+    assert "surrogate" in find_bad_json_value(["\ud800"])[1]
+    assert find_bad_json_value({"k\x07": 1})[1].startswith("field name")
+    echo = json_safe({"input": [math.nan, -math.inf, "\udc00"]})
+    assert json.dumps(echo, allow_nan=False)  # renders: no NaN, no lone surrogate
+    assert echo["input"][:2] == ["nan", "-inf"]
