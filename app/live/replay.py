@@ -38,6 +38,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from app.core.archive_limits import MAX_MESSAGE_BYTES, ArchiveTooLarge, bag_budget
 from app.live.mirror import Mirror, MirrorState
 
 if TYPE_CHECKING:
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
 __all__ = [
     "JOINT_STATE_TYPE",
     "BagError",
+    "BagTooLarge",
     "HorizonPrediction",
     "JointStateRecord",
     "ReplayReport",
@@ -114,6 +116,10 @@ def _open_failure(bag: Path, error: Exception) -> BagError:
     else:
         what = f"the file is corrupt ({type(error).__name__}: {text})"
     return BagError(f"cannot read bag {bag}: {what}; {_repair_hint(bag)}")
+
+
+class BagTooLarge(BagError):
+    """The bag expands past a bound (decompressed chunk, total, or message size)."""
 
 
 @dataclass(frozen=True)
@@ -273,9 +279,19 @@ def read_joint_states(
             JointState topics and no ``topic`` given — one line saying what to try.
     """
     bag = _bag_path(path)
+    with bag_budget():  # decompression bombs: bounded chunks and total (issue 11)
+        try:
+            return _read_joint_states(bag, topic)
+        except ArchiveTooLarge as error:
+            raise BagTooLarge(str(error)) from None
+
+
+def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointStateRecord]]:
     try:
         reader = Reader(bag)
         reader.open()
+    except ArchiveTooLarge:
+        raise
     except Exception as error:
         raise _open_failure(bag, error) from error
     try:
@@ -316,6 +332,13 @@ def read_joint_states(
                     f"({type(error).__name__}: {error}); {_repair_hint(bag)}, or cut the bag "
                     "before it (`ros2 bag convert` with an end time)"
                 ) from error
+        for connection, log_time, raw in reader.messages(connections=connections):
+            if len(raw) > MAX_MESSAGE_BYTES:
+                raise BagTooLarge(
+                    f"a message on {topic!r} has {len(raw)} bytes; allowed ≤ {MAX_MESSAGE_BYTES}"
+                )
+            msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+            records.append(JointStateRecord.from_message(msg, log_time))
     finally:
         with contextlib.suppress(Exception):
             reader.close()
