@@ -73,7 +73,7 @@ async def _audit_refusal(request: Request, status: int, reason: str) -> None:
     engine = getattr(request.app.state, "engine", None)
     if engine is None or not request.url.path.startswith(API_PREFIX):
         return
-    from app.audit import record_refusal
+    from app.core.audit import record_refusal
 
     try:
         await anyio.to_thread.run_sync(record_refusal, engine, request, status, reason)

@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 from sqlalchemy import delete
 from sqlmodel import Session, select
 
-from app import audit
+from app.core import audit
 from app.core.security import hash_password
 from app.core.writes import begin_write
 from app.models import ROLES, AuthSession, User, UserCreate, check_password_policy

@@ -314,6 +314,8 @@ def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointSta
         while True:
             try:
                 item = next(messages, None)
+            except ArchiveTooLarge:
+                raise
             except Exception as error:  # a damaged chunk or record
                 raise BagError(
                     f"bag {bag} is damaged after message {len(records)} on {topic!r} "
@@ -322,6 +324,10 @@ def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointSta
             if item is None:
                 break
             connection, log_time, raw = item
+            if len(raw) > MAX_MESSAGE_BYTES:
+                raise BagTooLarge(
+                    f"a message on {topic!r} has {len(raw)} bytes; allowed ≤ {MAX_MESSAGE_BYTES}"
+                )
             try:
                 msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
                 records.append(JointStateRecord.from_message(msg, log_time))
@@ -332,13 +338,6 @@ def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointSta
                     f"({type(error).__name__}: {error}); {_repair_hint(bag)}, or cut the bag "
                     "before it (`ros2 bag convert` with an end time)"
                 ) from error
-        for connection, log_time, raw in reader.messages(connections=connections):
-            if len(raw) > MAX_MESSAGE_BYTES:
-                raise BagTooLarge(
-                    f"a message on {topic!r} has {len(raw)} bytes; allowed ≤ {MAX_MESSAGE_BYTES}"
-                )
-            msg = _TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-            records.append(JointStateRecord.from_message(msg, log_time))
     finally:
         with contextlib.suppress(Exception):
             reader.close()

@@ -25,8 +25,8 @@ from fastapi import APIRouter, File, Form, HTTPException, Path, Request, UploadF
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from sqlmodel import Session
 
-from app import audit
 from app.api.deps import CurrentUser
+from app.core import audit
 from app.models import LIMITS, ContactScenario, FreeContact, Plan, Segment, User
 from app.planning import DEG, FittedPatient, profile_from_plan
 from patients import store

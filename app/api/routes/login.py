@@ -18,7 +18,6 @@ from fastapi.security import OAuth2PasswordRequestForm
 from sqlmodel import Session, delete, select
 from starlette.concurrency import run_in_threadpool
 
-from app import audit
 from app.api.deps import (
     CurrentAuth,
     OptionalAuth,
@@ -27,6 +26,7 @@ from app.api.deps import (
     as_utc,
     client_ip,
 )
+from app.core import audit
 from app.core.config import Settings
 from app.core.guard import CONTROL_CHARS
 from app.core.security import (

@@ -40,8 +40,8 @@ from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBea
 from pydantic import BaseModel, Field
 from sqlmodel import Session
 
-from app import audit
 from app.api.deps import AuthContext, CurrentUser, as_utc, get_current_auth
+from app.core import audit
 from app.core.security import SESSION_COOKIE
 from app.live import (
     LiveBusy,

@@ -13,8 +13,8 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session
 
-from app import audit
 from app.api.deps import CurrentUser, CurrentWriter, SessionDep
+from app.core import audit
 from patients import store
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
 

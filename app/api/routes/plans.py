@@ -18,8 +18,8 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from sqlalchemy import update
 from sqlmodel import func, select
 
-from app import audit
 from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
+from app.core import audit
 from app.core.writes import begin_write
 from app.models import (
     LIMITS,

@@ -12,8 +12,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from sqlmodel import Session, func, select
 
-from app import audit
 from app.api.deps import CurrentUser, CurrentWriter, SessionDep
+from app.core import audit
 from app.core.writes import begin_write
 from app.models import (
     LIMITS,

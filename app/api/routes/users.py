@@ -15,9 +15,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Path, Query, status
 from sqlmodel import Session, func, select
 
-from app import audit
 from app.api.deps import CurrentAuth, CurrentSuperuser, SessionDep, as_utc
-from app.core import accounts
+from app.core import accounts, audit
 from app.core.security import verify_password
 from app.core.writes import begin_write
 from app.models import (

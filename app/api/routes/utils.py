@@ -128,7 +128,7 @@ def export_audit(
 ) -> Response:
     """The whole audit log, oldest first, as CSV or JSON (admins only; the export is
     itself audited)."""
-    from app import audit
+    from app.core import audit
 
     stmt = select(AuditLog)
     if patient_id is not None:
