@@ -23,6 +23,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
+from app.api.routes import goals as goal_routes
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.security import LoginRateLimiter
 from app.docs import DOCS_CSP, DOCS_PATHS, install_offline_docs
@@ -48,6 +49,7 @@ api_router.include_router(users.router)
 api_router.include_router(patients.router)
 api_router.include_router(plans.router)
 api_router.include_router(simulations.router)
+api_router.include_router(goal_routes.router)
 api_router.include_router(analysis.router)
 api_router.include_router(mirror.router)
 api_router.include_router(utils.router)

@@ -1,0 +1,169 @@
+"""Plan by goal: ``POST /plans/goal`` derives the motor plan from goals, saves, simulates.
+
+One action for the page's default editor: the goals (a joint flexion in degrees, a finger
+flexion in % of ROM, or a fingertip force in N, each with ramp / hold / release / rest
+times) become ramp–hold–release motor segments (:mod:`app.goal_planning`), the plan is
+saved (new, or an update of ``plan_id`` at ``plan_version``, 409 when stale) and simulated
+for the patient's current version exactly like ``POST /simulations/``. The answer holds the
+saved plan, the simulation (the shape ``GET /simulations/{id}`` returns) and per goal the
+achieved value on that run.
+
+A goal that cannot be met is a 422 ``type: infeasible`` at ``["body", "goals", i, field]``
+(``i`` 0-based like every validation error) whose ``msg`` names the binding limit in degrees
+or N and whose ``ctx`` carries ``{binding, value, limit, unit, best}``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request, status
+from sqlalchemy import update
+from sqlmodel import Session
+
+from app.api.deps import CurrentUser
+from app.api.routes.plans import plan_duration_s, plan_public
+from app.api.routes.simulations import _run_simulation
+from app.core.writes import begin_write
+from app.goal_planning import (
+    GoalInfeasible,
+    GoalPlanRequest,
+    achieved_on_run,
+    derive_segments,
+    describe_goal,
+)
+from app.models import LIMITS, Plan, SimulationCreate, User, utcnow
+from patients import store
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["plans"])
+
+
+def _unprocessable(loc: list[Any], msg: str, kind: str, **ctx: Any) -> HTTPException:
+    return HTTPException(
+        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        detail=[{"loc": loc, "msg": msg, "type": kind, "ctx": ctx}],
+    )
+
+
+def _save_plan(engine: Any, body: GoalPlanRequest, segments: list[dict], user: User) -> Plan:
+    notes = "Planned by goal: " + "; ".join(
+        f"{i + 1}. {describe_goal(g)}" for i, g in enumerate(body.goals)
+    )
+    contact = body.contact.model_dump()
+    with Session(engine, expire_on_commit=False) as session:
+        begin_write(session)
+        if body.plan_id is None:
+            plan = Plan(
+                name=body.name,
+                segments=segments,
+                repetitions=body.repetitions,
+                contact=contact,
+                notes=notes[:2000],
+                owner_id=user.id or 0,
+            )
+            session.add(plan)
+            session.commit()
+            session.refresh(plan)
+            return plan
+        plan = session.get(Plan, body.plan_id)
+        if plan is None:
+            raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
+        expected = body.plan_version
+        if expected is None or expected != plan.version:
+            raise HTTPException(
+                status_code=status.HTTP_409_CONFLICT,
+                detail={
+                    "message": f"plan “{plan.name}” was changed by someone else (your edit is "
+                    f"based on version {expected}, the stored one is {plan.version}); your "
+                    "goals are kept in the editor: save them as a new plan or reapply",
+                    "expected_version": expected,
+                    "current_version": plan.version,
+                },
+            )
+        result = session.execute(
+            update(Plan)
+            .where(Plan.id == body.plan_id, Plan.version == expected)  # type: ignore[arg-type]
+            .values(
+                name=body.name,
+                segments=segments,
+                repetitions=body.repetitions,
+                contact=contact,
+                notes=notes[:2000],
+                version=plan.version + 1,
+                updated_at=utcnow(),
+            )
+        )
+        if result.rowcount != 1:  # type: ignore[attr-defined]
+            session.rollback()
+            raise HTTPException(
+                status_code=status.HTTP_409_CONFLICT,
+                detail={"message": f"plan {body.plan_id} was changed concurrently; reapply"},
+            )
+        session.commit()
+        session.refresh(plan)
+        return plan
+
+
+def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[str, Any]:
+    started = time.perf_counter()
+    engine = request.app.state.engine
+    planner = request.app.state.planner
+    patient = store.get_patient(engine, body.patient_id)  # 404 via PatientNotFound
+    contact = body.contact.model_dump()
+    try:
+        derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
+    except GoalInfeasible as exc:
+        loc: list[Any] = (
+            ["body", "contact", "kind"]
+            if exc.field == "contact"
+            else ["body", "goals", exc.index, exc.field]
+        )
+        raise _unprocessable(
+            loc,
+            str(exc),
+            "infeasible",
+            binding=exc.binding,
+            value=exc.value,
+            limit=exc.limit,
+            unit=exc.unit,
+            best=exc.best,
+        ) from exc
+    segments = [d.segment for d in derived]
+    duration = plan_duration_s(segments, body.repetitions)
+    if duration > LIMITS["plan_duration_s_max"]:
+        raise _unprocessable(
+            ["body", "repetitions"],
+            f"plan duration {duration:.1f} s (repetitions × the goals' ramp, hold, release and "
+            f"rest times) exceeds the limit: allowed ≤ {LIMITS['plan_duration_s_max']:g} s",
+            "value_error.plan_duration",
+            duration_s=duration,
+            le=LIMITS["plan_duration_s_max"],
+        )
+    plan = _save_plan(engine, body, segments, user)
+    sim = _run_simulation(request, SimulationCreate(patient_id=patient.id, plan_id=plan.id), user)
+    return {
+        "plan": plan_public(plan).model_dump(mode="json"),
+        "simulation": sim.model_dump(mode="json"),
+        "goals": achieved_on_run(derived, sim.result),
+        "compute_ms": (time.perf_counter() - started) * 1e3,
+    }
+
+
+@router.post(
+    "/plans/goal",
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        401: {"description": "Not signed in"},
+        404: {"description": "No such patient or plan"},
+        409: {"description": "The plan was changed by someone else (stale plan_version)"},
+        422: {"description": "Bad goal (field and range named), or infeasible (binding limit)"},
+    },
+)
+async def plan_by_goal(
+    body: GoalPlanRequest, request: Request, user: CurrentUser
+) -> dict[str, Any]:
+    """Derive the motor plan from the goals, save it, simulate it; plan + run + goals met."""
+    return await request.app.state.planner.run(_run_goal_plan, request, body, user)
