@@ -185,7 +185,10 @@ def _round(x: float, digits: int = 3) -> float:
 
 def describe_goal(goal: Any) -> str:
     """The goal in a therapist's words (degrees / % / N, seconds)."""
-    t = f"in {goal.ramp_s:g} s, hold {goal.hold_s:g} s, release {goal.release_s:g} s"
+    t = (
+        f"in {goal.ramp_s:g} s, hold {goal.hold_s:g} s, release {goal.release_s:g} s, "
+        f"rest {goal.rest_s:g} s"
+    )
     if goal.kind == "joint_angle":
         return f"{JOINT_NAMES[goal.joint]} to {goal.angle_deg:g}° {t}"
     if goal.kind == "finger_flexion":

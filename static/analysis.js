@@ -124,10 +124,20 @@ function bandTraces(x, band, name, color) {
   ];
 }
 
+const LIMIT_WORDS = {
+  max_fingertip_force: "fingertip force over the limit", max_cuff_force: "cuff force over the limit",
+  max_crank_speed: "movement speed over the limit", end_stop: "device end stop", any: "any limit",
+};
+function limitWords(name) {
+  if (name.startsWith("rom:")) return `${name.slice(4).toUpperCase()} outside the passive ROM`;
+  return LIMIT_WORDS[name] || name.replace(/_/g, " ");
+}
+
 function showUncertainty(res) {
-  const rows = Object.entries(res.exceedance).map(([name, e]) => {
+  const rows = Object.entries(res.exceedance).map(([code, e]) => {
+    const name = limitWords(code);
     const lim = Array.isArray(e.limit) ? `${e.limit[0].toFixed(0)}–${e.limit[1].toFixed(0)}` : (e.limit === null ? "" : Number(e.limit).toFixed(2));
-    return `<tr class="${e.probability > 0 ? "warn" : ""}"><td>${name}</td><td>${pct(e.probability)}</td>
+    return `<tr class="${e.probability > 0 ? "warn" : ""}" data-code="${code}"><td>${name}</td><td>${pct(e.probability)}</td>
       <td>[${pct(e.interval[0])}, ${pct(e.interval[1])}]</td><td>${lim} ${e.unit}</td><td>${e.count}/${res.samples}</td></tr>`;
   }).join("");
   $("unc-table").innerHTML =
@@ -140,13 +150,13 @@ function showUncertainty(res) {
     ...bandTraces(fam.crank_angle_deg, fam.cuff_force_n, "largest cuff force", "#9467bd"),
     ...bandTraces(fam.crank_angle_deg, fam.fingertip_force_n, "fingertip force", "#ff7f0e"),
   ], { title: { text: "Force–angle map over the uncertainty" }, margin: m,
-       xaxis: { title: { text: "crank angle (deg)" } }, yaxis: { title: { text: "force (N)" } } },
-  { displaylogo: false, responsive: true });
+       xaxis: { title: { text: "motor crank angle (°)" } }, yaxis: { title: { text: "force (N)" } } },
+  PLOT_CFG);
   const joints = [];
   for (const [j, band] of Object.entries(res.joint_angles_deg)) joints.push(...bandTraces(res.time_s, band, j.toUpperCase(), JOINT_COLORS[j] || "#444444"));
   Plotly.react("plot-unc-joints", joints, { title: { text: "Joint angles over time (5/50/95 %)" }, margin: m,
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (deg)" } } },
-  { displaylogo: false, responsive: true });
+    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } },
+  PLOT_CFG);
 }
 
 function inverseKindChanged() {

@@ -1,19 +1,54 @@
 // exotwin planning page. Plain JS, no build step, no network beyond this server.
-// Units shown to the user: degrees, mm, N, N·m, s (the API speaks the same units).
+// Units shown to the user: degrees, mm, N, s (N·m only in the advanced torque editor);
+// the API speaks the same units. Plans are stated as goals by default (POST /plans/goal).
 "use strict";
 
 const API = "/api/v1";
-const state = { csrf: null, user: null, patients: [], patient: null, plans: [], sims: [], sim: null, limits: {} };
+const state = { csrf: null, user: null, patients: [], patient: null, plans: [], sims: [], sim: null, limits: {}, goalRun: null, viewer: false };
 const $ = (id) => document.getElementById(id);
 const JOINT_COLORS = { mcp: "#1f77b4", pip: "#2ca02c", dip: "#d62728" };
+const JOINT_LABEL = { mcp: "MCP", pip: "PIP", dip: "DIP" };
+const PLOT_CFG = { displaylogo: false, responsive: true, displayModeBar: false };
 
 class ApiError extends Error {
   constructor(status, detail) { super(formatDetail(detail)); this.status = status; this.detail = detail; }
 }
 
+// ---------------------------------------------------------------- numbers and words
+/** A number for people: at most `digits` decimals, no float noise ("3.5326000000000004" → "3.53"). */
+function fmt(x, digits = 1) {
+  if (x === null || x === undefined || !Number.isFinite(Number(x))) return "–";
+  return String(Number(Number(x).toFixed(digits)));
+}
+
+const UNIT_WORDS = { deg: "°", "deg/s": "°/s" };
+const unitText = (u) => UNIT_WORDS[u] ?? u ?? "";
+const withUnit = (v, u, d = 1) => { const t = unitText(u); return t === "°" ? `${fmt(v, d)}°` : `${fmt(v, d)} ${t}`.trim(); };
+
+/** A pydantic message in plain words, with the field's unit. */
+function plainMessage(msg, unit) {
+  const u = unit ? (unit === "°" ? "°" : " " + unit) : "";
+  let m = /less than or equal to (-?[\d.e+-]+)/.exec(msg);
+  if (m) return `at most ${fmt(Number(m[1]), 3)}${u}`;
+  m = /greater than or equal to (-?[\d.e+-]+)/.exec(msg);
+  if (m) return `at least ${fmt(Number(m[1]), 3)}${u}`;
+  m = /less than (-?[\d.e+-]+)/.exec(msg);
+  if (m) return `below ${fmt(Number(m[1]), 3)}${u}`;
+  m = /greater than (-?[\d.e+-]+)/.exec(msg);
+  if (m) return `above ${fmt(Number(m[1]), 3)}${u}`;
+  if (/valid number|valid integer|Input should be a finite/.test(msg)) return "enter a number";
+  if (/Field required/.test(msg)) return "required";
+  return msg.replace(/^Value error, /, "");
+}
+
+/** Fallback text of an API error (used where no field matches). */
 function formatDetail(detail) {
   if (Array.isArray(detail)) {
-    return detail.map((e) => `${(e.loc || []).filter((p) => p !== "body").join(".") || "input"}: ${e.msg}`).join("\n");
+    return detail.map((e) => {
+      const loc = (e.loc || []).filter((p) => p !== "body" && p !== "changes");
+      const where = loc.map((p) => (typeof p === "number" ? `segment ${p + 1}` : String(p).replace(/_/g, " "))).join(" · ");
+      return `${where || "input"}: ${plainMessage(e.msg || "", "")}`;
+    }).join("\n");
   }
   if (detail && typeof detail === "object") return detail.message || JSON.stringify(detail);
   return String(detail);
@@ -33,9 +68,139 @@ async function api(method, path, body) {
   return data;
 }
 
-function num(id) {
+// ---------------------------------------------------------------- field errors
+/** The label a person reads for a field (data-label, aria-label, or its <label>'s text). */
+function fieldLabel(el) {
+  if (el.dataset.label) return el.dataset.label;
+  if (el.getAttribute("aria-label")) return el.getAttribute("aria-label");
+  const lab = el.closest("label");
+  return lab ? lab.firstChild.textContent.trim() : el.id;
+}
+
+function errorSlot(el) {
+  const id = (el.id || (el.id = "f" + Math.random().toString(36).slice(2))) + "-err";
+  let slot = document.getElementById(id);
+  if (!slot) {
+    slot = document.createElement("span");
+    slot.id = id; slot.className = "field-error";
+    const host = el.closest("label") || el;
+    host.insertAdjacentElement("afterend", slot);
+  }
+  return slot;
+}
+
+function setFieldError(el, text) {
+  const slot = errorSlot(el);
+  slot.textContent = text;
+  el.setAttribute("aria-invalid", "true");
+  const described = new Set((el.getAttribute("aria-describedby") || "").split(" ").filter(Boolean));
+  described.add(slot.id);
+  el.setAttribute("aria-describedby", [...described].join(" "));
+}
+
+function clearFieldErrors(scope) {
+  scope.querySelectorAll("[aria-invalid=true]").forEach((el) => el.removeAttribute("aria-invalid"));
+  scope.querySelectorAll(".field-error").forEach((s) => { s.textContent = ""; });
+}
+
+/** The number in a field, or `null` when blank and optional; records an error (never a silent 0). */
+function readNumber(el, errors, { required = false, integer = false } = {}) {
+  const raw = el.value.trim();
+  const unit = el.dataset.unit || "";
+  const u = unit === "°" ? "°" : unit ? " " + unit : "";
+  const fail = (why) => { errors.push([el, `${fieldLabel(el)}: ${why}`]); return undefined; };
+  if (el.validity && el.validity.badInput) return fail("enter a number");
+  if (raw === "") return required ? fail("enter a number (required)") : null;
+  const v = Number(raw);
+  if (!Number.isFinite(v)) return fail("enter a number");
+  if (integer && !Number.isInteger(v)) return fail("enter a whole number");
+  if (el.min !== "" && v < Number(el.min)) return fail(`at least ${el.min}${u}`);
+  if (el.max !== "" && v > Number(el.max)) return fail(`at most ${el.max}${u}`);
+  return v;
+}
+
+function showErrors(errors, summaryId) {
+  for (const [el, text] of errors) setFieldError(el, text);
+  if (summaryId) {
+    $(summaryId).textContent = errors.length === 1 ? errors[0][1] : `${errors.length} fields need attention:\n` + errors.map((e) => e[1]).join("\n");
+  }
+  if (errors.length) errors[0][0].focus();
+}
+
+function num(id) {  // optional numeric field (blank → null); used by analysis.js
   const v = $(id).value.trim();
   return v === "" ? null : Number(v);
+}
+
+// API `loc` → the field it names on this page
+const PATIENT_FIELDS = {
+  code: "p-code", side: "p-side", finger: "p-finger", hand_length_mm: "p-hand", ashworth: "p-ashworth", notes: "p-notes",
+  "phalanx_lengths.proximal_mm": "p-l1", "phalanx_lengths.middle_mm": "p-l2", "phalanx_lengths.distal_mm": "p-l3",
+  "limits.max_fingertip_force_n": "p-fmax", "limits.max_cuff_force_n": "p-cmax", "limits.max_crank_speed_deg_s": "p-vmax",
+  "device.cuff_offset_mm": "p-cuff", "device.crank_reference_offset_deg": "p-crank",
+};
+const CONTACT_FIELDS = {
+  size_mm: "c-size", contact_crank_angle_deg: "c-angle", crank_angle_deg: "c-iso-angle", kind: "contact-kind",
+};
+const GOAL_VALUE_FIELDS = new Set(["angle_deg", "percent_rom", "force_n", "joint", "kind"]);
+
+function fieldFor(loc) {
+  const path = (loc || []).filter((p) => p !== "body" && p !== "changes");
+  const key = path.join(".");
+  if (PATIENT_FIELDS[key]) return $(PATIENT_FIELDS[key]);
+  if (path[0] === "rom" && path[1]) return $(`p-${path[1]}-${path[2] === "max_deg" ? "max" : "min"}`);
+  if (path[0] === "name") return $("plan-name");
+  if (path[0] === "repetitions") return $("plan-reps");
+  if (path[0] === "speed_cap_deg_s") return $("goal-speed");
+  if (path[0] === "plan_id") return $("plan-select");
+  if (path[0] === "contact") {
+    const f = path[path.length - 1];
+    if (f === "stiffness_n_per_mm") return $($("contact-kind").value === "isometric" ? "c-iso-stiff" : "c-stiff");
+    return CONTACT_FIELDS[f] ? $(CONTACT_FIELDS[f]) : $("contact-kind");
+  }
+  if ((path[0] === "segments" || path[0] === "goals") && typeof path[1] === "number") {
+    const body = path[0] === "segments" ? "segments" : "goals";
+    const row = $(body).tBodies[0].rows[path[1]];
+    if (!row) return null;
+    let f = path[path.length - 1];
+    if (body === "goals" && GOAL_VALUE_FIELDS.has(f)) f = "value";
+    return row.querySelector(`[data-k="${f}"]`) || row.querySelector("input");
+  }
+  return null;
+}
+
+/** Shows a 422's items beside their fields ("Segment 1 · peak torque: at most 1 N·m"). */
+function showApiErrors(e, summaryId) {
+  if (!Array.isArray(e.detail)) { $(summaryId).textContent = (e.status === 409 ? "Conflict: " : "") + e.message; return; }
+  const errors = [];
+  const loose = [];
+  for (const item of e.detail) {
+    const el = fieldFor(item.loc);
+    const text = item.type === "infeasible" ? infeasibleText(item) : plainMessage(item.msg || "", el ? el.dataset.unit : "");
+    if (el) errors.push([el, `${fieldLabel(el)}: ${text}`]);
+    else loose.push(formatDetail([item]));
+  }
+  showErrors(errors, null);
+  $(summaryId).textContent = [...errors.map((x) => x[1]), ...loose].join("\n");
+}
+
+const BINDING_WORDS = {
+  max_fingertip_force: "the patient's fingertip-force limit", max_cuff_force: "the patient's cuff-force limit",
+  max_crank_speed: "the movement-speed limit", max_motor_torque: "the motor's torque limit",
+  device_range: "the reach of the fitted device", contact: "the contact (a force needs an object or an isometric hold)",
+  snap_through: "an unstable point of the linkage",
+};
+
+function bindingWords(b) {
+  if (b && b.startsWith("rom:")) return `the patient's passive ${JOINT_LABEL[b.slice(4)] || b.slice(4)} ROM`;
+  return BINDING_WORDS[b] || String(b).replace(/_/g, " ");
+}
+
+function infeasibleText(item) {
+  const c = item.ctx || {};
+  const nums = c.limit !== null && c.limit !== undefined
+    ? ` (${c.value !== null && c.value !== undefined ? `needs ${withUnit(c.value, c.unit)}, ` : ""}limit ${withUnit(c.limit, c.unit)})` : "";
+  return `not reachable — binding limit: ${bindingWords(c.binding)}${nums}. ${item.msg}`;
 }
 
 // ---------------------------------------------------------------- sign in / out
@@ -46,12 +211,13 @@ async function showApp(session) {
   $("whoami").hidden = false;
   $("login-section").hidden = true;
   $("app-section").hidden = false;
+  $("app-heading").focus();
   state.limits = await api("GET", "/utils/limits");
-  $("limit-duration").textContent = state.limits.plan_duration_s_max;
-  await Promise.all([loadPatients(), loadPlans()]);
+  $("limit-duration").textContent = fmt(state.limits.plan_duration_s_max, 0);
+  await Promise.all([loadPatients(), loadPlans(), connectViewer()]);
+  if (!$("goals").tBodies[0].rows.length) addGoal({ target: "pip", value: 60, ramp_s: 2, hold_s: 3, release_s: 2, rest_s: 2 });
   if (!$("segments").tBodies[0].rows.length) addSegment({ peak_torque_nm: 0.05, ramp_up_s: 2, hold_s: 3, ramp_down_s: 2, rest_s: 3 });
-  drawTorquePreview();
-  connectViewer();
+  modeChanged();
 }
 
 async function login(ev) {
@@ -81,7 +247,7 @@ async function loadPatients(selectId) {
   for (const p of res.data) {
     const o = document.createElement("option");
     o.value = p.id;
-    o.textContent = `${p.code} · ${p.side} ${p.finger} · HL ${p.hand_length_mm} mm · v${p.version}`;
+    o.textContent = `${p.code} · ${p.side} ${p.finger} · HL ${fmt(p.hand_length_mm)} mm · v${p.version}`;
     sel.appendChild(o);
   }
   if (selectId) { sel.value = selectId; await selectPatient(); }
@@ -106,25 +272,32 @@ function fillPatientForm(p) {
   $("p-notes").value = p && p.notes ? p.notes : "";
   $("p-cuff").value = p ? p.device.cuff_offset_mm : 0;
   $("p-crank").value = p ? p.device.crank_reference_offset_deg : 0;
+  clearFieldErrors($("patient-form"));
 }
 
-function patientFromForm() {
+function patientFromForm(errors) {
+  const rd = (id, opt) => readNumber($(id), errors, opt);
   const rom = {};
   for (const j of ["mcp", "pip", "dip"]) {
-    const lo = num(`p-${j}-min`), hi = num(`p-${j}-max`);
+    const lo = rd(`p-${j}-min`), hi = rd(`p-${j}-max`);
+    if ((lo === null) !== (hi === null)) {
+      errors.push([$(lo === null ? `p-${j}-min` : `p-${j}-max`), `${JOINT_LABEL[j]} ROM: give both min and max, or leave both blank`]);
+    }
     rom[j] = lo === null && hi === null ? null : { min_deg: lo, max_deg: hi };
   }
+  if (!$("p-code").value.trim()) errors.push([$("p-code"), "Clinic code: required"]);
   return {
     code: $("p-code").value.trim(),
     side: $("p-side").value,
     finger: $("p-finger").value,
-    hand_length_mm: num("p-hand"),
-    phalanx_lengths: { proximal_mm: num("p-l1"), middle_mm: num("p-l2"), distal_mm: num("p-l3") },
+    hand_length_mm: rd("p-hand", { required: true }),
+    phalanx_lengths: { proximal_mm: rd("p-l1"), middle_mm: rd("p-l2"), distal_mm: rd("p-l3") },
     ashworth: $("p-ashworth").value,
     rom,
-    limits: { max_fingertip_force_n: num("p-fmax"), max_cuff_force_n: num("p-cmax"), max_crank_speed_deg_s: num("p-vmax") },
+    limits: { max_fingertip_force_n: rd("p-fmax", { required: true }), max_cuff_force_n: rd("p-cmax", { required: true }),
+      max_crank_speed_deg_s: rd("p-vmax", { required: true }) },
     notes: $("p-notes").value.trim() || null,
-    device: { cuff_offset_mm: num("p-cuff") ?? 0, crank_reference_offset_deg: num("p-crank") ?? 0 },
+    device: { cuff_offset_mm: rd("p-cuff") ?? 0, crank_reference_offset_deg: rd("p-crank") ?? 0 },
   };
 }
 
@@ -138,28 +311,34 @@ function setPatientFormBusy(busy) {
 
 async function savePatient(ev) {
   ev.preventDefault();
-  $("patient-error").textContent = "";
-  const data = patientFromForm();
+  $("patient-error").textContent = ""; $("patient-ok").textContent = "";
+  clearFieldErrors($("patient-form"));
+  const errors = [];
+  const data = patientFromForm(errors);
+  if (errors.length) { showErrors(errors, "patient-error"); return; }
   setPatientFormBusy(true);
+  let p;
   try {
-    let p;
     if ($("p-id").value) {
       p = await api("PATCH", `/patients/${$("p-id").value}`, { version: Number($("p-version").value), changes: data });
     } else {
       p = await api("POST", "/patients/", data);
     }
-    await loadPatients(p.id);
   } catch (e) {
-    $("patient-error").textContent = (e.status === 409 ? "Conflict: " : "") + e.message;
-  } finally {
     setPatientFormBusy(false);
+    showApiErrors(e, "patient-error");
+    return;
   }
+  setPatientFormBusy(false);
+  await loadPatients(p.id);
+  $("patient-ok").textContent = `Saved patient ${p.code} (version ${p.version}).`;
 }
 
 async function selectPatient() {
   const id = $("patient-select").value;
   state.patient = null;
   $("patient-info").textContent = "";
+  $("run-error").textContent = "";
   if (!id) { fillPatientForm(null); return; }
   setPatientFormBusy(true);
   let p;
@@ -172,48 +351,170 @@ async function selectPatient() {
   }
   const [l1, l2, l3] = p.phalanx_lengths_used_mm;
   $("patient-info").textContent =
-    `Phalanges used ${l1.toFixed(1)} / ${l2.toFixed(1)} / ${l3.toFixed(1)} mm · Ashworth ${p.ashworth} · version ${p.version}` +
+    `Phalanges used ${fmt(l1)} / ${fmt(l2)} / ${fmt(l3)} mm · Ashworth ${p.ashworth} · version ${p.version}` +
+    ` · limits: fingertip ${fmt(p.limits.max_fingertip_force_n)} N, cuff ${fmt(p.limits.max_cuff_force_n)} N, ` +
+    `speed ${fmt(p.limits.max_crank_speed_deg_s, 0)}°/s` +
     (p.warnings.length ? " · " + p.warnings.join("; ") : "");
   await loadSims();
-  api("POST", `/patients/${id}/view`).catch((e) => console.warn("3D view:", e.message));
+  if (state.viewer) api("POST", `/patients/${id}/view`).catch((e) => console.warn("3D view:", e.message));
 }
 
-// ---------------------------------------------------------------- plans
-function addSegment(s) {
+// ---------------------------------------------------------------- plan editors
+const mode = () => ($("mode-torque").checked ? "torque" : "goal");
+
+function modeChanged() {
+  const torque = mode() === "torque";
+  $("goal-editor").hidden = torque;
+  $("torque-editor").hidden = !torque;
+  $("plan-save").hidden = !torque;
+  $("run-btn").textContent = torque ? "Run plan for patient" : "Plan and simulate";
+  document.querySelectorAll(".advanced-only").forEach((o) => { o.hidden = !torque; });
+  if (!torque && $("fam-joint").value === "crank") $("fam-joint").value = "pip";
+  $("plan-error").textContent = "";
+  drawTorquePreview();
+}
+
+const GOAL_TARGETS = {
+  pip: { text: "PIP flexion (°)", unit: "°", min: -60, max: 130, step: 1 },
+  mcp: { text: "MCP flexion (°)", unit: "°", min: -60, max: 130, step: 1 },
+  dip: { text: "DIP flexion (°)", unit: "°", min: -60, max: 130, step: 1 },
+  flex: { text: "Whole finger (% of ROM)", unit: "%", min: 0, max: 100, step: 1 },
+  force: { text: "Fingertip force (N)", unit: "N", min: 0.1, max: 40, step: 0.1 },
+};
+const GOAL_TIMES = [["ramp_s", "reach in", 0.3, 8], ["hold_s", "hold", 0.2, 30], ["release_s", "release", 0.3, 30], ["rest_s", "rest", 0, 30]];
+
+function renumber(tbody, kind) {
+  [...tbody.rows].forEach((tr, i) => {
+    tr.cells[0].textContent = String(i + 1);
+    tr.querySelectorAll("[data-k]").forEach((el) => {
+      const base = el.dataset.base;
+      el.dataset.label = `Segment ${i + 1} · ${base}`;
+      el.setAttribute("aria-label", `Segment ${i + 1} · ${base}${el.dataset.unit ? ` (${el.dataset.unit})` : ""}`);
+    });
+    const del = tr.querySelector(".del-seg");
+    if (del) del.setAttribute("aria-label", `Remove ${kind} segment ${i + 1}`);
+  });
+}
+
+function cell(tr, html) { const td = document.createElement("td"); td.innerHTML = html; tr.appendChild(td); return td; }
+
+function numInput(k, base, v, step, min, max, unit) {
+  return `<input data-k="${k}" data-base="${base}" data-unit="${unit}" type="number" step="${step}" min="${min}" max="${max}" value="${v ?? ""}" required>`;
+}
+
+function addGoal(g) {
+  const tbody = $("goals").tBodies[0];
   const tr = document.createElement("tr");
-  const f = (name, v, step, min, max) =>
-    `<td><input data-k="${name}" type="number" step="${step}" min="${min}" max="${max}" value="${v}" required></td>`;
-  tr.innerHTML = f("peak_torque_nm", s.peak_torque_nm, 0.01, -1, 1) + f("ramp_up_s", s.ramp_up_s, 0.1, 0, 30) +
-    f("hold_s", s.hold_s, 0.1, 0, 30) + f("ramp_down_s", s.ramp_down_s, 0.1, 0, 30) + f("rest_s", s.rest_s ?? 0, 0.1, 0, 30) +
-    '<td><button type="button" class="del-seg" title="remove">×</button></td>';
-  tr.querySelector(".del-seg").addEventListener("click", () => { tr.remove(); drawTorquePreview(); });
-  tr.querySelectorAll("input").forEach((i) => i.addEventListener("input", drawTorquePreview));
-  $("segments").tBodies[0].appendChild(tr);
+  cell(tr, "");
+  const opts = Object.entries(GOAL_TARGETS).map(([k, t]) => `<option value="${k}"${k === g.target ? " selected" : ""}>${t.text}</option>`).join("");
+  cell(tr, `<select data-k="target" data-base="target">${opts}</select>`);
+  const t = GOAL_TARGETS[g.target] || GOAL_TARGETS.pip;
+  const vcell = cell(tr, numInput("value", "target value", g.value, t.step, t.min, t.max, t.unit) + '<span class="goal-result" aria-live="polite"></span>');
+  for (const [k, base, min, max] of GOAL_TIMES) cell(tr, numInput(k, base, g[k], 0.1, min, max, "s"));
+  cell(tr, '<button type="button" class="del-seg">×</button>');
+  const sel = tr.querySelector("select"), val = vcell.querySelector("input");
+  sel.addEventListener("change", () => {
+    const tt = GOAL_TARGETS[sel.value];
+    Object.assign(val, { min: tt.min, max: tt.max, step: tt.step });
+    val.dataset.unit = tt.unit;
+    renumber(tbody, "goal");
+    planEdited();
+  });
+  tr.querySelector(".del-seg").addEventListener("click", () => {
+    if (tbody.rows.length > 1) { tr.remove(); renumber(tbody, "goal"); planEdited(); }
+  });
+  tr.querySelectorAll("input").forEach((i) => i.addEventListener("input", planEdited));
+  tbody.appendChild(tr);
+  renumber(tbody, "goal");
 }
 
-function planFromForm() {
+function addSegment(s) {
+  const tbody = $("segments").tBodies[0];
+  const tr = document.createElement("tr");
+  cell(tr, "");
+  cell(tr, numInput("peak_torque_nm", "peak torque", s.peak_torque_nm, 0.01, -1, 1, "N·m"));
+  cell(tr, numInput("ramp_up_s", "ramp up", s.ramp_up_s, 0.1, 0, 30, "s"));
+  cell(tr, numInput("hold_s", "hold", s.hold_s, 0.1, 0, 30, "s"));
+  cell(tr, numInput("ramp_down_s", "ramp down", s.ramp_down_s, 0.1, 0, 30, "s"));
+  cell(tr, numInput("rest_s", "rest", s.rest_s ?? 0, 0.1, 0, 30, "s"));
+  cell(tr, '<button type="button" class="del-seg">×</button>');
+  tr.querySelector(".del-seg").addEventListener("click", () => {
+    if (tbody.rows.length > 1) { tr.remove(); renumber(tbody, "torque"); planEdited(); }
+  });
+  tr.querySelectorAll("input").forEach((i) => i.addEventListener("input", planEdited));
+  tbody.appendChild(tr);
+  renumber(tbody, "torque");
+}
+
+function planEdited() {
+  $("plan-error").textContent = ""; $("plan-ok").textContent = ""; $("run-error").textContent = "";
+  drawTorquePreview();
+}
+
+function contactFromForm(errors) {
+  const kind = $("contact-kind").value;
+  const rd = (id) => readNumber($(id), errors, { required: true });
+  if (kind === "elastic") return { kind, size_mm: rd("c-size"), stiffness_n_per_mm: rd("c-stiff"), contact_crank_angle_deg: rd("c-angle") };
+  if (kind === "isometric") return { kind, crank_angle_deg: rd("c-iso-angle"), stiffness_n_per_mm: rd("c-iso-stiff") };
+  return { kind: "free" };
+}
+
+/** The torque editor's plan; `errors` collects every empty / non-numeric / out-of-range field. */
+function planFromForm(errors = []) {
   const segments = [...$("segments").tBodies[0].rows].map((tr) => {
     const s = {};
-    tr.querySelectorAll("input").forEach((i) => { s[i.dataset.k] = Number(i.value); });
+    tr.querySelectorAll("input[data-k]").forEach((i) => { s[i.dataset.k] = readNumber(i, errors, { required: true }); });
     return s;
   });
-  const kind = $("contact-kind").value;
-  let contact = { kind: "free" };
-  if (kind === "elastic") contact = { kind, size_mm: num("c-size"), stiffness_n_per_mm: num("c-stiff"), contact_crank_angle_deg: num("c-angle") };
-  if (kind === "isometric") contact = { kind, crank_angle_deg: num("c-iso-angle"), stiffness_n_per_mm: num("c-iso-stiff") };
-  return { name: $("plan-name").value.trim(), segments, repetitions: num("plan-reps"), contact };
+  const name = $("plan-name").value.trim();
+  if (!name) errors.push([$("plan-name"), "Plan name: required"]);
+  return { name, segments, repetitions: readNumber($("plan-reps"), errors, { required: true, integer: true }), contact: contactFromForm(errors) };
+}
+
+/** The goal editor's goals (API shape). */
+function goalsFromForm(errors = []) {
+  return [...$("goals").tBodies[0].rows].map((tr) => {
+    const target = tr.querySelector("[data-k=target]").value;
+    const value = readNumber(tr.querySelector("[data-k=value]"), errors, { required: true });
+    const g = {};
+    for (const [k] of GOAL_TIMES) g[k] = readNumber(tr.querySelector(`[data-k=${k}]`), errors, { required: true });
+    if (target === "flex") return { kind: "finger_flexion", percent_rom: value, ...g };
+    if (target === "force") return { kind: "fingertip_force", force_n: value, ...g };
+    return { kind: "joint_angle", joint: target, angle_deg: value, ...g };
+  });
+}
+
+const GOAL_NOTE = /(\d+)\. (?:(MCP|PIP|DIP) to (-?[\d.]+)°|finger flexion to ([\d.]+) % of ROM|fingertip force ([\d.]+) N) in ([\d.]+) s, hold ([\d.]+) s, release ([\d.]+) s, rest ([\d.]+) s/g;
+
+/** Goals back from a goal plan's notes ("Planned by goal: 1. PIP to 60° in 2 s, …"), or null. */
+function goalsFromNotes(notes) {
+  if (!notes || !notes.startsWith("Planned by goal:")) return null;
+  const out = [];
+  for (const m of notes.matchAll(GOAL_NOTE)) {
+    const target = m[2] ? m[2].toLowerCase() : m[4] !== undefined ? "flex" : "force";
+    const value = Number(m[3] ?? m[4] ?? m[5]);
+    out.push({ target, value, ramp_s: Number(m[6]), hold_s: Number(m[7]), release_s: Number(m[8]), rest_s: Number(m[9]) });
+  }
+  return out.length ? out : null;
 }
 
 function fillPlanForm(p) {
   $("plan-name").value = p.name;
   $("segments").tBodies[0].innerHTML = "";
   p.segments.forEach(addSegment);
+  const goals = goalsFromNotes(p.notes);
+  if (goals) {
+    $("goals").tBodies[0].innerHTML = "";
+    goals.forEach(addGoal);
+  }
+  $(goals ? "mode-goal" : "mode-torque").checked = true;
   $("plan-reps").value = p.repetitions;
   $("contact-kind").value = p.contact.kind;
   if (p.contact.kind === "elastic") { $("c-size").value = p.contact.size_mm; $("c-stiff").value = p.contact.stiffness_n_per_mm; $("c-angle").value = p.contact.contact_crank_angle_deg; }
   if (p.contact.kind === "isometric") { $("c-iso-angle").value = p.contact.crank_angle_deg; $("c-iso-stiff").value = p.contact.stiffness_n_per_mm; }
+  clearFieldErrors($("plan-form"));
   contactChanged();
-  drawTorquePreview();
+  modeChanged();
 }
 
 function contactChanged() {
@@ -227,26 +528,37 @@ async function loadPlans(selectId) {
   state.plans = res.data;
   const sel = $("plan-select");
   sel.innerHTML = '<option value="">— new plan —</option>';
+  const kinds = { free: "free motion", elastic: "elastic object", isometric: "isometric hold" };
   for (const p of res.data) {
     const o = document.createElement("option");
-    o.value = p.id; o.textContent = `${p.name} · ${p.duration_s} s · ${p.contact.kind} · v${p.version}`;
+    const by = goalsFromNotes(p.notes) ? "by goal" : "torque";
+    o.value = p.id; o.textContent = `${p.name} · ${fmt(p.duration_s)} s · ${kinds[p.contact.kind] || p.contact.kind} · ${by} · v${p.version}`;
     sel.appendChild(o);
   }
   if (selectId) sel.value = String(selectId);
 }
 
 async function savePlan() {
-  $("plan-error").textContent = "";
-  const body = planFromForm();
+  $("plan-error").textContent = ""; $("plan-ok").textContent = "";
+  clearFieldErrors($("plan-form"));
+  const errors = [];
+  const body = planFromForm(errors);
+  if (errors.length) { showErrors(errors, "plan-error"); return null; }
   const id = $("plan-select").value;
   let plan;
-  if (id) {
-    const cur = state.plans.find((p) => String(p.id) === id);
-    plan = await api("PATCH", `/plans/${id}`, { ...body, version: cur.version });
-  } else {
-    plan = await api("POST", "/plans/", body);
+  try {
+    if (id) {
+      const cur = state.plans.find((p) => String(p.id) === id);
+      plan = await api("PATCH", `/plans/${id}`, { ...body, version: cur.version });
+    } else {
+      plan = await api("POST", "/plans/", body);
+    }
+  } catch (e) {
+    showApiErrors(e, "plan-error");
+    return null;
   }
   await loadPlans(plan.id);
+  $("plan-ok").textContent = `Saved plan “${plan.name}” (version ${plan.version}).`;
   return plan;
 }
 
@@ -255,87 +567,331 @@ function torqueProfile(plan) {
   let t0 = 0;
   for (let r = 0; r < (plan.repetitions || 1); r++) {
     for (const s of plan.segments) {
-      t0 += s.ramp_up_s; t.push(t0); tau.push(s.peak_torque_nm);
-      t0 += s.hold_s; t.push(t0); tau.push(s.peak_torque_nm);
-      t0 += s.ramp_down_s; t.push(t0); tau.push(0);
+      t0 += s.ramp_up_s || 0; t.push(t0); tau.push(s.peak_torque_nm || 0);
+      t0 += s.hold_s || 0; t.push(t0); tau.push(s.peak_torque_nm || 0);
+      t0 += s.ramp_down_s || 0; t.push(t0); tau.push(0);
       t0 += s.rest_s || 0; t.push(t0); tau.push(0);
     }
   }
   return { t, tau, duration: t0 };
 }
 
-function drawTorquePreview() {
-  const plan = planFromForm();
-  const { t, tau, duration } = torqueProfile(plan);
-  $("plan-duration").textContent = duration.toFixed(1);
-  if (!window.Plotly) return;
-  Plotly.react("plot-torque", [{ x: t, y: tau, mode: "lines", name: "motor torque", line: { shape: "linear" } }], {
-    title: { text: "Torque profile (plan)" }, margin: { t: 36, l: 60, r: 10, b: 40 },
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "crank torque (N·m)" } },
-  }, { displaylogo: false, responsive: true });
+function goalDuration() {
+  const g = goalsFromForm([]);
+  const reps = Number($("plan-reps").value) || 1;
+  return reps * g.reduce((a, x) => a + (x.ramp_s || 0) + (x.hold_s || 0) + (x.release_s || 0) + (x.rest_s || 0), 0);
 }
 
-// ---------------------------------------------------------------- simulations
+function drawTorquePreview() {
+  if (mode() === "goal") {
+    $("plan-duration").textContent = fmt(goalDuration());
+    const derived = state.goalRun ? state.goalRun.plan : null;
+    if (!window.Plotly) return;
+    if (!derived) {
+      Plotly.purge("plot-torque");
+      $("plot-torque-summary").textContent = "The motor assistance is derived from the goals when you plan and simulate.";
+      return;
+    }
+    drawProfile(derived, "Motor assistance derived from the goals");
+    return;
+  }
+  const plan = planFromForm([]);
+  $("plan-duration").textContent = fmt(torqueProfile(plan).duration);
+  if (window.Plotly) drawProfile(plan, "Torque profile (plan)");
+}
+
+function drawProfile(plan, title) {
+  const { t, tau, duration } = torqueProfile(plan);
+  Plotly.react("plot-torque", [{ x: t, y: tau, mode: "lines", name: "motor torque", line: { shape: "linear" } }], {
+    title: { text: title }, margin: { t: 36, l: 60, r: 10, b: 40 },
+    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "motor torque (N·m, + = flexion)" } },
+  }, PLOT_CFG);
+  const peak = tau.reduce((a, b) => (Math.abs(b) > Math.abs(a) ? b : a), 0);
+  $("plot-torque-summary").textContent = `${title}: ${plan.segments.length} segment(s) over ${fmt(duration)} s, peak ${fmt(peak, 4)} N·m ` +
+    `(${peak >= 0 ? "flexion" : "extension"}).`;
+}
+
+// ---------------------------------------------------------------- run
 async function run() {
-  $("run-error").textContent = "";
-  if (!state.patient) { $("run-error").textContent = "Choose or create a patient first."; return; }
+  $("run-error").textContent = ""; $("plan-error").textContent = ""; $("plan-ok").textContent = "";
+  clearFieldErrors($("plan-form"));
+  if (!state.patient) { $("run-error").textContent = "Choose or create a patient first (1 · Patient)."; return; }
+  return mode() === "goal" ? runGoals() : runTorque();
+}
+
+async function runTorque() {
+  const errors = [];
+  planFromForm(errors);
+  if (errors.length) { showErrors(errors, "run-error"); return; }
   $("run-btn").disabled = true;
   $("run-status").textContent = "Saving plan…";
   try {
     const plan = await savePlan();
+    if (!plan) { $("run-status").textContent = ""; $("run-error").textContent = $("plan-error").textContent; return; }
     $("run-status").textContent = "Simulating…";
     const t0 = performance.now();
     const sim = await api("POST", "/simulations/", { patient_id: state.patient.id, plan_id: plan.id });
-    $("run-status").textContent = `Simulation #${sim.id}: ${sim.duration_s} s simulated in ${sim.compute_ms.toFixed(0)} ms (round trip ${(performance.now() - t0).toFixed(0)} ms)`;
+    state.goalRun = null;
+    runStatus(sim, performance.now() - t0);
     showSim(sim);
     await loadSims();
-    api("POST", `/simulations/${sim.id}/view`).catch((e) => console.warn("3D view:", e.message));
+    if (state.viewer) api("POST", `/simulations/${sim.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
-    $("run-error").textContent = e.message;
+    $("run-status").textContent = "";
+    showApiErrors(e, "run-error");
   } finally {
     $("run-btn").disabled = false;
   }
 }
 
+function runStatus(sim, roundTripMs) {
+  const planned = sim.summary.planned_duration_s ?? sim.duration_s;
+  $("run-status").textContent = `Simulation #${sim.id}: ${fmt(sim.duration_s)} s of ${fmt(planned)} s simulated in ` +
+    `${fmt(sim.compute_ms, 0)} ms (round trip ${fmt(roundTripMs, 0)} ms)`;
+}
+
+async function runGoals() {
+  const errors = [];
+  const goals = goalsFromForm(errors);
+  const repetitions = readNumber($("plan-reps"), errors, { required: true, integer: true });
+  const speed = readNumber($("goal-speed"), errors);
+  const contact = contactFromForm(errors);
+  const name = $("plan-name").value.trim();
+  if (!name) errors.push([$("plan-name"), "Plan name: required"]);
+  if (errors.length) { showErrors(errors, "run-error"); return; }
+  document.querySelectorAll("#goals .goal-result").forEach((s) => { s.textContent = ""; s.className = "goal-result"; });
+  const body = { patient_id: state.patient.id, name, goals, repetitions, contact };
+  if (speed !== null) body.speed_cap_deg_s = speed;
+  const id = $("plan-select").value;
+  const cur = id && state.plans.find((p) => String(p.id) === id);
+  if (cur && goalsFromNotes(cur.notes)) { body.plan_id = cur.id; body.plan_version = cur.version; }
+  $("run-btn").disabled = true;
+  $("run-status").textContent = "Finding the motor assistance for the goals and simulating…";
+  try {
+    const t0 = performance.now();
+    const res = await api("POST", "/plans/goal", body);
+    state.goalRun = res;
+    await loadPlans(res.plan.id);
+    $("plan-ok").textContent = `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
+    runStatus(res.simulation, performance.now() - t0);
+    showDerived(res);
+    showSim(res.simulation);
+    drawTorquePreview();
+    await loadSims();
+    if (state.viewer) api("POST", `/simulations/${res.simulation.id}/view`).catch((e) => console.warn("3D view:", e.message));
+  } catch (e) {
+    $("run-status").textContent = "";
+    showApiErrors(e, "run-error");
+  } finally {
+    $("run-btn").disabled = false;
+  }
+}
+
+function goalUnit(g) { return g.unit === "deg" ? "°" : ` ${g.unit}`; }
+
+function showDerived(res) {
+  const rows = [...$("goals").tBodies[0].rows];
+  const lines = res.goals.map((g, i) => {
+    const s = g.segment;
+    const what = g.percent_rom !== null && g.percent_rom !== undefined
+      ? `finger ${fmt(g.percent_rom, 0)} % of ROM (≈ ${JOINT_LABEL[g.joint]} ${fmt(g.target)}°)`
+      : g.joint ? `${JOINT_LABEL[g.joint]} ${fmt(g.target)}°` : `fingertip ${fmt(g.target, 2)} N`;
+    const got = g.achieved === null ? "not reached: the run stopped first" : `reached ${fmt(g.achieved, g.unit === "N" ? 2 : 1)}${goalUnit(g)}`;
+    const slot = rows[i] && rows[i].querySelector(".goal-result");
+    if (slot) {
+      slot.textContent = g.achieved === null ? "not reached" : `→ ${fmt(g.achieved, g.unit === "N" ? 2 : 1)}${goalUnit(g)}`;
+      slot.className = "goal-result" + (g.achieved !== null ? " ok" : "");
+    }
+    return `Segment ${i + 1}: ${what} — motor ${fmt(s.peak_torque_nm, 4)} N·m (flexion ${s.peak_torque_nm >= 0 ? "+" : "−"}), ` +
+      `reach ${fmt(s.ramp_up_s)} s, hold ${fmt(s.hold_s)} s, release ${fmt(s.ramp_down_s)} s → ${got}` +
+      (g.adjustments.length ? ` (${g.adjustments.join("; ")})` : "");
+  });
+  $("goal-derived").textContent = lines.join("\n");
+}
+
+// ---------------------------------------------------------------- results
+/** Severity of a warning: the result's own, else stop for end stops / limits, caution for a small ROM overshoot. */
+function severity(w) {
+  if (w.severity) return w.severity;
+  if (w.code === "rom_exceeded") return Math.abs(w.value - w.limit) < 5 ? "caution" : "stop";
+  return "stop";
+}
+
+function warningText(w, sim) {
+  const at = w.time_s !== undefined ? ` at ${fmt(w.time_s, 2)} s` : "";
+  switch (w.code) {
+    case "end_stop": {
+      const planned = sim.summary.planned_duration_s ?? w.limit;
+      return `Stopped at ${fmt(w.value)} s of ${fmt(planned)} s: the plan drives the device into its mechanical end stop ` +
+        `(the run ends there; lower the target or the torque).`;
+    }
+    case "rom_exceeded": {
+      const j = JOINT_LABEL[w.joint] || w.joint;
+      const rom = sim.result.patient_rom_deg[w.joint];
+      const over = Math.abs(w.value - w.limit);
+      return `${j} reaches ${fmt(w.value)}°${at}, ${fmt(over)}° beyond the patient's passive ROM (${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°).`;
+    }
+    case "fingertip_force_exceeded": return `Fingertip force reaches ${fmt(w.value, 2)} N${at}, above the patient's limit ${fmt(w.limit, 1)} N.`;
+    case "cuff_force_exceeded": return `Cuff force on the ${w.cuff || "cuff"} reaches ${fmt(w.value, 2)} N${at}, above the patient's limit ${fmt(w.limit, 1)} N.`;
+    case "crank_speed_exceeded": return `Movement speed reaches ${fmt(w.value, 0)}°/s${at}, above the patient's limit ${fmt(w.limit, 0)}°/s.`;
+    default: return w.message.replace(/\[(-?[\d.]+), (-?[\d.]+)\] rad/g, (_, a, b) => `${fmt(a * 180 / Math.PI, 0)}° to ${fmt(b * 180 / Math.PI, 0)}°`);
+  }
+}
+
+function showWarnings(sim) {
+  const ul = $("warnings");
+  ul.innerHTML = "";
+  const items = sim.warnings.map((w) => ({ w, sev: severity(w) }));
+  if (sim.summary.termination && !sim.warnings.some((w) => w.code === "end_stop")) {
+    items.push({ w: { code: "end_stop", value: sim.duration_s, limit: sim.summary.planned_duration_s, message: "" }, sev: "stop" });
+  }
+  items.sort((a, b) => (a.sev === b.sev ? 0 : a.sev === "stop" ? -1 : 1));
+  if (!items.length) {
+    const li = document.createElement("li"); li.className = "ok";
+    li.innerHTML = '<span class="sev">OK</span>';
+    li.append("Within the patient's ROM and force/speed limits.");
+    ul.appendChild(li);
+  }
+  for (const { w, sev } of items) {
+    const li = document.createElement("li");
+    li.className = sev;
+    li.dataset.code = w.code;
+    const badge = document.createElement("span");
+    badge.className = "sev"; badge.textContent = sev === "stop" ? "STOP" : "CAUTION";
+    li.append(badge, warningText(w, sim));
+    ul.appendChild(li);
+  }
+}
+
+function limitTrace(x0, x1, y, name, color, yaxis) {
+  return { x: [x0, x1], y: [y, y], mode: "lines", name, line: { color, dash: "dash", width: 2 }, hoverinfo: "name+y", ...(yaxis ? { yaxis } : {}) };
+}
+
+const span = (xs) => { const v = xs.filter((x) => x !== null); return [Math.min(...v), Math.max(...v)]; };
+const peakOf = (ys) => Math.max(...ys.filter((y) => y !== null));
+
 function showSim(sim) {
   state.sim = sim;
-  const r = sim.result, s = r.series;
+  const r = sim.result, s = r.series, lim = r.limits || {};
   $("downloads").hidden = false;
   $("csv-link").href = `${API}/simulations/${sim.id}/csv`;
   $("report-link").href = `${API}/simulations/${sim.id}/report.png`;
-  const ul = $("warnings");
-  ul.innerHTML = "";
-  if (!sim.warnings.length) { const li = document.createElement("li"); li.className = "ok"; li.textContent = "Within the patient's ROM and force/speed limits."; ul.appendChild(li); }
-  for (const w of sim.warnings) { const li = document.createElement("li"); li.textContent = w.message; ul.appendChild(li); }
+  showWarnings(sim);
   $("ranges").textContent = "Predicted ranges: " + Object.entries(r.joint_ranges_deg).map(([j, v]) =>
-    `${j.toUpperCase()} ${v.min.toFixed(0)}–${v.max.toFixed(0)}° (ROM ${r.patient_rom_deg[j].min}–${r.patient_rom_deg[j].max}°)`).join(" · ");
-  const cfg = { displaylogo: false, responsive: true };
-  const m = { t: 36, l: 60, r: 10, b: 44 };
-  const fam = r.force_angle_map;
-  Plotly.react("plot-force-angle", [
-    { x: fam.crank_angle_deg, y: fam.fingertip_force_n, mode: "markers", name: "fingertip force", type: "scatter",
+    `${JOINT_LABEL[j] || j} ${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(r.patient_rom_deg[j].min, 0)}–${fmt(r.patient_rom_deg[j].max, 0)}°)`).join(" · ");
+  drawForceAngle();
+  drawForces(sim);
+  drawJoints(sim);
+}
+
+function drawForceAngle() {
+  const sim = state.sim;
+  if (!sim || !window.Plotly) return;
+  const r = sim.result, s = r.series, fam = r.force_angle_map, lim = r.limits || {};
+  const choice = $("fam-joint").value;
+  const crank = choice === "crank";
+  const x = crank ? fam.crank_angle_deg : s.joint_angles_deg[choice];
+  const xlabel = crank ? "motor crank angle (°)" : `${JOINT_LABEL[choice]} flexion (°)`;
+  const [x0, x1] = span(x);
+  const traces = [
+    { x, y: fam.fingertip_force_n, mode: "markers", name: "fingertip force", type: "scatter",
       marker: { size: 5, color: fam.crank_velocity_deg_s, colorscale: "Viridis", showscale: true,
-        colorbar: { title: { text: "crank velocity (deg/s)" } } } },
-    { x: fam.crank_angle_deg, y: fam.cuff_force_n, mode: "markers", name: "largest cuff force", type: "scatter",
+        colorbar: { title: { text: "speed (°/s)" } } } },
+    { x, y: fam.cuff_force_n, mode: "markers", name: "largest cuff force", type: "scatter",
       marker: { size: 5, symbol: "triangle-up", color: fam.crank_velocity_deg_s, colorscale: "Viridis", showscale: false } },
-  ], { title: { text: "Force–angle map" }, margin: m, legend: { orientation: "h", y: -0.2 },
-    xaxis: { title: { text: "crank angle (deg)" } }, yaxis: { title: { text: "force (N)" } } }, cfg);
-  const forces = [{ x: s.time_s, y: s.fingertip_force_n, name: "fingertip", mode: "lines" }];
-  for (const [name, ys] of Object.entries(s.cuff_force_n)) forces.push({ x: s.time_s, y: ys, name: `cuff ${name}`, mode: "lines" });
-  forces.push({ x: s.time_s, y: s.motor_torque_nm, name: "motor torque (N·m)", mode: "lines", yaxis: "y2", line: { dash: "dot", color: "#888" } });
-  Plotly.react("plot-forces", forces, { title: { text: "Forces vs time" }, margin: { ...m, r: 60 },
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "force (N)" } },
-    yaxis2: { title: { text: "torque (N·m)" }, overlaying: "y", side: "right" }, legend: { orientation: "h", y: -0.2 } }, cfg);
-  const joints = [];
+  ];
+  if (lim.max_fingertip_force_n !== undefined) traces.push(limitTrace(x0, x1, lim.max_fingertip_force_n, `fingertip force limit ${fmt(lim.max_fingertip_force_n)} N`, "#d62728"));
+  if (lim.max_cuff_force_n !== undefined) traces.push(limitTrace(x0, x1, lim.max_cuff_force_n, `cuff force limit ${fmt(lim.max_cuff_force_n)} N`, "#9467bd"));
+  Plotly.react("plot-force-angle", traces, { title: { text: `Force against ${crank ? "crank angle" : JOINT_LABEL[choice] + " flexion"}` },
+    margin: { t: 36, l: 60, r: 10, b: 44 }, legend: { orientation: "h", y: -0.25 },
+    xaxis: { title: { text: xlabel } }, yaxis: { title: { text: "force (N)" }, rangemode: "tozero" } }, PLOT_CFG);
+  $("plot-force-angle-summary").textContent = `Force–angle map: fingertip force up to ${fmt(peakOf(fam.fingertip_force_n), 2)} N ` +
+    `(limit ${fmt(lim.max_fingertip_force_n)} N) and largest cuff force up to ${fmt(peakOf(fam.cuff_force_n), 2)} N ` +
+    `(limit ${fmt(lim.max_cuff_force_n)} N) over ${xlabel.replace(" (°)", "")} ${fmt(x0, 0)}–${fmt(x1, 0)}°.`;
+}
+
+function drawForces(sim) {
+  if (!window.Plotly) return;
+  const r = sim.result, s = r.series, lim = r.limits || {};
   const t0 = s.time_s[0], t1 = s.time_s[s.time_s.length - 1];
-  for (const [j, ys] of Object.entries(s.joint_angles_deg)) {
-    const rom = r.patient_rom_deg[j];
-    joints.push({ x: [t0, t1, t1, t0, t0], y: [rom.min, rom.min, rom.max, rom.max, rom.min], fill: "toself", mode: "lines",
-      line: { width: 0 }, fillcolor: JOINT_COLORS[j] + "22", name: `${j.toUpperCase()} ROM`, hoverinfo: "skip" });
-    joints.push({ x: s.time_s, y: ys, name: j.toUpperCase(), mode: "lines", line: { color: JOINT_COLORS[j] } });
+  const forces = [{ x: s.time_s, y: s.fingertip_force_n, name: "fingertip", mode: "lines", line: { color: "#ff7f0e" } }];
+  const cuffColors = ["#8c564b", "#17becf", "#e377c2", "#7f7f7f"];
+  Object.entries(s.cuff_force_n).forEach(([name, ys], i) => forces.push({ x: s.time_s, y: ys, name: `cuff ${name}`, mode: "lines", line: { color: cuffColors[i % 4] } }));
+  if (lim.max_fingertip_force_n !== undefined) forces.push(limitTrace(t0, t1, lim.max_fingertip_force_n, `fingertip force limit ${fmt(lim.max_fingertip_force_n)} N`, "#d62728"));
+  if (lim.max_cuff_force_n !== undefined) forces.push(limitTrace(t0, t1, lim.max_cuff_force_n, `cuff force limit ${fmt(lim.max_cuff_force_n)} N`, "#9467bd"));
+  const layout = { title: { text: "Forces over time" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "force (N)" }, rangemode: "tozero" }, legend: { orientation: "h", y: -0.25 } };
+  if (mode() === "torque") {
+    forces.push({ x: s.time_s, y: s.motor_torque_nm, name: "motor torque (N·m)", mode: "lines", yaxis: "y2", line: { dash: "dot", color: "#888" } });
+    layout.yaxis2 = { title: { text: "torque (N·m)" }, overlaying: "y", side: "right" };
+    layout.margin.r = 60;
   }
-  Plotly.react("plot-joints", joints, { title: { text: "Joint angles vs time (band: patient ROM)" }, margin: m,
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (deg)" } }, legend: { orientation: "h", y: -0.2 } }, cfg);
+  Plotly.react("plot-forces", forces, layout, PLOT_CFG);
+  const cuffPeaks = Object.entries(s.cuff_force_n).map(([n, ys]) => `${n} ${fmt(peakOf(ys), 2)} N`).join(", ");
+  $("plot-forces-summary").textContent = `Forces over ${fmt(t1)} s: fingertip peak ${fmt(peakOf(s.fingertip_force_n), 2)} N ` +
+    `(limit ${fmt(lim.max_fingertip_force_n)} N); cuff peaks ${cuffPeaks} (limit ${fmt(lim.max_cuff_force_n)} N).`;
+}
+
+/** Goal targets of the shown run, with their time windows: [{joint|null, value, unit, t0, t1}]. */
+function goalTargets(sim) {
+  const g = state.goalRun;
+  if (!g || g.simulation.id !== sim.id) return [];
+  const out = [];
+  let t = 0;
+  for (const x of g.goals) {
+    const s = x.segment;
+    out.push({ joint: x.joint, value: x.target, unit: x.unit, t0: t, t1: t + s.ramp_up_s + s.hold_s });
+    t += s.ramp_up_s + s.hold_s + s.ramp_down_s + s.rest_s;
+  }
+  return out;
+}
+
+function drawJoints(sim) {
+  const r = sim.result, s = r.series;
+  const joints = Object.keys(s.joint_angles_deg);
+  const t0 = s.time_s[0], t1 = s.time_s[s.time_s.length - 1];
+  const targets = goalTargets(sim);
+  const traces = [];
+  const layout = { title: { text: "Joint angles over time (band: the patient's passive ROM)" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    showlegend: true, legend: { orientation: "h", y: -0.12 }, xaxis: { title: { text: "time (s)" }, anchor: `y${joints.length > 1 ? joints.length : ""}` },
+    annotations: [] };
+  const n = joints.length, gap = 0.06, h = (1 - gap * (n - 1)) / n;
+  joints.forEach((j, i) => {
+    const ax = i === 0 ? "y" : `y${i + 1}`, key = i === 0 ? "yaxis" : `yaxis${i + 1}`;
+    const top = 1 - i * (h + gap);
+    layout[key] = { domain: [top - h, top], title: { text: `${JOINT_LABEL[j] || j} (°)` } };
+    if (i > 0) layout[key].anchor = "x";
+    const rom = r.patient_rom_deg[j];
+    const c = JOINT_COLORS[j] || "#555555";
+    traces.push({ x: [t0, t1, t1, t0, t0], y: [rom.min, rom.min, rom.max, rom.max, rom.min], fill: "toself", mode: "lines",
+      line: { width: 1, color: c, dash: "dot" }, fillcolor: c + "26", name: `${JOINT_LABEL[j] || j} ROM`, yaxis: ax, hoverinfo: "skip",
+      text: `${JOINT_LABEL[j]} ROM ${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°` });
+    traces.push({ x: s.time_s, y: s.joint_angles_deg[j], name: JOINT_LABEL[j] || j, mode: "lines", line: { color: c, width: 2 }, yaxis: ax });
+    for (const g of targets.filter((x) => x.joint === j)) {
+      traces.push({ x: [g.t0, g.t1], y: [g.value, g.value], mode: "lines+markers", name: `${JOINT_LABEL[j]} target ${fmt(g.value)}°`,
+        line: { color: "#111111", dash: "dash", width: 2 }, marker: { symbol: "diamond", size: 7 }, yaxis: ax });
+    }
+    layout.annotations.push({ text: `${JOINT_LABEL[j]} ROM ${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°`, xref: "paper", yref: "paper",
+      x: 1, y: top, xanchor: "right", yanchor: "top", showarrow: false, font: { color: c, size: 11 } });
+  });
+  if (window.Plotly) {
+    const width = $("plot-joints").clientWidth;
+    if (width < 500) layout.annotations = [];
+    Plotly.react("plot-joints", traces, layout, PLOT_CFG);
+  }
+  const parts = joints.map((j) => {
+    const v = r.joint_ranges_deg[j], rom = r.patient_rom_deg[j];
+    return `${JOINT_LABEL[j]} ${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°)`;
+  });
+  const tgt = targets.filter((g) => g.joint).map((g) => `${JOINT_LABEL[g.joint]} target ${fmt(g.value)}°`);
+  $("plot-joints-summary").textContent = `Joint angles over ${fmt(t1)} s: ${parts.join("; ")}` + (tgt.length ? `; ${tgt.join(", ")}.` : ".");
+  const rows = joints.map((j) => {
+    const v = r.joint_ranges_deg[j], rom = r.patient_rom_deg[j];
+    const tg = targets.filter((g) => g.joint === j).map((g) => `${fmt(g.value)}°`).join(", ") || "–";
+    return `<tr><th scope="row">${JOINT_LABEL[j]}</th><td>${fmt(v.min)}</td><td>${fmt(v.max)}</td><td>${fmt(rom.min, 0)}–${fmt(rom.max, 0)}</td><td>${tg}</td></tr>`;
+  }).join("");
+  $("joints-table").innerHTML = `<table class="data"><caption class="visually-hidden">Predicted joint angles</caption><thead><tr><th scope="col">joint</th><th scope="col">min (°)</th><th scope="col">max (°)</th>` +
+    `<th scope="col">passive ROM (°)</th><th scope="col">target</th></tr></thead><tbody>${rows}</tbody></table>`;
 }
 
 async function loadSims() {
@@ -358,34 +914,38 @@ async function loadSims() {
 
 async function compare() {
   const [a, b] = await Promise.all([api("GET", `/simulations/${$("cmp-a").value}`), api("GET", `/simulations/${$("cmp-b").value}`)]);
+  const range = (s, j) => { const v = s.result.joint_ranges_deg[j]; return v ? `${fmt(v.min, 0)}–${fmt(v.max, 0)}` : "–"; };
   const rows = [["", `A #${a.id}`, `B #${b.id}`],
-    ["peak fingertip force (N)", a.summary.peak_fingertip_force_n.toFixed(2), b.summary.peak_fingertip_force_n.toFixed(2)],
-    ["peak cuff force (N)", a.summary.peak_cuff_force_n.toFixed(2), b.summary.peak_cuff_force_n.toFixed(2)],
-    ["peak crank speed (deg/s)", a.summary.peak_crank_speed_deg_s.toFixed(1), b.summary.peak_crank_speed_deg_s.toFixed(1)],
+    ["peak fingertip force (N)", fmt(a.summary.peak_fingertip_force_n, 2), fmt(b.summary.peak_fingertip_force_n, 2)],
+    ["peak cuff force (N)", fmt(a.summary.peak_cuff_force_n, 2), fmt(b.summary.peak_cuff_force_n, 2)],
+    ["peak movement speed (°/s)", fmt(a.summary.peak_crank_speed_deg_s, 0), fmt(b.summary.peak_crank_speed_deg_s, 0)],
+    ...["mcp", "pip", "dip"].map((j) => [`${JOINT_LABEL[j]} range (°)`, range(a, j), range(b, j)]),
     ["warnings", a.warnings.length, b.warnings.length]];
-  $("cmp-table").innerHTML = "<table>" + rows.map((r) => "<tr>" + r.map((c) => `<td>${c}</td>`).join("") + "</tr>").join("") + "</table>";
-  const cfg = { displaylogo: false, responsive: true };
-  Plotly.react("plot-cmp-force", [a, b].map((s, i) => ({ x: s.result.force_angle_map.crank_angle_deg, y: s.result.force_angle_map.fingertip_force_n,
-    mode: "lines", name: `${i ? "B" : "A"} #${s.id}` })), { title: { text: "Fingertip force vs crank angle" },
-    xaxis: { title: { text: "crank angle (deg)" } }, yaxis: { title: { text: "force (N)" } } }, cfg);
+  $("cmp-table").innerHTML = '<table class="data"><caption class="visually-hidden">Comparison of two simulations</caption>' +
+    rows.map((r, i) => "<tr>" + r.map((c, k) => (i === 0 || k === 0 ? `<th scope="${i === 0 ? "col" : "row"}">${c}</th>` : `<td>${c}</td>`)).join("") + "</tr>").join("") + "</table>";
+  Plotly.react("plot-cmp-force", [a, b].map((s, i) => ({ x: s.result.series.joint_angles_deg.pip, y: s.result.force_angle_map.fingertip_force_n,
+    mode: "lines", name: `${i ? "B" : "A"} #${s.id}` })), { title: { text: "Fingertip force against PIP flexion" },
+    xaxis: { title: { text: "PIP flexion (°)" } }, yaxis: { title: { text: "force (N)" } } }, PLOT_CFG);
   const traces = [];
   [a, b].forEach((s, i) => {
     for (const [j, ys] of Object.entries(s.result.series.joint_angles_deg)) {
-      traces.push({ x: s.result.series.time_s, y: ys, mode: "lines", name: `${i ? "B" : "A"} ${j.toUpperCase()}`,
+      traces.push({ x: s.result.series.time_s, y: ys, mode: "lines", name: `${i ? "B" : "A"} ${JOINT_LABEL[j] || j}`,
         line: { color: JOINT_COLORS[j], dash: i ? "dash" : "solid" } });
     }
   });
-  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles vs time" },
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (deg)" } } }, cfg);
+  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles over time" },
+    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } }, PLOT_CFG);
 }
 
 // ---------------------------------------------------------------- 3D view
 async function connectViewer() {
   try {
     const v = await api("GET", "/utils/viewer");
+    state.viewer = Boolean(v.enabled);
     if (!v.enabled) { $("viewer-status").textContent = "(disabled)"; return; }
     if ($("viewer-frame").getAttribute("src") !== v.url) $("viewer-frame").src = v.url;
-    $("viewer-status").textContent = `(${v.url})`;
+    $("viewer-open").href = v.url;
+    $("viewer-status").textContent = "(connected)";
   } catch (e) {
     $("viewer-status").textContent = "(unavailable)";
   }
@@ -397,18 +957,25 @@ document.addEventListener("DOMContentLoaded", async () => {
   $("logout-btn").addEventListener("click", logout);
   $("patient-select").addEventListener("change", selectPatient);
   $("patient-form").addEventListener("submit", savePatient);
+  $("patient-form").addEventListener("input", () => { $("patient-error").textContent = ""; $("patient-ok").textContent = ""; });
   $("patient-new-btn").addEventListener("click", () => { $("patient-select").value = ""; state.patient = null; fillPatientForm(null); });
   $("plan-select").addEventListener("change", () => {
     const p = state.plans.find((x) => String(x.id) === $("plan-select").value);
+    state.goalRun = null;
     if (p) fillPlanForm(p);
   });
   $("plan-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
-    try { await savePlan(); } catch (e) { $("plan-error").textContent = e.message; }
+    if (mode() === "torque") await savePlan(); else await run();
   });
-  $("add-segment").addEventListener("click", () => { addSegment({ peak_torque_nm: 0.1, ramp_up_s: 1, hold_s: 1, ramp_down_s: 1, rest_s: 0 }); drawTorquePreview(); });
-  $("contact-kind").addEventListener("change", contactChanged);
-  $("plan-reps").addEventListener("input", drawTorquePreview);
+  $("mode-goal").addEventListener("change", modeChanged);
+  $("mode-torque").addEventListener("change", modeChanged);
+  $("add-goal").addEventListener("click", () => { addGoal({ target: "pip", value: 45, ramp_s: 2, hold_s: 2, release_s: 2, rest_s: 2 }); planEdited(); });
+  $("add-segment").addEventListener("click", () => { addSegment({ peak_torque_nm: 0.1, ramp_up_s: 1, hold_s: 1, ramp_down_s: 1, rest_s: 0 }); planEdited(); });
+  $("contact-kind").addEventListener("change", () => { contactChanged(); planEdited(); });
+  $("plan-reps").addEventListener("input", planEdited);
+  $("goal-speed").addEventListener("input", planEdited);
+  $("fam-joint").addEventListener("change", drawForceAngle);
   $("run-btn").addEventListener("click", run);
   $("cmp-b").addEventListener("change", () => { $("cmp-b").dataset.touched = "1"; });
   $("cmp-btn").addEventListener("click", () => compare().catch((e) => { $("cmp-table").textContent = e.message; }));

@@ -9,7 +9,7 @@ const live = {
   windowPoints: 3000,            // measured points kept per trace (60 s at 50 Hz)
   received: 0, lastSeq: 0,
 };
-const LIVE_CFG = { displaylogo: false, responsive: true };
+const LIVE_CFG = { displaylogo: false, responsive: true, displayModeBar: false };
 const LIVE_MARGIN = { t: 36, l: 60, r: 10, b: 44 };
 const CUFF_COLORS = ["#9467bd", "#8c564b", "#e377c2", "#7f7f7f"];
 
@@ -76,7 +76,7 @@ function flushLive() {
   const js = joints.map((j) => `${j.toUpperCase()} ${s.joints_deg[j].toFixed(1)}°`).join(" · ");
   $("live-now").textContent = `t = ${s.t_s.toFixed(2)} s · crank ${s.crank_angle_deg.toFixed(1)}° · ${js} · ` +
     `fingertip ${s.fingertip_force_norm_n.toFixed(2)} N · motor ${s.motor_torque_nm.toFixed(3)} N·m · ` +
-    `closure ${(s.closure_residual_m * 1e6).toExponential(1)} µm · age ${s.age_ms.toFixed(1)} ms`;
+    `age ${s.age_ms.toFixed(0)} ms`;
 }
 
 // ---------------------------------------------------------------- feed
