@@ -77,17 +77,34 @@ function fieldLabel(el) {
   return lab ? lab.firstChild.textContent.trim() : el.id;
 }
 
+let fieldSeq = 0;
+/** The row of messages under a segment-table row (created on demand). */
+function rowMessages(tr) {
+  let next = tr.nextElementSibling;
+  if (!next || !next.classList.contains("row-msg")) {
+    next = document.createElement("tr");
+    next.className = "row-msg";
+    next.innerHTML = `<td colspan="${tr.cells.length}"></td>`;
+    tr.insertAdjacentElement("afterend", next);
+  }
+  return next.cells[0];
+}
+
 function errorSlot(el) {
-  const id = (el.id || (el.id = "f" + Math.random().toString(36).slice(2))) + "-err";
+  const id = (el.id || (el.id = "f" + ++fieldSeq)) + "-err";
   let slot = document.getElementById(id);
   if (!slot) {
     slot = document.createElement("span");
     slot.id = id; slot.className = "field-error";
-    const host = el.closest("label") || el;
-    host.insertAdjacentElement("afterend", slot);
+    const tr = el.closest("table.seg-table tbody tr");
+    if (tr) rowMessages(tr).appendChild(slot);
+    else (el.closest("label") || el).insertAdjacentElement("afterend", slot);
   }
   return slot;
 }
+
+/** Segment rows of a table body (without the message rows). */
+const segRows = (tbody) => [...tbody.rows].filter((r) => !r.classList.contains("row-msg"));
 
 function setFieldError(el, text) {
   const slot = errorSlot(el);
@@ -160,7 +177,7 @@ function fieldFor(loc) {
   }
   if ((path[0] === "segments" || path[0] === "goals") && typeof path[1] === "number") {
     const body = path[0] === "segments" ? "segments" : "goals";
-    const row = $(body).tBodies[0].rows[path[1]];
+    const row = segRows($(body).tBodies[0])[path[1]];
     if (!row) return null;
     let f = path[path.length - 1];
     if (body === "goals" && GOAL_VALUE_FIELDS.has(f)) f = "value";
@@ -200,7 +217,8 @@ function infeasibleText(item) {
   const c = item.ctx || {};
   const nums = c.limit !== null && c.limit !== undefined
     ? ` (${c.value !== null && c.value !== undefined ? `needs ${withUnit(c.value, c.unit)}, ` : ""}limit ${withUnit(c.limit, c.unit)})` : "";
-  return `not reachable — binding limit: ${bindingWords(c.binding)}${nums}. ${item.msg}`;
+  const why = item.msg ? item.msg.charAt(0).toUpperCase() + item.msg.slice(1) : "";
+  return `not reachable — binding limit: ${bindingWords(c.binding)}${nums}. ${why}`;
 }
 
 // ---------------------------------------------------------------- sign in / out
@@ -215,8 +233,8 @@ async function showApp(session) {
   state.limits = await api("GET", "/utils/limits");
   $("limit-duration").textContent = fmt(state.limits.plan_duration_s_max, 0);
   await Promise.all([loadPatients(), loadPlans(), connectViewer()]);
-  if (!$("goals").tBodies[0].rows.length) addGoal({ target: "pip", value: 60, ramp_s: 2, hold_s: 3, release_s: 2, rest_s: 2 });
-  if (!$("segments").tBodies[0].rows.length) addSegment({ peak_torque_nm: 0.05, ramp_up_s: 2, hold_s: 3, ramp_down_s: 2, rest_s: 3 });
+  if (!segRows($("goals").tBodies[0]).length) addGoal({ target: "pip", value: 60, ramp_s: 2, hold_s: 3, release_s: 2, rest_s: 2 });
+  if (!segRows($("segments").tBodies[0]).length) addSegment({ peak_torque_nm: 0.05, ramp_up_s: 2, hold_s: 3, ramp_down_s: 2, rest_s: 3 });
   modeChanged();
 }
 
@@ -384,7 +402,9 @@ const GOAL_TARGETS = {
 const GOAL_TIMES = [["ramp_s", "reach in", 0.3, 8], ["hold_s", "hold", 0.2, 30], ["release_s", "release", 0.3, 30], ["rest_s", "rest", 0, 30]];
 
 function renumber(tbody, kind) {
-  [...tbody.rows].forEach((tr, i) => {
+  const heads = [...tbody.parentElement.tHead.rows[0].cells].map((th) => th.textContent.trim());
+  segRows(tbody).forEach((tr, i) => {
+    [...tr.cells].forEach((td, k) => { if (k > 0 && heads[k] && heads[k] !== "Remove") td.dataset.th = heads[k]; });
     tr.cells[0].textContent = String(i + 1);
     tr.querySelectorAll("[data-k]").forEach((el) => {
       const base = el.dataset.base;
@@ -394,6 +414,12 @@ function renumber(tbody, kind) {
     const del = tr.querySelector(".del-seg");
     if (del) del.setAttribute("aria-label", `Remove ${kind} segment ${i + 1}`);
   });
+}
+
+function removeRow(tr) {
+  const next = tr.nextElementSibling;
+  if (next && next.classList.contains("row-msg")) next.remove();
+  tr.remove();
 }
 
 function cell(tr, html) { const td = document.createElement("td"); td.innerHTML = html; tr.appendChild(td); return td; }
@@ -421,7 +447,7 @@ function addGoal(g) {
     planEdited();
   });
   tr.querySelector(".del-seg").addEventListener("click", () => {
-    if (tbody.rows.length > 1) { tr.remove(); renumber(tbody, "goal"); planEdited(); }
+    if (segRows(tbody).length > 1) { removeRow(tr); renumber(tbody, "goal"); planEdited(); }
   });
   tr.querySelectorAll("input").forEach((i) => i.addEventListener("input", planEdited));
   tbody.appendChild(tr);
@@ -439,7 +465,7 @@ function addSegment(s) {
   cell(tr, numInput("rest_s", "rest", s.rest_s ?? 0, 0.1, 0, 30, "s"));
   cell(tr, '<button type="button" class="del-seg">×</button>');
   tr.querySelector(".del-seg").addEventListener("click", () => {
-    if (tbody.rows.length > 1) { tr.remove(); renumber(tbody, "torque"); planEdited(); }
+    if (segRows(tbody).length > 1) { removeRow(tr); renumber(tbody, "torque"); planEdited(); }
   });
   tr.querySelectorAll("input").forEach((i) => i.addEventListener("input", planEdited));
   tbody.appendChild(tr);
@@ -448,6 +474,8 @@ function addSegment(s) {
 
 function planEdited() {
   $("plan-error").textContent = ""; $("plan-ok").textContent = ""; $("run-error").textContent = "";
+  $("goal-derived").textContent = "";
+  document.querySelectorAll("#goals .goal-result").forEach((x) => { x.textContent = ""; x.className = "goal-result"; });
   drawTorquePreview();
 }
 
@@ -461,7 +489,7 @@ function contactFromForm(errors) {
 
 /** The torque editor's plan; `errors` collects every empty / non-numeric / out-of-range field. */
 function planFromForm(errors = []) {
-  const segments = [...$("segments").tBodies[0].rows].map((tr) => {
+  const segments = segRows($("segments").tBodies[0]).map((tr) => {
     const s = {};
     tr.querySelectorAll("input[data-k]").forEach((i) => { s[i.dataset.k] = readNumber(i, errors, { required: true }); });
     return s;
@@ -473,7 +501,7 @@ function planFromForm(errors = []) {
 
 /** The goal editor's goals (API shape). */
 function goalsFromForm(errors = []) {
-  return [...$("goals").tBodies[0].rows].map((tr) => {
+  return segRows($("goals").tBodies[0]).map((tr) => {
     const target = tr.querySelector("[data-k=target]").value;
     const value = readNumber(tr.querySelector("[data-k=value]"), errors, { required: true });
     const g = {};
@@ -592,7 +620,7 @@ function drawTorquePreview() {
       $("plot-torque-summary").textContent = "The motor assistance is derived from the goals when you plan and simulate.";
       return;
     }
-    drawProfile(derived, "Motor assistance derived from the goals");
+    drawProfile(derived, `Motor assistance derived for run #${state.goalRun.simulation.id}`);
     return;
   }
   const plan = planFromForm([]);
@@ -690,7 +718,7 @@ async function runGoals() {
 function goalUnit(g) { return g.unit === "deg" ? "°" : ` ${g.unit}`; }
 
 function showDerived(res) {
-  const rows = [...$("goals").tBodies[0].rows];
+  const rows = segRows($("goals").tBodies[0]);
   const lines = res.goals.map((g, i) => {
     const s = g.segment;
     const what = g.percent_rom !== null && g.percent_rom !== undefined
@@ -702,7 +730,7 @@ function showDerived(res) {
       slot.textContent = g.achieved === null ? "not reached" : `→ ${fmt(g.achieved, g.unit === "N" ? 2 : 1)}${goalUnit(g)}`;
       slot.className = "goal-result" + (g.achieved !== null ? " ok" : "");
     }
-    return `Segment ${i + 1}: ${what} — motor ${fmt(s.peak_torque_nm, 4)} N·m (flexion ${s.peak_torque_nm >= 0 ? "+" : "−"}), ` +
+    return `Segment ${i + 1}: ${what} — motor assistance ${fmt(s.peak_torque_nm, 4)} N·m (${s.peak_torque_nm >= 0 ? "flexion" : "extension"}), ` +
       `reach ${fmt(s.ramp_up_s)} s, hold ${fmt(s.hold_s)} s, release ${fmt(s.ramp_down_s)} s → ${got}` +
       (g.adjustments.length ? ` (${g.adjustments.join("; ")})` : "");
   });

@@ -79,7 +79,14 @@ def _no_horizontal_scroll(pg: Page) -> tuple[int, int]:
 
 def _shot(pg: Page, name: str, locator: str | None = None) -> None:
     """A small PNG (≤ 150 KB, 1280 px wide for a viewport shot) for the user guide."""
-    raw = pg.locator(locator).screenshot() if locator else pg.screenshot()
+    if locator:  # the page's full width, the element's height (at most 1100 px)
+        box = pg.locator(locator).bounding_box()
+        scroll = pg.evaluate("window.scrollY")
+        clip = {"x": 0, "y": box["y"] + scroll - 8, "width": pg.viewport_size["width"]}
+        clip["height"] = min(box["height"] + 16, 1100)
+        raw = pg.screenshot(full_page=True, clip=clip)
+    else:
+        raw = pg.screenshot()
     image = Image.open(io.BytesIO(raw)).convert("RGB").quantize(colors=64)
     buf = io.BytesIO()
     image.save(buf, format="PNG", optimize=True)
@@ -118,7 +125,7 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     _sign_in(pg, server.url)
     assert _axe_serious(pg) == [], "plan view before a patient"
     _create_patient(pg, "PG01")
-    _shot(pg, "1-patient.png")
+    _shot(pg, "1-patient.png", "#patient-card")
     assert _axe_serious(pg) == [], "patient view"
 
     # goal mode is the default: no torque field is visible, nothing about N·m is typed
@@ -157,22 +164,23 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     expect(pg.locator("#warnings li").first).to_be_visible()
     assert pg.get_attribute("#verdict", "aria-live") == "polite"
     expect(pg.locator("#plot-joints-summary")).to_contain_text("PIP target 60°")
-    _shot(pg, "2-goal-result.png")
-    pg.locator("#plot-joints").scroll_into_view_if_needed()
-    _shot(pg, "3-joint-plot.png", "#plot-joints")
+    _shot(pg, "2-goal-plan.png", "#plan-card")
+    _shot(pg, "3-result.png", "#run-card")
+    _shot(pg, "4-plots.png", "#plot-force-angle")
+    _shot(pg, "5-joint-plot.png", "#plot-joints")
     assert _axe_serious(pg) == [], "plan/result view"
 
     # an impossible goal: refused beside the goal, the binding limit in words and degrees
     _goal_row(pg, "pip", "95", "2", "3")
     pg.click("#run-btn")
-    err = pg.locator("#goals tbody tr:first-child .field-error").first
+    err = pg.locator("#goals tbody tr.row-msg .field-error").first
     expect(err).to_contain_text("Segment 1 · target value")
     expect(err).to_contain_text("binding limit: the patient's passive PIP ROM")
     expect(err).to_contain_text("limit 80°")
     expect(pg.locator("#goals tbody tr:first-child input[data-k=value]")).to_have_attribute(
         "aria-invalid", "true"
     )
-    _shot(pg, "4-impossible-goal.png", "#plan-card")
+    _shot(pg, "6-impossible-goal.png", "#plan-card")
     assert _sim_count(server.url) == 1
 
     # advanced mode: sign convention stated; an empty torque is refused beside the field
@@ -180,7 +188,7 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     expect(pg.locator("#torque-sign")).to_contain_text("+ torque = flexion")
     pg.fill("#segments tbody tr:first-child input[data-k=peak_torque_nm]", "")
     pg.click("#run-btn")
-    field_err = pg.locator("#segments tbody tr:first-child .field-error").first
+    field_err = pg.locator("#segments tbody tr.row-msg .field-error").first
     expect(field_err).to_contain_text("Segment 1 · peak torque: enter a number")
     expect(pg.locator("#run-error")).to_contain_text("Segment 1 · peak torque")
     assert _sim_count(server.url) == 1  # nothing ran
@@ -194,7 +202,7 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     expect(pg.locator("#run-error")).to_have_text("")
     pg.click("#run-btn")
     expect(pg.locator("#run-status")).to_contain_text("Simulation #2")
-    _shot(pg, "5-advanced-torque.png", "#plan-card")
+    _shot(pg, "7-advanced-torque.png", "#plan-card")
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()
 
@@ -235,6 +243,6 @@ def test_keyboard_sign_in_focus_and_layouts(server, browser):
         assert scroll <= inner, (width, scroll, inner)
     pg.set_viewport_size({"width": 768, "height": 1024})
     pg.wait_for_timeout(300)
-    _shot(pg, "6-tablet.png")
+    _shot(pg, "8-tablet.png")
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()
