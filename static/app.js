@@ -232,10 +232,11 @@ async function showApp(session) {
   $("app-heading").focus();
   state.limits = await api("GET", "/utils/limits");
   $("limit-duration").textContent = fmt(state.limits.plan_duration_s_max, 0);
-  await Promise.all([loadPatients(), loadPlans(), connectViewer()]);
+  await Promise.all([loadPatients(), loadPlans()]);
   if (!segRows($("goals").tBodies[0]).length) addGoal({ target: "pip", value: 60, ramp_s: 2, hold_s: 3, release_s: 2, rest_s: 2 });
   if (!segRows($("segments").tBodies[0]).length) addSegment({ peak_torque_nm: 0.05, ramp_up_s: 2, hold_s: 3, ramp_down_s: 2, rest_s: 3 });
   modeChanged();
+  await connectViewer();
 }
 
 async function login(ev) {

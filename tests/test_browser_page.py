@@ -89,9 +89,12 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
     expect(pg.locator("#patient-info")).to_contain_text("Phalanges used")
     # the 3D view shows the fitted device sweeping its range within the patient's ROM
     viewer_body = pg.frame_locator("#viewer-frame").locator("body")
+    pg.locator("#viewer-frame").scroll_into_view_if_needed()  # chromium throttles off-screen frames
     expect(viewer_body).to_contain_text("fitted device, range within ROM")
 
-    # the plan preview (torque profile) is drawn before running
+    # the plan preview (torque profile) is drawn before running (advanced: motor torque)
+    pg.check("#mode-torque")
+    pg.select_option("#fam-joint", "crank")  # the crank-angle view exists only in this mode
     preview = pg.evaluate("document.getElementById('plot-torque').data[0]")
     assert max(preview["y"]) == 0.05 and preview["x"][-1] == 10
 
@@ -109,13 +112,13 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
     )
     api = pg.evaluate("fetch('/api/v1/simulations/1').then(r => r.json())")
     fam = api["result"]["force_angle_map"]
-    assert plot["traces"] == 2
+    assert plot["traces"] == 4  # fingertip, largest cuff, and the two force-limit lines
     assert plot["x"] == fam["crank_angle_deg"] and len(plot["x"]) > 500
     assert plot["y"] == fam["fingertip_force_n"]
     assert plot["cuff"] == fam["cuff_force_n"] and max(plot["cuff"]) > 0
     assert plot["color"] == fam["crank_velocity_deg_s"]
-    assert plot["showscale"] is True and plot["bar"] == "crank velocity (deg/s)"
-    assert plot["xtitle"] == "crank angle (deg)" and plot["ytitle"] == "force (N)"
+    assert plot["showscale"] is True and plot["bar"] == "speed (°/s)"
+    assert plot["xtitle"] == "motor crank angle (°)" and plot["ytitle"] == "force (N)"
     assert plot["drawn"] > 500  # SVG markers really rendered
 
     joints = pg.evaluate("document.getElementById('plot-joints').data.map(t => t.name)")
@@ -140,6 +143,7 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
             break
         pg.wait_for_timeout(500)
     assert status["clients"] >= 1 and status["scene_version"] >= 2, status
+    pg.locator("#viewer-frame").scroll_into_view_if_needed()
     expect(viewer_body).to_contain_text("simulation #1")
 
     # a second plan (stronger, 2 repetitions), then compare the two runs
@@ -182,8 +186,8 @@ def test_bad_patient_input_is_explained(server, page):
     pg.fill("#p-mcp-max", "300")  # outside 0–130: the browser's own check is bypassed below
     pg.evaluate("document.getElementById('patient-form').noValidate = true")
     pg.click("#patient-save")
-    expect(pg.locator("#patient-error")).to_contain_text("rom.mcp.max_deg")
-    expect(pg.locator("#patient-error")).to_contain_text("130")
+    expect(pg.locator("#patient-error")).to_contain_text("MCP max: at most 130°")
+    expect(pg.locator("#p-mcp-max")).to_have_attribute("aria-invalid", "true")
     # corrected, it saves; an edit of the selected patient becomes version 2
     pg.fill("#p-mcp-max", "90")
     pg.click("#patient-save")
