@@ -88,7 +88,7 @@ async function inversePlan(ev) {
     $("inv-use").addEventListener("click", () => fillPlanForm(res.plan));
   } catch (e) {
     const d = Array.isArray(e.detail) ? e.detail[0] : null;
-    const binding = d && d.type === "infeasible" ? ` [binding limit: ${d.ctx.binding}]` : "";
+    const binding = d && d.type === "infeasible" ? ` [binding limit: ${bindingWords(d.ctx.binding)}]` : "";
     $("inv-error").textContent = (d && d.type === "infeasible" ? "Infeasible: " : "") + e.message + binding;
   } finally {
     $("inv-status").textContent = "";

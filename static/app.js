@@ -857,8 +857,12 @@ function drawForces(sim) {
   }
   Plotly.react("plot-forces", forces, layout, PLOT_CFG);
   const cuffPeaks = Object.entries(s.cuff_force_n).map(([n, ys]) => `${n} ${fmt(peakOf(ys), 2)} N`).join(", ");
+  const atRest = Math.max(0, ...Object.values(s.cuff_force_n).map((ys) => ys[0] ?? 0));
+  const rest = atRest >= 0.05 && Math.abs(s.motor_torque_nm[0] ?? 0) < 1e-9
+    ? ` At the start, with the motor off, the cuffs already carry up to ${fmt(atRest, 1)} N: the exoskeleton's weight and the ` +
+      "finger's own passive stiffness press on them (this is real, not a motor force)." : "";
   $("plot-forces-summary").textContent = `Forces over ${fmt(t1)} s: fingertip peak ${fmt(peakOf(s.fingertip_force_n), 2)} N ` +
-    `(limit ${fmt(lim.max_fingertip_force_n)} N); cuff peaks ${cuffPeaks} (limit ${fmt(lim.max_cuff_force_n)} N).`;
+    `(limit ${fmt(lim.max_fingertip_force_n)} N); cuff peaks ${cuffPeaks} (limit ${fmt(lim.max_cuff_force_n)} N).` + rest;
 }
 
 /** Goal targets of the shown run, with their time windows: [{joint|null, value, unit, t0, t1}]. */

@@ -275,10 +275,12 @@ def test_page_section_identify_inverse_uncertainty(tmp_path):
             pg.click("#inv-use")  # the found plan goes into the plan editor
             pg.fill("#inv-angle", "95")
             pg.click("#inv-btn")
-            expect(pg.locator("#inv-error")).to_contain_text("binding limit: rom:mcp")
+            expect(pg.locator("#inv-error")).to_contain_text(
+                "binding limit: the patient's passive MCP ROM"
+            )
             pg.click("#unc-btn")
             expect(pg.locator("#unc-table")).to_contain_text("500 samples")
-            expect(pg.locator("#unc-table")).to_contain_text("max_cuff_force")
+            expect(pg.locator("#unc-table")).to_contain_text("cuff force over the limit")
             traces = pg.evaluate("document.getElementById('plot-unc-joints').data.length")
             bands = pg.evaluate("document.getElementById('plot-unc-force').data[1].y.length")
             browser.close()

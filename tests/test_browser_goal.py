@@ -164,9 +164,10 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     expect(pg.locator("#warnings li").first).to_be_visible()
     assert pg.get_attribute("#verdict", "aria-live") == "polite"
     expect(pg.locator("#plot-joints-summary")).to_contain_text("PIP target 60°")
+    expect(pg.locator("#plot-forces-summary")).to_contain_text("with the motor off, the cuffs")
     _shot(pg, "2-goal-plan.png", "#plan-card")
     _shot(pg, "3-result.png", "#run-card")
-    _shot(pg, "4-plots.png", "#plot-force-angle")
+    _shot(pg, "4-plots.png", "#plots")
     _shot(pg, "5-joint-plot.png", "#plot-joints")
     assert _axe_serious(pg) == [], "plan/result view"
 
@@ -203,6 +204,20 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     pg.click("#run-btn")
     expect(pg.locator("#run-status")).to_contain_text("Simulation #2")
     _shot(pg, "7-advanced-torque.png", "#plan-card")
+    # a strong torque drives the finger into the end stop: a STOP warning, the run shown as
+    # cut short ("stopped at … s of … s"), degrees not radians
+    pg.fill("#segments tbody tr:first-child input[data-k=peak_torque_nm]", "0.6")
+    pg.click("#run-btn")
+    expect(pg.locator("#run-status")).to_contain_text("Simulation #3")
+    stop = pg.locator("#warnings li.stop[data-code=end_stop]")
+    expect(stop).to_contain_text("STOP")
+    expect(stop).to_contain_text(" s of 10 s")
+    text = pg.locator("#warnings").inner_text()
+    caution = text.find("CAUTION")
+    assert "rad" not in text and (caution == -1 or text.index("STOP") < caution)  # stops first
+    sim3 = pg.evaluate("fetch('/api/v1/simulations/3').then(r => r.json())")
+    assert sim3["summary"]["termination"] and sim3["duration_s"] < 10
+    _shot(pg, "8-stop-warning.png", "#run-card")
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()
 
@@ -243,6 +258,6 @@ def test_keyboard_sign_in_focus_and_layouts(server, browser):
         assert scroll <= inner, (width, scroll, inner)
     pg.set_viewport_size({"width": 768, "height": 1024})
     pg.wait_for_timeout(300)
-    _shot(pg, "8-tablet.png")
+    _shot(pg, "9-tablet.png")
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()
