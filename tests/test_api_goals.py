@@ -125,3 +125,26 @@ def test_finger_flexion_percent_and_two_segments(client, auth):
         for j in ("mcp", "pip", "dip")
     ]
     assert abs(100 * sum(pct) / 3 - 40) <= 3, pct
+
+
+def test_fingertip_force_goal_against_an_elastic_object(client, auth):
+    p = _patient(client, auth)
+    contact = {"kind": "elastic", "size_mm": 40, "stiffness_n_per_mm": 0.5}
+    goal = {"kind": "fingertip_force", "force_n": 2, "ramp_s": 2, "hold_s": 2}
+    r = client.post(
+        GOAL, json={"patient_id": p["id"], "goals": [goal], "contact": contact}, headers=auth
+    )
+    assert r.status_code == 201, r.text
+    out = r.json()
+    assert out["goals"][0]["unit"] == "N" and out["goals"][0]["joint"] is None
+    assert abs(out["goals"][0]["achieved"] - 2) <= 0.3, out["goals"][0]
+    assert out["plan"]["contact"]["kind"] == "elastic"
+    # above the patient's fingertip-force limit: refused at the force field, limit named
+    goal["force_n"] = 12
+    r = client.post(
+        GOAL, json={"patient_id": p["id"], "goals": [goal], "contact": contact}, headers=auth
+    )
+    assert r.status_code == 422
+    err = r.json()["detail"][0]
+    assert err["loc"] == ["body", "goals", 0, "force_n"]
+    assert err["ctx"]["binding"] == "max_fingertip_force" and err["ctx"]["limit"] == 10
