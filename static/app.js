@@ -700,13 +700,12 @@ async function runGoals() {
     const t0 = performance.now();
     const res = await api("POST", "/plans/goal", body);
     state.goalRun = res;
-    await loadPlans(res.plan.id);
-    $("plan-ok").textContent = `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
-    runStatus(res.simulation, performance.now() - t0);
     showDerived(res);
     showSim(res.simulation);
     drawTorquePreview();
-    await loadSims();
+    runStatus(res.simulation, performance.now() - t0);
+    $("plan-ok").textContent = `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
+    await Promise.all([loadPlans(res.plan.id), loadSims()]);  // lists after the plots
     if (state.viewer) api("POST", `/simulations/${res.simulation.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
     $("run-status").textContent = "";
