@@ -357,7 +357,7 @@ async function selectPatient() {
   const id = $("patient-select").value;
   state.patient = null;
   $("patient-info").textContent = "";
-  $("run-error").textContent = "";
+  for (const e of ["run-error", "id-error", "inv-error", "unc-error"]) if ($(e)) $(e).textContent = "";
   if (!id) { fillPatientForm(null); return; }
   setPatientFormBusy(true);
   let p;

@@ -256,6 +256,8 @@ def test_keyboard_sign_in_focus_and_layouts(server, browser):
         pg.wait_for_timeout(300)  # plotly's responsive relayout
         scroll, inner = _no_horizontal_scroll(pg)
         assert scroll <= inner, (width, scroll, inner)
+        if width == 390:
+            assert _axe_serious(pg) == [], "phone layout with a result"
     pg.set_viewport_size({"width": 768, "height": 1024})
     pg.wait_for_timeout(300)
     _shot(pg, "9-tablet.png")
