@@ -745,8 +745,31 @@ function severity(w) {
   return "stop";
 }
 
+/** When a limit is first passed and for how long, from the run's series: {onset, duration} (s) or null. */
+function exceedance(w, sim) {
+  const s = sim.result.series, t = s.time_s;
+  let ys = null, over = null;
+  if (w.code === "rom_exceeded" && s.joint_angles_deg[w.joint]) {
+    ys = s.joint_angles_deg[w.joint];
+    const rom = sim.result.patient_rom_deg[w.joint];
+    over = w.value > rom.max ? (y) => y > rom.max + 0.5 : (y) => y < rom.min - 0.5;
+  } else if (w.code === "fingertip_force_exceeded") { ys = s.fingertip_force_n; over = (y) => y > w.limit; }
+  else if (w.code === "cuff_force_exceeded" && s.cuff_force_n[w.cuff]) { ys = s.cuff_force_n[w.cuff]; over = (y) => y > w.limit; }
+  else if (w.code === "crank_speed_exceeded") { ys = s.crank_velocity_deg_s; over = (y) => Math.abs(y) > w.limit; }
+  if (!ys) return null;
+  let onset = null, duration = 0;
+  for (let k = 0; k < ys.length; k++) {
+    if (ys[k] === null || !over(ys[k])) continue;
+    if (onset === null) onset = t[k];
+    duration += k + 1 < t.length ? t[k + 1] - t[k] : 0;
+  }
+  return onset === null ? null : { onset, duration };
+}
+
 function warningText(w, sim) {
-  const at = w.time_s !== undefined ? ` at ${fmt(w.time_s, 2)} s` : "";
+  const ex = exceedance(w, sim);
+  const peak = w.time_s !== undefined ? ` (peak at ${fmt(w.time_s, 2)} s)` : "";
+  const at = ex ? ` from ${fmt(ex.onset, 2)} s for ${fmt(ex.duration, 2)} s${peak}` : w.time_s !== undefined ? ` at ${fmt(w.time_s, 2)} s` : "";
   switch (w.code) {
     case "end_stop": {
       const planned = sim.summary.planned_duration_s ?? w.limit;
@@ -773,7 +796,8 @@ function showWarnings(sim) {
   if (sim.summary.termination && !sim.warnings.some((w) => w.code === "end_stop")) {
     items.push({ w: { code: "end_stop", value: sim.duration_s, limit: sim.summary.planned_duration_s, message: "" }, sev: "stop" });
   }
-  items.sort((a, b) => (a.sev === b.sev ? 0 : a.sev === "stop" ? -1 : 1));
+  const rank = ({ w, sev }) => (w.code === "end_stop" ? 0 : sev === "stop" ? 1 : 2);  // end stop, stops, cautions
+  items.sort((a, b) => rank(a) - rank(b));
   if (!items.length) {
     const li = document.createElement("li"); li.className = "ok";
     li.innerHTML = '<span class="sev">OK</span>';

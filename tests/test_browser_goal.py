@@ -217,6 +217,8 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     assert "rad" not in text and (caution == -1 or text.index("STOP") < caution)  # stops first
     sim3 = pg.evaluate("fetch('/api/v1/simulations/3').then(r => r.json())")
     assert sim3["summary"]["termination"] and sim3["duration_s"] < 10
+    # a limit warning says when it starts and for how long, not only the peak
+    expect(pg.locator("#warnings li[data-code=rom_exceeded]").first).to_contain_text(" s for ")
     _shot(pg, "8-stop-warning.png", "#run-card")
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()

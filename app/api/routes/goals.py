@@ -68,9 +68,10 @@ def _save_plan(engine: Any, body: GoalPlanRequest, segments: list[dict], user: U
             session.commit()
             session.refresh(plan)
             return plan
-        plan = session.get(Plan, body.plan_id)
-        if plan is None:
+        stored = session.get(Plan, body.plan_id)
+        if stored is None:
             raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
+        plan = stored
         expected = body.plan_version
         if expected is None or expected != plan.version:
             raise HTTPException(
@@ -143,6 +144,7 @@ def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[
             le=LIMITS["plan_duration_s_max"],
         )
     plan = _save_plan(engine, body, segments, user)
+    assert plan.id is not None  # stored: the database assigned it
     sim = _run_simulation(request, SimulationCreate(patient_id=patient.id, plan_id=plan.id), user)
     return {
         "plan": plan_public(plan).model_dump(mode="json"),
