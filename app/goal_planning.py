@@ -327,6 +327,7 @@ def derive_segments(
     Raises:
         GoalInfeasible: The first goal that cannot be met, naming the binding limit.
     """
+    from twin import TwinError
     from twin.analysis.inverse import Infeasible, Target, plan_inverse, rest_crank_angle
 
     fitted = planner.fitted(patient)
@@ -362,6 +363,13 @@ def derive_segments(
                 )
             except Infeasible as exc:
                 raise _refusal(index, goal, exc, joint, percent) from exc
+            except TwinError as exc:  # e.g. the run left the table: say so at the goal
+                raise GoalInfeasible(
+                    index,
+                    _GOAL_FIELD[goal.kind],
+                    f"the twin cannot plan this goal for this patient: {exc}",
+                    "twin_error",
+                ) from exc
             p = plan.profile
             adjustments = []
             if p.ramp_up > goal.ramp_s + 1e-6:
