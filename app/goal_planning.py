@@ -46,6 +46,7 @@ __all__ = [
     "derive_segments",
     "describe_goal",
     "finger_flexion_percent",
+    "joint_map",
 ]
 
 #: Joints a therapist names.
@@ -430,3 +431,40 @@ def achieved_on_run(derived: list[DerivedGoal], result: dict[str, Any]) -> list[
         )
         start = end_hold + s["ramp_down_s"] + s["rest_s"]
     return out
+
+
+def joint_map(planner: Planner, patient: Any, points: int = 121) -> dict[str, Any]:
+    """The finger joints along the fitted device's crank range (free motion), in degrees.
+
+    Lets the page speak of device positions in finger terms ("the object touches when the
+    PIP is at 60°") and convert them to the crank angle the contact scenarios take.
+
+    Args:
+        planner: The service's planner (fitted device and tabulation caches).
+        patient: ``patients.model.PatientPublic``.
+        points: Samples along the crank range.
+
+    Returns:
+        ``{crank_angle_deg, joint_angles_deg: {joint: [...]}, rest_crank_angle_deg,
+        patient_version}``.
+    """
+    from twin.analysis.inverse import rest_crank_angle
+
+    fitted = planner.fitted(patient)
+    with fitted.lock:
+        table, _ = planner.tabulated(fitted, {"kind": "free"})
+        low, high = table.theta_range
+        theta = np.linspace(low, high, int(points))
+        q = table.configuration(theta)
+        rest = rest_crank_angle(table)
+        mech = table.mechanism
+        joints = {
+            j: [round(float(v), 2) for v in np.degrees(q[:, _joint_column(mech, j)])]
+            for j in mech.human_joints
+        }
+    return {
+        "crank_angle_deg": [round(float(v), 3) for v in np.degrees(theta)],
+        "joint_angles_deg": joints,
+        "rest_crank_angle_deg": round(float(rest) * DEG, 3),
+        "patient_version": int(patient.version),
+    }

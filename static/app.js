@@ -4,7 +4,7 @@
 "use strict";
 
 const API = "/api/v1";
-const state = { csrf: null, user: null, patients: [], patient: null, plans: [], sims: [], sim: null, limits: {}, goalRun: null, viewer: false };
+const state = { csrf: null, user: null, patients: [], patient: null, plans: [], sims: [], sim: null, limits: {}, goalRun: null, viewer: false, jointMap: null };
 const $ = (id) => document.getElementById(id);
 const JOINT_COLORS = { mcp: "#1f77b4", pip: "#2ca02c", dip: "#d62728" };
 const JOINT_LABEL = { mcp: "MCP", pip: "PIP", dip: "DIP" };
@@ -374,7 +374,7 @@ async function selectPatient() {
     ` · limits: fingertip ${fmt(p.limits.max_fingertip_force_n)} N, cuff ${fmt(p.limits.max_cuff_force_n)} N, ` +
     `speed ${fmt(p.limits.max_crank_speed_deg_s, 0)}°/s` +
     (p.warnings.length ? " · " + p.warnings.join("; ") : "");
-  await loadSims();
+  await Promise.all([loadSims(), loadJointMap(id)]);
   if (state.viewer) api("POST", `/patients/${id}/view`).catch((e) => console.warn("3D view:", e.message));
 }
 
@@ -387,7 +387,9 @@ function modeChanged() {
   $("torque-editor").hidden = !torque;
   $("plan-save").hidden = !torque;
   $("run-btn").textContent = torque ? "Run plan for patient" : "Plan and simulate";
-  document.querySelectorAll(".advanced-only").forEach((o) => { o.hidden = !torque; });
+  document.querySelectorAll(".advanced-only, .torque-only").forEach((o) => { o.hidden = !torque; });
+  document.querySelectorAll(".goal-only").forEach((o) => { o.hidden = torque; });
+  if (!torque) syncPipFromCrank();
   if (!torque && $("fam-joint").value === "crank") $("fam-joint").value = "pip";
   $("plan-error").textContent = "";
   drawTorquePreview();
@@ -480,9 +482,67 @@ function planEdited() {
   drawTorquePreview();
 }
 
+// ---- device positions in finger terms: PIP flexion ↔ crank angle along the fitted device
+/** Crank angle (°) where the PIP first reaches `pip` (°) moving up from rest, or null. */
+function crankForPip(pip) {
+  const m = state.jointMap;
+  if (!m) return null;
+  const c = m.crank_angle_deg, p = m.joint_angles_deg.pip;
+  let k0 = c.findIndex((x) => x >= m.rest_crank_angle_deg);
+  if (k0 < 0) k0 = 0;
+  for (const dir of [1, -1]) {  // flexion side first, then the extension side
+    for (let k = k0; k + dir >= 0 && k + dir < c.length; k += dir) {
+      const a = p[k], b = p[k + dir];
+      if ((a - pip) * (b - pip) <= 0 && a !== b) return c[k] + (c[k + dir] - c[k]) * (pip - a) / (b - a);
+    }
+  }
+  return null;
+}
+
+function pipForCrank(crank) {
+  const m = state.jointMap;
+  if (!m) return null;
+  const c = m.crank_angle_deg, p = m.joint_angles_deg.pip;
+  for (let k = 0; k + 1 < c.length; k++) {
+    if (c[k] <= crank && crank <= c[k + 1]) return p[k] + (p[k + 1] - p[k]) * (crank - c[k]) / (c[k + 1] - c[k]);
+  }
+  return null;
+}
+
+function syncPipFromCrank() {
+  for (const [pipId, crankId] of [["c-touch-pip", "c-angle"], ["c-hold-pip", "c-iso-angle"]]) {
+    const v = pipForCrank(Number($(crankId).value));
+    if (v !== null) $(pipId).value = fmt(v, 0);
+  }
+}
+
+/** In goal mode the object / hold position is given as a PIP angle: convert it to the crank angle. */
+function pipToCrankField(pipId, crankId, errors) {
+  const pip = readNumber($(pipId), errors, { required: true });
+  if (pip === undefined || pip === null) return;
+  const crank = crankForPip(pip);
+  const p = state.jointMap ? state.jointMap.joint_angles_deg.pip : [];
+  if (crank === null) {
+    errors.push([$(pipId), `${fieldLabel($(pipId))}: ${state.jointMap ? `the fitted device moves the PIP only between ` +
+      `${fmt(Math.min(...p), 0)}° and ${fmt(Math.max(...p), 0)}°` : "choose the patient first"}`]);
+    return;
+  }
+  $(crankId).value = fmt(Math.min(110, Math.max(-30, crank)), 2);
+}
+
+async function loadJointMap(patientId) {
+  state.jointMap = null;
+  try {
+    state.jointMap = await api("GET", `/plans/goal/joint-map?patient_id=${encodeURIComponent(patientId)}`);
+    if (mode() === "goal") syncPipFromCrank();
+  } catch (e) { console.warn("joint map:", e.message); }
+}
+
 function contactFromForm(errors) {
   const kind = $("contact-kind").value;
   const rd = (id) => readNumber($(id), errors, { required: true });
+  if (mode() === "goal" && kind === "elastic") pipToCrankField("c-touch-pip", "c-angle", errors);
+  if (mode() === "goal" && kind === "isometric") pipToCrankField("c-hold-pip", "c-iso-angle", errors);
   if (kind === "elastic") return { kind, size_mm: rd("c-size"), stiffness_n_per_mm: rd("c-stiff"), contact_crank_angle_deg: rd("c-angle") };
   if (kind === "isometric") return { kind, crank_angle_deg: rd("c-iso-angle"), stiffness_n_per_mm: rd("c-iso-stiff") };
   return { kind: "free" };

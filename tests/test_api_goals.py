@@ -148,3 +148,22 @@ def test_fingertip_force_goal_against_an_elastic_object(client, auth):
     err = r.json()["detail"][0]
     assert err["loc"] == ["body", "goals", 0, "force_n"]
     assert err["ctx"]["binding"] == "max_fingertip_force" and err["ctx"]["limit"] == 10
+
+
+def test_joint_map_speaks_finger_angles_along_the_crank(client, auth):
+    p = _patient(client, auth)
+    r = client.get("/api/v1/plans/goal/joint-map", params={"patient_id": p["id"]}, headers=auth)
+    assert r.status_code == 200, r.text
+    m = r.json()
+    crank, pip = m["crank_angle_deg"], m["joint_angles_deg"]["pip"]
+    assert len(crank) == len(pip) == 121 and crank == sorted(crank)
+    assert max(pip) - min(pip) > 30  # the device moves the PIP through a real range
+    assert crank[0] <= m["rest_crank_angle_deg"] <= crank[-1]
+    missing = client.get(
+        "/api/v1/plans/goal/joint-map", params={"patient_id": "nope"}, headers=auth
+    )
+    assert missing.status_code == 404
+    assert (
+        client.get("/api/v1/plans/goal/joint-map", params={"patient_id": p["id"]}).status_code
+        == 401
+    )

@@ -220,6 +220,30 @@ def test_goal_plan_target_band_limits_refusals(server, browser):
     # a limit warning says when it starts and for how long, not only the peak
     expect(pg.locator("#warnings li[data-code=rom_exceeded]").first).to_contain_text(" s for ")
     _shot(pg, "8-stop-warning.png", "#run-card")
+
+    # grasp by goal: the object's position is given as a PIP angle, not a crank angle
+    pg.check("#mode-goal")
+    pg.select_option("#contact-kind", "elastic")
+    expect(pg.locator("#c-angle")).to_be_hidden()
+    pg.fill("#c-touch-pip", "65")
+    _goal_row(pg, "force", "2", "2", "2")
+    pg.click("#run-btn")
+    expect(pg.locator("#run-status")).to_contain_text("Simulation #4")
+    expect(pg.locator("#goal-derived")).to_contain_text("fingertip 2 N")
+    out = pg.evaluate(
+        """(async () => {
+        const sim = await (await fetch('/api/v1/simulations/4')).json();
+        const plan = await (await fetch('/api/v1/plans/' + sim.plan_id)).json();
+        const pid = document.getElementById('patient-select').value;
+        const map = await (await fetch('/api/v1/plans/goal/joint-map?patient_id=' + pid)).json();
+        return {crank: plan.contact.contact_crank_angle_deg, map, kind: plan.contact.kind};
+        })()"""
+    )
+    crank, pip = out["map"]["crank_angle_deg"], out["map"]["joint_angles_deg"]["pip"]
+    k = min(range(len(crank)), key=lambda i: abs(crank[i] - out["crank"]))
+    assert out["kind"] == "elastic" and abs(pip[k] - 65) <= 1.5, (out["crank"], pip[k])
+    achieved = float(pg.locator("#goals tbody tr:first-child .goal-result").inner_text()[2:-2])
+    assert abs(achieved - 2) <= 0.3, achieved
     assert [e for e in errors if "status of 422" not in e] == [], errors
     pg.context.close()
 

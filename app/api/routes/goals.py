@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 from sqlalchemy import update
 from sqlmodel import Session
 
@@ -32,6 +32,7 @@ from app.goal_planning import (
     achieved_on_run,
     derive_segments,
     describe_goal,
+    joint_map,
 )
 from app.models import LIMITS, Plan, SimulationCreate, User, utcnow
 from patients import store
@@ -169,3 +170,21 @@ async def plan_by_goal(
 ) -> dict[str, Any]:
     """Derive the motor plan from the goals, save it, simulate it; plan + run + goals met."""
     return await request.app.state.planner.run(_run_goal_plan, request, body, user)
+
+
+def _joint_map(request: Request, patient_id: str) -> dict[str, Any]:
+    patient = store.get_patient(request.app.state.engine, patient_id)  # 404 when unknown
+    return joint_map(request.app.state.planner, patient)
+
+
+@router.get(
+    "/plans/goal/joint-map",
+    responses={401: {"description": "Not signed in"}, 404: {"description": "No such patient"}},
+)
+async def goal_joint_map(
+    request: Request,
+    _: CurrentUser,
+    patient_id: str = Query(min_length=1, max_length=64),
+) -> dict[str, Any]:
+    """MCP/PIP/DIP flexion (deg) along the patient's fitted crank range (deg), free motion."""
+    return await request.app.state.planner.run(_joint_map, request, patient_id)
