@@ -8,12 +8,15 @@ advanced editor is refused beside the field and nothing runs. Accessibility: axe
 (``axe-playwright-python``, bundled, no network) finds no serious/critical violation on the
 sign-in, patient and plan/result views; keyboard-only sign-in lands on the main heading; no
 horizontal scroll at 390 / 768 / 1280 px. The screenshots of the user guide
-(docs/therapists/img/) are taken here.
+(docs/therapists/img/) are taken here: ``EXOTWIN_DOCS_SCREENSHOTS=1 pytest
+tests/test_browser_goal.py`` rewrites them.
 """
 
 from __future__ import annotations
 
 import io
+import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,7 +31,15 @@ from playwright.sync_api import Page, expect, sync_playwright
 pytestmark = pytest.mark.browser
 expect.set_options(timeout=60_000)  # a shared 2-core machine: fitting + tabulating can be slow
 
-IMG = Path(__file__).resolve().parents[1] / "docs" / "therapists" / "img"
+#: The user guide's screenshots are rewritten only when asked (EXOTWIN_DOCS_SCREENSHOTS=1),
+#: so a test run leaves the working tree clean; otherwise they go to a temporary folder and
+#: are still checked (≤ 150 KB).
+DOCS_IMG = Path(__file__).resolve().parents[1] / "docs" / "therapists" / "img"
+IMG = (
+    DOCS_IMG
+    if os.environ.get("EXOTWIN_DOCS_SCREENSHOTS") == "1"
+    else Path(tempfile.mkdtemp(prefix="exotwin-shots-"))
+)
 MAX_PNG_BYTES = 150_000
 
 
