@@ -25,6 +25,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
+from app.api.routes import goals as goal_routes
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.guard import RequestGuard, json_safe
 from app.core.security import DbLoginLimiter, PasswordHashPool
@@ -51,6 +52,7 @@ api_router.include_router(users.router)
 api_router.include_router(patients.router)
 api_router.include_router(plans.router)
 api_router.include_router(simulations.router)
+api_router.include_router(goal_routes.router)
 api_router.include_router(analysis.router)
 api_router.include_router(mirror.router)
 api_router.include_router(utils.router)

@@ -34,7 +34,7 @@ from app.models import (
     User,
     utcnow,
 )
-from app.plans_common import plan_duration_s
+from app.plans_common import plan_duration_s, plan_public
 
 __all__ = ["get_plan_or_404", "plan_public", "router"]
 
@@ -65,26 +65,6 @@ def _check_duration(segments: list[Segment], repetitions: int) -> None:
                 }
             ],
         )
-
-
-def plan_public(plan: Plan) -> PlanPublic:
-    """API view of a stored plan."""
-    return PlanPublic.model_validate(
-        {
-            "id": plan.id,
-            "name": plan.name,
-            "segments": plan.segments,
-            "repetitions": plan.repetitions,
-            "contact": plan.contact,
-            "notes": plan.notes,
-            "version": plan.version,
-            "owner_id": plan.owner_id,
-            "duration_s": plan_duration_s(plan.segments, plan.repetitions),
-            "created_at": plan.created_at,
-            "updated_at": plan.updated_at,
-            "archived_at": plan.archived_at,
-        }
-    )
 
 
 def get_plan_or_404(session: SessionDep, plan_id: int) -> Plan:

@@ -14,9 +14,7 @@ from sqlmodel import Session, func, select
 
 from app.api.deps import CurrentUser, CurrentWriter, SessionDep
 from app.core import audit
-from app.core.writes import begin_write
 from app.models import (
-    LIMITS,
     Plan,
     Simulation,
     SimulationCreate,
@@ -25,18 +23,13 @@ from app.models import (
     SimulationSummary,
     User,
 )
-from app.planning import TwinInputError
-from app.plans_common import plan_duration_s
 from app.report import csv_text, report_png
+from app.simulation_runs import MAX_STEPS, run_simulation, simulation_public
 from patients import store
-from twin import TwinError
 
 __all__ = ["MAX_STEPS", "router"]
 
 router = APIRouter(prefix="/simulations", tags=["simulations"])
-
-#: Largest number of integrator steps one request may ask for (duration / dt).
-MAX_STEPS = 200_000
 
 SimId = Path(ge=1, le=2**62, description="Simulation id.")
 _RESP: dict[int | str, dict[str, Any]] = {
@@ -45,104 +38,11 @@ _RESP: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _field_error(field: str, msg: str, **ctx: Any) -> HTTPException:
-    return HTTPException(
-        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
-        detail=[{"loc": ["body", field], "msg": msg, "type": "value_error", "ctx": ctx}],
-    )
-
-
-def _public(sim: Simulation) -> SimulationPublic:
-    return SimulationPublic.model_validate(sim, from_attributes=True)
-
-
 def _get_or_404(session: Session, sim_id: int) -> Simulation:
     sim = session.get(Simulation, sim_id)
     if sim is None:
         raise HTTPException(status_code=404, detail=f"simulation {sim_id} does not exist")
     return sim
-
-
-def _run_simulation(request: Request, body: SimulationCreate, user: User) -> SimulationPublic:
-    """Blocking part of ``POST /simulations`` (runs on the planner pool)."""
-    engine = request.app.state.engine
-    planner = request.app.state.planner
-    patient = store.get_patient(engine, body.patient_id)  # 404 via PatientNotFound
-    with Session(engine) as session:
-        plan = session.get(Plan, body.plan_id)
-        if plan is None:
-            raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
-        segments, repetitions, contact = plan.segments, plan.repetitions, plan.contact
-        plan_version, plan_name = plan.version, plan.name
-    duration = plan_duration_s(segments, repetitions)
-    if duration > LIMITS["plan_duration_s_max"]:
-        raise _field_error(
-            "plan_id",
-            f"plan duration {duration:g} s exceeds the limit: allowed 0 < duration ≤ "
-            f"{LIMITS['plan_duration_s_max']:g} s",
-            le=LIMITS["plan_duration_s_max"],
-        )
-    steps = duration / body.dt_s
-    if steps > MAX_STEPS:
-        raise _field_error(
-            "dt_s",
-            f"dt_s = {body.dt_s:g} s gives {steps:.0f} steps for this {duration:g} s plan; "
-            f"allowed ≤ {MAX_STEPS} steps, i.e. dt_s ≥ {duration / MAX_STEPS:.3g} s "
-            f"(and {LIMITS['dt_s_min']:g} ≤ dt_s ≤ {LIMITS['dt_s_max']:g} s)",
-            ge=duration / MAX_STEPS,
-            le=LIMITS["dt_s_max"],
-        )
-    try:
-        outcome = planner.simulate(
-            patient,
-            segments,
-            repetitions,
-            contact,
-            body.dt_s,
-            body.output_points,
-            body.initial_crank_angle_deg,
-        )
-    except TwinInputError as exc:
-        raise _field_error(exc.field, str(exc)) from exc
-    except TwinError as exc:
-        raise HTTPException(
-            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
-            detail=[
-                {
-                    "loc": ["body", "plan_id"],
-                    "msg": f"the twin cannot run plan {body.plan_id} ({plan_name}) for this "
-                    f"patient: {exc}",
-                    "type": "twin_error",
-                }
-            ],
-        ) from exc
-    with Session(engine, expire_on_commit=False) as session:
-        begin_write(session)
-        sim = Simulation(
-            patient_id=patient.id,
-            patient_version=patient.version,
-            plan_id=body.plan_id,
-            plan_version=plan_version,
-            user_id=user.id or 0,
-            dt_s=body.dt_s,
-            duration_s=outcome.duration_s,
-            compute_ms=outcome.compute_ms,
-            summary=outcome.summary,
-            warnings=outcome.warnings,
-            result=outcome.result,
-        )
-        session.add(sim)
-        audit.record(
-            session,
-            request,
-            user,
-            "simulation.run",
-            patient_id=patient.id,
-            detail=f"patient v{patient.version}, plan {body.plan_id} v{plan_version}",
-            commit=False,
-        )
-        session.commit()  # attributes stay loaded (expire_on_commit=False): no re-read
-        return _public(sim)
 
 
 @router.post(
@@ -158,7 +58,7 @@ async def create_simulation(
     body: SimulationCreate, request: Request, user: CurrentWriter
 ) -> SimulationPublic:
     """Simulate a stored plan for a patient's current version; returns the results."""
-    return await request.app.state.planner.run(_run_simulation, request, body, user)
+    return await request.app.state.planner.run(run_simulation, request, body, user)
 
 
 @router.get("/", responses={401: {"description": "Not signed in"}})
@@ -208,7 +108,7 @@ def read_simulation(
     audit.record(
         session, request, user, "simulation.read", patient_id=sim.patient_id, detail=f"sim {sim_id}"
     )
-    return _public(sim)
+    return simulation_public(sim)
 
 
 @router.get(
