@@ -172,7 +172,7 @@ function fieldFor(loc) {
   if (path[0] === "plan_id") return $("plan-select");
   if (path[0] === "contact") {
     const f = path[path.length - 1];
-    if (f === "stiffness_n_per_mm") return $($("contact-kind").value === "isometric" ? "c-iso-stiff" : "c-stiff");
+    if (f === "stiffness_n_per_mm") return $("c-stiff");
     return CONTACT_FIELDS[f] ? $(CONTACT_FIELDS[f]) : $("contact-kind");
   }
   if ((path[0] === "segments" || path[0] === "goals") && typeof path[1] === "number") {
@@ -544,7 +544,7 @@ function contactFromForm(errors) {
   if (mode() === "goal" && kind === "elastic") pipToCrankField("c-touch-pip", "c-angle", errors);
   if (mode() === "goal" && kind === "isometric") pipToCrankField("c-hold-pip", "c-iso-angle", errors);
   if (kind === "elastic") return { kind, size_mm: rd("c-size"), stiffness_n_per_mm: rd("c-stiff"), contact_crank_angle_deg: rd("c-angle") };
-  if (kind === "isometric") return { kind, crank_angle_deg: rd("c-iso-angle"), stiffness_n_per_mm: rd("c-iso-stiff") };
+  if (kind === "isometric") return { kind, crank_angle_deg: rd("c-iso-angle") };
   return { kind: "free" };
 }
 
@@ -600,7 +600,7 @@ function fillPlanForm(p) {
   $("plan-reps").value = p.repetitions;
   $("contact-kind").value = p.contact.kind;
   if (p.contact.kind === "elastic") { $("c-size").value = p.contact.size_mm; $("c-stiff").value = p.contact.stiffness_n_per_mm; $("c-angle").value = p.contact.contact_crank_angle_deg; }
-  if (p.contact.kind === "isometric") { $("c-iso-angle").value = p.contact.crank_angle_deg; $("c-iso-stiff").value = p.contact.stiffness_n_per_mm; }
+  if (p.contact.kind === "isometric") { $("c-iso-angle").value = p.contact.crank_angle_deg; }
   clearFieldErrors($("plan-form"));
   contactChanged();
   modeChanged();

@@ -129,7 +129,13 @@ def test_finger_flexion_percent_and_two_segments(client, auth):
 
 def test_fingertip_force_goal_against_an_elastic_object(client, auth):
     p = _patient(client, auth)
-    contact = {"kind": "elastic", "size_mm": 40, "stiffness_n_per_mm": 0.5}
+    # the object beyond the rest pose (~30° crank): a plan starting inside it is refused
+    contact = {
+        "kind": "elastic",
+        "size_mm": 40,
+        "stiffness_n_per_mm": 0.5,
+        "contact_crank_angle_deg": 45,
+    }
     goal = {"kind": "fingertip_force", "force_n": 2, "ramp_s": 2, "hold_s": 2}
     r = client.post(
         GOAL, json={"patient_id": p["id"], "goals": [goal], "contact": contact}, headers=auth
