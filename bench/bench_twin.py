@@ -355,7 +355,7 @@ def main() -> None:
     build = min(_timed(lambda: dyn.tabulate()) for _ in range(2))
     plan = ProfileSequence([RampHoldRelease(0.3, 0.5, 1.5, 0.5, rest=0.5)], repetitions=4)
     times = [_timed(lambda: simulate(table, plan, 10.0, 1e-3)) for _ in range(7)]
-    print("## Tabulated twin (design.md §3)\n")
+    print("## Tabulated twin (docs/model/reduced-dynamics.md)\n")
     print("| what | wall time |")
     print("|---|---:|")
     print(f"| build the table (1025 crank angles) | {build * 1e3:.0f} ms |")

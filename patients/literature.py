@@ -13,7 +13,7 @@ Sources:
   MCP 19–71°, PIP 23–87°, DIP 10–64°.
 * **Passive elastic moment** — double-exponential fits of the Kuo & Deshpande type
   (Kuo PH, Deshpande AD, BioRob 2012, index finger MCP; PIP fit of the same form), in the
-  form of design.md §4 with θ in degrees and τ in N·mm::
+  form of docs/model/literature.md with θ in degrees and τ in N·mm::
 
       τ(θ) = A·(exp(−B·(θ − E)) − 1) − C·(exp(D·(θ − F)) − 1)
 
@@ -105,7 +105,7 @@ FUNCTIONAL_ROM_DEG: Final[dict[Joint, tuple[float, float]]] = {
     "dip": (10.0, 64.0),
 }
 
-#: Default joint damping, N·m·s/rad (design.md §4: ~1e-3–1e-2).
+#: Default joint damping, N·m·s/rad (docs/model/literature.md: ~1e-3–1e-2).
 DEFAULT_DAMPING_NMS_PER_RAD: Final[float] = 5e-3
 
 
@@ -151,7 +151,7 @@ class DoubleExponentialParams:
         )
 
 
-#: Healthy passive moments (index finger). MCP and PIP: published fits (design.md §4).
+#: Healthy passive moments (index finger). MCP and PIP: published fits (docs/model/literature.md).
 #: DIP: the documented assumption of this module's docstring (PIP shape, half stiffness,
 #: rest ≈ 20°).
 HEALTHY_PASSIVE: Final[dict[Joint, DoubleExponentialParams]] = {

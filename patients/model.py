@@ -157,7 +157,7 @@ class PhalanxLengths(_Strict):
 
 
 class DoubleExponentialFit(_Strict):
-    """Measured passive moment, double-exponential form (design.md §4), degrees and N·mm.
+    """Measured passive moment, double-exponential form (docs/model/literature.md), deg and N·mm.
 
     ``τ(θ) = A·(exp(−B·(θ − E)) − 1) − C·(exp(D·(θ − F)) − 1)``; healthy index MCP
     A 1.01, B 0.05, C 3.39, D 0.05, E 70.96, F 13.68 (Kuo & Deshpande-type fit).

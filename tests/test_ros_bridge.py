@@ -1,7 +1,7 @@
 """The ROS 2 bridge on real rclpy (the ``ros`` extra): live ramp, adversarial input, replay.
 
 The test command installs the extra, so a missing rclpy is a failure here, never a skip.
-Discovery stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, design.md §5)
+Discovery stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)
 and each run takes its own ROS domain, so parallel runs do not see each other.
 """
 

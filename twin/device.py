@@ -1,8 +1,9 @@
 """Parametric finger-exoskeleton module → URDF + closure spec (the product's CAD-to-URDF step).
 
-The mechanism is planar in the finger's sagittal plane (design.md §1): x distal along the
-straight finger, z dorsal, every joint axis +y, positive angle = flexion. The binary links
-(coupler1, link2, link3) get the lengths that close the chain exactly in the straight-finger
+The mechanism is planar in the finger's sagittal plane (docs/model/closure-spec.md): x
+distal along the straight finger, z dorsal, every joint axis +y, positive angle = flexion.
+The binary links (coupler1, link2, link3) get the lengths that close the chain exactly in
+the straight-finger
 pose q = 0, the pose in which the device is fitted to the patient.
 """
 
@@ -25,7 +26,7 @@ class DeviceGeometry:
     """Geometry and masses of one finger module, in metres and kilograms.
 
     Planar coordinates are ``(x, z)`` pairs in the frame named in each field. Defaults are
-    the nominal device of design.md §1 (an index finger of a ≈170 mm hand).
+    the nominal device of docs/model/closure-spec.md (an index finger of a ≈170 mm hand).
 
     Attributes:
         proximal_length: L1, MCP to PIP [m].
@@ -40,8 +41,14 @@ class DeviceGeometry:
         post2: loop2_b on the middle phalanx, behind the PIP (a2, h2) [m].
         link3_pivot: link3 pivot in the link2 frame (origin at its pivot, x toward post2) [m].
         post3: loop3_b on the distal phalanx, behind the DIP (a3, h3) [m].
-        base_mass, proximal_mass, middle_mass, distal_mass, crank_mass, coupler1_mass,
-        link2_mass, link3_mass: Link masses [kg].
+        base_mass: Base (hand dorsum / metacarpal) mass [kg].
+        proximal_mass: Proximal phalanx mass [kg].
+        middle_mass: Middle phalanx mass [kg].
+        distal_mass: Distal phalanx mass [kg].
+        crank_mass: Crank mass [kg].
+        coupler1_mass: Coupler 1 mass [kg].
+        link2_mass: Link 2 mass [kg].
+        link3_mass: Link 3 mass [kg].
         finger_radius: Radius used for the phalanx inertias and visuals [m].
         link_radius: Radius used for the linkage inertias and visuals [m].
         crank_travel: Mechanical stops of the crank (URDF limits of θ) [rad]; the nominal
@@ -86,7 +93,7 @@ class DeviceGeometry:
 
     @classmethod
     def nominal(cls) -> DeviceGeometry:
-        """The nominal device of design.md §1."""
+        """The nominal device of docs/model/closure-spec.md."""
         return cls()
 
     def __post_init__(self) -> None:

@@ -1,8 +1,9 @@
 """A closed-chain mechanism: a tree URDF plus its closure spec, and its loop closure.
 
 The loops are opened in the URDF; each opened joint is a pair of auxiliary frames whose
-origins must coincide, Φ(q) = 0 (design.md §2). :class:`Mechanism` solves Φ(q) = 0 for the
-dependent joints at a given independent coordinate θ by Gauss-Newton with the analytic
+origins must coincide, Φ(q) = 0 (docs/model/closure-spec.md). :class:`Mechanism` solves
+Φ(q) = 0 for the dependent joints at a given independent coordinate θ by Gauss-Newton with
+the analytic
 constraint Jacobian A(q) = J_a − J_b (Pinocchio, LOCAL_WORLD_ALIGNED, translational rows),
 and gives the admissible motion direction B(q) (A B = 0, B_θ = 1) and its exact derivative
 dB/dθ from A (dB/dθ) = −Ȧ(q, B) B.

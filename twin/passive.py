@@ -5,7 +5,7 @@ flexion) that enters the reduced equation as τ_pass = Σ_i B_i τ_i (paper eq. 
 
 * :class:`ExponentialPassive`, the paper's form τ = k (e^{α q} − 1) + d q̇;
 * :class:`DoubleExponentialPassive`, the double-exponential fits of Kuo & Deshpande type
-  (design.md §4), M(θ) = A (e^{−B(θ−E)} − 1) − C (e^{D(θ−F)} − 1). With the published
+  (docs/model/literature.md), M(θ) = A (e^{−B(θ−E)} − 1) − C (e^{D(θ−F)} − 1). With the published
   index-finger parameters, M > 0 below the rest angle (it pulls an extended finger into
   flexion) and M < 0 above it, so the resisting torque is −M.
 """
@@ -209,7 +209,7 @@ PassiveJoint = ExponentialPassive | DoubleExponentialPassive
 
 
 #: Healthy index finger, published units (A N·mm, B 1/deg, C N·mm, D 1/deg, E deg, F deg):
-#: Kuo & Deshpande-type double-exponential fits quoted in design.md §4 (no DIP fit exists;
+#: Kuo & Deshpande-type double-exponential fits (docs/model/literature.md; no DIP fit exists;
 #: patients/literature.py documents the DIP assumption used for patient profiles).
 HEALTHY_INDEX: dict[str, tuple[float, float, float, float, float, float]] = {
     "mcp": (1.01, 0.05, 3.39, 0.05, 70.96, 13.68),

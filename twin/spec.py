@@ -1,4 +1,4 @@
-"""Closure specification: the ``NAME.closure.yaml`` file beside a URDF (design.md §2)."""
+"""Closure specification: the ``NAME.closure.yaml`` beside a URDF (docs/model/closure-spec.md)."""
 
 from __future__ import annotations
 
@@ -225,7 +225,7 @@ class ClosureSpec:
         return cls.from_yaml(path.read_text())
 
     def to_yaml(self) -> str:
-        """Serialise in the canonical layout of design.md §2."""
+        """Serialise in the canonical layout of docs/model/closure-spec.md."""
         lines = [f"independent_joint: {self.independent_joint}", "loops:"]
         for loop in self.loops:
             lines.append(

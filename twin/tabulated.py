@@ -2,7 +2,8 @@
 
 q(θ), B, dB/dθ, I_eff, Γ, G, the fingertip position and lever J_ce B, the passive lever
 arms and the operators that map loads to loop multipliers depend on the crank angle alone
-(design.md §3). They are computed once per fitted device with the direct model and stored
+(docs/model/reduced-dynamics.md). They are computed once per fitted device with the direct
+model and stored
 as piecewise cubics on a uniform grid: cubic Hermite where the exact derivative is known
 (q with B, B with dB/dθ, I_eff with 2Γ, the fingertip with J_ce B), not-a-knot splines
 otherwise. Evaluating the right-hand side then costs a few floating-point operations.
