@@ -21,7 +21,7 @@ from .contact import ContactModel, FreeMotion
 from .exceptions import ClosureFailed, JointNotFound, SpecError
 from .friction import CrankFriction
 from .mechanism import CLOSURE_TOLERANCE, Mechanism
-from .passive import PassiveJoint
+from .passive import PassiveJoint, has_builtin_law
 
 __all__ = ["ReducedDynamics", "State", "ThetaTerms"]
 
@@ -176,7 +176,7 @@ class ReducedDynamics:
         self._passive_slots = [human.index(model.joint) for model in self.passive]
         self._passive_pairs = list(zip(self._passive_slots, self.passive, strict=True))
         self._passive_scalar = [
-            (slot, model.scalar_torque() if hasattr(model, "scalar_torque") else model.torque)
+            (slot, model.scalar_torque() if has_builtin_law(model) else model.torque)
             for slot, model in self._passive_pairs
         ]
         self.contact = (contact or FreeMotion()).bind(mechanism)

@@ -26,6 +26,7 @@ __all__ = [
     "DoubleExponentialPassive",
     "ExponentialPassive",
     "PassiveJoint",
+    "has_builtin_law",
     "healthy_index_passive",
 ]
 
@@ -206,6 +207,23 @@ class DoubleExponentialPassive:
 
 
 PassiveJoint = ExponentialPassive | DoubleExponentialPassive
+
+
+def has_builtin_law(model) -> bool:
+    """Whether ``model`` computes its torque with the built-in formula of its class.
+
+    False for a subclass that overrides :meth:`torque`, :meth:`elastic_torque` or
+    :meth:`scalar_torque` (its own law), and for any other object with a ``torque`` method;
+    the fast paths that inline the built-in formula must ask such a model for its torque.
+    """
+    for base in (ExponentialPassive, DoubleExponentialPassive):
+        if isinstance(model, base):
+            kind = type(model)
+            return all(
+                getattr(kind, name) is getattr(base, name)
+                for name in ("torque", "elastic_torque", "scalar_torque")
+            )
+    return False
 
 
 #: Healthy index finger, published units (A N·mm, B 1/deg, C N·mm, D 1/deg, E deg, F deg):

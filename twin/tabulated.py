@@ -16,7 +16,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
+from .contact import ContactModel
 from .exceptions import SpecError
+from .friction import CrankFriction
+from .passive import has_builtin_law
 
 if TYPE_CHECKING:  # the direct model builds tables; the table never builds a model
     from .dynamics import ReducedDynamics
@@ -29,6 +32,28 @@ def _coefficients(poly) -> np.ndarray:
     c = np.asarray(poly.c)  # (4, cells, ...) highest power first
     c = c.reshape(4, c.shape[1], -1)
     return np.ascontiguousarray(c[::-1].transpose(1, 0, 2))
+
+
+def _separable_torque(model, angles: np.ndarray) -> np.ndarray:
+    """Elastic part τ(q, 0) [N·m] of a custom passive law at ``angles`` [rad].
+
+    Raises:
+        SpecError: The law is not τ(q, q̇) = τ(q, 0) + d q̇ with d = ``model.damping`` (the
+            table bakes exactly that form): such a law needs the direct model.
+    """
+    zero = np.zeros_like(angles)
+    elastic = np.asarray(model.torque(angles, zero), dtype=float)
+    damping = float(getattr(model, "damping", 0.0))
+    for speed in (-2.0, 1.0):
+        moving = np.asarray(model.torque(angles, zero + speed), dtype=float)
+        if not np.allclose(moving - elastic, damping * speed, rtol=1e-9, atol=1e-12):
+            raise SpecError(
+                f"the passive law {type(model).__name__} at {model.joint!r} is not "
+                f"elastic(q) + damping·q̇ with damping = {damping!r} N·m·s/rad, so it cannot be "
+                "tabulated: simulate the direct model (simulate(ReducedDynamics(...), ...)) "
+                "or give the law that form"
+            )
+    return elastic
 
 
 class TabulatedDynamics:
@@ -94,7 +119,12 @@ class TabulatedDynamics:
         elastic = np.zeros(len(grid))
         damping = np.zeros(len(grid))
         for slot, model in zip(dyn._passive_slots, dyn.passive, strict=True):
-            elastic += human_directions[:, slot] * model.elastic_torque(human_angles[:, slot])
+            angles = human_angles[:, slot]
+            if has_builtin_law(model):
+                joint_elastic = model.elastic_torque(angles)
+            else:  # a custom law is tabulated iff it is elastic(q) + d q̇ with d = .damping
+                joint_elastic = _separable_torque(model, angles)
+            elastic += human_directions[:, slot] * joint_elastic
             damping += model.damping * human_directions[:, slot] ** 2
         channels = [inertia, gamma, gravity, elastic, damping]
         if dyn.has_contact:
@@ -143,9 +173,17 @@ class TabulatedDynamics:
         last = len(table) - 1
         friction = self.dynamics.friction
         viscous, coulomb, epsilon = friction.viscous, friction.coulomb, friction.epsilon
+        # a subclass with its own law is asked for it (as the direct model does); the
+        # built-in laws are evaluated inline
+        custom_friction = None
+        if type(friction).torque is not CrankFriction.torque:
+            custom_friction = friction.torque
         with_contact = self._rhs_channels > 5
         contact = self.dynamics.contact
         stiffness, damping_c = contact.stiffness, contact.damping
+        custom_contact = None
+        if type(contact).force_magnitude is not ContactModel.force_magnitude:
+            custom_contact = contact.force_magnitude
         tanh = math.tanh
         theta_range = self.theta_range
 
@@ -159,10 +197,14 @@ class TabulatedDynamics:
                 index = 0 if index < 0 else last
             s = theta - (low + index * step)
             c = table[index]
-            load = (
-                viscous * theta_dot
-                + (coulomb * tanh(theta_dot / epsilon) if coulomb else 0.0)
-                + (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * theta_dot * theta_dot
+            if custom_friction is not None:
+                load = float(custom_friction(theta_dot))
+            else:
+                load = viscous * theta_dot + (
+                    coulomb * tanh(theta_dot / epsilon) if coulomb else 0.0
+                )
+            load += (
+                (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * theta_dot * theta_dot
                 + c[8]
                 + s * (c[9] + s * (c[10] + s * c[11]))
                 + c[12]
@@ -171,8 +213,10 @@ class TabulatedDynamics:
             )
             if with_contact and contact_active is not False:
                 depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
-                if depth > 0.0 or contact_active:
-                    slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
+                slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
+                if custom_contact is not None and contact_active is None:
+                    load += float(custom_contact(depth, slope * theta_dot)) * slope
+                elif depth > 0.0 or contact_active:
                     force = stiffness * depth + damping_c * slope * theta_dot
                     if force > 0.0 or contact_active:
                         load += force * slope

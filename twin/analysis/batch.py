@@ -28,12 +28,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..contact import ContactModel
 from ..exceptions import SpecError
+from ..friction import CrankFriction
 from ..integrator import split_steps
-from ..passive import DoubleExponentialPassive, ExponentialPassive
+from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_law
 from ..tabulated import TabulatedDynamics
 
 __all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
+
+#: Refusal of a subclassed law: the batch evaluates the built-in laws from per-sample
+#: parameters, so it cannot honour another law.
+_CUSTOM = (
+    "the batch integrator evaluates only the built-in {what} law, not {name}'s own: "
+    "run each sample with simulate(...) on the direct or tabulated model instead"
+)
 
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
@@ -168,7 +177,8 @@ class BatchDynamics:
             the table's; a human joint without a model has no passive torque).
 
     Raises:
-        SpecError: A passive model names an unknown joint or has an unsupported form.
+        SpecError: A passive model names an unknown joint or has an unsupported form, or
+            the passive, friction or contact model is a subclass with its own law.
     """
 
     def __init__(self, table: TabulatedDynamics, passive: Sequence | None = None):
@@ -184,6 +194,15 @@ class BatchDynamics:
                 )
             if not isinstance(model, DoubleExponentialPassive | ExponentialPassive):
                 raise SpecError(f"unsupported passive model {type(model).__name__}")
+            if not has_builtin_law(model):
+                raise SpecError(_CUSTOM.format(what="passive", name=type(model).__name__))
+        if type(dyn.friction).torque is not CrankFriction.torque:
+            raise SpecError(_CUSTOM.format(what="friction", name=type(dyn.friction).__name__))
+        if dyn.has_contact and (
+            type(dyn.contact).force_magnitude is not ContactModel.force_magnitude
+            or type(dyn.contact).gap is not ContactModel.gap
+        ):
+            raise SpecError(_CUSTOM.format(what="contact", name=type(dyn.contact).__name__))
         self.has_contact = bool(dyn.has_contact)
         self.epsilon = float(dyn.friction.epsilon)
         grid = np.asarray(table.grid, dtype=float)

@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# Mutation testing of one module with the tests that are meant to catch its bugs (mutmut 3).
+#
+#   scripts/mutation.sh twin/passive.py          # run, then list the surviving mutants
+#   scripts/mutation.sh twin/passive.py --show   # also print each survivor's diff
+#
+# The tracked tree is copied to a scratch directory (the worktree is never mutated) and
+# [tool.mutmut] of pyproject.toml is narrowed to MODULE and its test files (the table below).
+# Prints "MODULE killed/total (score %) survivors N" as the last line; exit status 0.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+module="${1:?usage: scripts/mutation.sh MODULE [--show]   (e.g. twin/passive.py)}"
+show="${2:-}"
+case "$module" in
+    twin/passive.py) tests="tests/test_passive.py tests/test_load_laws.py tests/test_constants.py" ;;
+    twin/friction.py) tests="tests/test_friction.py tests/test_load_laws.py" ;;
+    twin/contact.py) tests="tests/test_contact.py tests/test_load_laws.py" ;;
+    patients/literature.py) tests="tests/test_constants.py tests/test_patients_model.py" ;;
+    patients/scaling.py) tests="tests/test_constants.py tests/test_patients_scaling.py" ;;
+    patients/store.py) tests="tests/test_patients_store.py" ;;
+    app/api/deps.py) tests="tests/test_api_security.py tests/test_api_errors.py tests/test_api_flow.py" ;;
+    *) echo "mutation.sh: no test selection for $module; known: twin/passive.py twin/friction.py" \
+            "twin/contact.py patients/literature.py patients/scaling.py patients/store.py" \
+            "app/api/deps.py" >&2; exit 2 ;;
+esac
+existing=""
+for file in $tests; do [ -f "$file" ] && existing="$existing $file"; done
+tests="$existing"
+[ -f "$module" ] || { echo "mutation.sh: $module does not exist" >&2; exit 2; }
+venv="$(cd .venv && pwd -P)"
+scratch="$(mktemp -d "${TMPDIR:-/tmp}/exotwin-mutation.XXXXXX")"
+trap 'rm -rf "$scratch"' EXIT
+git ls-files -co --exclude-standard | grep -v '^\.venv' | tar -cf - -T - | tar -xf - -C "$scratch"
+ln -s "$venv" "$scratch/.venv"
+cd "$scratch"
+"$venv/bin/python" - "$module" $tests <<'PY'
+import re
+import sys
+from pathlib import Path
+
+module, tests = sys.argv[1], sys.argv[2:]
+path = Path("pyproject.toml")
+text = path.read_text()
+package = module.split("/")[0] + "/"
+others = [p + "/" for p in ("twin", "patients", "app", "urdf", "static") if p + "/" != package]
+section = (
+    "[tool.mutmut]\n"
+    f"source_paths = [{package!r}]\n"
+    f"only_mutate = [{module!r}]\n"
+    f"also_copy = {others!r}\n"
+    f"pytest_add_cli_args_test_selection = {tests!r}\n"
+    'pytest_add_cli_args = ["-q", "-p", "no:cacheprovider"]\n'
+).replace("'", '"')
+if "[tool.mutmut]" in text:
+    text = re.sub(r"\[tool\.mutmut\]\n(?:[^\[].*\n|\n)*", section + "\n", text)
+else:
+    text += "\n" + section
+path.write_text(text)
+PY
+unset PYTHONPATH  # mutmut puts mutants/ first on sys.path; a worktree path would shadow it
+"$venv/bin/mutmut" run >mutmut.log 2>&1 || { tail -n 40 mutmut.log >&2; exit 1; }
+"$venv/bin/mutmut" results --all true >results.txt 2>&1 || true
+total=$(grep -c ': ' results.txt || true)
+killed=$(grep -c ': killed' results.txt || true)
+survivors=$(grep -v ': killed' results.txt | grep ': ' || true)
+echo "$survivors"
+if [ "$show" = "--show" ] && [ -n "$survivors" ]; then
+    for name in $(echo "$survivors" | cut -d: -f1); do "$venv/bin/mutmut" show "$name"; done
+fi
+n_surv=$(echo -n "$survivors" | grep -c ': ' || true)
+score=$(awk -v k="$killed" -v t="$total" 'BEGIN { printf "%.1f", t ? 100 * k / t : 0 }')
+echo "$module killed $killed/$total ($score %) survivors $n_surv"
