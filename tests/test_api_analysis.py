@@ -228,10 +228,25 @@ def test_uncertainty_bands_and_exceedance(client, auth):
     assert max(mcp["p95"]) - max(mcp["p5"]) > 1.0  # the spread shows
     fam = out["force_angle_map"]
     assert len(fam["crank_angle_deg"]) == len(fam["cuff_force_n"]["p50"]) == 40
-    for name in ("max_fingertip_force", "max_cuff_force", "max_crank_speed", "rom:mcp", "any"):
+    names = ("max_fingertip_force", "max_cuff_force", "max_crank_speed", "rom:mcp")
+    for name in (*names, "any"):
         item = out["exceedance"][name]
-        assert 0.0 <= item["probability"] <= 1.0
-        assert item["interval"][0] <= item["probability"] <= item["interval"][1]
+        # the share of the 500 samples, and its 95 % Wilson interval computed here
+        count = item["count"]
+        assert 0 <= count <= 500 and item["probability"] == pytest.approx(count / 500, abs=1e-12)
+        p, z = count / 500, 1.959964
+        centre = (p + z * z / 1000) / (1 + z * z / 500)
+        half = z * math.sqrt(p * (1 - p) / 500 + z * z / (4 * 500**2)) / (1 + z * z / 500)
+        low = 0.0 if count == 0 else centre - half
+        high = 1.0 if count == 500 else centre + half
+        assert item["interval"] == pytest.approx([low, high], abs=1e-9)
+    # "any" is the union: at least the largest single share, at most their sum
+    shares = [out["exceedance"][name]["count"] for name in names]
+    assert (
+        max(shares)
+        <= out["exceedance"]["any"]["count"]
+        <= sum(shares) + 500 * (out["exceedance"]["end_stop"]["probability"])
+    )
     assert out["exceedance"]["max_crank_speed"]["unit"] == "deg/s"
     body["samples"] = 5
     r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)

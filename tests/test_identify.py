@@ -122,12 +122,17 @@ def test_fit_report_and_provenance(prior_table, session):
     result = identify(prior_table, dataset)
     assert result.r_squared > 0.99 and result.residual_rms < 3e-3
     assert abs(result.lag1_autocorrelation) < 0.2  # white residuals, as the covariance assumes
+    # against the truth, each inside its simultaneous interval (and within a few %)
+    truth = _truth()
+    for p in result.parameters:
+        assert p.joint_low <= truth[p.name] <= p.joint_high, (p.name, p.value, truth[p.name])
     assert result.joint_scale == {
-        "mcp": pytest.approx(2.0, rel=0.1),
-        "pip": result.joint_scale["dip"],
-        "dip": result.joint_scale["pip"],
+        "mcp": pytest.approx(TRUE_SCALE["mcp"], rel=0.03),
+        "pip": pytest.approx(TRUE_SCALE["pip"], rel=0.06),
+        "dip": pytest.approx(TRUE_SCALE["dip"], rel=0.06),
     }
-    assert result.friction.viscous == pytest.approx(2e-3, rel=0.5)
+    assert result.friction.viscous == pytest.approx(TRUE_FRICTION[0], rel=0.2)
+    assert result.friction.coulomb == pytest.approx(TRUE_FRICTION[1], rel=0.05)
     assert result.dataset["sha256"] == dataset.sha256 and result.dataset["samples"] == len(dataset)
     png = result.report_png()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
@@ -154,11 +159,10 @@ def test_measured_fingertip_force_enters_the_fit(nominal_mechanism, prior_table)
     scale = with_force.parameter("scale_mcp")
     assert scale.joint_low <= TRUE_SCALE["mcp"] <= scale.joint_high
     assert with_force.residual_rms < 4e-3  # torque noise 2 mN·m + load-cell noise 1 % of peak
-    try:  # the same data without the force column: refused, or a far worse fit
-        blind = identify(prior_table, _variant(dataset))
-    except NotIdentifiable:
-        return
-    assert blind.residual_rms > 3 * with_force.residual_rms
+    # the same data without the force column: the contact load is then unexplained and the
+    # finger's joints cannot be told apart (seeded data: this outcome is deterministic)
+    with pytest.raises(NotIdentifiable, match="scale_mcp and scale_pip_dip cannot be told apart"):
+        identify(prior_table, _variant(dataset))
 
 
 def test_csv_round_trip_and_rosbag_records(prior_table, session, tmp_path):
