@@ -3,8 +3,16 @@ simulate → results, the downloads and the audit log."""
 
 from __future__ import annotations
 
+import math
+
 import _service_support as support
+import numpy as np
+import pytest
 from _service_support import PATIENT, PLAN
+
+from app.planning import fit_patient
+from patients.model import PatientPublic
+from twin import ReducedDynamics
 
 client, auth, settings = support.client, support.auth, support.settings
 
@@ -49,11 +57,33 @@ def test_whole_flow(client, auth):
     fam = res["force_angle_map"]
     assert len(fam["crank_angle_deg"]) == len(fam["fingertip_force_n"]) == n
     assert len(fam["cuff_force_n"]) == len(fam["crank_velocity_deg_s"]) == n
-    assert max(fam["cuff_force_n"]) > 0.0  # the linkage presses on the finger
+    # the largest cuff force is the direct model's loop multiplier at that state
+    k = max(range(n), key=lambda i: fam["cuff_force_n"][i])
+    fitted = fit_patient(PatientPublic.model_validate(patient))
+    state = ReducedDynamics(fitted.mechanism, passive=fitted.passive).evaluate(
+        math.radians(series["crank_angle_deg"][k]),
+        math.radians(series["crank_velocity_deg_s"][k]),
+        series["motor_torque_nm"][k],
+    )
+    direct = [float(np.linalg.norm(f)) for f in state.cuff_forces]
+    assert fam["cuff_force_n"][k] == pytest.approx(max(direct), rel=1e-3, abs=1e-3)
+    assert [series["cuff_force_n"][c][k] for c in series["cuff_force_n"]] == pytest.approx(
+        direct, rel=1e-3, abs=1e-3
+    )
+    assert max(direct) > 0.1  # N: the linkage does press on the finger
+    rom = {"mcp": (0.0, 90.0), "pip": (0.0, 100.0), "dip": (0.0, 90.0)}  # AAOS defaults
     for joint, rng in res["joint_ranges_deg"].items():
         assert rng["min"] <= rng["max"]
-        assert res["patient_rom_deg"][joint]["max"] in (90.0, 100.0)  # AAOS defaults
-    assert isinstance(sim["warnings"], list)
+        assert (res["patient_rom_deg"][joint]["min"], res["patient_rom_deg"][joint]["max"]) == (
+            rom[joint]
+        )
+        assert rom[joint][0] - 1.0 <= rng["min"] and rng["max"] <= rom[joint][1] + 1.0
+    # the gentle plan stays inside every limit and the ROM: the true answer is no warning
+    limits, summary = res["limits"], sim["summary"]
+    assert summary["peak_fingertip_force_n"] <= limits["max_fingertip_force_n"]
+    assert summary["peak_cuff_force_n"] <= limits["max_cuff_force_n"]
+    assert summary["peak_crank_speed_deg_s"] <= limits["max_crank_speed_deg_s"]
+    assert sim["warnings"] == []
 
     r = client.post(f"{API}/simulations/", json=body, headers=auth)
     assert r.json()["summary"]["tabulation_cache_hit"] is True
@@ -148,7 +178,11 @@ def test_contact_scenarios_and_warnings(client, auth):
                 "end_stop",
             )
         if contact["kind"] != "free":
-            assert sim["summary"]["peak_fingertip_force_n"] > 0.5
+            # above the 0.5 N limit, and the warning reports exactly that peak
+            peak = sim["summary"]["peak_fingertip_force_n"]
+            assert peak > 0.5
+            (tip,) = [w for w in sim["warnings"] if w["code"] == "fingertip_force_exceeded"]
+            assert tip["limit"] == 0.5 and tip["value"] == pytest.approx(peak, rel=1e-6)
     assert "rom_exceeded" in codes["free"]  # MCP flexes beyond the 30° measured ROM
     assert "crank_speed_exceeded" in codes["free"]
     assert "cuff_force_exceeded" in codes["free"]
