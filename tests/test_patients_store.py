@@ -387,12 +387,34 @@ def test_overlapping_writer_waits_then_gets_conflict(engine: Engine) -> None:
             inside.set()
             release.wait(10)
 
+    b_entered = threading.Event()
+    b_thread: list[int] = []
+    order: list[str] = []  # A's commit and B's statements that must wait for it, in order
+
+    def b_issues(conn, cursor, statement, parameters, context, executemany) -> None:
+        if b_thread and threading.get_ident() == b_thread[0]:
+            b_entered.set()
+
+    def b_returns(conn, cursor, statement, parameters, context, executemany) -> None:
+        if b_thread and threading.get_ident() == b_thread[0]:
+            if statement.startswith(("BEGIN IMMEDIATE", "UPDATE")):
+                order.append("B " + statement.split()[0])
+
+    def a_commits(conn) -> None:
+        if a_thread and threading.get_ident() == a_thread[0]:
+            order.append("A COMMIT")
+
     event.listen(engine, "after_cursor_execute", pause)
+    event.listen(engine, "before_cursor_execute", b_issues)
+    event.listen(engine, "after_cursor_execute", b_returns)
+    event.listen(engine, "commit", a_commits)
     results: dict[str, object] = {}
 
     def run(name: str) -> None:
         if name == "A":
             a_thread.append(threading.get_ident())
+        else:
+            b_thread.append(threading.get_ident())
         try:
             results[name] = update_patient(
                 engine, p.id, PatientUpdate(notes=name), expected_version=1, changed_by=name
@@ -405,12 +427,18 @@ def test_overlapping_writer_waits_then_gets_conflict(engine: Engine) -> None:
     assert inside.wait(10)
     b = threading.Thread(target=run, args=("B",))
     b.start()
-    time.sleep(0.5)
-    assert "B" not in results  # B is waiting for A's lock, not done
+    assert b_entered.wait(10)  # B is inside its write transaction while A holds the lock
+    assert "B" not in results
     release.set()
     a.join(20)
     b.join(20)
     event.remove(engine, "after_cursor_execute", pause)
+    event.remove(engine, "before_cursor_execute", b_issues)
+    event.remove(engine, "after_cursor_execute", b_returns)
+    event.remove(engine, "commit", a_commits)
+    # B's lock-taking statement (SQLite BEGIN IMMEDIATE, PostgreSQL UPDATE) returned only
+    # after A committed: B waited for A's lock
+    assert order[0] == "A COMMIT" and len(order) >= 2, order
     assert results["A"] == 2
     assert isinstance(results["B"], VersionConflict)
     assert [v.changed_by for v in patient_history(engine, p.id)] == ["a", "A"]
