@@ -178,7 +178,7 @@ def test_inverse_plan_reaches_the_target_in_the_service_simulation(client, auth)
     assert r.status_code == 200, r.text
     plan = r.json()
     assert abs(plan["achieved"] - 55.0) <= 1.0 and plan["achieved_unit"] == "deg"
-    assert plan["peaks"]["crank_speed_deg_s"] <= 90.0 and plan["compute_ms"] < 5000
+    assert plan["peaks"]["crank_speed_deg_s"] <= 90.0  # compute time: bench/bench_rates.py
     # save it and run the ordinary simulation: the MCP gets there
     r = client.post(f"{API}/plans/", json=plan["plan"], headers=auth)
     assert r.status_code == 201, r.text

@@ -396,9 +396,9 @@ def test_overlapping_writer_waits_then_gets_conflict(engine: Engine) -> None:
             b_entered.set()
 
     def b_returns(conn, cursor, statement, parameters, context, executemany) -> None:
-        if b_thread and threading.get_ident() == b_thread[0]:
-            if statement.startswith(("BEGIN IMMEDIATE", "UPDATE")):
-                order.append("B " + statement.split()[0])
+        mine = b_thread and threading.get_ident() == b_thread[0]
+        if mine and statement.startswith(("BEGIN IMMEDIATE", "UPDATE")):
+            order.append("B " + statement.split()[0])
 
     def a_commits(conn) -> None:
         if a_thread and threading.get_ident() == a_thread[0]:
