@@ -249,3 +249,45 @@ def test_damping_and_hand_length_ranges():
 def test_stored_schema_version():
     """patient_version.schema_version: layout 1 (migration 0001)."""
     assert SCHEMA_VERSION == 1
+
+
+# ---------------------------------------------------------------- the published form itself
+def test_published_form_functions_hand_computed():
+    """τ(θ) N·mm, −dτ/dθ in N·m/rad and the rest angle of the published form, by hand."""
+    p = DoubleExponentialParams(1.0, 0.04, 2.0, 0.03, 50.0, 10.0)
+    # τ(20°) = 1·(e^{−0.04·(−30)} − 1) − 2·(e^{0.03·10} − 1) = (e^{1.2} − 1) − 2 (e^{0.3} − 1)
+    tau = (math.exp(1.2) - 1.0) - 2.0 * (math.exp(0.3) - 1.0)
+    assert double_exponential_torque_nmm(p, 20.0) == pytest.approx(tau, rel=1e-14)
+    # −dτ/dθ = A B e^{−B(θ−E)} + C D e^{D(θ−F)} [N·mm/deg] → × 1e-3 × 180/π [N·m/rad]
+    slope = 0.04 * math.exp(1.2) + 2.0 * 0.03 * math.exp(0.3)
+    assert stiffness_nm_per_rad(p, 20.0) == pytest.approx(slope * 1e-3 * 180 / math.pi, 1e-14)
+    rest = rest_angle_deg(p)
+    assert abs(double_exponential_torque_nmm(p, rest)) < 1e-9
+    assert (
+        double_exponential_torque_nmm(p, rest - 1e-6)
+        > 0
+        > double_exponential_torque_nmm(p, rest + 1e-6)
+    )
+
+
+def test_rest_angle_outside_the_search_interval_is_refused():
+    """A moment that never changes sign in [−90°, 180°] has no rest angle: said in words."""
+    never = DoubleExponentialParams(1.0, 0.05, 0.0, 0.05, 400.0, 0.0)  # τ > 0 everywhere
+    with pytest.raises(ValueError, match=r"no rest angle in \[-90, 180\] degrees"):
+        rest_angle_deg(never)
+
+
+def test_scaled_multiplies_the_moment_and_shifts_the_rest():
+    p = HEALTHY_PASSIVE["pip"]
+    same_rest = p.scaled(3.0)
+    assert (same_rest.e_deg, same_rest.f_deg) == (p.e_deg, p.f_deg)
+    assert (same_rest.b_per_deg, same_rest.d_per_deg) == (p.b_per_deg, p.d_per_deg)
+    for angle in (0.0, 27.0, 80.0):
+        assert double_exponential_torque_nmm(same_rest, angle) == pytest.approx(
+            3.0 * double_exponential_torque_nmm(p, angle), rel=1e-12
+        )
+    shifted = p.scaled(2.0, 10.0)
+    assert double_exponential_torque_nmm(shifted, 40.0) == pytest.approx(
+        2.0 * double_exponential_torque_nmm(p, 30.0), rel=1e-12
+    )
+    assert rest_angle_deg(shifted) == pytest.approx(rest_angle_deg(p) + 10.0, abs=1e-9)
