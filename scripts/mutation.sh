@@ -61,8 +61,9 @@ unset PYTHONPATH  # mutmut puts mutants/ first on sys.path; a worktree path woul
 "$venv/bin/mutmut" run >mutmut.log 2>&1 || { tail -n 40 mutmut.log >&2; exit 1; }
 "$venv/bin/mutmut" results --all true >results.txt 2>&1 || true
 total=$(grep -c ': ' results.txt || true)
-killed=$(grep -c ': killed' results.txt || true)
-survivors=$(grep -v ': killed' results.txt | grep ': ' || true)
+# a mutant that makes the tests hang (timeout) is detected too, as mutmut counts it
+killed=$(grep -cE ': (killed|timeout)' results.txt || true)
+survivors=$(grep -vE ': (killed|timeout)' results.txt | grep ': ' || true)
 echo "$survivors"
 if [ "$show" = "--show" ] && [ -n "$survivors" ]; then
     for name in $(echo "$survivors" | cut -d: -f1); do "$venv/bin/mutmut" show "$name"; done

@@ -31,6 +31,7 @@ from twin import (
     IsometricHold,
     RampHoldRelease,
     ReducedDynamics,
+    SpecError,
     simulate,
 )
 from twin.passive import has_builtin_law
@@ -407,3 +408,30 @@ def test_compiled_tabulated_loop_follows_the_oracle(
     assert checked >= 40
     if case.contact is not None:
         assert np.any(gaps > 0)  # the run pressed into the object
+
+
+@pytest.mark.parametrize("field", ["stiffness", "alpha", "damping"])
+@pytest.mark.parametrize("bad", [math.inf, math.nan, "1.0", None])
+def test_exponential_parameters_must_be_finite_numbers(field, bad):
+    values = {"stiffness": 0.1, "alpha": 1.0, "damping": 0.0, field: bad}
+    with pytest.raises(SpecError, match=rf"^passive {field} must be a finite number, got "):
+        ExponentialPassive("mcp", **values)
+
+
+@pytest.mark.parametrize("field", ["A", "B", "C", "D", "E", "F", "damping"])
+@pytest.mark.parametrize("bad", [-math.inf, math.nan, "0.1"])
+def test_double_exponential_parameters_must_be_finite_numbers(field, bad):
+    values = dict(zip("ABCDEF", MCP_SI, strict=True)) | {"damping": 0.0, field: bad}
+    with pytest.raises(SpecError, match=rf"^passive {field} must be a finite number, got "):
+        DoubleExponentialPassive("mcp", **values)
+
+
+def test_rest_angle_search_covers_hyperextension():
+    """The rest angle is searched in [−90°, 180°]: a fit resting at −80° is found."""
+    a, b, c, d, e, f = 1.01, 0.05, 3.39, 0.05, 70.96 - 113.0, 13.68 - 113.0
+    model = DoubleExponentialPassive.from_published("mcp", a, b, c, d, e, f)
+    rest = math.degrees(model.rest_angle())
+    assert rest == pytest.approx(33.0 - 113.0, abs=1.0)
+    assert abs(float(model.moment(math.radians(rest)))) < 1e-12
+    late = DoubleExponentialPassive.from_published("mcp", a, b, c, d, 70.96 + 140, 13.68 + 140)
+    assert math.degrees(late.rest_angle()) == pytest.approx(173.0, abs=1.0)
