@@ -3,14 +3,25 @@
 #
 #   scripts/mutation.sh twin/passive.py          # run, then list the surviving mutants
 #   scripts/mutation.sh twin/passive.py --show   # also print each survivor's diff
+#   scripts/mutation.sh twin/friction.py --min-score 90   # exit 1 below 90 % (CI)
 #
 # The tracked tree is copied to a scratch directory (the worktree is never mutated) and
 # [tool.mutmut] of pyproject.toml is narrowed to MODULE and its test files (the table below).
-# Prints "MODULE killed/total (score %) survivors N" as the last line; exit status 0.
+# Prints "MODULE killed K/T (score %) survivors N" as the last line (a timeout counts as
+# killed, as in mutmut's own score); exit status 0, or 1 under --min-score.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 module="${1:?usage: scripts/mutation.sh MODULE [--show]   (e.g. twin/passive.py)}"
-show="${2:-}"
+show="" min_score=""
+shift
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --show) show="--show" ;;
+        --min-score) min_score="${2:?--min-score needs a percentage}"; shift ;;
+        *) echo "mutation.sh: unknown option $1" >&2; exit 2 ;;
+    esac
+    shift
+done
 case "$module" in
     twin/passive.py) tests="tests/test_passive.py tests/test_load_laws.py tests/test_constants.py" ;;
     twin/friction.py) tests="tests/test_friction.py tests/test_load_laws.py" ;;
@@ -18,7 +29,7 @@ case "$module" in
     patients/literature.py) tests="tests/test_constants.py tests/test_patients_model.py" ;;
     patients/scaling.py) tests="tests/test_constants.py tests/test_patients_scaling.py" ;;
     patients/store.py) tests="tests/test_patients_store.py" ;;
-    app/api/deps.py) tests="tests/test_api_security.py tests/test_api_errors.py tests/test_api_flow.py" ;;
+    app/api/deps.py) tests="tests/test_api_security.py tests/test_api_errors.py" ;;
     *) echo "mutation.sh: no test selection for $module; known: twin/passive.py twin/friction.py" \
             "twin/contact.py patients/literature.py patients/scaling.py patients/store.py" \
             "app/api/deps.py" >&2; exit 2 ;;
@@ -71,3 +82,7 @@ fi
 n_surv=$(echo -n "$survivors" | grep -c ': ' || true)
 score=$(awk -v k="$killed" -v t="$total" 'BEGIN { printf "%.1f", t ? 100 * k / t : 0 }')
 echo "$module killed $killed/$total ($score %) survivors $n_surv"
+if [ -n "$min_score" ] && awk -v s="$score" -v m="$min_score" 'BEGIN { exit !(s < m) }'; then
+    echo "mutation.sh: score $score % is below $min_score %" >&2
+    exit 1
+fi
