@@ -6,7 +6,8 @@
 #   scripts/mutation.sh twin/friction.py --min-score 90   # exit 1 below 90 % (CI)
 #
 # The tracked tree is copied to a scratch directory (the worktree is never mutated) and
-# [tool.mutmut] of pyproject.toml is narrowed to MODULE and its test files (the table below).
+# [tool.mutmut] of pyproject.toml is narrowed to MODULE and its test files (the table below);
+# tests marked ``slow`` (whole-model oracles, minutes per run) are left to the suite.
 # Prints "MODULE killed K/T (score %) survivors N" as the last line (a timeout counts as
 # killed, as in mutmut's own score); exit status 0, or 1 under --min-score.
 set -euo pipefail
@@ -60,7 +61,7 @@ section = (
     f"only_mutate = [{module!r}]\n"
     f"also_copy = {others!r}\n"
     f"pytest_add_cli_args_test_selection = {tests!r}\n"
-    'pytest_add_cli_args = ["-q", "-p", "no:cacheprovider"]\n'
+    'pytest_add_cli_args = ["-x", "-q", "-p", "no:cacheprovider", "-m", "not slow"]\n'
 ).replace("'", '"')
 if "[tool.mutmut]" in text:
     text = re.sub(r"\[tool\.mutmut\]\n(?:[^\[].*\n|\n)*", section + "\n", text)

@@ -23,6 +23,7 @@ import pytest
 from _oracles import LoadCase, contact_oracle, friction_oracle, kkt_oracle, passive_oracle
 
 from twin import (
+    ContactModel,
     CrankFriction,
     DoubleExponentialPassive,
     ElasticObject,
@@ -227,6 +228,30 @@ def test_free_motion_never_pushes():
     assert FreeMotion().force_magnitude(-1.0, 5.0) == 0.0
 
 
+def test_isometric_hold_penetration_hand_computed():
+    """A wall through p₀ = (1, 2, 3) mm with normal n = (2, 1, 2)/3: δ = (p − p₀)·n."""
+    normal = (2 / 3, 1 / 3, 2 / 3)
+    hold = IsometricHold(0.5, 5000.0, 5.0, point=(0.001, 0.002, 0.003), normal=normal)
+    point = np.array([0.004, 0.005, 0.006])  # p − p₀ = (3, 3, 3) mm: δ = 3·(5/3) = 5 mm
+    depth, gradient = hold.penetration(point)
+    assert float(depth) == pytest.approx(0.005, abs=1e-15)
+    assert np.allclose(gradient, [2 / 3, 1 / 3, 2 / 3])
+    lever = np.array([0.3, -0.6, 0.9])  # ∇δ·lever = (0.6 − 0.6 + 1.8)/3 = 0.6
+    kin = hold.normal_kinematics(point, lever)
+    assert kin == pytest.approx((0.005, 0.6), abs=1e-15)
+    depths, gradients = hold.penetration(np.stack([point, np.array([0.001, 0.002, 0.003])]))
+    assert np.allclose(depths, [0.005, 0.0]) and np.allclose(gradients[1], [2 / 3, 1 / 3, 2 / 3])
+    unbound = IsometricHold(0.5)
+    for method in (unbound.penetration, lambda p: unbound.normal_kinematics(p, lever)):
+        with pytest.raises(SpecError, match=r"^IsometricHold must be bound to a mechanism"):
+            method(point)
+    assert IsometricHold(0.5, point=(0.0, 0.0, 0.0)).normal is None
+    with pytest.raises(SpecError, match="bound"):
+        IsometricHold(0.5, point=(0.0, 0.0, 0.0)).normal_kinematics(point, lever)
+    with pytest.raises(SpecError, match="bound"):
+        IsometricHold(0.5, normal=(0.0, 0.0, 1.0)).penetration(point)
+
+
 def test_isometric_hold_geometry(nominal_mechanism):
     """The wall passes through the fingertip at its angle, normal to the fingertip's motion."""
     mech = nominal_mechanism
@@ -299,6 +324,7 @@ def case_models(nominal_mechanism):
     return out
 
 
+@pytest.mark.slow
 def test_every_implementation_gives_the_kkt_oracle_acceleration(nominal_mechanism, case_models):
     touched = 0
     for case, compiled, python, table in case_models:
@@ -326,6 +352,7 @@ def test_every_implementation_gives_the_kkt_oracle_acceleration(nominal_mechanis
     assert touched >= 4  # the contact law was exercised, not only the free side
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", [1, 2, 4, 5, 6])
 def test_each_load_enters_with_its_own_sign(nominal_mechanism, case_models, index):
     """θ̈ with the load minus θ̈ without it is −(crank-space load)/I_eff, load by hand.
@@ -359,6 +386,7 @@ def test_each_load_enters_with_its_own_sign(nominal_mechanism, case_models, inde
             assert got == pytest.approx(expected, abs=1e-6 * scale), (case.name, theta)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index, peak, theta0", [(2, 0.02, 0.0), (4, -0.02, 0.8), (5, 0.2, 0.0),
                                                  (6, 0.1, 0.0)])  # fmt: skip
 def test_compiled_tabulated_loop_follows_the_oracle(
@@ -435,3 +463,77 @@ def test_rest_angle_search_covers_hyperextension():
     assert abs(float(model.moment(math.radians(rest)))) < 1e-12
     late = DoubleExponentialPassive.from_published("mcp", a, b, c, d, 70.96 + 140, 13.68 + 140)
     assert math.degrees(late.rest_angle()) == pytest.approx(173.0, abs=1.0)
+
+
+_FINITE_POSITIVE, _FINITE_NONNEGATIVE = "must be finite and > 0, got", "must be finite and ≥ 0, got"
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: ElasticObject(radius=0.0), f"contact radius {_FINITE_POSITIVE} 0.0"),
+        (lambda: ElasticObject(radius=-0.01), f"contact radius {_FINITE_POSITIVE} -0.01"),
+        (lambda: ElasticObject(radius=math.inf), f"contact radius {_FINITE_POSITIVE} inf"),
+        (lambda: ElasticObject(stiffness=-1.0), f"contact stiffness {_FINITE_NONNEGATIVE} -1.0"),
+        (lambda: ElasticObject(damping=math.nan), f"contact damping {_FINITE_NONNEGATIVE} nan"),
+        (lambda: IsometricHold(0.5, stiffness=0.0), f"contact stiffness {_FINITE_POSITIVE} 0.0"),
+        (lambda: IsometricHold(0.5, damping=-2.0), f"contact damping {_FINITE_NONNEGATIVE} -2.0"),
+        (lambda: IsometricHold(math.inf), "isometric crank_angle must be finite, got inf"),
+    ],
+)
+def test_bad_contact_parameters_are_named_with_their_range(make, message):
+    with pytest.raises(SpecError) as error:
+        make()
+    assert str(error.value) == message
+
+
+def test_zero_stiffness_and_zero_damping_are_allowed_where_documented():
+    assert ElasticObject(stiffness=0.0, damping=0.0).stiffness == 0.0
+    assert IsometricHold(0.5, stiffness=1.0, damping=0.0).damping == 0.0
+
+
+def test_base_contact_normal_kinematics_from_penetration():
+    """A contact that only defines penetration gets (δ, ∇δ·lever) from the base class."""
+
+    class Plane(ContactModel):  # δ = z − 0.01 (pressing up into a ceiling at 10 mm)
+        stiffness, damping = 100.0, 0.0
+
+        def penetration(self, position):
+            position = np.asarray(position, dtype=float)
+            normal = np.broadcast_to([0.0, 0.0, 1.0], position.shape).copy()
+            return position[..., 2] - 0.01, normal
+
+    plane = Plane()
+    assert plane.bind(None) is plane
+    depth, slope = plane.normal_kinematics(np.array([0.3, 0.0, 0.013]), np.array([1, 2, 0.5]))
+    assert (depth, slope) == pytest.approx((0.003, 0.5))
+    assert isinstance(depth, float) and isinstance(slope, float)
+    with pytest.raises(NotImplementedError):
+        ContactModel().penetration(np.zeros(3))
+
+
+def test_fingertip_force_keeps_any_leading_shape():
+    """(…, 3) in, (…, 3) out: one state, a run, a batch of runs."""
+    obj = ElasticObject((0.0, 0.0), 0.02, 1000.0, 1.0)
+    tip = np.array([0.0, 0.0, -0.018])  # δ = 2 mm, n = +z
+    lever = np.array([0.0, 0.0, 0.5])  # dδ/dθ = 0.5 m/rad
+    single = obj.fingertip_force(tip, lever, 2.0)  # δ̇ = 1 m/s: F = 2 + 1 = 3 N
+    assert single.shape == (3,) and np.allclose(single, [0.0, 0.0, 3.0])
+    grid = obj.fingertip_force(
+        np.broadcast_to(tip, (2, 4, 3)), np.broadcast_to(lever, (2, 4, 3)), np.full((2, 4), -2.0)
+    )
+    assert grid.shape == (2, 4, 3) and np.allclose(grid[..., 2], 1.0)  # 2 − 1 N
+
+
+def test_gap_uses_the_damping_even_for_a_soft_contact():
+    soft = ElasticObject((0.0, 0.0), 0.02, 0.5, 0.1)  # c/k = 0.2 s
+    assert soft.gap(0.002, -0.005) == pytest.approx(0.001)
+    assert soft.force_magnitude(0.002, -0.005) == pytest.approx(0.5 * 0.002 - 0.1 * 0.005)
+
+
+def test_free_motion_depth_is_negative_for_any_shape():
+    depth, gradient = FreeMotion().penetration(np.ones((2, 5, 3)))
+    assert depth.shape == (2, 5) and np.all(depth == -1.0)
+    assert gradient.shape == (2, 5, 3) and not gradient.any()
+    one_depth, one_gradient = FreeMotion().penetration([0.1, 0.2, 0.3])
+    assert one_depth.shape == () and float(one_depth) == -1.0 and one_gradient.shape == (3,)
