@@ -11,9 +11,12 @@
 # Prints "MODULE killed K/T (score %) survivors N" as the last line (a timeout counts as
 # killed, as in mutmut's own score); exit status 0, or 1 under --min-score.
 set -euo pipefail
+# (the whole script is one function: bash parses it before running, so editing this file
+# while a run is under way cannot derail that run)
+main() {
 cd "$(dirname "$0")/.."
 module="${1:?usage: scripts/mutation.sh MODULE [--show]   (e.g. twin/passive.py)}"
-show="" min_score=""
+show="" min_score="" select=""
 shift
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -29,7 +32,9 @@ case "$module" in
     twin/contact.py) tests="tests/test_contact.py tests/test_load_laws.py" ;;
     patients/literature.py) tests="tests/test_constants.py tests/test_patients_model.py" ;;
     patients/scaling.py) tests="tests/test_constants.py tests/test_patients_scaling.py" ;;
-    patients/store.py) tests="tests/test_patients_store.py" ;;
+    patients/store.py)  # the multi-process and SIGKILL tests take seconds each: left out
+        tests="tests/test_patients_store.py"
+        select="not processes and not sigkill and not two_threads" ;;
     app/api/deps.py) tests="tests/test_api_security.py tests/test_api_errors.py" ;;
     *) echo "mutation.sh: no test selection for $module; known: twin/passive.py twin/friction.py" \
             "twin/contact.py patients/literature.py patients/scaling.py patients/store.py" \
@@ -45,12 +50,14 @@ trap 'rm -rf "$scratch"' EXIT
 git ls-files -co --exclude-standard | grep -v '^\.venv' | tar -cf - -T - | tar -xf - -C "$scratch"
 ln -s "$venv" "$scratch/.venv"
 cd "$scratch"
-"$venv/bin/python" - "$module" $tests <<'PY'
+"$venv/bin/python" - "$module" "$select" $tests <<'PY'
 import re
 import sys
 from pathlib import Path
 
-module, tests = sys.argv[1], sys.argv[2:]
+module, select, tests = sys.argv[1], sys.argv[2], sys.argv[3:]
+if select:
+    tests += ["-k", select]
 path = Path("pyproject.toml")
 text = path.read_text()
 package = module.split("/")[0] + "/"
@@ -87,3 +94,7 @@ if [ -n "$min_score" ] && awk -v s="$score" -v m="$min_score" 'BEGIN { exit !(s 
     echo "mutation.sh: score $score % is below $min_score %" >&2
     exit 1
 fi
+}
+
+main "$@"
+exit $?
