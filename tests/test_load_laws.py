@@ -537,3 +537,13 @@ def test_free_motion_depth_is_negative_for_any_shape():
     assert gradient.shape == (2, 5, 3) and not gradient.any()
     one_depth, one_gradient = FreeMotion().penetration([0.1, 0.2, 0.3])
     assert one_depth.shape == () and float(one_depth) == -1.0 and one_gradient.shape == (3,)
+
+
+def test_friction_epsilon_must_be_positive():
+    with pytest.raises(SpecError) as error:
+        CrankFriction(1e-3, 1e-3, 0.0)
+    assert str(error.value) == "friction epsilon must be > 0 rad/s"
+    with pytest.raises(SpecError) as error:
+        CrankFriction(viscous=-1e-3)
+    assert str(error.value) == "friction viscous must be finite and ≥ 0, got -0.001"
+    assert CrankFriction(0.0, 2e-3, 1.0).torque(1.0) == pytest.approx(2e-3 * math.tanh(1.0))
