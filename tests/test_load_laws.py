@@ -547,3 +547,36 @@ def test_friction_epsilon_must_be_positive():
         CrankFriction(viscous=-1e-3)
     assert str(error.value) == "friction viscous must be finite and ≥ 0, got -0.001"
     assert CrankFriction(0.0, 2e-3, 1.0).torque(1.0) == pytest.approx(2e-3 * math.tanh(1.0))
+
+
+def test_no_force_at_the_surface_and_mixed_scalar_array_inputs():
+    obj = ElasticObject((0.0, 0.0), 0.02, 1000.0, 1.0)
+    assert obj.force_magnitude(0.0, 5.0) == 0.0  # touching, approaching: no force yet
+    assert np.all(obj.force_magnitude(np.array([0.0, -1e-3]), np.array([5.0, 5.0])) == 0.0)
+    mixed = obj.force_magnitude(0.002, np.array([1.0, -5.0]))  # kδ + cδ̇ = 2 + 1, 2 − 5 → 0
+    assert np.allclose(mixed, [3.0, 0.0])
+
+
+def test_off_axis_cylinder_depth_and_slope():
+    """Centre (50, −30) mm, radius 20 mm; fingertip at (50, −45) mm: δ = 5 mm, n = +z."""
+    obj = ElasticObject((0.05, -0.03), 0.02, 1000.0, 0.0)
+    tip = np.array([0.05, 0.0, -0.045])
+    depth, gradient = obj.penetration(tip)
+    assert float(depth) == pytest.approx(0.005) and np.allclose(gradient, [0, 0, 1])
+    many_depth, many_gradient = obj.penetration(np.stack([tip, tip]))
+    assert np.allclose(many_depth, 0.005) and np.allclose(many_gradient, [0, 0, 1])
+    assert obj.normal_kinematics(tip, np.array([0.2, 0.0, 0.7])) == pytest.approx((0.005, 0.7))
+
+
+def test_touching_at_puts_the_object_ahead_of_the_fingertip(nominal_mechanism):
+    mech = nominal_mechanism
+    obj = ElasticObject.touching_at(mech, 1.0, radius=0.015, stiffness=1234.0)
+    assert (obj.radius, obj.stiffness, obj.damping) == (0.015, 1234.0, 2.0)
+    custom = ElasticObject.touching_at(mech, 1.0, 0.015, 1234.0, damping=7.5)
+    assert (custom.stiffness, custom.damping) == (1234.0, 7.5)
+
+    def depth(theta: float) -> float:
+        return float(obj.penetration(mech.frame_position(mech.close(theta), "fingertip"))[0])
+
+    assert abs(depth(1.0)) < 1e-12
+    assert depth(1.02) > 0.0 > depth(0.98)  # flexing further presses into it
