@@ -580,3 +580,18 @@ def test_touching_at_puts_the_object_ahead_of_the_fingertip(nominal_mechanism):
 
     assert abs(depth(1.0)) < 1e-12
     assert depth(1.02) > 0.0 > depth(0.98)  # flexing further presses into it
+
+
+def test_exponential_torque_of_an_angle_array_at_one_velocity():
+    model = ExponentialPassive("pip", 0.02, 1.5, 4e-3)
+    got = model.torque(np.array([0.4, -0.2]), 2.0)
+    assert np.allclose(got, [0.024442376, 0.02 * (math.exp(-0.3) - 1) + 0.008])
+
+
+def test_rest_angle_is_only_searched_down_to_minus_90_degrees():
+    """A fit resting at −120° (outside [−90°, 180°]) has no rest angle in the search range."""
+    shifted = DoubleExponentialPassive.from_published(
+        "mcp", 1.01, 0.05, 3.39, 0.05, 70.96 - 153.0, 13.68 - 153.0
+    )
+    with pytest.raises(ValueError):
+        shifted.rest_angle()
