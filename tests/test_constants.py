@@ -272,9 +272,18 @@ def test_published_form_functions_hand_computed():
 
 def test_rest_angle_outside_the_search_interval_is_refused():
     """A moment that never changes sign in [−90°, 180°] has no rest angle: said in words."""
+    message = "the passive moment has no rest angle in [-90, 180] degrees"
     never = DoubleExponentialParams(1.0, 0.05, 0.0, 0.05, 400.0, 0.0)  # τ > 0 everywhere
-    with pytest.raises(ValueError, match=r"no rest angle in \[-90, 180\] degrees"):
-        rest_angle_deg(never)
+    faint = DoubleExponentialParams(1e-3, 1e-4, 0.0, 0.05, 400.0, 0.0)  # τ ≈ 1e-7 (400 − θ)
+    below = DoubleExponentialParams(1.0, 0.05, 0.0, 0.05, -90.5, 0.0)  # rest at −90.5°
+    above = DoubleExponentialParams(1.0, 0.05, 0.0, 0.05, 180.5, 0.0)  # rest at 180.5°
+    for params in (never, faint, below, above):
+        with pytest.raises(ValueError) as error:
+            rest_angle_deg(params)
+        assert str(error.value) == message
+    # a rest angle exactly at the end of the interval is found
+    edge = DoubleExponentialParams(1.0, 0.05, 0.0, 0.05, 180.0, 0.0)  # τ(180°) = 0
+    assert rest_angle_deg(edge) == pytest.approx(180.0, abs=1e-9)
 
 
 def test_scaled_multiplies_the_moment_and_shifts_the_rest():
