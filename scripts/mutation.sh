@@ -31,7 +31,8 @@ case "$module" in
     twin/friction.py) tests="tests/test_friction.py tests/test_load_laws.py" ;;
     twin/contact.py) tests="tests/test_contact.py tests/test_load_laws.py" ;;
     patients/literature.py) tests="tests/test_constants.py tests/test_patients_model.py" ;;
-    patients/scaling.py) tests="tests/test_constants.py tests/test_patients_scaling.py" ;;
+    patients/scaling.py)
+        tests="tests/test_constants.py tests/test_patients_scaling.py tests/test_scaling_reach.py" ;;
     patients/store.py)  # the multi-process and SIGKILL tests take seconds each: left out
         tests="tests/test_patients_store.py"
         select="not processes and not sigkill and not two_threads" ;;
