@@ -169,6 +169,7 @@ def test_compiled_stage_honours_the_custom_laws_too(nominal_mechanism, custom):
         friction=python_dyn.friction,
         passive=python_dyn.passive,
         contact=python_dyn.contact,
+        native=True,  # a missing build is a failure, not a skip
     )
     table = dyn.tabulate()
     for theta, theta_dot in ((0.81, 0.5), (0.83, -1.0)):
