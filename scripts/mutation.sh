@@ -36,7 +36,7 @@ case "$module" in
     patients/store.py)  # the multi-process and SIGKILL tests take seconds each: left out
         tests="tests/test_patients_store.py"
         select="not processes and not sigkill and not two_threads" ;;
-    app/api/deps.py) tests="tests/test_api_security.py tests/test_api_errors.py" ;;
+    app/api/deps.py) tests="tests/test_auth_deps.py tests/test_api_errors.py" ;;
     *) echo "mutation.sh: no test selection for $module; known: twin/passive.py twin/friction.py" \
             "twin/contact.py patients/literature.py patients/scaling.py patients/store.py" \
             "app/api/deps.py" >&2; exit 2 ;;

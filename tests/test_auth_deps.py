@@ -1,0 +1,88 @@
+"""app/api/deps.py: every branch of the session dependency, its exact answers.
+
+(The inactive-user check and the password change are covered with the account lifecycle.)
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta, timezone
+
+import _service_support as support
+from _service_support import PASSWORD, PLAN, login_headers
+from sqlmodel import Session, select
+
+from app.api.deps import as_utc
+from app.models import AuthSession
+
+client, settings = support.client, support.settings
+
+API = "/api/v1"
+
+
+def test_as_utc_marks_naive_times_utc_and_keeps_aware_ones():
+    naive = datetime(2026, 1, 2, 3, 4, 5)
+    assert as_utc(naive) == datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
+    aware = datetime(2026, 1, 2, 3, 4, 5, tzinfo=timezone(timedelta(hours=2)))
+    assert as_utc(aware) is aware
+
+
+def test_missing_overlong_and_unknown_tokens_are_401_with_their_reason(client):
+    for headers, detail in (
+        ({}, "Not signed in"),
+        ({"Authorization": "Bearer " + "a" * 257}, "Not signed in"),
+        ({"Authorization": "Bearer " + "a" * 256}, "Session not found or signed out"),
+        ({"Authorization": "Bearer not-a-session"}, "Session not found or signed out"),
+    ):
+        r = client.get(f"{API}/users/me", headers=headers)
+        assert r.status_code == 401 and r.json()["detail"] == detail, (headers, r.text)
+        assert r.headers["www-authenticate"] == "Bearer"
+
+
+def test_an_expired_session_is_refused_and_deleted(client):
+    headers = login_headers(client, "bob")
+    engine = client.app.state.engine
+    with Session(engine) as session:
+        (row,) = session.exec(select(AuthSession)).all()
+        row.expires_at = datetime.now(UTC) - timedelta(seconds=1)
+        session.add(row)
+        session.commit()
+    r = client.get(f"{API}/users/me", headers=headers)
+    assert r.status_code == 401 and r.json()["detail"] == "Session expired; sign in again"
+    with Session(engine) as session:
+        assert session.exec(select(AuthSession)).all() == []  # the stale row is gone
+    r = client.get(f"{API}/users/me", headers=headers)
+    assert r.json()["detail"] == "Session not found or signed out"
+
+
+def test_a_live_session_authenticates_and_reports_the_user(client):
+    headers = login_headers(client, "bob")
+    me = client.get(f"{API}/users/me", headers=headers)
+    assert me.status_code == 200 and me.json()["username"] == "bob"
+    status = client.get(f"{API}/login/status", headers=headers).json()
+    assert status["signed_in"] is True and status["session"]["user"]["username"] == "bob"
+    bad = client.get(f"{API}/login/status", headers={"Authorization": "Bearer nope"}).json()
+    assert bad == {"signed_in": False, "session": None}
+
+
+def test_cookie_writes_need_the_exact_csrf_token_and_bearer_writes_do_not(client):
+    r = client.post(f"{API}/login", json={"username": "bob", "password": PASSWORD})
+    csrf = r.json()["csrf_token"]
+    detail = "Missing or wrong X-CSRF-Token header for a cookie-authenticated write"
+    for headers in ({}, {"X-CSRF-Token": ""}, {"X-CSRF-Token": csrf[:-1]}):
+        refused = client.post(f"{API}/plans/", json=PLAN, headers=headers)
+        assert refused.status_code == 403 and refused.json()["detail"] == detail
+    assert client.get(f"{API}/plans/").status_code == 200  # a cookie read needs no token
+    assert (
+        client.post(f"{API}/plans/", json=PLAN, headers={"X-CSRF-Token": csrf}).status_code == 201
+    )
+    token = r.json()["access_token"]
+    client.cookies.clear()
+    bearer = {"Authorization": f"Bearer {token}"}
+    assert client.post(f"{API}/plans/", json=PLAN, headers=bearer).status_code == 201
+
+
+def test_superuser_only_is_403_with_its_reason(client):
+    bob = login_headers(client, "bob")
+    r = client.get(f"{API}/users/", headers=bob)
+    assert r.status_code == 403 and r.json()["detail"] == "Superuser only"
+    assert client.get(f"{API}/users/", headers=login_headers(client, "alice")).status_code == 200
