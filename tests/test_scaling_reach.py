@@ -50,9 +50,11 @@ def test_usable_interval_is_where_every_joint_is_inside_the_rom(limited):
         assert _inside(mech, float(theta), rom), theta
     crank_lo, crank_hi = report.crank_range_deg
     assert hi < crank_hi - 1.0  # the PIP limit really cuts the interval ...
-    assert not _inside(mech, hi + 1.0, rom)  # ... and just beyond it a joint leaves its ROM
+    # ... and one sweep sample (0.5°) beyond it a joint leaves its ROM: the interval is the
+    # longest run of inside samples, to the sample
+    assert not _inside(mech, hi + 0.6, rom)
     if lo > crank_lo + 1.0:
-        assert not _inside(mech, lo - 1.0, rom)
+        assert not _inside(mech, lo - 0.6, rom)
     # the usable joint ranges are the joint angles over that interval
     angles = np.array(
         [
