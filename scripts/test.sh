@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The test command of the README (and of CI): installs what the tests need, then runs
-# lint and the whole suite (SQLite and the local PostgreSQL, real chromium, real rclpy).
+# lint, the documentation build and the whole suite (SQLite and the local PostgreSQL, real chromium, real rclpy).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh "test,ros"
@@ -11,4 +11,6 @@ fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
+# the documentation site, strict: broken links and missing references fail (built offline)
+NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict --quiet --site-dir "$(mktemp -d)"
 exec .venv/bin/python -m pytest "$@"
