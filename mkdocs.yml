@@ -51,20 +51,26 @@ nav:
       - Literature behind the patient priors: model/literature.md
   - For therapists:
       - Planning a session: therapists/workflow.md
+      - The page in detail: therapists/page.md
       - What the warnings mean: therapists/warnings.md
       - Priors and measurements: therapists/priors.md
   - For operators:
       - Install and run: operators/install.md
       - Configuration: operators/configuration.md
+      - Service, API and security: operators/service.md
       - Database, backups, upgrades: operators/database.md
       - Deployment: operators/deployment.md
       - ROS 2 bridge: operators/ros2.md
   - For developers:
       - Architecture: developers/architecture.md
+      - Using the twin from Python: developers/library.md
+      - Patient profiles: developers/patients.md
+      - Identification, inverse planning, uncertainty: developers/analysis.md
       - Extending the twin: developers/extending.md
       - Compiled stages: developers/compiled-stages.md
       - The twin's API contract: developers/twin-api.md
       - Tests and benchmarks: developers/tests.md
+      - Benchmark tables: developers/benchmarks.md
   - API reference:
       - twin: reference/twin.md
       - twin.analysis: reference/analysis.md

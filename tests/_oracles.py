@@ -1,6 +1,6 @@
 """Independent oracles of the load laws and of the constrained dynamics (issue 16).
 
-Everything here is written from the formulas of the paper and design.md, never from the
+Everything here is written from the formulas of the published method and docs/model/, never from the
 code under test: the loads are computed from their parameters, the multibody terms from a
 fresh Pinocchio model (its own gravity), and θ̈ from the full KKT system
 [M Aᵀ; A 0][q̈; −λ] = [τ − h; −Ȧ q̇]. Only the closed configuration q(θ), the motion
@@ -38,7 +38,7 @@ __all__ = [
 def passive_oracle(spec: tuple, angle: float, velocity: float) -> float:
     """Resisting passive torque [N·m] at joint angle [rad] and joint velocity [rad/s].
 
-    Paper eq. 20, τ = k (e^{αq} − 1) + d q̇; double exponential (design.md §4) with the
+    Paper eq. 20, τ = k (e^{αq} − 1) + d q̇; double exponential (docs/model/literature.md) with the
     published moment M = A (e^{−B(q−E)} − 1) − C (e^{D(q−F)} − 1) and τ = −M + d q̇.
     """
     if spec[0] == "exp":

@@ -24,37 +24,8 @@ def fourbar() -> Mechanism:
     return Mechanism.from_urdf(TEST_URDF / "fourbar.urdf")
 
 
-#: Test modules that take long (a served app, databases, a browser, ROS 2, batch fits, or
-#: many fitted devices). Their tests are marked ``slow`` at collection, so
-#: ``pytest -m "not slow"`` is the quick loop while ``./scripts/test.sh`` still runs
-#: everything. Browser and ROS tests count as slow wherever they are.
-SLOW_MODULES = frozenset(
-    {
-        "test_api_analysis",
-        "test_api_cli",
-        "test_api_errors",
-        "test_api_flow",
-        "test_api_load",
-        "test_api_migrations",
-        "test_api_mirror",
-        "test_api_postgres",
-        "test_api_schemathesis",
-        "test_api_security",
-        "test_batch",
-        "test_browser_live",
-        "test_browser_page",
-        "test_identify",
-        "test_inverse",
-        "test_markers",
-        "test_mirror",
-        "test_native",
-        "test_patients_cli",
-        "test_patients_scaling",
-        "test_patients_store",
-        "test_replay",
-        "test_ros_bridge",
-    }
-)
+from _markers import SLOW_MODULES  # noqa: E402  (tests/ is on sys.path for pytest)
+
 _SLOW_KINDS = ("browser", "ros")
 
 

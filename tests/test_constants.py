@@ -55,7 +55,7 @@ BAIN_2015 = {"mcp": (19.0, 71.0), "pip": (23.0, 87.0), "dip": (10.0, 64.0)}
 
 #: Healthy index-finger passive moment, Kuo & Deshpande-type double-exponential fits
 #: (Kuo PH, Deshpande AD, BioRob 2012 for the MCP; the same form for the PIP) as quoted in
-#: design.md §4: (A N·mm, B 1/deg, C N·mm, D 1/deg, E deg, F deg).
+#: docs/model/literature.md: (A N·mm, B 1/deg, C N·mm, D 1/deg, E deg, F deg).
 KUO_DESHPANDE = {
     "mcp": (1.01, 0.05, 3.39, 0.05, 70.96, 13.68),
     "pip": (0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31),
@@ -135,7 +135,7 @@ def test_bain_functional_rom():
 # ---------------------------------------------------------------- healthy passive fits
 @pytest.mark.parametrize("joint", ["mcp", "pip"])
 def test_healthy_passive_fits_are_the_published_ones(joint):
-    """Kuo & Deshpande-type fits (design.md §4), in both packages that carry them."""
+    """Kuo & Deshpande-type fits (docs/model/literature.md), in both packages that carry them."""
     a, b, c, d, e, f = KUO_DESHPANDE[joint]
     assert HEALTHY_PASSIVE[joint] == DoubleExponentialParams(a, b, c, d, e, f)
     assert HEALTHY_INDEX[joint] == KUO_DESHPANDE[joint]
@@ -180,7 +180,7 @@ def test_healthy_index_passive_is_built_from_the_published_fits():
         assert rates == pytest.approx((b * 180 / math.pi, d * 180 / math.pi), rel=1e-15)
         assert offsets == pytest.approx((math.radians(e), math.radians(f)), rel=1e-15)
         assert model.damping == 2e-3
-    assert healthy_index_passive()[0].damping == 5e-3  # design.md §4 default
+    assert healthy_index_passive()[0].damping == 5e-3  # docs/model/literature.md default
 
 
 # ---------------------------------------------------------------- spasticity prior
@@ -238,7 +238,7 @@ def test_prior_sources_say_prior_not_measurement():
 
 # ---------------------------------------------------------------- other documented figures
 def test_damping_and_hand_length_ranges():
-    """design.md §4 damping 5e-3 N·m·s/rad; hand length plausible 120–260, typical 150–230."""
+    """Damping 5e-3 N·m·s/rad (docs/model/literature.md); hand length 120–260, typical 150–230."""
     assert DEFAULT_DAMPING_NMS_PER_RAD == 5e-3
     assert HAND_LENGTH_PLAUSIBLE_MM == (120.0, 260.0)
     assert HAND_LENGTH_TYPICAL_MM == (150.0, 230.0)

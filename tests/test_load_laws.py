@@ -39,7 +39,7 @@ from twin.passive import has_builtin_law
 from twin.tabulated_compiled import TabulatedRK4
 
 DEG = math.pi / 180.0
-#: Healthy MCP (design.md §4) in SI: A, C [N·m], B, D [1/rad], E, F [rad].
+#: Healthy MCP (docs/model/literature.md) in SI: A, C [N·m], B, D [1/rad], E, F [rad].
 MCP_SI = (1.01e-3, 0.05 / DEG, 3.39e-3, 0.05 / DEG, 70.96 * DEG, 13.68 * DEG)
 
 # ---------------------------------------------------------------- law tables
@@ -139,7 +139,7 @@ def test_double_exponential_sign_convention_and_rest_angle():
     assert float(model.moment(np.array(0.0))) == pytest.approx(0.03576062, abs=2e-8)
     assert float(model.elastic_torque(0.0)) == pytest.approx(-0.03576062, abs=2e-8)
     rest = model.rest_angle()
-    assert math.degrees(rest) == pytest.approx(33.0, abs=1.0)  # design.md §4
+    assert math.degrees(rest) == pytest.approx(33.0, abs=1.0)  # docs/model/literature.md
     assert abs(float(model.moment(rest))) < 1e-12
     assert ExponentialPassive("dip", 0.1, 1.0).rest_angle() == 0.0
 

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import SLOW_MODULES
+from _markers import SLOW_MODULES
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def _collected(*args: str) -> list[str]:
 
 
 def test_every_slow_module_exists() -> None:
-    present = {path.stem for path in (REPO / "tests").glob("test_*.py")}
+    present = {path.stem for path in (REPO / "tests").rglob("test_*.py")}
     assert present >= SLOW_MODULES, sorted(SLOW_MODULES - present)
 
 
