@@ -32,6 +32,7 @@ __all__ = [
     "friction_oracle",
     "kkt_oracle",
     "passive_oracle",
+    "pinocchio_loop_constraints",
 ]
 
 
@@ -144,3 +145,32 @@ def kkt_oracle(
     solution = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
     q_ddot, multipliers = solution[: model.nv], -solution[model.nv :]
     return float(q_ddot[mech.independent_index]), -multipliers.reshape(-1, 3), tip_force
+
+
+def pinocchio_loop_constraints(model, mech):
+    """Pinocchio's own rigid loop constraints (3-D, world-aligned) for ``constraintDynamics``.
+
+    Returns:
+        ``(data, constraint_models, constraint_datas)`` initialised with
+        ``pin.initConstraintDynamics``: an oracle independent of the reduced model.
+    """
+    data = model.createData()
+    constraints = pin.StdVec_RigidConstraintModel()
+    for frame_a, frame_b in mech.loop_frame_ids:
+        a, b = model.frames[frame_a], model.frames[frame_b]
+        constraints.append(
+            pin.RigidConstraintModel(
+                pin.ContactType.CONTACT_3D,
+                model,
+                a.parentJoint,
+                a.placement,
+                b.parentJoint,
+                b.placement,
+                pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
+            )
+        )
+    constraint_data = pin.StdVec_RigidConstraintData()
+    for constraint in constraints:
+        constraint_data.append(constraint.createData())
+    pin.initConstraintDynamics(model, data, constraints, constraint_data)
+    return data, constraints, constraint_data

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from _oracles import pinocchio_loop_constraints
 
 from twin import ClosureSpec, CrankFriction, DeviceGeometry, Mechanism, ReducedDynamics, simulate
 from twin.exceptions import SpecError
@@ -31,25 +32,7 @@ def damped_fourbar(damping=(0.0, 2e-4, 5e-4), friction=(0.0, 0.0, 0.0)) -> str:
 
 
 def constraint_dynamics(model, mech):
-    data = model.createData()
-    constraints = pin.StdVec_RigidConstraintModel()
-    for frame_a, frame_b in mech.loop_frame_ids:
-        a, b = model.frames[frame_a], model.frames[frame_b]
-        constraints.append(
-            pin.RigidConstraintModel(
-                pin.ContactType.CONTACT_3D,
-                model,
-                a.parentJoint,
-                a.placement,
-                b.parentJoint,
-                b.placement,
-                pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-            )
-        )
-    constraint_data = pin.StdVec_RigidConstraintData()
-    for constraint in constraints:
-        constraint_data.append(constraint.createData())
-    pin.initConstraintDynamics(model, data, constraints, constraint_data)
+    data, constraints, constraint_data = pinocchio_loop_constraints(model, mech)
     settings = pin.ProximalSettings(1e-14, 1e-12, 200)
 
     def solve(q, v, tau):

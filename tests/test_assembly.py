@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from _oracles import pinocchio_loop_constraints
 
 from twin import Mechanism, ReducedDynamics, SpecError, simulate
 from twin.exceptions import AssemblyFailed
@@ -32,25 +33,7 @@ def assert_matches_constraint_dynamics(mech: Mechanism, thetas, tolerance: float
     """θ̈ of the reduced model equals pin.constraintDynamics' crank acceleration (relative)."""
     dyn = ReducedDynamics(mech, gravity=(0.0, -9.81, 0.0))
     model = dyn.model
-    data = model.createData()
-    constraints = pin.StdVec_RigidConstraintModel()
-    for frame_a, frame_b in mech.loop_frame_ids:
-        a, b = model.frames[frame_a], model.frames[frame_b]
-        constraints.append(
-            pin.RigidConstraintModel(
-                pin.ContactType.CONTACT_3D,
-                model,
-                a.parentJoint,
-                a.placement,
-                b.parentJoint,
-                b.placement,
-                pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-            )
-        )
-    constraint_data = pin.StdVec_RigidConstraintData()
-    for constraint in constraints:
-        constraint_data.append(constraint.createData())
-    pin.initConstraintDynamics(model, data, constraints, constraint_data)
+    data, constraints, constraint_data = pinocchio_loop_constraints(model, mech)
     settings = pin.ProximalSettings(1e-14, 1e-12, 200)
     rng = np.random.default_rng(5)
     for theta in thetas:

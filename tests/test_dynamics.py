@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from _oracles import pinocchio_loop_constraints
 
 from twin import (
     CrankFriction,
@@ -84,25 +85,7 @@ def test_reduced_acceleration_equals_pinocchio_constraint_dynamics(nominal_mecha
     mech = nominal_mechanism
     dyn = ReducedDynamics(mech, gravity=(0.0, 0.0, -9.81))
     model = dyn.model
-    data = model.createData()
-    constraints = pin.StdVec_RigidConstraintModel()
-    for frame_a, frame_b in mech.loop_frame_ids:
-        a, b = model.frames[frame_a], model.frames[frame_b]
-        constraints.append(
-            pin.RigidConstraintModel(
-                pin.ContactType.CONTACT_3D,
-                model,
-                a.parentJoint,
-                a.placement,
-                b.parentJoint,
-                b.placement,
-                pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-            )
-        )
-    constraint_data = pin.StdVec_RigidConstraintData()
-    for constraint in constraints:
-        constraint_data.append(constraint.createData())
-    pin.initConstraintDynamics(model, data, constraints, constraint_data)
+    data, constraints, constraint_data = pinocchio_loop_constraints(model, mech)
     settings = pin.ProximalSettings(1e-14, 1e-10, 200)
     for theta, theta_dot, torque in random_states(mech, 20, seed=11):
         state = dyn.evaluate(theta, theta_dot, torque)

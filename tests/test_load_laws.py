@@ -231,7 +231,7 @@ def test_free_motion_never_pushes():
 def test_isometric_hold_penetration_hand_computed():
     """A wall through p₀ = (1, 2, 3) mm with normal n = (2, 1, 2)/3: δ = (p − p₀)·n."""
     normal = (2 / 3, 1 / 3, 2 / 3)
-    hold = IsometricHold(0.5, 5000.0, 5.0, point=(0.001, 0.002, 0.003), normal=normal)
+    hold = IsometricHold(0.5, point=(0.001, 0.002, 0.003), normal=normal)
     point = np.array([0.004, 0.005, 0.006])  # p − p₀ = (3, 3, 3) mm: δ = 3·(5/3) = 5 mm
     depth, gradient = hold.penetration(point)
     assert float(depth) == pytest.approx(0.005, abs=1e-15)
@@ -255,7 +255,7 @@ def test_isometric_hold_penetration_hand_computed():
 def test_isometric_hold_geometry(nominal_mechanism):
     """The wall passes through the fingertip at its angle, normal to the fingertip's motion."""
     mech = nominal_mechanism
-    hold = IsometricHold(0.8, stiffness=5000.0, damping=5.0).bind(mech)
+    hold = IsometricHold(0.8).bind(mech)
     q = mech.close(0.8)
     tip = mech.frame_position(q, mech.contact_frame)
     motion = mech.frame_jacobian(q, mech.contact_frame) @ mech.motion_direction(q)
@@ -392,11 +392,11 @@ def test_each_load_enters_with_its_own_sign(nominal_mechanism, case_models, inde
 def test_compiled_tabulated_loop_follows_the_oracle(
     nominal_mechanism, case_models, index, peak, theta0
 ):
-    """The compiled RK4 loop (its own copy of the friction and contact laws in C++).
+    """The compiled loop (its own copy of the friction and contact laws in C++).
 
-    Each checked step of the compiled run equals one classic RK4 step taken here from the
-    run's own state with the KKT oracle as right-hand side (the table's interpolation error
-    only), away from the profile's breakpoints and contact events (split steps).
+    Each checked step of the compiled run equals the KKT oracle integrated here over that
+    step from the run's own state (the table's interpolation error only), away from the
+    profile's breakpoints and contact events (split steps).
     """
     case, compiled, _, _ = case_models[index]
     table = compiled.tabulate()
@@ -420,15 +420,23 @@ def test_compiled_tabulated_loop_follows_the_oracle(
         ):
             continue
         th, thd = float(angle[n]), float(velocity[n])
-        a1 = rhs(th, thd, t)
-        a2 = rhs(th + 0.5 * dt * thd, thd + 0.5 * dt * a1, t + 0.5 * dt)
-        v2 = thd + 0.5 * dt * a1
-        a3 = rhs(th + 0.5 * dt * v2, thd + 0.5 * dt * a2, t + 0.5 * dt)
-        v3 = thd + 0.5 * dt * a2
-        a4 = rhs(th + dt * v3, thd + dt * a3, t + dt)
-        v4 = thd + dt * a3
-        theta_next = th + dt * (thd + 2 * v2 + 2 * v3 + v4) / 6
-        velocity_next = thd + dt * (a1 + 2 * a2 + 2 * a3 + a4) / 6
+        # the loop is error controlled (converged, not one RK4 step): the reference is the
+        # oracle integrated over the step by RK4 in 20 sub-steps (local error 1.6e5x below one)
+        theta_next, velocity_next, h, tt = th, thd, dt / 20, t
+        accelerations = []
+        for _ in range(20):
+            a1 = rhs(theta_next, velocity_next, tt)
+            v2 = velocity_next + 0.5 * h * a1
+            a2 = rhs(theta_next + 0.5 * h * velocity_next, v2, tt + 0.5 * h)
+            v3 = velocity_next + 0.5 * h * a2
+            a3 = rhs(theta_next + 0.5 * h * v2, v3, tt + 0.5 * h)
+            v4 = velocity_next + h * a3
+            a4 = rhs(theta_next + h * v3, v4, tt + h)
+            theta_next += h * (velocity_next + 2 * v2 + 2 * v3 + v4) / 6
+            velocity_next += h * (a1 + 2 * a2 + 2 * a3 + a4) / 6
+            tt += h
+            accelerations += [a1, a2, a3, a4]
+        a1, a2, a3, a4 = (max(accelerations, key=abs),) * 4
         scale = dt * max(abs(a1), abs(a2), abs(a3), abs(a4), 1.0)
         assert abs(angle[n + 1] - theta_next) <= 1e-6 * scale * dt + 1e-10, (case.name, t)
         assert abs(velocity[n + 1] - velocity_next) <= 1e-5 * scale + 1e-10, (case.name, t)
@@ -476,8 +484,6 @@ _FINITE_POSITIVE, _FINITE_NONNEGATIVE = "must be finite and > 0, got", "must be 
         (lambda: ElasticObject(radius=math.inf), f"contact radius {_FINITE_POSITIVE} inf"),
         (lambda: ElasticObject(stiffness=-1.0), f"contact stiffness {_FINITE_NONNEGATIVE} -1.0"),
         (lambda: ElasticObject(damping=math.nan), f"contact damping {_FINITE_NONNEGATIVE} nan"),
-        (lambda: IsometricHold(0.5, stiffness=0.0), f"contact stiffness {_FINITE_POSITIVE} 0.0"),
-        (lambda: IsometricHold(0.5, damping=-2.0), f"contact damping {_FINITE_NONNEGATIVE} -2.0"),
         (lambda: IsometricHold(math.inf), "isometric crank_angle must be finite, got inf"),
     ],
 )
@@ -489,7 +495,10 @@ def test_bad_contact_parameters_are_named_with_their_range(make, message):
 
 def test_zero_stiffness_and_zero_damping_are_allowed_where_documented():
     assert ElasticObject(stiffness=0.0, damping=0.0).stiffness == 0.0
-    assert IsometricHold(0.5, stiffness=1.0, damping=0.0).damping == 0.0
+    # the isometric hold is rigid: it has no stiffness or damping to set
+    assert IsometricHold(0.5).rigid
+    with pytest.raises(TypeError):
+        IsometricHold(0.5, stiffness=1.0)  # type: ignore[call-arg]
 
 
 def test_base_contact_normal_kinematics_from_penetration():

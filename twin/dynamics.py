@@ -445,11 +445,12 @@ class ReducedDynamics:
         """Normal contact force F [N] from δ [m], dδ/dθ [m/rad] and θ̇ [rad/s].
 
         ``contact_active`` forces the regime (the integrator's two sides of an event): on,
-        F = kδ + cδ̇ whatever its sign; off, 0; ``None``, the contact's own law.
+        F = kδ + cδ̇ whatever its sign; off, 0; ``None``, the contact's own law. A subclass
+        with its own law is always asked for it (off still means 0).
         """
         if contact_active is False:
             return 0.0
-        if contact_active is None and not self._builtin_contact_law:
+        if not self._builtin_contact_law:  # a subclass's own law decides, in either regime
             return float(self.contact.force_magnitude(depth, slope * theta_dot))
         force = self._contact_k * depth + self._contact_c * slope * theta_dot
         if contact_active or (depth > 0.0 and force > 0.0):

@@ -170,8 +170,8 @@ class TabulatedDynamics:
         coefficients = np.concatenate([_coefficients(inertia_poly), _coefficients(rest)], axis=2)
         self._rhs_coefficients = coefficients  # (cells, 4, channels)
         self._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in coefficients]
-        self._acceleration = self._make_acceleration()
         self._stage = self._make_stage()
+        self._acceleration = self._make_acceleration()
         # gravity potential as the integral of the interpolated G (the ODE's own potential)
         self._potential = CubicSpline(grid, gravity).antiderivative()
 
@@ -200,77 +200,23 @@ class TabulatedDynamics:
 
     # ------------------------------------------------------------------ scalar fast path
     def _make_acceleration(self):
-        """Build the scalar θ̈(θ, θ̇, τ_m) with every constant bound as a local (hot path)."""
-        table = self._rhs_table
-        low, high = self.theta_range
-        inverse_step, step = 1.0 / self._step, self._step
-        last = len(table) - 1
-        friction = self.dynamics.friction
-        viscous, coulomb, epsilon = friction.viscous, friction.coulomb, friction.epsilon
-        # a subclass with its own law is asked for it (as the direct model does); the
-        # built-in laws are evaluated inline
-        custom_friction = None
-        if type(friction).torque is not CrankFriction.torque:
-            custom_friction = friction.torque
-        with_contact = self._with_contact
-        joint_friction = [(4 * channel, f) for channel, f in self._friction_channels]
-        inverse_epsilon = 1.0 / epsilon
-        period = self._period
-        contact = self.dynamics.contact
-        stiffness, damping_c = contact.stiffness, contact.damping
-        custom_contact = None
-        if type(contact).force_magnitude is not ContactModel.force_magnitude:
-            custom_contact = contact.force_magnitude
-        tanh = math.tanh
-        theta_range = self.theta_range
+        """The scalar θ̈(θ, θ̇, τ_m) [rad/s²]: the integrator's stage without its power."""
+        stage = self._stage
 
         def acceleration(
             theta: float, theta_dot: float, motor_torque: float, contact_active: bool | None = None
         ) -> float:
-            if period and not low <= theta < high:
-                theta = low + (theta - low) % period
-            index = int((theta - low) * inverse_step)
-            if index < 0 or index > last:
-                if not low - 1e-12 <= theta <= high + 1e-12:
-                    raise OutOfTable(theta, theta_range)
-                index = 0 if index < 0 else last
-            s = theta - (low + index * step)
-            c = table[index]
-            if custom_friction is not None:
-                load = float(custom_friction(theta_dot))
-            else:
-                load = viscous * theta_dot + (
-                    coulomb * tanh(theta_dot / epsilon) if coulomb else 0.0
-                )
-            load += (
-                (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * theta_dot * theta_dot
-                + c[8]
-                + s * (c[9] + s * (c[10] + s * c[11]))
-                + c[12]
-                + s * (c[13] + s * (c[14] + s * c[15]))
-                + (c[16] + s * (c[17] + s * (c[18] + s * c[19]))) * theta_dot
-            )
-            if with_contact and contact_active is not False:
-                depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]))
-                slope = c[24] + s * (c[25] + s * (c[26] + s * c[27]))
-                if custom_contact is not None:  # the subclass's own law decides
-                    load += float(custom_contact(depth, slope * theta_dot)) * slope
-                elif depth > 0.0 or contact_active:
-                    force = stiffness * depth + damping_c * slope * theta_dot
-                    if force > 0.0 or contact_active:
-                        load += force * slope
-            for k, f in joint_friction:
-                b = c[k] + s * (c[k + 1] + s * (c[k + 2] + s * c[k + 3]))
-                load += b * f * tanh(b * theta_dot * inverse_epsilon)
-            return (motor_torque - load) / (c[0] + s * (c[1] + s * (c[2] + s * c[3])))
+            return stage(theta, theta_dot, motor_torque, contact_active)[0]
 
         return acceleration
 
     def _make_stage(self):
         """The integrator's stage: (θ̈ [rad/s²], power of the non-conservative loads [W]).
 
-        The same arithmetic as :meth:`_make_acceleration`; the power is θ̇ (τ_m − τ_fric −
-        τ_pass − τ_ext), the integrand of the work balance.
+        The one scalar evaluation of the tabulated right-hand side (every constant bound as a
+        local: the hot path; :meth:`acceleration` is its first half). The power is
+        θ̇ (τ_m − τ_fric − τ_pass − τ_ext), the integrand of the work balance. Subclassed
+        friction and contact laws are asked for their own force (as the direct model does).
         """
         table = self._rhs_table
         low, high = self.theta_range
