@@ -357,6 +357,46 @@ def _peak_warnings(
     ]
 
 
+def _raise_to_substep_peaks(
+    warnings: list[dict], summary: dict[str, Any], limits: dict[str, float]
+) -> None:
+    """Peak warnings report the true peak, taken over every integrator sub-step.
+
+    The output grid can miss the top of a stiff contact transient; the summary's peaks do
+    not. A warning's value is raised to that peak, and a limit exceeded only between two
+    output steps still gets its warning (at the grid peak's time).
+    """
+    checks = (
+        ("fingertip_force_exceeded", "peak_fingertip_force_n", "max_fingertip_force_n", "N"),
+        ("cuff_force_exceeded", "peak_cuff_force_n", "max_cuff_force_n", "N"),
+        ("crank_speed_exceeded", "peak_crank_speed_deg_s", "max_crank_speed_deg_s", "deg/s"),
+    )
+    for code, peak_key, limit_key, unit in checks:
+        peak, limit = summary.get(peak_key), limits.get(limit_key)
+        if peak is None or limit is None or not peak > limit:
+            continue
+        mine = [w for w in warnings if w["code"] == code]
+        if mine:
+            top = max(mine, key=lambda w: w["value"])
+            if peak > top["value"]:
+                old = f"{top['value']:.2f}" if unit == "N" else f"{top['value']:.0f}"
+                new = f"{peak:.2f}" if unit == "N" else f"{peak:.0f}"
+                top["message"] = top["message"].replace(old, new, 1)
+                top["value"] = float(peak)
+        else:
+            what = {"N": "force", "deg/s": "crank speed"}[unit]
+            warnings.append(
+                {
+                    "code": code,
+                    "value": float(peak),
+                    "limit": float(limit),
+                    "unit": unit,
+                    "message": f"{what} reaches {peak:.2f} {unit} between two output steps, "
+                    f"above the patient's limit {limit:g} {unit}",
+                }
+            )
+
+
 def _r(a: np.ndarray, digits: int = 4) -> list[float | None]:
     """Rounded JSON-safe list (non-finite values become ``null``)."""
     return [float(x) if math.isfinite(x) else None for x in np.round(np.asarray(a, float), digits)]
@@ -576,6 +616,7 @@ class Planner:
             "planned_duration_s": duration,
             "usable_crank_range_deg": list(fitted.usable_crank_range_deg or ()),
         }
+        _raise_to_substep_peaks(warnings, summary, fitted.limits)
         if traj.termination:
             warnings.append(
                 {

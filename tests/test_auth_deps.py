@@ -84,5 +84,6 @@ def test_cookie_writes_need_the_exact_csrf_token_and_bearer_writes_do_not(client
 def test_superuser_only_is_403_with_its_reason(client):
     bob = login_headers(client, "bob")
     r = client.get(f"{API}/users/", headers=bob)
-    assert r.status_code == 403 and r.json()["detail"] == "Superuser only"
+    assert r.status_code == 403
+    assert r.json()["detail"] == "admins only (you are 'bob', role 'therapist')"
     assert client.get(f"{API}/users/", headers=login_headers(client, "alice")).status_code == 200
