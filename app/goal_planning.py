@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.models import LIMITS, ContactScenario, FreeContact
 from app.planning import DEG, FittedPatient, Planner
+from patients.model import PatientPublic
 
 __all__ = [
     "DerivedGoal",
@@ -263,7 +264,9 @@ def _flexion_target(
     return joint, float(joints[joint][k])
 
 
-def _plan_limits(patient: Any, fitted: FittedPatient, speed_cap_deg_s: float | None) -> Any:
+def _plan_limits(
+    patient: PatientPublic, fitted: FittedPatient, speed_cap_deg_s: float | None
+) -> Any:
     from twin.analysis.inverse import PlanLimits
 
     speed = float(patient.limits.max_crank_speed_deg_s)
@@ -308,7 +311,7 @@ def _refusal(
 
 def derive_segments(
     planner: Planner,
-    patient: Any,
+    patient: PatientPublic,
     goals: list[Any],
     contact: dict[str, Any],
     speed_cap_deg_s: float | None,
@@ -433,7 +436,7 @@ def achieved_on_run(derived: list[DerivedGoal], result: dict[str, Any]) -> list[
     return out
 
 
-def joint_map(planner: Planner, patient: Any, points: int = 121) -> dict[str, Any]:
+def joint_map(planner: Planner, patient: PatientPublic, points: int = 121) -> dict[str, Any]:
     """The finger joints along the fitted device's crank range (free motion), in degrees.
 
     Lets the page speak of device positions in finger terms ("the object touches when the

@@ -28,6 +28,7 @@ import numpy as np
 
 from app.core.config import Settings
 from app.models import ElasticContact, FreeContact, IsometricContact, Segment
+from patients.model import PatientPublic
 
 __all__ = [
     "DEG",
@@ -417,7 +418,7 @@ class Planner:
     """
 
     def __init__(
-        self, settings: Settings, fit: Callable[[Any], FittedPatient] | None = None
+        self, settings: Settings, fit: Callable[[PatientPublic], FittedPatient] | None = None
     ) -> None:
         self.settings = settings
         self._fit = fit or fit_patient
@@ -438,7 +439,7 @@ class Planner:
         with self._lock:
             return self._key_locks.setdefault(key, threading.Lock())
 
-    def fitted(self, patient: Any) -> FittedPatient:
+    def fitted(self, patient: PatientPublic) -> FittedPatient:
         """The fitted device of this patient version (cached)."""
         key = (str(patient.id), int(patient.version))
         with self._lock:
@@ -489,7 +490,7 @@ class Planner:
 
     def simulate(
         self,
-        patient: Any,
+        patient: PatientPublic,
         segments: list[dict[str, Any]],
         repetitions: int,
         contact: dict[str, Any],
@@ -633,7 +634,7 @@ class Planner:
 
     # -- 3D view --------------------------------------------------------------------------
     def viewer_scene(
-        self, patient: Any, result: dict[str, Any], label: str, frames: int = 240
+        self, patient: PatientPublic, result: dict[str, Any], label: str, frames: int = 240
     ) -> Any:
         """A :class:`app.viewer.ViewerScene` of a stored result (≤ ``frames`` samples)."""
         from app.viewer import ViewerScene, mechanism_segments
@@ -662,7 +663,7 @@ class Planner:
         )
 
     def range_scene(
-        self, patient: Any, label: str, period_s: float = 6.0, frames: int = 181
+        self, patient: PatientPublic, label: str, period_s: float = 6.0, frames: int = 181
     ) -> Any:
         """A :class:`app.viewer.ViewerScene` sweeping the fitted device through the crank
         interval that keeps every joint inside the patient's ROM (and back), no force.
@@ -697,7 +698,7 @@ class Planner:
         )
 
 
-def fit_patient(patient: Any) -> FittedPatient:
+def fit_patient(patient: PatientPublic) -> FittedPatient:
     """Fit the device to a stored patient version with :func:`patients.scaling.fit_patient`.
 
     A private (uncached) copy is built because the planner keeps its own cache and guards

@@ -34,6 +34,7 @@ from patients.model import (
     DoubleExponentialFit,
     ExponentialFit,
     PassiveStiffness,
+    PatientPublic,
     PatientUpdate,
 )
 
@@ -77,7 +78,7 @@ def _unprocessable(field: list[str], msg: str, kind: str = "value_error", **ctx:
     )
 
 
-def _limits(patient: Any, fitted: FittedPatient):
+def _limits(patient: PatientPublic, fitted: FittedPatient):
     from twin.analysis.inverse import PlanLimits
 
     return PlanLimits(
