@@ -233,6 +233,7 @@ def compute_warnings(
     rom_deg: dict[str, tuple[float, float]],
     limits: dict[str, float],
     cuff_labels: list[str],
+    substep_peaks: dict[str, float] | None = None,
 ) -> list[dict[str, Any]]:
     """Where the simulated plan leaves the patient's ROM or exceeds a limit.
 
@@ -245,6 +246,9 @@ def compute_warnings(
         rom_deg: allowed range per joint, deg.
         limits: ``max_fingertip_force_n``, ``max_cuff_force_n``, ``max_crank_speed_deg_s``.
         cuff_labels: names of the cuffs.
+        substep_peaks: peaks over every integrator sub-step (``fingertip_force_n``,
+            ``cuff_force_n`` — the largest cuff —, ``crank_speed_deg_s``): the output grid
+            can miss the top of a stiff transient, so a peak warning reports the larger.
 
     Returns:
         Warnings ``{code, message, value, limit, unit, time_s, [joint|cuff]}``.
@@ -287,6 +291,7 @@ def compute_warnings(
                     ),
                 }
             )
+    peaks = substep_peaks or {}
     f_lim = limits["max_fingertip_force_n"]
     out += _peak_warnings(
         "fingertip_force_exceeded",
@@ -294,21 +299,32 @@ def compute_warnings(
         f_lim,
         "N",
         time_s,
-        lambda v, t: (
+        peak=peaks.get("fingertip_force_n"),
+        message=lambda v, t: (
             f"fingertip force reaches {v:.2f} N at t = {t:.2f} s, "
             f"above the patient's limit {f_lim:g} N"
         ),
     )
     c_lim = limits["max_cuff_force_n"]
+    cuff_columns = [
+        cuff_force_n[:, i] if cuff_force_n.ndim == 2 else np.zeros(0)
+        for i in range(len(cuff_labels))
+    ]
+    # the sub-step peak is the largest cuff's: it goes to the cuff with the largest grid peak
+    largest = max(
+        range(len(cuff_columns)),
+        key=lambda i: cuff_columns[i].max() if len(cuff_columns[i]) else -np.inf,
+        default=None,
+    )
     for i, label in enumerate(cuff_labels):
-        col = cuff_force_n[:, i] if cuff_force_n.ndim == 2 else np.zeros(0)
         out += _peak_warnings(
             "cuff_force_exceeded",
-            col,
+            cuff_columns[i],
             c_lim,
             "N",
             time_s,
-            lambda v, t, label=label: (
+            peak=peaks.get("cuff_force_n") if i == largest else None,
+            message=lambda v, t, label=label: (
                 f"cuff force on the {label} reaches {v:.2f} N at t = {t:.2f} s, "
                 f"above the patient's limit {c_lim:g} N"
             ),
@@ -321,7 +337,8 @@ def compute_warnings(
         v_lim,
         "deg/s",
         time_s,
-        lambda v, t: (
+        peak=peaks.get("crank_speed_deg_s"),
+        message=lambda v, t: (
             f"crank speed reaches {v:.0f} deg/s at t = {t:.2f} s, "
             f"above the patient's limit {v_lim:g} deg/s"
         ),
@@ -336,15 +353,21 @@ def _peak_warnings(
     unit: str,
     time_s: np.ndarray,
     message: Callable[[float, float], str],
+    peak: float | None = None,
     **extra: str,
 ) -> list[dict]:
-    """One warning at the peak of ``values`` if it exceeds ``limit`` (none otherwise)."""
+    """One warning at the peak of ``values`` if it exceeds ``limit`` (none otherwise).
+
+    ``peak`` is the peak over every integrator sub-step, when known; the warning reports
+    the larger of it and the grid's, at the grid peak's time.
+    """
     if not len(values):
         return []
     k = int(np.argmax(values))
-    if not values[k] > limit:
+    value = float(values[k]) if peak is None else max(float(values[k]), float(peak))
+    if not value > limit:
         return []
-    value, time = float(values[k]), float(time_s[k])
+    time = float(time_s[k])
     return [
         {
             "code": code,
@@ -356,46 +379,6 @@ def _peak_warnings(
             "message": message(value, time),
         }
     ]
-
-
-def _raise_to_substep_peaks(
-    warnings: list[dict], summary: dict[str, Any], limits: dict[str, float]
-) -> None:
-    """Peak warnings report the true peak, taken over every integrator sub-step.
-
-    The output grid can miss the top of a stiff contact transient; the summary's peaks do
-    not. A warning's value is raised to that peak, and a limit exceeded only between two
-    output steps still gets its warning (at the grid peak's time).
-    """
-    checks = (
-        ("fingertip_force_exceeded", "peak_fingertip_force_n", "max_fingertip_force_n", "N"),
-        ("cuff_force_exceeded", "peak_cuff_force_n", "max_cuff_force_n", "N"),
-        ("crank_speed_exceeded", "peak_crank_speed_deg_s", "max_crank_speed_deg_s", "deg/s"),
-    )
-    for code, peak_key, limit_key, unit in checks:
-        peak, limit = summary.get(peak_key), limits.get(limit_key)
-        if peak is None or limit is None or not peak > limit:
-            continue
-        mine = [w for w in warnings if w["code"] == code]
-        if mine:
-            top = max(mine, key=lambda w: w["value"])
-            if peak > top["value"]:
-                old = f"{top['value']:.2f}" if unit == "N" else f"{top['value']:.0f}"
-                new = f"{peak:.2f}" if unit == "N" else f"{peak:.0f}"
-                top["message"] = top["message"].replace(old, new, 1)
-                top["value"] = float(peak)
-        else:
-            what = {"N": "force", "deg/s": "crank speed"}[unit]
-            warnings.append(
-                {
-                    "code": code,
-                    "value": float(peak),
-                    "limit": float(limit),
-                    "unit": unit,
-                    "message": f"{what} reaches {peak:.2f} {unit} between two output steps, "
-                    f"above the patient's limit {limit:g} {unit}",
-                }
-            )
 
 
 def _r(a: np.ndarray, digits: int = 4) -> list[float | None]:
@@ -566,7 +549,19 @@ class Planner:
         cuffs = np.linalg.norm(np.asarray(traj.cuff_forces), axis=-1)  # (n, loops)
         joints = {j: np.asarray(traj.joint_angles[j]) * DEG for j in fitted.mechanism.human_joints}
         warnings = compute_warnings(
-            joints, t, tip_n, cuffs, omega_deg, fitted.rom_deg, fitted.limits, fitted.cuff_labels
+            joints,
+            t,
+            tip_n,
+            cuffs,
+            omega_deg,
+            fitted.rom_deg,
+            fitted.limits,
+            fitted.cuff_labels,
+            substep_peaks={
+                "fingertip_force_n": traj.peak_fingertip_force,
+                "cuff_force_n": traj.peak_cuff_force,
+                "crank_speed_deg_s": traj.peak_crank_speed * DEG,
+            },
         )
         idx = np.unique(np.linspace(0, n - 1, min(n, output_points)).round().astype(int))
         labels = fitted.cuff_labels
@@ -617,7 +612,6 @@ class Planner:
             "planned_duration_s": duration,
             "usable_crank_range_deg": list(fitted.usable_crank_range_deg or ()),
         }
-        _raise_to_substep_peaks(warnings, summary, fitted.limits)
         if traj.termination:
             warnings.append(
                 {
