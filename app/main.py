@@ -25,6 +25,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
+from app.api.routes import course as course_routes
 from app.api.routes import goals as goal_routes
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.guard import RequestGuard, json_safe
@@ -55,6 +56,7 @@ api_router.include_router(simulations.router)
 api_router.include_router(goal_routes.router)
 api_router.include_router(analysis.router)
 api_router.include_router(mirror.router)
+api_router.include_router(course_routes.router)
 api_router.include_router(utils.router)
 
 
@@ -169,6 +171,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.login_hash_concurrency, settings.login_queue_max
         )
         app.state.planner = Planner(settings)
+        from app.session_records import purge_expired_recordings
+
+        await anyio.to_thread.run_sync(
+            purge_expired_recordings,
+            app.state.engine,
+            settings.data_dir,
+            settings.recording_retention_days,
+        )
         app.state.viewer = None
         if settings.viewer_enabled:
             viewer = Viewer(settings.viewer_host, settings.viewer_port)

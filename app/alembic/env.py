@@ -1,7 +1,8 @@
 """Alembic environment of the exotwin service.
 
 ``target_metadata`` is SQLModel's metadata after importing every table module:
-``patients.tables`` (revision 0001); the service adds ``import app.models`` (0002).
+``patients.tables`` (revision 0001); the service adds ``import app.models`` (0002) and
+``import app.session_records`` (0004).
 :func:`app.core.db.run_migrations` passes an open connection in
 ``config.attributes["connection"]``; otherwise the URL comes from the settings.
 """
@@ -12,7 +13,8 @@ from alembic import context
 from sqlalchemy.engine import Connection
 from sqlmodel import SQLModel
 
-import app.models  # noqa: F401  (registers the service tables, revision 0002)
+import app.models
+import app.session_records  # noqa: F401  (registers session_record, revision 0004)
 import patients.tables  # noqa: F401  (registers the patient tables)
 
 config = context.config

@@ -65,6 +65,13 @@ class Settings(BaseSettings):
     #: Sign-ins allowed to wait for a hash slot; beyond this the answer is 503 + Retry-After.
     login_queue_max: int = 64
 
+    # --- session records (issue 15) ------------------------------------------------------
+    #: Largest recording file kept with a session record, bytes.
+    recording_max_bytes: int = 20_000_000
+    #: Days a session's recording file is kept after the session ended (0 = keep for ever);
+    #: the measures derived from it stay. Checked at start-up and on every new record.
+    recording_retention_days: int = 0
+
     def forwarded_ips(self) -> list[str]:
         """The trusted proxy addresses (empty: none)."""
         return [ip.strip() for ip in self.forwarded_allow_ips.split(",") if ip.strip()]

@@ -1,0 +1,507 @@
+"""The patient's course: session records, the course view, FHIR R4 and CSV exports (issue 15).
+
+* ``POST /patients/{id}/sessions`` — record a session (therapists, admins): the recording
+  (CSV of :mod:`twin.analysis.measured` or a zipped rosbag2 directory), how it ran
+  (``live``, ``replay``, ``upload``), the plan and the patient version it ran against, when
+  it started; the twin derives the measures and, where the data allow, identifies stiffness
+  and crank friction (:mod:`app.session_records`). 201 with the stored record.
+* ``GET /patients/{id}/sessions``, ``GET /sessions/{sid}``, ``GET /sessions/{sid}/recording``
+  — read (every role).
+* ``POST /sessions/{sid}/accept`` — put the identified stiffness into a new profile
+  version ("measured on <date> from session N"; therapists, admins; 409 if stale).
+* ``DELETE /sessions/{sid}`` — admins: the record and its recording file.
+* ``GET /patients/{id}/course`` — measures over sessions, trend, narrative per session;
+  ``…/course/fhir`` (a FHIR R4 Bundle of Observations) and ``…/course.csv``.
+
+Every read and change is audited; a change and its entry are one transaction.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, File, Form, HTTPException, Path, Request, UploadFile, status
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from sqlalchemy import event, update
+from sqlmodel import Session, select
+
+from app.api.deps import CurrentSuperuser, CurrentUser, CurrentWriter, SessionDep, as_utc
+from app.core import audit
+from app.core.writes import begin_write
+from app.course import course_csv, course_view, fhir_bundle
+from app.models import Plan, User, utcnow
+from app.planning import profile_from_plan
+from app.session_records import (
+    RecordingTooLarge,
+    SessionRecord,
+    acceptance_note,
+    delete_recording_file,
+    derive_measures,
+    identification_summary,
+    purge_expired_recordings,
+    recording_path,
+    store_recording,
+)
+from patients import store
+from patients.model import PassiveStiffness, PatientUpdate
+
+__all__ = ["AcceptRequest", "SessionRecordPublic", "SessionRecordSummary", "router"]
+
+router = APIRouter(tags=["course"])
+
+PatientId = Path(min_length=1, max_length=64, description="Patient id (UUID).")
+SessionId = Path(ge=1, le=2**62, description="Session record id.")
+_RESP: dict[int | str, dict[str, Any]] = {
+    401: {"description": "Not signed in"},
+    404: {"description": "No such patient or session"},
+}
+
+
+class SessionRecordSummary(BaseModel):
+    """A session record without its measures' detail (for lists)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    patient_id: str
+    patient_version: int
+    plan_id: int | None
+    plan_version: int | None
+    kind: str
+    username: str
+    started_at: datetime
+    ended_at: datetime
+    recording_name: str
+    recording_bytes: int
+    recording_sha256: str
+    recording_kept: bool = Field(description="False once the retention removed the file")
+    identification_error: str | None
+    accepted_version: int | None
+
+
+class SessionRecordPublic(SessionRecordSummary):
+    """A session record with its measures (deg, N, s) and identification."""
+
+    plan_snapshot: dict[str, Any] | None
+    measures: dict[str, Any]
+    identification: dict[str, Any] | None
+    accepted_at: datetime | None
+    accepted_by: str | None
+    notes: str | None
+    created_at: datetime
+
+
+class AcceptRequest(BaseModel):
+    """Accept a session's identified stiffness into a new version of the patient."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    expected_version: int = Field(
+        ge=1, le=2**31, description="the patient version the therapist reviewed against"
+    )
+
+
+def _public(row: SessionRecord, cls: type[SessionRecordSummary] = SessionRecordPublic) -> Any:
+    data = row.model_dump()
+    data["recording_kept"] = row.recording_path is not None
+    for key in ("started_at", "ended_at", "created_at", "accepted_at"):
+        if data.get(key) is not None:
+            data[key] = as_utc(data[key])
+    return cls.model_validate(data)
+
+
+def _unprocessable(field: list[str], msg: str, kind: str = "value_error", **ctx: Any):
+    return HTTPException(
+        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        detail=[{"loc": field, "msg": msg, "type": kind, "ctx": ctx}],
+    )
+
+
+def _record(session: Session, session_id: int) -> SessionRecord:
+    row = session.get(SessionRecord, session_id)
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"session record {session_id} does not exist")
+    return row
+
+
+# ---------------------------------------------------------------------------- record
+def _run_record(
+    request: Request,
+    user: User,
+    patient_id: str,
+    raw: bytes,
+    filename: str,
+    kind: str,
+    plan_id: int | None,
+    patient_version: int | None,
+    started_at: datetime | None,
+    notes: str | None,
+) -> SessionRecordPublic:
+    from app.uploads import dataset_from_upload
+    from twin import TwinError, simulate
+    from twin.analysis.identify import DatasetError, identify
+
+    settings = request.app.state.settings
+    engine = request.app.state.engine
+    patient = store.get_patient(engine, patient_id, patient_version)
+    snapshot, plan_version = None, None
+    if plan_id is not None:
+        with Session(engine) as session:
+            plan = session.get(Plan, plan_id)
+            if plan is None:
+                raise _unprocessable(["body", "plan_id"], f"plan {plan_id} does not exist")
+            snapshot = {
+                "name": plan.name,
+                "segments": plan.segments,
+                "repetitions": plan.repetitions,
+                "contact": plan.contact,
+            }
+            plan_version = plan.version
+    contact = (snapshot or {}).get("contact") or {"kind": "free"}
+    try:
+        dataset = dataset_from_upload(raw, filename)
+    except DatasetError as exc:
+        raise _unprocessable(
+            ["body", "file"], str(exc), "dataset_" + exc.reason, column=exc.column
+        ) from exc
+    planner = request.app.state.planner
+    fitted = planner.fitted(patient)
+    try:
+        with fitted.lock:  # building tables and simulating use the mechanism's data
+            table, _ = planner.tabulated(fitted, contact)
+            free, _ = planner.tabulated(fitted, {"kind": "free"})
+            planned = None
+            if snapshot is not None:
+                profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
+                low, high = table.theta_range
+                theta0 = min(max(float(dataset.crank_angle[0]), low), high)
+                planned = simulate(table, profile, float(profile.duration), theta0=theta0)
+        measures = derive_measures(
+            table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
+        )
+    except TwinError as exc:
+        msg = f"the twin cannot use this recording: {exc}"
+        raise _unprocessable(["body", "file"], msg) from exc
+    identification, ident_error = None, None
+    try:
+        result = identify(free, dataset, passive=fitted.passive)
+        identification = identification_summary(result)
+    except DatasetError as exc:
+        ident_error = f"{exc.reason}: {exc}"[:500]
+    duration = timedelta(seconds=float(dataset.duration))
+    start = as_utc(started_at) if started_at is not None else utcnow() - duration
+    data_dir = settings.data_dir
+    try:
+        relative, digest = store_recording(
+            data_dir, patient.id, filename, raw, settings.recording_max_bytes
+        )
+    except RecordingTooLarge as exc:
+        raise _unprocessable(["body", "file"], str(exc), le=settings.recording_max_bytes) from exc
+    row = SessionRecord(
+        patient_id=patient.id,
+        patient_version=patient.version,
+        plan_id=plan_id,
+        plan_version=plan_version,
+        plan_snapshot=snapshot,
+        kind=kind,
+        user_id=int(user.id or 0),
+        username=user.username,
+        started_at=start,
+        ended_at=start + duration,
+        recording_name=filename[:200],
+        recording_path=relative,
+        recording_sha256=digest,
+        recording_bytes=len(raw),
+        measures=measures,
+        identification=identification,
+        identification_error=ident_error,
+        notes=notes,
+    )
+    try:
+        with Session(engine, expire_on_commit=False) as session:
+            begin_write(session)
+            session.add(row)
+            session.flush()
+            audit.record(
+                session,
+                request,
+                user,
+                "session.record",
+                patient_id=patient.id,
+                detail=f"session {row.id} ({kind}) {filename} sha256:{digest[:16]} "
+                f"v{patient.version}" + (f" plan {plan_id}" if plan_id else ""),
+                commit=False,
+            )
+            session.commit()
+    except BaseException:
+        delete_recording_file(data_dir, relative)
+        raise
+    purge_expired_recordings(engine, data_dir, settings.recording_retention_days)
+    return _public(row)
+
+
+@router.post(
+    "/patients/{patient_id}/sessions",
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        **_RESP,
+        403: {"description": "Read-only role"},
+        422: {"description": "Bad recording, plan or time (the field is named)"},
+    },
+)
+async def record_session(
+    request: Request,
+    user: CurrentWriter,
+    file: Annotated[
+        UploadFile,
+        File(
+            description="the recording: CSV (time_s, crank_angle_rad, motor_torque_Nm"
+            "[, fingertip_force_N]) or a .zip of one rosbag2 directory"
+        ),
+    ],
+    patient_id: str = PatientId,
+    kind: Annotated[Literal["live", "replay", "upload"], Form()] = "upload",
+    plan_id: Annotated[int | None, Form(ge=1, le=2**62)] = None,
+    patient_version: Annotated[int | None, Form(ge=1, le=2**31)] = None,
+    started_at: Annotated[datetime | None, Form()] = None,
+    notes: Annotated[str | None, Form(max_length=2000)] = None,
+) -> SessionRecordPublic:
+    """Store a session with its recording; the twin derives its measures (201)."""
+    limit = request.app.state.settings.recording_max_bytes
+    raw = await file.read(limit + 1)
+    if len(raw) > limit:
+        raise _unprocessable(
+            ["body", "file"],
+            f"the recording is larger than EXOTWIN_RECORDING_MAX_BYTES = {limit} bytes",
+            le=limit,
+        )
+    return await request.app.state.planner.run(
+        _run_record,
+        request,
+        user,
+        patient_id,
+        raw,
+        file.filename or "recording.csv",
+        kind,
+        plan_id,
+        patient_version,
+        started_at,
+        notes,
+    )
+
+
+@router.get("/patients/{patient_id}/sessions", responses=_RESP)
+def list_sessions(
+    request: Request, user: CurrentUser, session: SessionDep, patient_id: str = PatientId
+) -> list[SessionRecordSummary]:
+    """The patient's session records, oldest first."""
+    patient = store.get_patient(request.app.state.engine, patient_id)
+    rows = session.exec(
+        select(SessionRecord)
+        .where(SessionRecord.patient_id == patient.id)
+        .order_by(SessionRecord.started_at, SessionRecord.id)  # type: ignore[arg-type]
+    ).all()
+    audit.record(
+        session, request, user, "session.list", patient_id=patient.id, detail=f"{len(rows)}"
+    )
+    return [_public(r, SessionRecordSummary) for r in rows]
+
+
+@router.get("/sessions/{session_id}", responses=_RESP)
+def read_session(
+    request: Request, user: CurrentUser, session: SessionDep, session_id: int = SessionId
+) -> SessionRecordPublic:
+    """One session record with its measures and identification."""
+    row = _record(session, session_id)
+    out = _public(row)
+    audit.record(
+        session, request, user, "session.read", patient_id=row.patient_id, detail=f"{session_id}"
+    )
+    return out
+
+
+@router.get(
+    "/sessions/{session_id}/recording",
+    responses={**_RESP, 410: {"description": "Removed by the retention"}},
+)
+def read_recording(
+    request: Request, user: CurrentUser, session: SessionDep, session_id: int = SessionId
+) -> FileResponse:
+    """The session's recording file as it was uploaded."""
+    row = _record(session, session_id)
+    if row.recording_path is None:
+        raise HTTPException(
+            status_code=status.HTTP_410_GONE,
+            detail=f"the recording of session {session_id} was removed by the retention "
+            f"(EXOTWIN_RECORDING_RETENTION_DAYS) on {row.recording_purged_at}; its measures stay",
+        )
+    path = recording_path(request.app.state.settings.data_dir, row.recording_path)
+    name, pid = row.recording_name, row.patient_id
+    audit.record(
+        session, request, user, "session.recording", patient_id=pid, detail=f"{session_id}"
+    )
+    return FileResponse(path, filename=name, media_type="application/octet-stream")
+
+
+@router.post(
+    "/sessions/{session_id}/accept",
+    responses={
+        **_RESP,
+        403: {"description": "Read-only role"},
+        409: {"description": "The patient changed meanwhile, or already accepted"},
+        422: {"description": "Nothing identified in this session"},
+    },
+)
+def accept_identification(
+    body: AcceptRequest,
+    request: Request,
+    user: CurrentWriter,
+    session: SessionDep,
+    session_id: int = SessionId,
+) -> dict[str, Any]:
+    """Store the session's identified stiffness as a new patient version with provenance."""
+    row = _record(session, session_id)
+    if row.identification is None:
+        raise _unprocessable(
+            ["path", "session_id"],
+            f"session {session_id} has no identification: {row.identification_error}",
+        )
+    if row.accepted_version is not None:
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail=f"session {session_id} was accepted already (version {row.accepted_version})",
+        )
+    if body.expected_version != row.patient_version:
+        # the scales are relative to the version the session ran against
+        current = store.get_patient(request.app.state.engine, row.patient_id)
+        if current.version != row.patient_version:
+            raise HTTPException(
+                status_code=status.HTTP_409_CONFLICT,
+                detail={
+                    "message": f"session {session_id} ran against version {row.patient_version}"
+                    f"; the patient is at version {current.version}: the identified stiffness "
+                    "is relative to the older version; record a new session to update it",
+                    "session_version": row.patient_version,
+                    "current_version": current.version,
+                },
+            )
+    try:
+        passive = PassiveStiffness(**row.identification["passive_fits"])
+    except ValidationError as exc:
+        raise _unprocessable(
+            ["path", "session_id"],
+            "the identified value is outside the patient model's range: " + str(exc),
+            "identified_out_of_range",
+        ) from exc
+    note = acceptance_note(row)
+    new_version = body.expected_version + 1
+    session.commit()
+
+    def _mark(sess: Session) -> None:
+        sess.execute(
+            update(SessionRecord)
+            .where(SessionRecord.id == session_id)  # type: ignore[arg-type]
+            .values(accepted_version=new_version, accepted_at=utcnow(), accepted_by=user.username)
+        )
+
+    event.listen(session, "before_commit", _mark, once=True)
+    audit.at_commit(
+        session,
+        request,
+        user,
+        "session.accept",
+        patient_id=row.patient_id,
+        detail=f"session {session_id} -> v{new_version}",
+    )
+    stored = store.update_patient(
+        session,
+        row.patient_id,
+        PatientUpdate(passive=passive),
+        expected_version=body.expected_version,
+        changed_by=user.username,
+        change_note=note,
+    )
+    return {"patient": stored.model_dump(mode="json"), "change_note": note}
+
+
+@router.delete("/sessions/{session_id}", responses={**_RESP, 403: {"description": "Admins only"}})
+def delete_session(
+    request: Request, user: CurrentSuperuser, session: SessionDep, session_id: int = SessionId
+) -> dict[str, Any]:
+    """Delete a session record and its recording file (admins)."""
+    row = _record(session, session_id)
+    relative, pid = row.recording_path, row.patient_id
+    session.commit()
+    begin_write(session)
+    victim = session.get(SessionRecord, session_id)
+    if victim is not None:
+        session.delete(victim)
+    audit.record(
+        session,
+        request,
+        user,
+        "session.delete",
+        patient_id=pid,
+        detail=f"{session_id}",
+        commit=False,
+    )
+    session.commit()
+    removed = delete_recording_file(request.app.state.settings.data_dir, relative)
+    return {"deleted": session_id, "recording_removed": removed}
+
+
+# ---------------------------------------------------------------------------- course
+def _records(session: Session, patient_id: str) -> list[SessionRecord]:
+    return list(
+        session.exec(select(SessionRecord).where(SessionRecord.patient_id == patient_id)).all()
+    )
+
+
+@router.get("/patients/{patient_id}/course", responses=_RESP)
+def read_course(
+    request: Request,
+    user: CurrentUser,
+    session: SessionDep,
+    patient_id: str = PatientId,
+    joint: Literal["mcp", "pip", "dip"] = "pip",
+) -> dict[str, Any]:
+    """Measures over sessions, the stiffness trend, and a narrative line per session."""
+    patient = store.get_patient(request.app.state.engine, patient_id)
+    view = course_view(patient, _records(session, patient.id), joint=joint)
+    audit.record(session, request, user, "course.read", patient_id=patient.id)
+    return view
+
+
+@router.get("/patients/{patient_id}/course/fhir", responses=_RESP)
+def export_course_fhir(
+    request: Request, user: CurrentUser, session: SessionDep, patient_id: str = PatientId
+) -> JSONResponse:
+    """The patient's measures as a FHIR R4 ``collection`` Bundle of ``Observation``."""
+    patient = store.get_patient(request.app.state.engine, patient_id)
+    bundle = fhir_bundle(patient, _records(session, patient.id))
+    audit.record(
+        session,
+        request,
+        user,
+        "course.export",
+        patient_id=patient.id,
+        detail=f"fhir {len(bundle['entry'])} observations",
+    )
+    return JSONResponse(bundle, media_type="application/fhir+json")
+
+
+@router.get("/patients/{patient_id}/course.csv", responses=_RESP)
+def export_course_csv(
+    request: Request, user: CurrentUser, session: SessionDep, patient_id: str = PatientId
+) -> Response:
+    """The patient's measures as CSV, one row per session and measure."""
+    patient = store.get_patient(request.app.state.engine, patient_id)
+    text = course_csv(_records(session, patient.id))
+    audit.record(session, request, user, "course.export", patient_id=patient.id, detail="csv")
+    return Response(
+        text,
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="course-{patient.code}.csv"'},
+    )

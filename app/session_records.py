@@ -1,0 +1,500 @@
+"""Session records: a live or replayed session kept with its recording and the twin's measures.
+
+A *session record* (table ``session_record``, Alembic revision 0004) is one session the
+device ran with a patient: the recording file (CSV in the format of
+:mod:`twin.analysis.measured`, or a zipped rosbag2 directory) kept under
+``<data_dir>/recordings/<patient id>/``, the patient version and plan it ran against, who
+ran it, start and end, and the measures the twin derives from it (:func:`derive_measures`):
+
+* achieved range per human joint (min, max, active range) [deg] against the patient's ROM;
+* peak fingertip and cuff forces [N] and crank speed [deg/s] against the patient's limits;
+* time in each limit band (``within`` < 80 % of the limit, ``near`` 80–100 %, ``over``)
+  and the limit events (each excursion over a limit, with its peak);
+* measured-vs-planned error: the plan simulated by the twin from the measured start, the
+  RMS and largest difference of the crank and joint angles [deg];
+* where the data allow, the identification of :func:`twin.analysis.identify.identify`
+  (crank friction, stiffness scale and rest-angle shift per joint group, with intervals),
+  persisted — or the reason it was not possible, in words.
+
+A therapist may accept the identified stiffness into a new profile version whose change
+note reads ``measured on <date> from session <N>: …`` (:func:`acceptance_note`).
+
+Retention: ``EXOTWIN_RECORDING_RETENTION_DAYS`` (0 = keep) removes recording files older
+than that (the measures stay; :func:`purge_expired_recordings`), and
+``EXOTWIN_RECORDING_MAX_BYTES`` bounds one recording. Deleting a patient deletes its rows
+(foreign key ``ON DELETE CASCADE``) and :func:`delete_patient_recordings` its files.
+
+Units: SI inside (the twin), degrees, N, N·m and s in the stored measures (API units).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import re
+import shutil
+import uuid
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy import JSON, Column, Text
+from sqlmodel import Field, Session, SQLModel, select
+
+from app.models import utcnow
+
+__all__ = [
+    "BAND_NEAR_SHARE",
+    "KINDS",
+    "RECORDINGS_DIR",
+    "ROM_NEAR_DEG",
+    "RecordingTooLarge",
+    "SessionRecord",
+    "acceptance_note",
+    "delete_patient_recordings",
+    "delete_recording_file",
+    "derive_measures",
+    "identification_summary",
+    "passive_fit",
+    "purge_expired_recordings",
+    "recording_path",
+    "store_recording",
+    "verify_recordings",
+]
+
+#: Folder of the recordings inside the data dir.
+RECORDINGS_DIR = "recordings"
+#: How a session came to be: mirrored live, replayed from a bag, or uploaded afterwards.
+KINDS: tuple[str, ...] = ("live", "replay", "upload")
+#: Share of a limit above which a sample counts as ``near`` the limit.
+BAND_NEAR_SHARE = 0.8
+#: Distance from a ROM end [deg] inside which a joint angle counts as ``near`` it.
+ROM_NEAR_DEG = 5.0
+_DEG = 180.0 / math.pi
+_TZ = sa.DateTime(timezone=True)
+
+
+class SessionRecord(SQLModel, table=True):
+    """One recorded session of a patient, with the measures the twin derived from it."""
+
+    __tablename__: ClassVar[str] = "session_record"  # type: ignore[misc]
+
+    id: int | None = Field(default=None, primary_key=True)
+    patient_id: str = Field(
+        sa_column=Column(
+            sa.String(36),
+            sa.ForeignKey("patient.id", ondelete="CASCADE"),
+            nullable=False,
+            index=True,
+        )
+    )
+    patient_version: int
+    plan_id: int | None = Field(
+        default=None,
+        sa_column=Column(sa.Integer, sa.ForeignKey("plan.id", ondelete="SET NULL"), nullable=True),
+    )
+    plan_version: int | None = None
+    #: The plan as it ran (name, segments, repetitions, contact): kept if the plan changes.
+    plan_snapshot: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON))
+    kind: str = Field(max_length=16)
+    user_id: int = Field(foreign_key="app_user.id")
+    username: str = Field(max_length=64)
+    started_at: datetime = Field(sa_type=_TZ)
+    ended_at: datetime = Field(sa_type=_TZ)
+    created_at: datetime = Field(default_factory=utcnow, sa_type=_TZ)
+    recording_name: str = Field(max_length=200)
+    #: Path relative to the data dir; ``None`` once the retention removed the file.
+    recording_path: str | None = Field(default=None, max_length=300)
+    recording_sha256: str = Field(max_length=64)
+    recording_bytes: int
+    recording_purged_at: datetime | None = Field(default=None, sa_type=_TZ)
+    measures: dict[str, Any] = Field(sa_column=Column(JSON, nullable=False))
+    identification: dict[str, Any] | None = Field(default=None, sa_column=Column(JSON))
+    identification_error: str | None = Field(default=None, max_length=500)
+    accepted_version: int | None = None
+    accepted_at: datetime | None = Field(default=None, sa_type=_TZ)
+    accepted_by: str | None = Field(default=None, max_length=64)
+    notes: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+
+
+class RecordingTooLarge(ValueError):
+    """A recording larger than ``EXOTWIN_RECORDING_MAX_BYTES`` (the message names it)."""
+
+
+# ---------------------------------------------------------------------------- files
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def recording_path(data_dir: Path, relative: str) -> Path:
+    """The absolute path of a stored recording (refuses paths leaving the folder)."""
+    root = (Path(data_dir) / RECORDINGS_DIR).resolve()
+    path = (Path(data_dir) / relative).resolve()
+    if not path.is_relative_to(root):
+        raise ValueError(f"recording path {relative!r} is outside {RECORDINGS_DIR}/")
+    return path
+
+
+def store_recording(
+    data_dir: Path, patient_id: str, name: str, raw: bytes, max_bytes: int
+) -> tuple[str, str]:
+    """Write a recording under ``<data_dir>/recordings/<patient_id>/`` (atomically).
+
+    Args:
+        data_dir: The service's data dir.
+        patient_id: The patient (a UUID: the folder name).
+        name: The uploaded file name (kept, sanitised, after a unique prefix).
+        raw: The file's bytes.
+        max_bytes: Largest allowed size [bytes].
+
+    Returns:
+        (path relative to ``data_dir``, sha256 hex digest).
+
+    Raises:
+        RecordingTooLarge: ``raw`` is larger than ``max_bytes``.
+    """
+    if len(raw) > max_bytes:
+        raise RecordingTooLarge(
+            f"the recording is {len(raw)} bytes; EXOTWIN_RECORDING_MAX_BYTES allows ≤ {max_bytes}"
+        )
+    folder = Path(data_dir) / RECORDINGS_DIR / _SAFE.sub("_", patient_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    safe = _SAFE.sub("_", Path(name).name)[-80:] or "recording"
+    target = folder / f"{uuid.uuid4().hex[:12]}-{safe}"
+    tmp = target.with_name(target.name + ".part")
+    with open(tmp, "wb") as handle:
+        handle.write(raw)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, target)
+    return target.relative_to(Path(data_dir)).as_posix(), hashlib.sha256(raw).hexdigest()
+
+
+def delete_recording_file(data_dir: Path, relative: str | None) -> bool:
+    """Remove one stored recording; ``True`` if a file was removed."""
+    if not relative:
+        return False
+    path = recording_path(data_dir, relative)
+    try:
+        path.unlink()
+        return True
+    except FileNotFoundError:
+        return False
+
+
+def delete_patient_recordings(data_dir: Path, patient_id: str) -> int:
+    """Remove every recording file of a patient (call when the patient is deleted; the rows
+    go with the patient row by ``ON DELETE CASCADE``). Returns the files removed."""
+    folder = Path(data_dir) / RECORDINGS_DIR / _SAFE.sub("_", patient_id)
+    if not folder.is_dir():
+        return 0
+    count = sum(1 for p in folder.iterdir() if p.is_file())
+    shutil.rmtree(folder)
+    return count
+
+
+def _aware(value: datetime) -> datetime:
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
+
+
+def purge_expired_recordings(
+    engine: Any, data_dir: Path, retention_days: int, now: datetime | None = None
+) -> list[int]:
+    """Remove the recording files of sessions that ended more than ``retention_days`` ago.
+
+    The rows and their measures stay (``recording_path`` becomes ``None``,
+    ``recording_purged_at`` is set). ``retention_days`` ≤ 0 keeps everything.
+
+    Returns:
+        Ids of the sessions whose recording was removed.
+    """
+    if retention_days <= 0:
+        return []
+    from app.core.writes import begin_write
+
+    cutoff = (now or utcnow()) - timedelta(days=retention_days)
+    purged: list[int] = []
+    with Session(engine, expire_on_commit=False) as session:
+        begin_write(session)
+        rows = session.exec(
+            select(SessionRecord).where(SessionRecord.recording_path.is_not(None))  # type: ignore[union-attr]
+        ).all()
+        for row in rows:
+            if _aware(row.ended_at) < cutoff:
+                delete_recording_file(data_dir, row.recording_path)
+                row.recording_path = None
+                row.recording_purged_at = now or utcnow()
+                session.add(row)
+                purged.append(int(row.id or 0))
+        session.commit()
+    return purged
+
+
+def verify_recordings(engine: Any, data_dir: Path) -> list[dict[str, Any]]:
+    """Check every kept recording against its stored size and sha256 (after a restore).
+
+    Returns:
+        One ``{"session_id", "problem"}`` per missing or altered file (empty: all good).
+    """
+    problems: list[dict[str, Any]] = []
+    with Session(engine) as session:
+        rows = session.exec(select(SessionRecord)).all()
+    for row in rows:
+        if row.recording_path is None:
+            continue
+        path = recording_path(data_dir, row.recording_path)
+        if not path.is_file():
+            problems.append({"session_id": row.id, "problem": "missing"})
+        elif hashlib.sha256(path.read_bytes()).hexdigest() != row.recording_sha256:
+            problems.append({"session_id": row.id, "problem": "sha256 differs"})
+    return problems
+
+
+# ---------------------------------------------------------------------------- measures
+def _smooth(dataset: Any, window_s: float = 0.051) -> tuple[np.ndarray, ...]:
+    """θ, θ̇, θ̈ [rad, rad/s, rad/s²] by a cubic Savitzky–Golay fit (as identification)."""
+    from scipy.signal import savgol_filter
+
+    dt = dataset.sample_interval
+    n = len(dataset)
+    w = min(max(7, round(window_s / dt) | 1), (n // 4) | 1)
+    angle = dataset.crank_angle
+    return (
+        savgol_filter(angle, w, 3),
+        savgol_filter(angle, w, 3, deriv=1, delta=dt),
+        savgol_filter(angle, w, 3, deriv=2, delta=dt),
+    )
+
+
+def _bands(values: np.ndarray, limit: float, dt: float) -> dict[str, float]:
+    """Seconds below ``BAND_NEAR_SHARE`` × limit, up to the limit, and over it."""
+    over = values > limit
+    near = (values > BAND_NEAR_SHARE * limit) & ~over
+    return {
+        "within_s": round(float(np.count_nonzero(~near & ~over) * dt), 4),
+        "near_s": round(float(np.count_nonzero(near) * dt), 4),
+        "over_s": round(float(np.count_nonzero(over) * dt), 4),
+    }
+
+
+def _events(
+    time: np.ndarray, values: np.ndarray, over: np.ndarray, quantity: str, limit: Any, unit: str
+) -> list[dict[str, Any]]:
+    """One event per contiguous run of ``over`` samples, with its peak."""
+    out = []
+    edges = np.flatnonzero(np.diff(np.r_[0, over.astype(np.int8), 0]))
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):
+        seg = values[start:stop]
+        k = int(np.argmax(np.abs(seg)))
+        out.append(
+            {
+                "quantity": quantity,
+                "start_s": round(float(time[start]), 4),
+                "end_s": round(float(time[stop - 1]), 4),
+                "peak": round(float(seg[k]), 4),
+                "limit": limit,
+                "unit": unit,
+            }
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class _Planned:
+    time: np.ndarray
+    crank_angle: np.ndarray
+
+
+def derive_measures(
+    table: Any,
+    dataset: Any,
+    rom_deg: dict[str, tuple[float, float]],
+    limits: dict[str, float],
+    cuff_labels: list[str],
+    planned: Any = None,
+) -> dict[str, Any]:
+    """The measures of one session, derived by the twin from its recording.
+
+    Args:
+        table: The patient-fitted :class:`twin.TabulatedDynamics` of the session's contact.
+        dataset: The recording as a :class:`twin.analysis.measured.MeasuredDataset` (SI).
+        rom_deg: The patient's ROM ``{joint: (min, max)}`` [deg].
+        limits: ``max_fingertip_force_n`` [N], ``max_cuff_force_n`` [N],
+            ``max_crank_speed_deg_s`` [deg/s].
+        cuff_labels: Name of each cuff (loop order).
+        planned: The plan's simulated :class:`twin.Trajectory` (``time`` [s],
+            ``crank_angle`` [rad]) started at the measured start, or ``None``.
+
+    Returns:
+        JSON-ready measures in degrees, N, s (see the module docstring).
+    """
+    mech = table.dynamics.mechanism
+    human = list(mech.human_joints)
+    low, high = table.theta_range
+    theta, theta_dot, theta_ddot = _smooth(dataset)
+    theta = np.clip(theta, low, high)
+    time = dataset.time
+    dt = float(dataset.sample_interval)
+    q_index = [mech.model.joints[mech.model.getJointId(j)].idx_q for j in human]
+    joints = np.asarray(table.configuration(theta))[:, q_index] * _DEG
+    if dataset.fingertip_force is not None:
+        fingertip = np.abs(np.asarray(dataset.fingertip_force, dtype=float))
+        fingertip_source = "measured (load cell)"
+    else:
+        fingertip = np.linalg.norm(np.asarray(table.fingertip_force(theta, theta_dot)), axis=-1)
+        fingertip_source = "twin (contact model of the plan)"
+    cuffs = np.linalg.norm(
+        np.asarray(table.cuff_forces(theta, theta_dot, theta_ddot, dataset.motor_torque)),
+        axis=-1,
+    )
+    cuff_max = cuffs.max(axis=1) if cuffs.size else np.zeros_like(theta)
+    speed = np.abs(theta_dot) * _DEG
+
+    rom: dict[str, Any] = {}
+    events: list[dict[str, Any]] = []
+    bands: dict[str, Any] = {}
+    for k, joint in enumerate(human):
+        series = joints[:, k]
+        lo, hi = rom_deg.get(joint, (-math.inf, math.inf))
+        rom[joint] = {
+            "min_deg": round(float(series.min()), 3),
+            "max_deg": round(float(series.max()), 3),
+            "active_range_deg": round(float(series.max() - series.min()), 3),
+            "rom_deg": [lo, hi],
+        }
+        outside = (series < lo) | (series > hi)
+        near = ~outside & ((series < lo + ROM_NEAR_DEG) | (series > hi - ROM_NEAR_DEG))
+        bands[f"rom_{joint}"] = {
+            "within_s": round(float(np.count_nonzero(~near & ~outside) * dt), 4),
+            "near_s": round(float(np.count_nonzero(near) * dt), 4),
+            "over_s": round(float(np.count_nonzero(outside) * dt), 4),
+        }
+        events += _events(time, series, outside, f"rom_{joint}", [lo, hi], "deg")
+    checks = (
+        ("fingertip_force", fingertip, limits["max_fingertip_force_n"], "N"),
+        ("cuff_force", cuff_max, limits["max_cuff_force_n"], "N"),
+        ("crank_speed", speed, limits["max_crank_speed_deg_s"], "deg/s"),
+    )
+    for name, values, limit, unit in checks:
+        bands[name] = _bands(values, float(limit), dt)
+        events += _events(time, values, values > limit, name, float(limit), unit)
+    peaks = {
+        "fingertip_force_n": round(float(fingertip.max()), 4),
+        "fingertip_force_source": fingertip_source,
+        "cuff_force_n": {
+            label: round(float(cuffs[:, i].max()), 4) for i, label in enumerate(cuff_labels)
+        },
+        "cuff_force_max_n": round(float(cuff_max.max()), 4),
+        "crank_speed_deg_s": round(float(speed.max()), 3),
+        "motor_torque_nm": round(float(np.abs(dataset.motor_torque).max()), 5),
+    }
+    out: dict[str, Any] = {
+        "duration_s": round(float(dataset.duration), 4),
+        "samples": len(dataset),
+        "rate_hz": round(1.0 / dt, 3),
+        "rom": rom,
+        "peaks": peaks,
+        "limits": {k: float(v) for k, v in limits.items()},
+        "bands": bands,
+        "band_definition": (
+            f"within < {BAND_NEAR_SHARE:.0%} of the limit ≤ near ≤ limit < over; ROM: near = "
+            f"within {ROM_NEAR_DEG:g}° of an end"
+        ),
+        "limit_events": events,
+        "limits_exceeded": sorted({e["quantity"] for e in events}),
+        "planned_error": None,
+    }
+    if planned is not None:
+        out["planned_error"] = _planned_error(table, q_index, human, time, theta, joints, planned)
+    return out
+
+
+def _planned_error(table, q_index, human, time, theta, joints, planned) -> dict[str, Any] | None:
+    t_plan = np.asarray(planned.time, dtype=float)
+    inside = time <= t_plan[-1]
+    if np.count_nonzero(inside) < 2:
+        return None
+    theta_plan = np.interp(time[inside], t_plan, np.asarray(planned.crank_angle, dtype=float))
+    crank_err = (theta[inside] - theta_plan) * _DEG
+    joints_plan = np.asarray(table.configuration(theta_plan))[:, q_index] * _DEG
+    per_joint = {}
+    for k, joint in enumerate(human):
+        e = joints[inside, k] - joints_plan[:, k]
+        per_joint[joint] = {
+            "rms_deg": round(float(np.sqrt(np.mean(e**2))), 4),
+            "max_abs_deg": round(float(np.abs(e).max()), 4),
+        }
+    return {
+        "compared_s": round(float(time[inside][-1] - time[inside][0]), 4),
+        "crank_rms_deg": round(float(np.sqrt(np.mean(crank_err**2))), 4),
+        "crank_max_abs_deg": round(float(np.abs(crank_err).max()), 4),
+        "joints": per_joint,
+    }
+
+
+# ---------------------------------------------------------------------------- identification
+def passive_fit(model: Any) -> dict[str, Any]:
+    """The patients-model fit (degrees, N·mm) of an identified twin passive model, as JSON."""
+    from twin import DoubleExponentialPassive
+
+    if isinstance(model, DoubleExponentialPassive):
+        return {
+            "form": "double_exponential",
+            "a_nmm": model.A * 1e3,
+            "b_per_deg": model.B / _DEG,
+            "c_nmm": model.C * 1e3,
+            "d_per_deg": model.D / _DEG,
+            "e_deg": model.E * _DEG,
+            "f_deg": model.F * _DEG,
+            "damping_nms_per_rad": model.damping,
+        }
+    return {
+        "form": "exponential",
+        "stiffness_nmm": model.stiffness * 1e3,
+        "alpha_per_deg": model.alpha / _DEG,
+        "damping_nms_per_rad": model.damping,
+    }
+
+
+def identification_summary(result: Any) -> dict[str, Any]:
+    """What is persisted of an identification: parameters with intervals, per-joint scale
+    and shift, friction, fit quality, and the passive fits a new profile version would take."""
+    return {
+        "confidence": result.confidence,
+        "parameters": [dict(p.__dict__) for p in result.parameters],
+        "groups": dict(result.groups),
+        "joint_scale": dict(result.joint_scale),
+        "joint_shift_deg": {j: v * _DEG for j, v in result.joint_shift.items()},
+        "friction": {
+            "viscous_nms_per_rad": result.friction.viscous,
+            "coulomb_nm": result.friction.coulomb,
+        },
+        "residual_rms_nm": result.residual_rms,
+        "r_squared": result.r_squared,
+        "lag1_autocorrelation": result.lag1_autocorrelation,
+        "warnings": list(result.warnings),
+        "passive_fits": {m.joint: passive_fit(m) for m in result.passive},
+    }
+
+
+def acceptance_note(record: SessionRecord) -> str:
+    """The change note of a profile version made from a session's identification."""
+    ident = record.identification or {}
+    day = _aware(record.started_at).date().isoformat()
+    params = {p["name"]: p for p in ident.get("parameters", [])}
+    parts = []
+    for name, p in params.items():
+        if name.startswith("scale_"):
+            parts.append(f"{name[6:]} x{p['value']:.3g} [{p['low']:.3g}, {p['high']:.3g}]")
+    friction = ident.get("friction", {})
+    note = (
+        f"measured on {day} from session {record.id} ({record.recording_name}, "
+        f"sha256:{record.recording_sha256[:12]}): stiffness {'; '.join(parts)} "
+        f"({ident.get('confidence', 0.95):.0%} intervals) relative to v{record.patient_version}; "
+        f"crank friction b={friction.get('viscous_nms_per_rad', float('nan')):.3g} N·m·s/rad, "
+        f"f_c={friction.get('coulomb_nm', float('nan')):.3g} N·m (not part of the profile)"
+    )
+    return note[:500]
