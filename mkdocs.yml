@@ -54,6 +54,7 @@ nav:
       - The page in detail: therapists/page.md
       - What the warnings mean: therapists/warnings.md
       - Priors and measurements: therapists/priors.md
+      - The patient's course: therapists/course.md
   - For operators:
       - Install and run: operators/install.md
       - Configuration: operators/configuration.md
@@ -75,3 +76,4 @@ nav:
       - twin: reference/twin.md
       - twin.analysis: reference/analysis.md
       - patients: reference/patients.md
+      - app.course and app.session_records: reference/course.md

@@ -20,6 +20,8 @@ SLOW_MODULES = frozenset(
         "test_api_schemathesis",
         "test_api_security",
         "test_batch",
+        "test_course",
+        "test_course_migration",
         "test_browser_goal",
         "test_browser_live",
         "test_browser_page",

@@ -9,11 +9,20 @@ from alembic.migration import MigrationContext
 from sqlalchemy import inspect
 from sqlmodel import SQLModel
 
-import app.models  # noqa: F401  (registers the service tables)
+import app.models
+import app.session_records  # noqa: F401  (registers session_record, 0004)
 import patients.tables  # noqa: F401
 from app.core.db import ALEMBIC_INI, make_engine, run_migrations
 
-SERVICE_TABLES = {"app_user", "auth_session", "plan", "simulation", "audit_log", "login_attempt"}
+SERVICE_TABLES = {
+    "app_user",
+    "auth_session",
+    "plan",
+    "simulation",
+    "audit_log",
+    "login_attempt",
+    "session_record",
+}
 
 
 def _service_only(obj, name, type_, reflected, compare_to) -> bool:
@@ -32,7 +41,7 @@ def test_0002_matches_the_models_and_downgrades(tmp_path):
             opts = {"compare_type": True, "include_object": _service_only}
             ctx = MigrationContext.configure(conn, opts=opts)
             assert compare_metadata(ctx, SQLModel.metadata) == []
-            assert ctx.get_current_revision() == "0003"
+            assert ctx.get_current_revision() == "0004"
         config = Config(str(ALEMBIC_INI))
         config.set_main_option("script_location", str(ALEMBIC_INI.parent / "alembic"))
         config.set_main_option("sqlalchemy.url", url)
