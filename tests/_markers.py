@@ -22,6 +22,7 @@ SLOW_MODULES = frozenset(
         "test_batch",
         "test_course",
         "test_course_migration",
+        "test_browser_course",
         "test_browser_goal",
         "test_browser_live",
         "test_browser_page",

@@ -74,7 +74,12 @@ def _excitation() -> ProfileSequence:
 @pytest.fixture(scope="module")
 def course(tmp_path_factory):
     """The patient's v1 prior (fitted) and five sessions simulated with the true stiffness."""
-    url = f"sqlite:///{tmp_path_factory.mktemp('course') / 'p.db'}"
+    return simulate_course(tmp_path_factory.mktemp("course"))
+
+
+def simulate_course(folder: Path, sessions: int = 5) -> dict:
+    """Fit PATIENT's v1 prior and simulate ``sessions`` weekly sessions with the truth."""
+    url = f"sqlite:///{folder / 'p.db'}"
     run_migrations(url)
     engine = make_engine(url)
     patient = store.create_patient(engine, PatientCreate(**PATIENT), changed_by="test")
@@ -86,7 +91,7 @@ def course(tmp_path_factory):
     ).tabulate((low + 0.01, high - 0.01))
     excitation = _excitation()
     runs = []
-    for mcp, pip in zip(SCALE_MCP, SCALE_PIP_DIP, strict=True):
+    for mcp, pip in list(zip(SCALE_MCP, SCALE_PIP_DIP, strict=True))[:sessions]:
         scale = {"mcp": mcp, "pip": pip, "dip": pip}
         truth = [
             _scaled(m, scale[m.joint], math.radians(SHIFT_DEG[m.joint])) for m in fitted.passive
@@ -101,7 +106,7 @@ def course(tmp_path_factory):
     return {"fitted": fitted, "prior": prior, "runs": runs}
 
 
-def _recording(run, seed: int) -> MeasuredDataset:
+def recording(run, seed: int) -> MeasuredDataset:
     """A measured-like recording: decimated to RATE_HZ, encoder and torque noise."""
     step = round(1.0 / (RATE_HZ * (run.time[1] - run.time[0])))
     rng = np.random.default_rng(seed)
@@ -129,7 +134,7 @@ def test_identified_stiffness_covers_the_truth_in_seeded_courses(course):
         records = []
         for k, run in enumerate(course["runs"]):
             result = identify(
-                course["prior"], _recording(run, 1000 * seed + k), passive=course["fitted"].passive
+                course["prior"], recording(run, 1000 * seed + k), passive=course["fitted"].passive
             )
             truth = _truth(k)
             for group, value in truth.items():
@@ -181,7 +186,7 @@ def _record_course(client, auth, course) -> tuple[dict, dict, list[dict]]:
     plan = client.post(f"{API}/plans/", json=PLAN, headers=auth).json()
     records = []
     for k, run in enumerate(course["runs"]):
-        text = _recording(run, k).to_csv_text()
+        text = recording(run, k).to_csv_text()
         started = (FIRST_DAY + timedelta(days=7 * k)).isoformat()
         r = client.post(
             f"{API}/patients/{patient['id']}/sessions",
@@ -231,7 +236,7 @@ def test_course_of_five_sessions_stored_viewed_accepted_exported(client, auth, c
         f"{API}/sessions/{records[-1]['id']}/accept", json={"expected_version": 1}, headers=carol
     )
     assert r.status_code == 403
-    files = {"file": ("x.csv", _recording(course["runs"][0], 9).to_csv_text(), "text/csv")}
+    files = {"file": ("x.csv", recording(course["runs"][0], 9).to_csv_text(), "text/csv")}
     assert (
         client.post(f"{API}/patients/{pid}/sessions", files=files, headers=carol).status_code == 403
     )
@@ -277,8 +282,14 @@ def test_course_of_five_sessions_stored_viewed_accepted_exported(client, auth, c
     stiff = [o for o in observations if o["code"]["coding"][0]["code"] == "stiffness_scale"]
     assert len(stiff) == 10 and stiff[0]["referenceRange"][0]["low"]["code"] == "1"
     assert all(o["subject"]["reference"] == f"Patient/{pid}" for o in observations)
-    with pytest.raises(ValueError):  # the validation has teeth
-        Bundle.model_validate({**bundle, "type": "not-a-bundle-type"})
+    # the validation has teeth: a missing required element, two values of one choice
+    first_obs = observations[0]
+    for broken in (
+        {k: v for k, v in first_obs.items() if k != "status"},
+        {**first_obs, "valueString": "53"},
+    ):
+        with pytest.raises(ValueError):
+            Bundle.model_validate({**bundle, "entry": [{"resource": broken}]})
 
     # CSV: one row per session and measure; it round-trips to the stored measures
     r = client.get(f"{API}/patients/{pid}/course.csv", headers=carol)
@@ -359,7 +370,7 @@ def test_bad_recordings_are_refused_naming_the_field(client, auth, course):
     url = f"{API}/patients/{patient['id']}/sessions"
     r = client.post(url, files={"file": ("a.csv", "time_s,x\n1,2\n", "text/csv")}, headers=auth)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "file"]
-    text = _recording(course["runs"][0], 0).to_csv_text()
+    text = recording(course["runs"][0], 0).to_csv_text()
     r = client.post(url, files={"file": ("a.csv", text)}, data={"plan_id": "999"}, headers=auth)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "plan_id"]
     r = client.post(url, files={"file": ("a.csv", text)}, data={"kind": "dream"}, headers=auth)

@@ -373,20 +373,19 @@ def accept_identification(
             status_code=status.HTTP_409_CONFLICT,
             detail=f"session {session_id} was accepted already (version {row.accepted_version})",
         )
-    if body.expected_version != row.patient_version:
-        # the scales are relative to the version the session ran against
-        current = store.get_patient(request.app.state.engine, row.patient_id)
-        if current.version != row.patient_version:
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={
-                    "message": f"session {session_id} ran against version {row.patient_version}"
-                    f"; the patient is at version {current.version}: the identified stiffness "
-                    "is relative to the older version; record a new session to update it",
-                    "session_version": row.patient_version,
-                    "current_version": current.version,
-                },
-            )
+    # the scales are relative to the version the session ran against: only that one
+    current = store.get_patient(request.app.state.engine, row.patient_id)
+    if current.version != row.patient_version:
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail={
+                "message": f"session {session_id} ran against version {row.patient_version}; "
+                f"the patient is at version {current.version}: the identified stiffness is "
+                "relative to the older version; record a new session to update it",
+                "session_version": row.patient_version,
+                "current_version": current.version,
+            },
+        )
     try:
         passive = PassiveStiffness(**row.identification["passive_fits"])
     except ValidationError as exc:
