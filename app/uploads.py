@@ -9,6 +9,9 @@ from typing import Any
 
 __all__ = ["MAX_ZIP_EXPANDED_BYTES", "MAX_ZIP_MEMBERS", "dataset_from_upload"]
 
+#: The first bytes of an MCAP file.
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
 #: Largest total a dataset ``.zip`` may expand to (declared member sizes), bytes.
 MAX_ZIP_EXPANDED_BYTES = 80_000_000
 #: Most members a dataset ``.zip`` may hold.
@@ -24,6 +27,8 @@ def dataset_from_upload(raw: bytes, filename: str) -> Any:
     """
     from twin.analysis.identify import DatasetError, MeasuredDataset
 
+    if filename.lower().endswith(".mcap"):
+        return _from_mcap(raw, filename)
     if not filename.lower().endswith(".zip"):
         return MeasuredDataset.from_csv(raw, filename)
     import hashlib
@@ -80,6 +85,42 @@ def dataset_from_upload(raw: bytes, filename: str) -> Any:
         except Exception as exc:  # a corrupt MCAP/SQLite file: the reader's own errors
             raise DatasetError(
                 "missing_column", f"{filename}: cannot read the bag: {clean(exc)}"
+            ) from None
+    dataset = MeasuredDataset.from_joint_states(records, source=f"{filename}:{topic}")
+    return MeasuredDataset(
+        dataset.time,
+        dataset.crank_angle,
+        dataset.motor_torque,
+        None,
+        dataset.source,
+        hashlib.sha256(raw).hexdigest(),
+    )
+
+
+def _from_mcap(raw: bytes, filename: str) -> Any:
+    """A dataset from the ``.mcap`` file of a rosbag2 session (what a replay plays)."""
+    import hashlib
+    import tempfile
+    from pathlib import Path as FilePath
+
+    from app.live.replay import BagError, read_joint_states
+    from twin.analysis.identify import DatasetError, MeasuredDataset
+
+    if not raw.startswith(_MCAP_MAGIC):
+        raise DatasetError("missing_column", f"{filename} is not an MCAP file")
+    with tempfile.TemporaryDirectory(prefix="exotwin-bag-") as tmp:
+        path = FilePath(tmp) / "session.mcap"
+        path.write_bytes(raw)
+        try:
+            topic, records = read_joint_states(path)
+        except BagError as exc:
+            raise DatasetError(
+                "missing_column", f"{filename}: {str(exc).replace(str(path), filename)}"
+            ) from None
+        except Exception as exc:  # a corrupt MCAP: the reader's own errors
+            raise DatasetError(
+                "missing_column",
+                f"{filename}: cannot read the bag: {str(exc).replace(str(path), filename)}",
             ) from None
     dataset = MeasuredDataset.from_joint_states(records, source=f"{filename}:{topic}")
     return MeasuredDataset(

@@ -384,3 +384,30 @@ def test_bad_recordings_are_refused_naming_the_field(client, auth, course):
     with pytest.raises(RecordingTooLarge, match="EXOTWIN_RECORDING_MAX_BYTES"):
         store_recording(client.app.state.settings.data_dir, patient["id"], "a.csv", b"x" * 11, 10)
     assert client.get(f"{API}/patients/{patient['id']}/sessions", headers=auth).json() == []
+
+
+def test_the_bag_of_a_replayed_session_is_recorded(client, auth, course, tmp_path):
+    from app.live.replay import session_from_trajectory, write_joint_states
+
+    patient = client.post(f"{API}/patients/", json=PATIENT, headers=auth).json()
+    data = recording(course["runs"][0], 3)
+    run = type("Run", (), {})()
+    run.time, run.crank_angle, run.motor_torque = data.time, data.crank_angle, data.motor_torque
+    run.crank_velocity = data.crank_angle * 0.0
+    bag = write_joint_states(tmp_path / "bag", session_from_trajectory(run, 1.0e9))
+    (mcap,) = sorted(bag.rglob("*.mcap"))
+    raw = mcap.read_bytes()
+    r = client.post(
+        f"{API}/patients/{patient['id']}/sessions",
+        files={"file": ("replayed.mcap", raw, "application/octet-stream")},
+        data={"kind": "replay"},
+        headers=auth,
+    )
+    assert r.status_code == 201, r.text
+    rec = r.json()
+    assert rec["kind"] == "replay" and rec["identification"] is not None
+    assert rec["measures"]["samples"] == len(data)
+    assert client.get(f"{API}/sessions/{rec['id']}/recording", headers=auth).content == raw
+    bad = {"file": ("x.mcap", b"not an mcap", "application/octet-stream")}
+    r = client.post(f"{API}/patients/{patient['id']}/sessions", files=bad, headers=auth)
+    assert r.status_code == 422 and "not an MCAP file" in r.json()["detail"][0]["msg"]

@@ -18,7 +18,7 @@ Every read and change is audited; a change and its entry are one transaction.
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, Path, Request, UploadFile, status
@@ -258,7 +258,8 @@ async def record_session(
         UploadFile,
         File(
             description="the recording: CSV (time_s, crank_angle_rad, motor_torque_Nm"
-            "[, fingertip_force_N]) or a .zip of one rosbag2 directory"
+            "[, fingertip_force_N]), the .mcap of a rosbag2 session, or a .zip of one "
+            "rosbag2 directory"
         ),
     ],
     patient_id: str = PatientId,
@@ -269,6 +270,14 @@ async def record_session(
     notes: Annotated[str | None, Form(max_length=2000)] = None,
 ) -> SessionRecordPublic:
     """Store a session with its recording; the twin derives its measures (201)."""
+    if started_at is not None:
+        earliest, latest = datetime(2000, 1, 1, tzinfo=UTC), utcnow() + timedelta(days=1)
+        if not earliest <= as_utc(started_at) <= latest:
+            raise _unprocessable(
+                ["body", "started_at"],
+                f"started_at must lie between {earliest.date()} and tomorrow "
+                f"({latest.date()}), UTC",
+            )
     limit = request.app.state.settings.recording_max_bytes
     raw = await file.read(limit + 1)
     if len(raw) > limit:
