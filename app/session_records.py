@@ -460,11 +460,13 @@ def passive_fit(model: Any) -> dict[str, Any]:
 
 
 def identification_summary(result: Any) -> dict[str, Any]:
-    """What is persisted of an identification: parameters with intervals, per-joint scale
-    and shift, friction, fit quality, and the passive fits a new profile version would take."""
+    """What is persisted of an identification: parameters with intervals and their
+    covariance, per-joint scale and shift, friction, fit quality, and the passive fits a new
+    profile version would take."""
     return {
         "confidence": result.confidence,
         "parameters": [dict(p.__dict__) for p in result.parameters],
+        "covariance": np.asarray(result.covariance).tolist(),  # in the parameters' order
         "groups": dict(result.groups),
         "joint_scale": dict(result.joint_scale),
         "joint_shift_deg": {j: v * _DEG for j, v in result.joint_shift.items()},
