@@ -206,7 +206,8 @@ def purge_expired_recordings(
     """Remove the recording files of sessions that ended more than ``retention_days`` ago.
 
     The rows and their measures stay (``recording_path`` becomes ``None``,
-    ``recording_purged_at`` is set). ``retention_days`` ≤ 0 keeps everything.
+    ``recording_purged_at`` is set; one ``session.purge`` audit entry per patient in the
+    same transaction). ``retention_days`` ≤ 0 keeps everything.
 
     Returns:
         Ids of the sessions whose recording was removed.
@@ -229,6 +230,21 @@ def purge_expired_recordings(
                 row.recording_purged_at = now or utcnow()
                 session.add(row)
                 purged.append(int(row.id or 0))
+        if purged:
+            from app.core import audit
+
+            for patient_id in sorted({r.patient_id for r in rows if r.id in purged}):
+                ids = [r.id for r in rows if r.id in purged and r.patient_id == patient_id]
+                audit.record(
+                    session,
+                    None,
+                    None,
+                    "session.purge",
+                    patient_id=patient_id,
+                    username="retention",
+                    detail=f"recordings of sessions {ids} removed after {retention_days} days",
+                    commit=False,
+                )
         session.commit()
     return purged
 

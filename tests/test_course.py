@@ -357,6 +357,8 @@ def test_recordings_survive_a_restart_retention_and_delete(settings, course):
         assert purge_expired_recordings(engine, settings.data_dir, 0) == []
         now = FIRST_DAY + timedelta(days=3)
         assert purge_expired_recordings(engine, settings.data_dir, 1, now=now) == [records[0]["id"]]
+        audit = c.get(f"{API}/utils/audit", params={"patient_id": patient["id"]}, headers=headers)
+        assert "session.purge" in {e["action"] for e in audit.json()}
         gone = c.get(f"{API}/sessions/{records[0]['id']}/recording", headers=headers)
         assert gone.status_code == 410 and "RETENTION" in gone.text
         kept = c.get(f"{API}/sessions/{records[0]['id']}", headers=headers).json()
@@ -373,6 +375,16 @@ def test_bad_recordings_are_refused_naming_the_field(client, auth, course):
     text = recording(course["runs"][0], 0).to_csv_text()
     r = client.post(url, files={"file": ("a.csv", text)}, data={"plan_id": "999"}, headers=auth)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "plan_id"]
+    lines = text.splitlines()
+    offset = "\n".join(  # an encoder zero offset of 0.8 rad: past the fitted device's range
+        [lines[0]]
+        + [
+            ",".join([c[0], f"{float(c[1]) + 0.8:.6f}", *c[2:]])
+            for c in (row.split(",") for row in lines[1:])
+        ]
+    )
+    r = client.post(url, files={"file": ("offset.csv", offset)}, headers=auth)
+    assert r.status_code == 422 and "outside the crank range" in r.text
     r = client.post(url, files={"file": ("a.csv", text)}, data={"kind": "dream"}, headers=auth)
     assert r.status_code == 422
     assert (

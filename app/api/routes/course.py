@@ -168,6 +168,16 @@ def _run_record(
         ) from exc
     planner = request.app.state.planner
     fitted = planner.fitted(patient)
+    low, high = fitted.mechanism.reachable_range()
+    seen = (float(dataset.crank_angle.min()), float(dataset.crank_angle.max()))
+    if seen[0] < low - 0.05 or seen[1] > high + 0.05:
+        raise _unprocessable(
+            ["body", "file"],
+            f"crank_angle_rad spans {seen[0]:.4g} to {seen[1]:.4g} rad, outside the crank range "
+            f"[{low:.3f}, {high:.3f}] rad of patient {patient.code} v{patient.version}'s fitted "
+            "device: wrong patient or device, an encoder zero offset, or degrees",
+            "dataset_outside_range",
+        )
     try:
         with fitted.lock:  # building tables and simulating use the mechanism's data
             table, _ = planner.tabulated(fitted, contact)
