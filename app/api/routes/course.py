@@ -182,15 +182,22 @@ def _run_record(
         with fitted.lock:  # building tables and simulating use the mechanism's data
             table, _ = planner.tabulated(fitted, contact)
             free, _ = planner.tabulated(fitted, {"kind": "free"})
-            planned = None
+            planned, planned_error = None, None
             if snapshot is not None:
                 profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
                 low, high = table.theta_range
                 theta0 = min(max(float(dataset.crank_angle[0]), low), high)
-                planned = simulate(table, profile, float(profile.duration), theta0=theta0)
+                try:
+                    planned = simulate(table, profile, float(profile.duration), theta0=theta0)
+                except TwinError as exc:  # the measures stand without the comparison
+                    planned_error = (
+                        f"the plan could not be simulated from the measured start: {exc}"
+                    )
         measures = derive_measures(
             table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
         )
+        if planned_error:
+            measures["planned_error_reason"] = planned_error[:500]
     except TwinError as exc:
         msg = f"the twin cannot use this recording: {exc}"
         raise _unprocessable(["body", "file"], msg) from exc
