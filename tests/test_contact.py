@@ -54,3 +54,12 @@ def test_bad_contact_parameters_are_refused():
         IsometricHold(float("nan"))
     with pytest.raises(SpecError, match="bound"):
         IsometricHold(0.5).penetration(np.zeros(3))
+
+
+def test_only_a_rigid_stop_has_a_crank_angle_gap(nominal_mechanism):
+    hold = IsometricHold(0.8).bind(nominal_mechanism)
+    assert hold.crank_depth(0.8) == 0.0 and hold.crank_depth(0.9) > 0.0
+    for penalty in (ElasticObject(), FreeMotion()):
+        assert not penalty.rigid and np.isnan(penalty.crank_angle)
+        with pytest.raises(SpecError, match="IsometricHold"):
+            penalty.crank_depth(0.8)

@@ -141,6 +141,9 @@ def test_bad_targets_are_spec_errors(free_table):
         plan_inverse(free_table, Target.joint_angle("wrist", R(30)), LIMITS)
     with pytest.raises(SpecError):
         plan_inverse(free_table, Target("pose", 1.0), LIMITS)
+    assert Target.joint_angle("pip", R(30)).angle_joint == "pip"
+    with pytest.raises(SpecError, match=r"Target\.joint_angle"):
+        Target.fingertip_force(1.0).angle_joint  # noqa: B018 (the property raises)
 
 
 def test_rest_angle_is_an_equilibrium(free_table):

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from .contact import ElasticObject, FreeMotion, IsometricHold
+from .contact import ContactModel, ElasticObject, FreeMotion, IsometricHold
 from .dynamics import ReducedDynamics
 from .exceptions import TwinError
 from .friction import CrankFriction
@@ -65,7 +65,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         profile = ProfileSequence([segment], repetitions=args.repetitions)
         contact_angle = math.radians(args.contact_angle_deg)
         if args.contact == "object":
-            contact = ElasticObject.touching_at(
+            contact: ContactModel = ElasticObject.touching_at(
                 mechanism,
                 contact_angle,
                 radius=args.object_radius_mm * 1e-3,

@@ -40,6 +40,9 @@ class ContactModel:
     damping: float = 0.0
     #: A rigid stop (locks the crank) rather than a penalty law.
     rigid: bool = False
+    #: A rigid stop's hold pose: the crank angle where it holds the fingertip [rad] (NaN
+    #: for a penalty contact).
+    crank_angle: float = math.nan
 
     def bind(self, mechanism) -> ContactModel:
         """Resolve anything that depends on the mechanism (default: nothing)."""
@@ -48,6 +51,20 @@ class ContactModel:
     def penetration(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Depth δ [m] (…,) and unit gradient ∇δ (…, 3) at fingertip positions (…, 3) [m]."""
         raise NotImplementedError
+
+    def crank_depth(self, theta):
+        """A rigid stop's gap along the path at crank angles θ [rad] → [m] (…).
+
+        Only a rigid stop (``rigid = True``, e.g. :class:`IsometricHold`) has one: the
+        integrator locks the crank where it turns positive.
+
+        Raises:
+            SpecError: This is a penalty contact (``rigid = False``).
+        """
+        raise SpecError(
+            f"{type(self).__name__} is a penalty contact (rigid = False): only a rigid stop "
+            "such as IsometricHold has a crank-angle gap"
+        )
 
     def normal_kinematics(self, position: np.ndarray, lever: np.ndarray) -> tuple[float, float]:
         """(δ [m], dδ/dθ = ∇δ · J_ce B [m/rad]) at one fingertip position (3,) [m].

@@ -179,7 +179,7 @@ class ReducedDynamics:
     def __init__(
         self,
         mechanism: Mechanism,
-        gravity: Sequence[float] = (0.0, 0.0, -9.81),
+        gravity: Sequence[float] | np.ndarray = (0.0, 0.0, -9.81),
         friction: CrankFriction | None = None,
         passive: Sequence[PassiveJoint] = (),
         contact: ContactModel | None = None,

@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -58,6 +59,8 @@ MAX_EVALUATIONS = 20_000_000
 
 #: stage(θ, θ̇, τ_m, regime) → (θ̈ [rad/s²], power of the non-conservative loads [W]).
 Stage = Callable[[float, float, float, "bool | None"], tuple[float, float]]
+#: What ``payload(θ)`` returns (direct mode: :class:`~twin.dynamics.ThetaTerms`).
+PayloadT = TypeVar("PayloadT")
 
 # Dormand–Prince 5(4) tableau
 _C2, _C3, _C4, _C5 = 1 / 5, 3 / 10, 4 / 5, 8 / 9
@@ -84,8 +87,11 @@ _STOP_ZONE = 1e-5
 
 
 @dataclass
-class Integration:
+class Integration(Generic[PayloadT]):
     """What :func:`integrate` returns: the grid states and the run's accuracy evidence.
+
+    The series are lists from :func:`integrate` and arrays from the compiled loop
+    (:mod:`twin.tabulated_compiled`), with the same values: read them with ``np.asarray``.
 
     Attributes:
         crank_angle: θ per grid point [rad].
@@ -112,19 +118,19 @@ class Integration:
             without declaring breakpoints).
     """
 
-    crank_angle: list[float] = field(default_factory=list)
-    crank_velocity: list[float] = field(default_factory=list)
-    work: list[float] = field(default_factory=list)
-    impact_loss: list[float] = field(default_factory=list)
-    locked: list[bool] = field(default_factory=list)
-    payloads: list[object] = field(default_factory=list)
+    crank_angle: list[float] | np.ndarray = field(default_factory=list)
+    crank_velocity: list[float] | np.ndarray = field(default_factory=list)
+    work: list[float] | np.ndarray = field(default_factory=list)
+    impact_loss: list[float] | np.ndarray = field(default_factory=list)
+    locked: list[bool] | np.ndarray = field(default_factory=list)
+    payloads: list[PayloadT] = field(default_factory=list)
     stopped_by: Exception | None = None
     end_stop: bool = False
     stop_time: float | None = None
     stop_theta: float | None = None
     events: int = 0
     impacts: list[tuple[float, float, float]] = field(default_factory=list)
-    samples: list[tuple[float, float, float]] = field(default_factory=list)
+    samples: list[tuple[float, float, float]] | np.ndarray = field(default_factory=list)
     max_local_error: float = 0.0
     evaluations: int = 0
     substeps: int = 0
@@ -219,9 +225,9 @@ def integrate(
     tolerance: float = DEFAULT_TOLERANCE,
     max_substeps: int = MAX_SUBSTEPS,
     max_evaluations: int = MAX_EVALUATIONS,
-    payload: Callable[[float], object] | None = None,
+    payload: Callable[[float], PayloadT] | None = None,
     report: Callable[[int], None] | None = None,
-) -> Integration:
+) -> Integration[PayloadT]:
     """Integrate on the uniform grid ``times`` with error control and events.
 
     Args:
@@ -254,7 +260,21 @@ def integrate(
     dt = float(times[1] - times[0])
     low, high = float(theta_range[0]), float(theta_range[1])
     h_min = _H_MIN * dt
-    out = Integration()
+    # the series, appended to as lists here (the compiled loop returns arrays)
+    angles: list[float] = []
+    velocities: list[float] = []
+    works: list[float] = []
+    losses: list[float] = []
+    locks: list[bool] = []
+    samples: list[tuple[float, float, float]] = []
+    out: Integration[PayloadT] = Integration(
+        crank_angle=angles,
+        crank_velocity=velocities,
+        work=works,
+        impact_loss=losses,
+        locked=locks,
+        samples=samples,
+    )
     counter = [0]
 
     def rhs(th, thd, tau, regime):
@@ -292,11 +312,11 @@ def integrate(
     ordered = sorted(float(b) for b in breakpoints)
 
     def record():
-        out.crank_angle.append(theta)
-        out.crank_velocity.append(theta_dot)
-        out.work.append(work)
-        out.impact_loss.append(impact_total)
-        out.locked.append(locked)
+        angles.append(theta)
+        velocities.append(theta_dot)
+        works.append(work)
+        losses.append(impact_total)
+        locks.append(locked)
         if payload is not None:
             out.payloads.append(payload(theta))
 
@@ -398,17 +418,22 @@ def integrate(
                     start = (t, theta, theta_dot, work, a, p)
                     bound = high if th_n > high else low
 
-                    def probe(s, start=start, side=regime):
+                    def probe(
+                        s,
+                        start: tuple[float, float, float, float, float, float] = start,
+                        side=regime,
+                    ):
                         return _dp5(rhs, profile, *start[:4], s, *start[4:], side)
 
                     def measure(s, probe=probe, event=event, bound=bound):
                         th_s, v_s = probe(s)[:2]
-                        if event == "end":
+                        if event == "end" or gap is None:  # no gap: the end is the only event
                             return th_s - bound
                         return gap(th_s, v_s)
 
-                    f_low = (theta - bound) if event == "end" else gap(theta, theta_dot)
-                    f_high = (th_n - bound) if event == "end" else gap(th_n, v_n)
+                    end = event == "end"  # (without a gap the end is the only event)
+                    f_low = (theta - bound) if end or gap is None else gap(theta, theta_dot)
+                    f_high = (th_n - bound) if end or gap is None else gap(th_n, v_n)
                     if f_low == 0.0 or (f_low > 0.0) == (f_high > 0.0):
                         f_low = -f_high if f_high != 0.0 else -1e-300
                     s = _illinois(measure, 0.0, step, f_low, f_high, 1e-12 * dt)
@@ -419,7 +444,7 @@ def integrate(
                 out.substeps += 1
                 t, theta, theta_dot, work, a, p = t + step, th_n, v_n, w_n, a_n, p_n
                 if event is not None or seg_end != t_next or not clipped:
-                    out.samples.append((t, theta, theta_dot))
+                    samples.append((t, theta, theta_dot))
                 if event is None:
                     if gap is not None:
                         g_prev = g_n

@@ -122,8 +122,7 @@ class Mechanism:
         if facts is not None:
             for joint in model.joints[1:]:
                 fact = facts.joints.get(model.names[joint.id])
-                unbounded = fact is not None and not fact.bounded
-                if unbounded and fact.kind in ("revolute", "prismatic"):
+                if fact is not None and not fact.bounded and fact.kind in ("revolute", "prismatic"):
                     model.lowerPositionLimit[joint.idx_q] = -np.inf
                     model.upperPositionLimit[joint.idx_q] = np.inf
         else:  # a model built elsewhere: urdfdom's [0, 0] for absent lower/upper
@@ -860,7 +859,8 @@ class Mechanism:
         return q, jac
 
     def _sweep_direction(self, q0: np.ndarray, theta0: float, sign: float, limit: float):
-        thetas, configurations = [], []
+        thetas: list[float] = []
+        configurations: list[np.ndarray] = []
         theta, q = theta0, q0
         direction = self.motion_direction(q0)
         while abs(theta - theta0) < limit:

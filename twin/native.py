@@ -328,7 +328,7 @@ class NativeChain:
                     f"types: {sorted(JOINT_TYPES)}"
                 )
             types.append(JOINT_TYPES[name])
-        axes = []
+        axes: list[float] = []
         for joint in joints:
             axis = getattr(joint.extract(), "axis", None)
             axes.extend(np.asarray(axis, dtype=float) if axis is not None else (0.0, 0.0, 0.0))
@@ -379,7 +379,7 @@ class NativeChain:
         handle = getattr(self, "_handle", None)
         if handle is not None and handle.value:
             self._library.exo_chain_destroy(handle)
-            self._handle = None
+            self._handle = ctypes.c_void_p()  # NULL: destroyed once
 
     def terms(
         self, theta: float, guess: np.ndarray | None, tolerance: float, max_iterations: int = 30

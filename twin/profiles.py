@@ -121,7 +121,7 @@ class ProfileSequence:
 
     def breakpoints(self) -> list[float]:
         """Times where the torque's slope changes [s]."""
-        points = []
+        points: list[float] = []
         for index, start in enumerate(self._starts):  # type: ignore[attr-defined]
             segment = self.segments[index % len(self.segments)]
             points.extend(start + b for b in segment.breakpoints())

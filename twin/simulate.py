@@ -326,6 +326,8 @@ def simulate(
             return _run_tabulated(
                 table, profile, times, torque_full, theta0, theta_dot0, progress, limits
             )
+        if isinstance(dynamics, TabulatedDynamics):  # refused above; narrows the type
+            raise SpecError(f"a tabulated model only runs mode='tabulated', not {mode!r}")
         if mode == "direct":
             return _run_direct(
                 dynamics, profile, times, torque_full, theta0, theta_dot0, progress, limits

@@ -88,7 +88,7 @@ class TabulatedDynamics:
         reachable = mech.reachable_range()
         #: Whether θ is wrapped into one tabulated crank turn (a fully rotating crank).
         self.periodic = theta_range is None and mech.period is not None
-        if self.periodic:
+        if self.periodic and mech.period is not None:
             theta_range = (mech.reference_angle, mech.reference_angle + float(mech.period))
         low, high = theta_range if theta_range is not None else reachable
         if not (reachable[0] - 1e-9 <= low < high <= reachable[1] + 1e-9):

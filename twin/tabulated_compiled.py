@@ -120,7 +120,7 @@ class TabulatedRK4:
         handle = getattr(self, "_handle", None)
         if handle is not None and handle.value:
             self._library.exo_tab_destroy(handle)
-            self._handle = None
+            self._handle = ctypes.c_void_p()  # NULL: destroyed once
 
     def integrate(
         self,
@@ -196,7 +196,7 @@ class TabulatedRK4:
                 report(completed.value)
         count = completed.value + 1
         theta_out, velocity, work, impact, locked = (out[:count] for out in outputs)
-        result = Integration(  # arrays where the Python loop has lists (same values)
+        result: Integration[None] = Integration(  # arrays; the Python loop: lists
             crank_angle=theta_out,
             crank_velocity=velocity,
             work=work,

@@ -544,8 +544,8 @@ def simulate_batch(
     )
     rhs = dyn.make_rhs(params)
     low, high = dyn.low - 1e-12, dyn.high + 1e-12
-    contact = table.dynamics.contact if table.dynamics.has_contact else None
-    rigid = contact is not None and contact.rigid
+    contact = table.dynamics.contact  # FreeMotion (not rigid) without a contact
+    rigid = table.dynamics.has_contact and contact.rigid
     hold = float(contact.crank_angle) if rigid else math.inf
     locked = np.zeros(S, dtype=bool)
     if rigid:

@@ -89,6 +89,20 @@ class Target:
         """Hold a fingertip force ``force`` [N] (± ``tolerance`` [N]) at the end of the hold."""
         return cls("fingertip_force", float(force), None, float(tolerance))
 
+    @property
+    def angle_joint(self) -> str:
+        """The human joint of an angle target.
+
+        Raises:
+            SpecError: Not an angle target with a joint (make one with :meth:`joint_angle`).
+        """
+        if self.kind != "joint_angle" or self.joint is None:
+            raise SpecError(
+                f"target {self.kind!r} has no joint: make an angle target with "
+                "Target.joint_angle(joint, angle)"
+            )
+        return self.joint
+
     def describe(self, value: float | None = None) -> str:
         """The target (or ``value`` in its units) in words, degrees/N."""
         v = self.value if value is None else value
@@ -340,19 +354,19 @@ def _start_value(table: TabulatedDynamics, target: Target, theta0: float) -> flo
     mech = table.mechanism
     if target.kind == "joint_angle":
         q = table.configuration(np.array([theta0]))[0]
-        return float(mech.joint_angle(q, target.joint))
+        return float(mech.joint_angle(q, target.angle_joint))
     return float(np.linalg.norm(table.fingertip_force(np.array([theta0]), np.zeros(1))[0]))
 
 
 def _precheck(table: TabulatedDynamics, target: Target, limits: PlanLimits) -> None:
-    if target.kind == "joint_angle" and target.joint in limits.rom:
-        low, high = limits.rom[target.joint]
+    if target.kind == "joint_angle" and target.angle_joint in limits.rom:
+        low, high = limits.rom[target.angle_joint]
         if not low - 1e-9 <= target.value <= high + 1e-9:
             bound = high if target.value > high else low
             raise Infeasible(
                 f"rom:{target.joint}",
                 f"the target {target.describe()} is outside the patient's passive ROM of the "
-                f"{target.joint.upper()} ({math.degrees(low):.0f}–{math.degrees(high):.0f}°)",
+                f"{target.angle_joint.upper()} ({math.degrees(low):.0f}–{math.degrees(high):.0f}°)",
                 math.degrees(target.value),
                 math.degrees(bound),
                 "deg",
@@ -383,7 +397,7 @@ def _out_of_reach(table: TabulatedDynamics, target: Target) -> Infeasible:
         values = np.degrees(table.configuration(grid)[:, column])
         return Infeasible(
             "device_range",
-            f"the fitted device moves the {target.joint.upper()} only between "
+            f"the fitted device moves the {target.angle_joint.upper()} only between "
             f"{values.min():.1f}° and {values.max():.1f}°: {target.describe()} is out of its "
             "reach",
             math.degrees(target.value),

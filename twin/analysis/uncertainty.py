@@ -105,7 +105,7 @@ def identified_samples(
     if "viscous" in draws:
         values["viscous"] = draws["viscous"]
         values["coulomb"] = draws["coulomb"]
-    return params.replace(**values), base_models
+    return params.replace(joints=None, **values), base_models
 
 
 @dataclass
