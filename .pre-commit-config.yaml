@@ -15,12 +15,12 @@ repos:
         entry: .venv/bin/ruff format --check --force-exclude
         language: system
         types_or: [python, pyi]
-      - id: mypy-patients
-        name: mypy patients/
-        entry: .venv/bin/mypy patients/
+      - id: mypy
+        name: mypy twin/ patients/
+        entry: .venv/bin/mypy twin/ patients/
         language: system
         pass_filenames: false
-        files: ^(patients/.*\.py|pyproject\.toml)$
+        files: ^((twin|patients)/.*\.py|pyproject\.toml)$
       - id: architecture
         name: import contracts (tests/test_architecture.py, lint-imports)
         entry: env PYTHONPATH=. .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_architecture.py

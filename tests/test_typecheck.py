@@ -1,4 +1,4 @@
-"""mypy is clean on patients/ with the configuration in pyproject.toml ([tool.mypy])."""
+"""mypy is clean on twin/ and patients/ with the configuration in pyproject.toml ([tool.mypy])."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_mypy_is_clean_on_patients() -> None:
+@pytest.mark.parametrize("package", ["twin/", "patients/"])
+def test_mypy_is_clean(package: str) -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "mypy", "patients/"],
+        [sys.executable, "-m", "mypy", package],
         cwd=REPO,
         capture_output=True,
         text=True,
