@@ -16,11 +16,11 @@ repos:
         language: system
         types_or: [python, pyi]
       - id: mypy
-        name: mypy twin/ patients/
-        entry: .venv/bin/mypy twin/ patients/
+        name: mypy twin/ patients/ app/
+        entry: .venv/bin/mypy twin/ patients/ app/
         language: system
         pass_filenames: false
-        files: ^((twin|patients)/.*\.py|pyproject\.toml)$
+        files: ^((twin|patients|app)/.*\.py|pyproject\.toml)$
       - id: architecture
         name: import contracts (tests/test_architecture.py, lint-imports)
         entry: env PYTHONPATH=. .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_architecture.py

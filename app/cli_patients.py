@@ -231,7 +231,7 @@ def _author(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``patients`` and its sub-commands to the ``exotwin`` parser."""
     parser = subparsers.add_parser("patients", help="patient profiles (add, list, show, ...)")
     sub = parser.add_subparsers(dest="patients_command", metavar="ACTION", required=True)

@@ -241,14 +241,14 @@ def _users_add(args: argparse.Namespace) -> int:
 
 
 def _users_list(args: argparse.Namespace) -> int:
-    from sqlmodel import Session, select
+    from sqlmodel import Session, col, select
 
     from app.models import User
 
     engine = _open(args)
     try:
         with Session(engine) as session:
-            for user in session.exec(select(User).order_by(User.id)).all():
+            for user in session.exec(select(User).order_by(col(User.id))).all():
                 flags = user.role + ("" if user.is_active else " inactive")
                 print(f"{user.id}\t{user.username}\t{user.full_name or ''}\t{flags}")
     finally:

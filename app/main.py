@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import Scope
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
 from app.api.routes import course as course_routes
@@ -221,7 +222,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(api_router, prefix=API_PREFIX)
 
     @app.middleware("http")
-    async def _security_headers(request: Request, call_next):  # type: ignore[no-untyped-def]
+    async def _security_headers(request: Request, call_next):
         response: Response = await call_next(request)
         viewer = getattr(request.app.state, "viewer", None)
         frame = viewer.url if viewer is not None and viewer.running else "'none'"
@@ -251,12 +252,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
-    async def _guard_refused(scope: dict, status: int, reason: str) -> None:
-        await _audit_refusal(Request(scope), status, reason)  # type: ignore[arg-type]
+    async def _guard_refused(scope: Scope, status: int, reason: str) -> None:
+        await _audit_refusal(Request(scope), status, reason)
 
     # Outermost of the app's own middleware: before routing, body parsing and sign-in.
     app.add_middleware(
-        RequestGuard,  # type: ignore[arg-type]
+        RequestGuard,
         max_json_body_bytes=settings.max_json_body_bytes,
         max_upload_body_bytes=settings.max_upload_body_bytes,
         on_refused=_guard_refused,

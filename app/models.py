@@ -155,7 +155,7 @@ class UserBase(SQLModel):
 class User(UserBase, table=True):
     """A clinician account (table ``app_user``)."""
 
-    __tablename__: ClassVar[str] = "app_user"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "app_user"
 
     id: int | None = Field(default=None, primary_key=True)
     hashed_password: str
@@ -241,7 +241,7 @@ class UsersPublic(SQLModel):
 class AuthSession(SQLModel, table=True):
     """A server-side sign-in session; only the SHA-256 of its token is stored."""
 
-    __tablename__: ClassVar[str] = "auth_session"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "auth_session"
 
     id: int | None = Field(default=None, primary_key=True)
     token_hash: str = Field(index=True, unique=True, max_length=64)
@@ -266,7 +266,7 @@ class AuthSessionPublic(BaseModel):
 class LoginAttempt(SQLModel, table=True):
     """One failed (or in-flight) sign-in, for the rate limit shared by every worker."""
 
-    __tablename__: ClassVar[str] = "login_attempt"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "login_attempt"
 
     id: int | None = Field(default=None, primary_key=True)
     key: str = Field(max_length=200, index=True)
@@ -463,7 +463,7 @@ class PlanUpdate(BaseModel):
 class Plan(SQLModel, table=True):
     """A stored plan (segments and contact as JSON, API units)."""
 
-    __tablename__: ClassVar[str] = "plan"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "plan"
 
     id: int | None = Field(default=None, primary_key=True)
     name: str = Field(max_length=120)
@@ -538,7 +538,7 @@ class SimulationCreate(BaseModel):
 class Simulation(SQLModel, table=True):
     """A stored simulation result (the decimated series as JSON)."""
 
-    __tablename__: ClassVar[str] = "simulation"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "simulation"
 
     id: int | None = Field(default=None, primary_key=True)
     patient_id: str = Field(index=True, max_length=64)
@@ -601,7 +601,7 @@ class SimulationsPublic(BaseModel):
 class AuditLog(SQLModel, table=True):
     """Who read or changed which patient (or plan/simulation of a patient) and when."""
 
-    __tablename__: ClassVar[str] = "audit_log"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "audit_log"
 
     id: int | None = Field(default=None, primary_key=True)
     at: datetime = Field(default_factory=utcnow, index=True, sa_type=_TZ)

@@ -171,7 +171,7 @@ def _starts_in_contact(
             f"{where}, which is already past the hold pose at {hold:.1f}°; choose a hold "
             f"angle above {start:.1f}° (the finger must reach the hold pose during the plan)",
         )
-    angle = contact.get("contact_crank_angle_deg")
+    angle = contact.get("contact_crank_angle_deg", error.contact_angle * DEG)
     return TwinInputError(
         "contact.contact_crank_angle_deg",
         f"{where}, where the fingertip is already {error.depth * 1e3:.1f} mm inside the "
@@ -317,6 +317,13 @@ def compute_warnings(
         default=None,
     )
     for i, label in enumerate(cuff_labels):
+
+        def cuff_message(v: float, t: float, label: str = label) -> str:
+            return (
+                f"cuff force on the {label} reaches {v:.2f} N at t = {t:.2f} s, "
+                f"above the patient's limit {c_lim:g} N"
+            )
+
         out += _peak_warnings(
             "cuff_force_exceeded",
             cuff_columns[i],
@@ -324,10 +331,7 @@ def compute_warnings(
             "N",
             time_s,
             peak=peaks.get("cuff_force_n") if i == largest else None,
-            message=lambda v, t, label=label: (
-                f"cuff force on the {label} reaches {v:.2f} N at t = {t:.2f} s, "
-                f"above the patient's limit {c_lim:g} N"
-            ),
+            message=cuff_message,
             cuff=label,
         )
     v_lim = limits["max_crank_speed_deg_s"]
@@ -704,7 +708,9 @@ def fit_patient(patient: PatientPublic) -> FittedPatient:
     from patients.scaling import fit_patient as _fit
 
     finger = _fit(patient, cache=False)
-    rom = {j: (float(lo), float(hi)) for j, (lo, hi) in patient.rom.resolved_deg().items()}
+    rom: dict[str, tuple[float, float]] = {
+        j: (float(lo), float(hi)) for j, (lo, hi) in patient.rom.resolved_deg().items()
+    }
     limits = {
         "max_fingertip_force_n": float(patient.limits.max_fingertip_force_n),
         "max_cuff_force_n": float(patient.limits.max_cuff_force_n),
@@ -718,5 +724,5 @@ def fit_patient(patient: PatientPublic) -> FittedPatient:
         rom_deg=rom,
         limits=limits,
         cuff_labels=_cuff_labels(finger.mechanism),
-        usable_crank_range_deg=tuple(finger.reach.usable_crank_range_deg),
+        usable_crank_range_deg=finger.reach.usable_crank_range_deg,
     )

@@ -158,7 +158,7 @@ def _install_gate() -> None:
         return original(handler, host, port, **kwargs)
 
     serve._exotwin_gate = True  # type: ignore[attr-defined]
-    ws_server.serve = serve  # type: ignore[assignment]
+    ws_server.serve = serve  # type: ignore[assignment, misc]  # patching websockets' class
 
 
 @dataclass
@@ -358,7 +358,8 @@ class Viewer:
                 force = np.asarray(force, dtype=float).reshape(3)
                 try:
                     if not installed:
-                        self._time.value = 0.0  # inside the one-frame slider range below
+                        # viser's value setter is not next to its getter: mypy misses it
+                        self._time.value = 0.0  # type: ignore[misc]  # inside the 1-frame range below
                         self._install(
                             ViewerScene(
                                 label=f"{feed.label} (live)",
@@ -455,10 +456,10 @@ class Viewer:
                 continue
             if self._playing.value:
                 elapsed = (time.monotonic() - t0) % (float(scene.time_s[-1]) + 0.5)
-                k = int(min(np.searchsorted(scene.time_s, elapsed), len(scene.time_s) - 1))
-                self._time.value = float(scene.time_s[k])
+                k = min(int(np.searchsorted(scene.time_s, elapsed)), len(scene.time_s) - 1)
+                self._time.value = float(scene.time_s[k])  # type: ignore[misc]  # (setter)
             else:
-                k = int(min(np.searchsorted(scene.time_s, self._time.value), len(scene.time_s) - 1))
+                k = min(int(np.searchsorted(scene.time_s, self._time.value)), len(scene.time_s) - 1)
                 t0 = time.monotonic() - float(scene.time_s[k])
             try:
                 self._handles["mech"].points = scene.segments[k].astype(np.float32)

@@ -1,4 +1,4 @@
-"""mypy is clean on twin/ and patients/ with the configuration in pyproject.toml ([tool.mypy])."""
+"""mypy is clean on twin/, patients/ and app/ with the configuration in pyproject.toml."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("package", ["twin/", "patients/"])
+@pytest.mark.parametrize("package", ["twin/", "patients/", "app/"])
 def test_mypy_is_clean(package: str) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "mypy", package],

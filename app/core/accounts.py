@@ -8,11 +8,11 @@ from __future__ import annotations
 from datetime import UTC, datetime
 
 from sqlalchemy import delete
-from sqlmodel import Session, select
+from sqlmodel import Session, col, select
 
 from app.core import audit
 from app.core.security import hash_password
-from app.core.writes import begin_write
+from app.core.writes import begin_write, rows_matched
 from app.models import ROLES, AuthSession, User, UserCreate, check_password_policy
 
 __all__ = [
@@ -38,7 +38,7 @@ def find_user(session: Session, username_or_id: str | int) -> User:
     else:
         user = session.exec(select(User).where(User.username == username_or_id)).first()
     if user is None:
-        names = [u.username for u in session.exec(select(User).order_by(User.id)).all()]
+        names = [u.username for u in session.exec(select(User).order_by(col(User.id))).all()]
         raise AccountError(f"no user {username_or_id!r}; existing: {', '.join(names) or 'none'}")
     return user
 
@@ -85,10 +85,10 @@ def revoke_sessions(
     """Delete the sessions of a user (all but ``keep_session_id``); returns how many."""
     if commit:
         begin_write(session)
-    stmt = delete(AuthSession).where(AuthSession.user_id == user_id)
+    stmt = delete(AuthSession).where(col(AuthSession.user_id) == user_id)
     if keep_session_id is not None:
-        stmt = stmt.where(AuthSession.id != keep_session_id)
-    count = session.execute(stmt).rowcount or 0
+        stmt = stmt.where(col(AuthSession.id) != keep_session_id)
+    count = rows_matched(session.execute(stmt))
     if commit:
         session.commit()
     return int(count)
@@ -186,7 +186,7 @@ def list_sessions(session: Session, user_id: int) -> list[AuthSession]:
     """The live (unexpired) sessions of a user, oldest first."""
     now = datetime.now(UTC)
     rows = session.exec(
-        select(AuthSession).where(AuthSession.user_id == user_id).order_by(AuthSession.id)
+        select(AuthSession).where(AuthSession.user_id == user_id).order_by(col(AuthSession.id))
     ).all()
     out = []
     for row in rows:

@@ -63,14 +63,14 @@ _BUDGET: contextvars.ContextVar[_Budget | None] = contextvars.ContextVar(
 
 def _zstd(data: bytes, size: int) -> bytes:
     try:
-        from compression import zstd  # type: ignore[import-not-found]
+        from compression import zstd
     except ImportError:
-        from backports import zstd  # type: ignore[import-not-found,no-redef]
+        from backports import zstd
     return zstd.ZstdDecompressor().decompress(data, max_length=size + 1)
 
 
 def _lz4(data: bytes, size: int) -> bytes:
-    import lz4.frame  # type: ignore[import-untyped]
+    import lz4.frame
 
     return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
 
@@ -94,7 +94,7 @@ def install_bounded_decompressors() -> None:
         return
     for name, inner in (("zstd", _zstd), ("lz4", _lz4)):
         fn = _bounded(inner)
-        fn._exotwin_bounded = True  # type: ignore[attr-defined]
+        fn._exotwin_bounded = True
         table[name] = fn
 
 

@@ -178,7 +178,7 @@ class DbLoginLimiter:
             attempt is allowed (nothing counted).
         """
         from sqlalchemy import delete, func, select
-        from sqlmodel import Session
+        from sqlmodel import Session, col
 
         from app.core.writes import begin_write
         from app.models import LoginAttempt
@@ -193,10 +193,14 @@ class DbLoginLimiter:
                     select(func.pg_advisory_xact_lock(int(key[:15], 16)))  # 60-bit lock id
                 )
             session.execute(
-                delete(LoginAttempt).where(LoginAttempt.key == key, LoginAttempt.at < start)
+                delete(LoginAttempt).where(
+                    col(LoginAttempt.key) == key, col(LoginAttempt.at) < start
+                )
             )
             rows = session.execute(
-                select(LoginAttempt.at).where(LoginAttempt.key == key).order_by(LoginAttempt.at)
+                select(col(LoginAttempt.at))
+                .where(col(LoginAttempt.key) == key)
+                .order_by(col(LoginAttempt.at))
             ).all()
             if len(rows) >= self.max_attempts:
                 session.commit()
@@ -210,7 +214,7 @@ class DbLoginLimiter:
     def retry_after(self, username: str, ip: str) -> float:
         """Seconds until the next attempt is allowed (0 when allowed now); counts nothing."""
         from sqlalchemy import func, select
-        from sqlmodel import Session
+        from sqlmodel import Session, col
 
         from app.models import LoginAttempt
 
@@ -220,7 +224,7 @@ class DbLoginLimiter:
         with Session(self.engine) as session:
             count, oldest = session.execute(
                 select(func.count(), func.min(LoginAttempt.at)).where(
-                    LoginAttempt.key == key, LoginAttempt.at >= start
+                    col(LoginAttempt.key) == key, col(LoginAttempt.at) >= start
                 )
             ).one()
         if count < self.max_attempts or oldest is None:
@@ -231,7 +235,7 @@ class DbLoginLimiter:
     def reset(self, username: str, ip: str) -> None:
         """Forget the attempts of a (username, IP) pair after a successful sign-in."""
         from sqlalchemy import delete
-        from sqlmodel import Session
+        from sqlmodel import Session, col
 
         from app.core.writes import begin_write
         from app.models import LoginAttempt
@@ -239,7 +243,7 @@ class DbLoginLimiter:
         with Session(self.engine) as session:
             begin_write(session)
             session.execute(
-                delete(LoginAttempt).where(LoginAttempt.key == _limiter_key(username, ip))
+                delete(LoginAttempt).where(col(LoginAttempt.key) == _limiter_key(username, ip))
             )
             session.commit()
 

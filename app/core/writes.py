@@ -8,9 +8,12 @@ write lock under the busy timeout instead). On PostgreSQL the option is ignored.
 
 from __future__ import annotations
 
+from typing import Any
+
+from sqlalchemy import CursorResult, Result
 from sqlalchemy.orm import Session
 
-__all__ = ["begin_write"]
+__all__ = ["begin_write", "rows_matched"]
 
 
 def begin_write(session: Session) -> None:
@@ -24,3 +27,15 @@ def begin_write(session: Session) -> None:
     if session.in_transaction():
         session.commit()
     session.connection(execution_options={"sqlite_begin": "IMMEDIATE"})
+
+
+def rows_matched(result: Result[Any]) -> int:
+    """Rows an UPDATE or DELETE matched, from its result (``Session.execute`` is typed to
+    return a plain ``Result``; for these statements it is a ``CursorResult``).
+
+    Raises:
+        TypeError: ``result`` is not the result of an UPDATE or DELETE.
+    """
+    if not isinstance(result, CursorResult):
+        raise TypeError(f"rows_matched needs an UPDATE/DELETE result, got {type(result).__name__}")
+    return int(result.rowcount or 0)

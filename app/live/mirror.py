@@ -434,7 +434,7 @@ class _RateLimitedLog:
             return
         self._last[kind] = now
         more = self._suppressed.pop(kind, 0)
-        if more:
+        if more and last is not None:  # suppressed ones followed a logged one
             text += f" ({more} more of this kind in the last {now - last:.0f} s)"
         self.lines += 1
         with contextlib.suppress(Exception):  # a broken log sink must not stop the mirror

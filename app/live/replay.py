@@ -308,7 +308,7 @@ def _read_joint_states(bag: Path, topic: str | None) -> tuple[str, list[JointSta
         connections = [
             c for c in reader.connections if c.topic == topic and c.msgtype == JOINT_STATE_TYPE
         ]
-        records = []
+        records: list[JointStateRecord] = []
         expected = sum(int(getattr(c, "msgcount", 0) or 0) for c in connections)
         messages = reader.messages(connections=connections)
         while True:
@@ -428,8 +428,8 @@ def _mirror_pairs(
 
 def predict_crank_angle(
     dyn: ReducedDynamics,
-    times: Sequence[float],
-    torques: Sequence[float],
+    times: Sequence[float] | np.ndarray,
+    torques: Sequence[float] | np.ndarray,
     theta0: float,
     theta_dot0: float,
     dt: float = 1e-3,

@@ -177,7 +177,9 @@ class CdrError(ValueError):
     """A serialized JointState that is not little-endian plain CDR, or truncated."""
 
 
-def parse_joint_state(raw: bytes) -> tuple[int, int, list[str], Any, Any, Any]:
+def parse_joint_state(
+    raw: bytes | bytearray | memoryview,
+) -> tuple[int, int, list[str], Any, Any, Any]:
     """Read a serialized ``sensor_msgs/JointState`` (plain CDR, as Fast DDS sends it).
 
     About ten times cheaper than rclpy's deserialisation into a message object (no
@@ -263,7 +265,7 @@ class _StampedCdr:
         _cdr_string(buf, frame_id)
         if names is None:  # WrenchStamped: force and torque, 6 doubles
             _cdr_pad(buf, 8)
-            self.parts = (bytes(buf[12:]),)
+            self.parts: tuple[bytes, ...] = (bytes(buf[12:]),)
             return
 
         _cdr_pad(buf, 4)
@@ -574,7 +576,8 @@ class MirrorBridge:
         self.subscription = self.input_node.create_subscription(
             JointState,
             device,
-            self._on_device,
+            # rclpy's hint omits the (msg, MessageInfo) form it dispatches on by signature
+            self._on_device,  # type: ignore[arg-type]
             device_qos(self.config.device_reliability, self.config.device_depth),
             event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=lambda event: self._on_qos_event("device", device, event),
@@ -939,13 +942,16 @@ class _DeviceLoop:
         while not self._stop.is_set() and context.ok():
             try:
                 with contextlib.ExitStack() as stack:
-                    stack.enter_context(context.handle)
+                    context_handle = context.handle
+                    if context_handle is None:  # not initialised or shut down: as not ok()
+                        return
+                    stack.enter_context(context_handle)
                     stack.enter_context(handle)
                     stack.enter_context(self._wake.handle)
                     for event in events:
                         stack.enter_context(event)
                     if wait_set is None:
-                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), context.handle)
+                        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), context_handle)
                     wait_set.clear_entities()
                     wait_set.add_subscription(handle)
                     wait_set.add_guard_condition(self._wake.handle)

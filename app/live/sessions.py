@@ -507,7 +507,11 @@ class LiveManager:
                 raise LiveError("the server is shutting down")
             current = self._session
             if self._starting or (current is not None and current.running):
-                what = "being started" if self._starting else f"running (session {current.id})"
+                what = (
+                    "being started"
+                    if self._starting or current is None
+                    else f"running (session {current.id})"
+                )
                 raise LiveBusy(f"a live session is {what}; stop it first (POST .../stop)")
             self._starting = True
             self._session = None

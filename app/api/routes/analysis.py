@@ -57,7 +57,7 @@ MAX_SAMPLE_STEPS = 6_000_000  # θ and θ̇ of every sample and step: ≈ 100 MB
 _IDENTIFIED_CACHE = 32
 _identified_lock = threading.Lock()
 
-_AUTH = {401: {"description": "Not signed in"}}
+_AUTH: dict[int | str, dict[str, Any]] = {401: {"description": "Not signed in"}}
 
 
 def _identified(request: Request) -> OrderedDict[tuple[str, int], Any]:

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from fastapi.security import OAuth2PasswordRequestForm
-from sqlmodel import Session, delete, select
+from sqlmodel import Session, col, delete, select
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import (
@@ -52,7 +52,7 @@ __all__ = ["authenticate", "router"]
 
 router = APIRouter(tags=["login"])
 
-_AUTH_RESPONSES = {
+_AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"description": "Wrong username or password"},
     429: {"description": "Too many failed attempts for this username from this address"},
     503: {"description": "Too many sign-ins at once (retry after the Retry-After seconds)"},
@@ -156,7 +156,9 @@ def _open_session(request: Request, response: Response, settings: Settings, user
     with Session(request.app.state.engine, expire_on_commit=False) as session:
         begin_write(session)
         session.exec(
-            delete(AuthSession).where(AuthSession.user_id == user.id, AuthSession.expires_at < now)
+            delete(AuthSession).where(
+                col(AuthSession.user_id) == user.id, col(AuthSession.expires_at) < now
+            )
         )
         token = new_token()
         row = AuthSession(

@@ -429,7 +429,7 @@ async def live_stream(
         deadline = start
         next_status = next_auth = start
         shown: int | None = -1
-        sent_seq: tuple[int, float] | None = None
+        sent_seq: tuple[int | None, float] | None = None
         yield "retry: 1000\n\n"
         while not manager.closed and loop.time() - start < max_s:
             now = loop.time()

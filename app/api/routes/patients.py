@@ -84,11 +84,14 @@ def create_patient(
 ) -> PatientPublic:
     """Store a new patient profile (version 1; therapists and admins)."""
     import sqlalchemy as sa
+    from sqlmodel import col
 
     from patients.tables import PatientRow
 
     def _new_id(sess: Session) -> str | None:
-        return sess.execute(sa.select(PatientRow.id).where(PatientRow.code == body.code)).scalar()
+        return sess.execute(
+            sa.select(col(PatientRow.id)).where(col(PatientRow.code) == body.code)
+        ).scalar()
 
     session.commit()
     audit.at_commit(session, request, user, "patient.create", resolve_patient=_new_id)

@@ -16,11 +16,11 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from sqlalchemy import update
-from sqlmodel import func, select
+from sqlmodel import col, func, select
 
 from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
 from app.core import audit
-from app.core.writes import begin_write
+from app.core.writes import begin_write, rows_matched
 from app.models import (
     LIMITS,
     Message,
@@ -192,9 +192,11 @@ def update_plan(
     if body.notes is not None:
         updates["notes"] = body.notes
     result = session.execute(
-        update(Plan).where(Plan.id == plan_id, Plan.version == body.version).values(**updates)
+        update(Plan)
+        .where(col(Plan.id) == plan_id, col(Plan.version) == body.version)
+        .values(**updates)
     )
-    if result.rowcount != 1:
+    if rows_matched(result) != 1:
         session.rollback()
         raise HTTPException(
             status_code=status.HTTP_409_CONFLICT,

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, status
-from sqlmodel import Session, func, select
+from sqlmodel import Session, col, func, select
 
 from app.api.deps import CurrentAuth, CurrentSuperuser, SessionDep, as_utc
 from app.core import accounts, audit
@@ -154,7 +154,7 @@ def read_users(
 ) -> UsersPublic:
     """List users (admins only)."""
     count = session.exec(select(func.count()).select_from(User)).one()
-    users = session.exec(select(User).order_by(User.id).offset(skip).limit(limit)).all()
+    users = session.exec(select(User).order_by(col(User.id)).offset(skip).limit(limit)).all()
     session.commit()
     return UsersPublic(data=[_public(u) for u in users], count=count)
 
