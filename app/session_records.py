@@ -81,7 +81,7 @@ _TZ = sa.DateTime(timezone=True)
 class SessionRecord(SQLModel, table=True):
     """One recorded session of a patient, with the measures the twin derived from it."""
 
-    __tablename__: ClassVar[str] = "session_record"  # type: ignore[misc]
+    __tablename__: ClassVar[str] = "session_record"
 
     id: int | None = Field(default=None, primary_key=True)
     patient_id: str = Field(

@@ -146,7 +146,8 @@ def _run_record(
     settings = request.app.state.settings
     engine = request.app.state.engine
     patient = store.get_patient(engine, patient_id, patient_version)
-    snapshot, plan_version = None, None
+    snapshot: dict[str, Any] | None = None
+    plan_version = None
     if plan_id is not None:
         with Session(engine) as session:
             plan = session.get(Plan, plan_id)
