@@ -5,11 +5,16 @@ live uvicorn server on a free loopback port.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import socket
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Iterator
+import uuid
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,15 +33,18 @@ __all__ = [
     "ADMIN",
     "PASSWORD",
     "PATIENT",
+    "PG_ADMIN_DSN",
     "PLAN",
     "USER",
     "LiveServer",
+    "ServedWorkers",
     "add_users",
     "free_port",
     "http_login",
     "launch_chromium",
     "login_headers",
     "make_settings",
+    "pg_database",
 ]
 
 ADMIN = "alice"
@@ -177,3 +185,137 @@ def launch_chromium(playwright: Any) -> Any:
     if shutil.which(CHROMIUM) is None:
         pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium (scripts/test.sh does)")
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+#: The local PostgreSQL (trust auth) the service tests create throw-away databases on.
+PG_ADMIN_DSN = "host=127.0.0.1 port=5432 user=postgres dbname=test connect_timeout=5"
+_REPO = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def pg_database(prefix: str = "exotwin_t") -> Iterator[str]:
+    """A fresh PostgreSQL database, dropped afterwards; yields its SQLAlchemy URL."""
+    import psycopg
+
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(PG_ADMIN_DSN, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    finally:
+        with psycopg.connect(PG_ADMIN_DSN, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+class ServedWorkers:
+    """``exotwin serve --workers N`` as a real process tree (uvicorn's supervisor and its
+    worker processes) on a free loopback port, with ``alice`` (admin) and ``bob``.
+
+    Args:
+        database_url: the database (PostgreSQL for N > 1).
+        data_dir: the data folder.
+        workers: worker processes.
+        env: extra environment variables (``EXOTWIN_*``).
+        args: extra ``serve`` arguments.
+    """
+
+    def __init__(
+        self,
+        database_url: str,
+        data_dir: Path,
+        workers: int = 2,
+        env: dict[str, str] | None = None,
+        args: Sequence[str] = ("--no-viewer",),
+    ) -> None:
+        self.database_url = database_url
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.env = {
+            **os.environ,
+            "PYTHONPATH": str(_REPO),
+            "EXOTWIN_DATA_DIR": str(data_dir),
+            "EXOTWIN_REQUEST_THREADS": "8",
+            **(env or {}),
+        }
+        self.workers = workers
+        self.args = list(args)
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def _cli(self, *argv: str, stdin: str | None = None) -> None:
+        subprocess.run(
+            [sys.executable, "-m", "app.cli", *argv, "--database-url", self.database_url],
+            input=stdin,
+            text=True,
+            env=self.env,
+            check=True,
+            capture_output=True,
+            timeout=180,
+        )
+
+    def __enter__(self) -> ServedWorkers:
+        self._cli("users", "add", ADMIN, "--superuser", "--password-stdin", stdin=PASSWORD + "\n")
+        self._cli("users", "add", USER, "--password-stdin", stdin=PASSWORD + "\n")
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "app.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--workers",
+                str(self.workers),
+                "--database-url",
+                self.database_url,
+                "--log-level",
+                "warning",
+                *self.args,
+            ],
+            env=self.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + 180
+        while len(self.worker_pids()) < self.workers or not self._healthy():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.__exit__()
+                raise RuntimeError(f"exotwin serve --workers {self.workers} did not start")
+            time.sleep(0.3)
+        return self
+
+    def _healthy(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/api/v1/utils/health-check", timeout=5).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def worker_pids(self) -> list[int]:
+        """The pids of the worker processes (children of uvicorn's supervisor)."""
+        if self.proc is None:
+            return []
+        children = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
+        try:
+            pids = [int(p) for p in children.read_text().split()]
+        except OSError:
+            return []
+        # multiprocessing's resource tracker is a child too; workers run the app
+        return [
+            p
+            for p in pids
+            if b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()
+            and b"semaphore_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()
+        ]
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, 15)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, 9)
+            self.proc.wait(timeout=10)
+        self.proc = None

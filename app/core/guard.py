@@ -24,17 +24,20 @@ import json
 import math
 import re
 from collections.abc import Awaitable, Callable, MutableMapping
-from typing import Any
+from typing import Annotated, Any
 from urllib.parse import unquote
 
+from pydantic import AfterValidator
 from starlette.exceptions import HTTPException
 
 __all__ = [
     "CONTROL_CHARS",
     "BodyTooLarge",
+    "FormText",
     "RequestGuard",
     "find_bad_json_value",
     "json_safe",
+    "refuse_unsafe_text",
 ]
 
 Scope = MutableMapping[str, Any]
@@ -86,6 +89,26 @@ def _text_problem(text: str) -> str | None:
             "(allowed: printable characters, tab, newline)"
         )
     return None
+
+
+def refuse_unsafe_text(value: Any) -> Any:
+    """``value`` unchanged if it is clean text, else ``ValueError`` saying what is wrong.
+
+    The validator of multipart / form text fields (:data:`FormText`): the guard checks JSON
+    bodies itself, but a ``multipart/form-data`` body is streamed past it, so each route's
+    text fields refuse NUL, control characters and unpaired surrogates here — a 422 naming
+    the field on every database (PostgreSQL would raise on NUL, SQLite would store it).
+    """
+    if isinstance(value, str):
+        problem = _text_problem(value)
+        if problem:
+            raise ValueError(problem)
+    return value
+
+
+#: A form text field that refuses NUL / control characters and lone surrogates (422):
+#: ``Annotated[FormText, Form(max_length=64)]``.
+FormText = Annotated[str, AfterValidator(refuse_unsafe_text)]
 
 
 def find_bad_json_value(value: Any, loc: tuple[Any, ...] = ()) -> tuple[list[Any], str] | None:

@@ -12,6 +12,22 @@ import pytest
 from _service_support import PATIENT, PLAN
 
 client, auth, settings = support.client, support.auth, support.settings
+
+
+@pytest.fixture
+def pg_client(tmp_path):
+    """The app on a throw-away PostgreSQL database, and alice's bearer header."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    with support.pg_database("exotwin_bad") as url:
+        app = create_app(support.make_settings(tmp_path, database_url=url))
+        with TestClient(app) as test_client:
+            support.add_users(app)
+            yield test_client, support.login_headers(test_client)
+
+
 API = "/api/v1"
 JSON = {"Content-Type": "application/json"}
 
@@ -113,3 +129,38 @@ def test_nul_in_path_query_and_form_login_is_422(client, auth):
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query"]
     r = client.post(f"{API}/login/access-token", data={"username": "a\x00b", "password": "x"})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "username"]
+
+
+@pytest.mark.parametrize("route", ["/mirror/replay", "/mirror/live/replay"])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("patient_id", "ab\x00cd"), ("topic", "/joint\x00states"), ("patient_id", "x\x07y")],
+)
+def test_nul_and_controls_in_multipart_text_fields_are_422(client, auth, route, field, value):
+    """Multipart bodies stream past the guard's JSON check: the form fields refuse NUL and
+    control characters themselves (a 422 naming the field, before any database is touched)."""
+    data = {"patient_id": "P-1", field: value}
+    r = client.post(
+        f"{API}{route}",
+        data=data,
+        files={"file": ("session.mcap", b"\x89MCAP0\r\n", "application/octet-stream")},
+        headers=auth,
+    )
+    assert r.status_code == 422, r.text
+    errors = r.json()["detail"]
+    assert any(e["loc"] == ["body", field] for e in errors), errors
+    assert "control character" in r.text
+    r.json()  # the echo is JSON-safe
+
+
+def test_nul_in_multipart_text_is_422_on_postgresql(pg_client):
+    """The same refusal on PostgreSQL, which would raise on a NUL byte in a text column."""
+    client, auth = pg_client
+    r = client.post(
+        f"{API}/mirror/replay",
+        data={"patient_id": "ab\x00cd"},
+        files={"file": ("session.mcap", b"\x89MCAP0\r\n", "application/octet-stream")},
+        headers=auth,
+    )
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == ["body", "patient_id"]

@@ -42,6 +42,7 @@ from sqlmodel import Session
 
 from app.api.deps import AuthContext, CurrentUser, as_utc, get_current_auth
 from app.core import audit
+from app.core.guard import FormText
 from app.core.security import SESSION_COOKIE
 from app.live import (
     LiveBusy,
@@ -335,12 +336,12 @@ def read_live(request: Request, _: CurrentUser) -> dict[str, Any]:
 async def start_replay(
     request: Request,
     user: CurrentUser,
-    patient_id: Annotated[str, Form(min_length=1, max_length=64)],
+    patient_id: Annotated[FormText, Form(min_length=1, max_length=64)],
     file: Annotated[UploadFile, File(description="rosbag2 .mcap of a device session")],
     simulation_id: Annotated[int | None, Form(ge=1, le=2**62)] = None,
     speed: Annotated[float, Form(ge=0.1, le=10.0, description="× real time")] = 1.0,
-    topic: Annotated[str | None, Form(min_length=1, max_length=200)] = None,
-    crank_joint: Annotated[str | None, Form(min_length=1, max_length=100)] = None,
+    topic: Annotated[FormText | None, Form(min_length=1, max_length=200)] = None,
+    crank_joint: Annotated[FormText | None, Form(min_length=1, max_length=100)] = None,
 ) -> dict[str, Any]:
     """Replay an uploaded recording as live (real time × ``speed``) for a patient."""
     current = _manager(request).current()
@@ -521,9 +522,9 @@ def _compare(
 async def compare_recorded(
     request: Request,
     user: CurrentUser,
-    patient_id: Annotated[str, Form(min_length=1, max_length=64)],
+    patient_id: Annotated[FormText, Form(min_length=1, max_length=64)],
     file: Annotated[UploadFile, File(description="rosbag2 .mcap of a device session")],
-    topic: Annotated[str | None, Form(min_length=1, max_length=200)] = None,
+    topic: Annotated[FormText | None, Form(min_length=1, max_length=200)] = None,
     points: Annotated[int, Form(ge=10, le=4000)] = 2000,
 ) -> dict[str, Any]:
     """``exotwin replay`` for an uploaded bag: the mirror's path, then measured vs the twin
