@@ -423,6 +423,8 @@ class PatientSummary(BaseModel):
     version: int
     updated_at: datetime
     changed_by: str
+    archived_at: datetime | None = None
+    created_by: str | None = None
 
 
 def describe_validation_error(exc: ValidationError) -> str:

@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 from typing import Any, cast
 
 import sqlalchemy as sa
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -50,6 +50,9 @@ from patients.tables import SCHEMA_VERSION, PatientRow, PatientVersionRow
 
 __all__ = [
     "Bind",
+    "PatientArchiveState",
+    "archive_patient",
+    "archive_state",
     "count_patients",
     "create_patient",
     "export_patient",
@@ -264,24 +267,39 @@ def patient_history(bind: Bind, patient_id: str) -> list[PatientPublic]:
     return [_to_public(patient_id, row) for row in rows]
 
 
-def list_patients(bind: Bind, *, offset: int = 0, limit: int | None = None) -> list[PatientSummary]:
+def _archived_filter(archived: bool | None) -> Any:
+    if archived is None:
+        return sa.true()
+    return _P.c.archived_at.is_not(None) if archived else _P.c.archived_at.is_(None)
+
+
+def list_patients(
+    bind: Bind, *, offset: int = 0, limit: int | None = None, archived: bool | None = False
+) -> list[PatientSummary]:
     """The latest version of every patient, ordered by clinic code.
 
     Args:
         bind: Engine or Session.
         offset: Rows to skip.
         limit: At most this many rows (all when ``None``).
+        archived: ``False`` (default) the active patients only, ``True`` the archived ones,
+            ``None`` both.
     """
+    first = _V.alias("first_version")
     query = (
         sa.select(
             _P.c.id,
             _P.c.code,
             _P.c.current_version,
             _P.c.updated_at,
+            _P.c.archived_at,
             _V.c.changed_by,
             _V.c.data,
+            first.c.changed_by.label("created_by"),
         )
         .join(_V, sa.and_(_V.c.patient_id == _P.c.id, _V.c.version == _P.c.current_version))
+        .join(first, sa.and_(first.c.patient_id == _P.c.id, first.c.version == 1))
+        .where(_archived_filter(archived))
         .order_by(_P.c.code)
         .offset(offset)
     )
@@ -299,15 +317,104 @@ def list_patients(bind: Bind, *, offset: int = 0, limit: int | None = None) -> l
             version=row["current_version"],
             updated_at=_aware(row["updated_at"]),
             changed_by=row["changed_by"],
+            archived_at=None if row["archived_at"] is None else _aware(row["archived_at"]),
+            created_by=row["created_by"],
         )
         for row in rows
     ]
 
 
-def count_patients(bind: Bind) -> int:
-    """Number of stored patients."""
+def count_patients(bind: Bind, *, archived: bool | None = None) -> int:
+    """Number of stored patients (``archived`` as in :func:`list_patients`; all by default)."""
+    query = sa.select(sa.func.count()).select_from(_P).where(_archived_filter(archived))
     with _reading(bind) as session:
-        return int(session.execute(sa.select(sa.func.count()).select_from(_P)).scalar_one())
+        return int(session.execute(query).scalar_one())
+
+
+class PatientArchiveState(BaseModel):
+    """Whether a patient is archived, who created it (its owner) and who archived it."""
+
+    model_config = ConfigDict(frozen=True)
+
+    id: str
+    code: str
+    created_by: str = Field(description="who saved version 1 (the patient's owner)")
+    archived_at: datetime | None = Field(description="UTC; None = active")
+    archived_by: str | None = None
+
+
+def _archive_state(session: Session, patient_id: str, lock: bool = False) -> PatientArchiveState:
+    query = (
+        sa.select(_P.c.id, _P.c.code, _P.c.archived_at, _P.c.archived_by, _V.c.changed_by)
+        .join(_V, sa.and_(_V.c.patient_id == _P.c.id, _V.c.version == 1))
+        .where(_P.c.id == patient_id)
+    )
+    if lock:
+        query = query.with_for_update(of=_P)
+    row = session.execute(query).mappings().one_or_none()
+    if row is None:
+        raise PatientNotFound(patient_id)
+    return PatientArchiveState(
+        id=row["id"],
+        code=row["code"],
+        created_by=row["changed_by"],
+        archived_at=None if row["archived_at"] is None else _aware(row["archived_at"]),
+        archived_by=row["archived_by"],
+    )
+
+
+def archive_state(bind: Bind, patient_id: str) -> PatientArchiveState:
+    """Whether ``patient_id`` is archived, and its owner.
+
+    Raises:
+        PatientNotFound: No such patient.
+    """
+    with _reading(bind) as session:
+        return _archive_state(session, patient_id)
+
+
+def archive_patient(
+    bind: Bind,
+    patient_id: str,
+    *,
+    archived: bool,
+    changed_by: str,
+) -> PatientArchiveState:
+    """Archive (``archived=True``) or restore a patient, in one write transaction.
+
+    Nothing stored is deleted: the versions stay; the patient leaves (or rejoins) the default
+    list of :func:`list_patients`. Archiving an archived patient (or restoring an active one)
+    changes nothing and returns the state.
+
+    Args:
+        bind: Engine or Session (a session is committed, as by every writing call).
+        patient_id: The patient.
+        archived: The new state.
+        changed_by: Who archives or restores it.
+
+    Raises:
+        PatientNotFound: No such patient.
+    """
+    actor = _actor(changed_by)
+    with _writing(bind) as session:
+        state = _archive_state(session, patient_id, lock=True)
+        if (state.archived_at is not None) == archived:
+            return state
+        now = _now()
+        session.execute(
+            sa.update(_P)
+            .where(_P.c.id == patient_id)
+            .values(
+                archived_at=now if archived else None,
+                archived_by=actor if archived else None,
+            )
+        )
+        return state.model_copy(
+            update={
+                "archived_at": now if archived else None,
+                "archived_by": actor if archived else None,
+            }
+        )
 
 
 def update_patient(

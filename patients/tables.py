@@ -45,6 +45,12 @@ class PatientRow(SQLModel, table=True):
     current_version: int = Field(description="number of the latest version")
     created_at: datetime = Field(sa_type=sa.DateTime(timezone=True), description="UTC")
     updated_at: datetime = Field(sa_type=sa.DateTime(timezone=True), description="UTC")
+    archived_at: datetime | None = Field(
+        default=None,
+        sa_type=sa.DateTime(timezone=True),
+        description="UTC time the patient was archived (hidden from the list); None = active",
+    )
+    archived_by: str | None = Field(default=None, max_length=200, description="who archived it")
 
 
 class PatientVersionRow(SQLModel, table=True):

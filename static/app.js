@@ -258,8 +258,10 @@ async function logout() {
 }
 
 // ---------------------------------------------------------------- patients
+const showArchived = () => $("patient-show-archived").checked;
+
 async function loadPatients(selectId) {
-  const res = await api("GET", "/patients/");
+  const res = await api("GET", showArchived() ? "/patients/?archived=true" : "/patients/");
   state.patients = res.data;
   const sel = $("patient-select");
   sel.innerHTML = '<option value="">— choose —</option>';
@@ -270,6 +272,29 @@ async function loadPatients(selectId) {
     sel.appendChild(o);
   }
   if (selectId) { sel.value = selectId; await selectPatient(); }
+  updateArchiveButton();
+}
+
+function updateArchiveButton() {
+  const btn = $("patient-archive-btn");
+  btn.hidden = !$("patient-select").value;
+  btn.textContent = showArchived() ? "Restore patient" : "Archive patient";
+}
+
+// Archive (hide from the list; owner or admin) or restore the chosen patient.
+async function archivePatient() {
+  const id = $("patient-select").value;
+  $("patient-archive-error").textContent = "";
+  if (!id) return;
+  const restore = showArchived();
+  try {
+    await api("POST", `/patients/${encodeURIComponent(id)}/${restore ? "restore" : "archive"}`);
+  } catch (e) {
+    $("patient-archive-error").textContent = e.message;
+    return;
+  }
+  state.patient = null; fillPatientForm(null);
+  await loadPatients();
 }
 
 function fillPatientForm(p) {
@@ -1072,7 +1097,9 @@ async function connectViewer() {
 document.addEventListener("DOMContentLoaded", async () => {
   $("login-form").addEventListener("submit", login);
   $("logout-btn").addEventListener("click", logout);
-  $("patient-select").addEventListener("change", selectPatient);
+  $("patient-select").addEventListener("change", () => { updateArchiveButton(); selectPatient(); });
+  $("patient-archive-btn").addEventListener("click", archivePatient);
+  $("patient-show-archived").addEventListener("change", () => loadPatients());
   $("patient-form").addEventListener("submit", savePatient);
   $("patient-form").addEventListener("input", () => { $("patient-error").textContent = ""; $("patient-ok").textContent = ""; });
   $("patient-new-btn").addEventListener("click", () => { $("patient-select").value = ""; state.patient = null; fillPatientForm(null); });

@@ -6,6 +6,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import inspect
 from sqlmodel import SQLModel
 
@@ -32,9 +33,11 @@ def test_0002_matches_the_models_and_downgrades(tmp_path):
             opts = {"compare_type": True, "include_object": _service_only}
             ctx = MigrationContext.configure(conn, opts=opts)
             assert compare_metadata(ctx, SQLModel.metadata) == []
-            assert ctx.get_current_revision() == "0003"
         config = Config(str(ALEMBIC_INI))
         config.set_main_option("script_location", str(ALEMBIC_INI.parent / "alembic"))
+        with engine.connect() as conn:
+            head = ScriptDirectory.from_config(config).get_current_head()
+            assert MigrationContext.configure(conn).get_current_revision() == head
         config.set_main_option("sqlalchemy.url", url)
         command.downgrade(config, "0001")
         with engine.connect() as conn:

@@ -13,8 +13,9 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session
 
-from app.api.deps import CurrentUser, CurrentWriter, SessionDep
+from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
 from app.core import audit
+from app.models import User
 from patients import store
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
 
@@ -61,12 +62,20 @@ def read_patients(
     session: SessionDep,
     skip: int = Query(default=0, ge=0, le=1_000_000),
     limit: int = Query(default=200, ge=1, le=1000),
+    archived: bool = Query(default=False, description="list the archived patients instead"),
 ) -> PatientsPublic:
-    """List patients (latest versions), by clinic code."""
+    """List patients (latest versions), by clinic code: the active ones, or the archived
+    ones with ``archived=true``."""
     engine = request.app.state.engine
-    rows = store.list_patients(engine, offset=skip, limit=limit)
-    count = len(store.list_patients(engine))
-    audit.record(session, request, user, "patient.list", detail=f"{len(rows)} patients")
+    rows = store.list_patients(engine, offset=skip, limit=limit, archived=archived)
+    count = store.count_patients(engine, archived=archived)
+    audit.record(
+        session,
+        request,
+        user,
+        "patient.list",
+        detail=f"{len(rows)} {'archived ' if archived else ''}patients",
+    )
     return PatientsPublic(data=rows, count=count)
 
 
@@ -188,3 +197,51 @@ def update_patient(
         )
     except ValidationError as exc:
         raise _unprocessable(exc, ("body", "changes")) from exc
+
+
+def _set_archived(
+    request: Request, user: User, session: Session, patient_id: str, archived: bool
+) -> store.PatientArchiveState:
+    what = "archive" if archived else "restore"
+    # the owner (who saved version 1) never changes, so checking before the write is exact
+    state = store.archive_state(session, patient_id)
+    if state.created_by != user.username and not is_admin(user):
+        raise HTTPException(
+            status_code=status.HTTP_403_FORBIDDEN,
+            detail=(
+                f"only the patient's owner ({state.created_by!r}, who created it) or an "
+                f"admin may {what} patient {state.code}"
+            ),
+        )
+    session.commit()
+    audit.at_commit(
+        session,
+        request,
+        user,
+        "patient.archive" if archived else "patient.restore",
+        patient_id=patient_id,
+    )
+    return store.archive_patient(session, patient_id, archived=archived, changed_by=user.username)
+
+
+_ARCHIVE_RESP: dict[int | str, dict[str, Any]] = {
+    **_RESP,
+    403: {"description": "Neither the patient's owner nor an admin (or read-only)"},
+}
+
+
+@router.post("/{patient_id}/archive", responses=_ARCHIVE_RESP)
+def archive_patient(
+    request: Request, user: CurrentWriter, session: SessionDep, patient_id: str = PatientId
+) -> store.PatientArchiveState:
+    """Archive a patient (owner — who created it — or admin; audited): hidden from the
+    default list, still readable by id with every version, plan and simulation; restorable."""
+    return _set_archived(request, user, session, patient_id, True)
+
+
+@router.post("/{patient_id}/restore", responses=_ARCHIVE_RESP)
+def restore_patient(
+    request: Request, user: CurrentWriter, session: SessionDep, patient_id: str = PatientId
+) -> store.PatientArchiveState:
+    """Restore an archived patient to the list (owner or admin; audited)."""
+    return _set_archived(request, user, session, patient_id, False)
