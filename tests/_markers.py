@@ -42,5 +42,8 @@ SLOW_MODULES = frozenset(
         "test_proxy_and_startup",  # tests/security/
         "test_roles_audit",  # tests/security/
         "test_viewer_gate",  # tests/security/
+        "test_patient_archive",  # tests/security/
+        "test_backup_restore",  # tests/security/
+        "test_workers",  # tests/security/
     }
 )
