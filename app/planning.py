@@ -15,7 +15,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -391,6 +393,19 @@ def _f(x: float) -> float | None:
     return float(x) if math.isfinite(float(x)) else None
 
 
+#: How much less CPU priority (``nice`` increment) the simulation threads get than the
+#: request threads, so a burst of simulations never starves cheap requests of the CPU.
+SIMULATION_NICE = 10
+
+
+def _lower_thread_priority() -> None:
+    """Run the calling thread at ``nice + SIMULATION_NICE`` (Linux schedules threads one by
+    one; elsewhere nothing happens)."""
+    with contextlib.suppress(AttributeError, OSError):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + SIMULATION_NICE)
+
+
 class Planner:
     """Fitted-device/tabulation cache plus the simulation thread pool.
 
@@ -406,7 +421,9 @@ class Planner:
         self.settings = settings
         self._fit = fit or fit_patient
         self._executor = ThreadPoolExecutor(
-            max_workers=max(1, settings.simulation_workers), thread_name_prefix="exotwin-sim"
+            max_workers=max(1, settings.simulation_workers),
+            thread_name_prefix="exotwin-sim",
+            initializer=_lower_thread_priority,
         )
         self._cache: OrderedDict[tuple[str, int], FittedPatient] = OrderedDict()
         self._lock = threading.Lock()

@@ -29,6 +29,7 @@ from app.models import AuthSession, User
 __all__ = [
     "AuthContext",
     "CurrentAuth",
+    "CurrentReader",
     "CurrentSuperuser",
     "CurrentUser",
     "CurrentWriter",
@@ -43,6 +44,7 @@ __all__ = [
     "get_current_writer",
     "get_db",
     "get_optional_auth",
+    "get_reading_user",
     "get_settings_dep",
     "is_admin",
 ]
@@ -124,15 +126,46 @@ def get_current_auth(
         HTTPException: 401 without a valid, unexpired session; 403 when a cookie-
             authenticated unsafe request lacks the matching ``X-CSRF-Token``.
     """
+    return _authenticate(request, session, bearer, cookie, keep_transaction=False)
+
+
+def get_reading_user(
+    request: Request,
+    session: SessionDep,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    cookie: Annotated[str | None, Depends(_cookie)],
+) -> User:
+    """The signed-in user, for a *sync* read route that reads and audits in the request's
+    session: on PostgreSQL the session's transaction (and connection) is kept open for the
+    route, so a patient read is one pool checkout and one transaction (auth, read, audit
+    entry, commit). Not for async routes or streams (they would hold the connection)."""
+    return _authenticate(request, session, bearer, cookie, keep_transaction=True).user
+
+
+CurrentReader = Annotated[User, Depends(get_reading_user)]
+
+
+def _authenticate(
+    request: Request,
+    session: Session,
+    bearer: HTTPAuthorizationCredentials | None,
+    cookie: str | None,
+    *,
+    keep_transaction: bool,
+) -> AuthContext:
     token = bearer.credentials if bearer is not None else cookie
     via_cookie = bearer is None
     if not token or len(token) > 256:
         raise _unauthorized()
-    row = session.exec(
-        select(AuthSession).where(AuthSession.token_hash == hash_token(token))
+    # one round trip: the session row and its user together
+    found = session.exec(
+        select(AuthSession, User)
+        .join(User, User.id == AuthSession.user_id)  # type: ignore[arg-type]
+        .where(AuthSession.token_hash == hash_token(token))
     ).first()
-    if row is None:
+    if found is None:
         raise _unauthorized("Session not found or signed out")
+    row, user = found
     if as_utc(row.expires_at) <= datetime.now(UTC):
         begin_write(session)
         stale = session.get(AuthSession, row.id)
@@ -140,8 +173,7 @@ def get_current_auth(
             session.delete(stale)
         session.commit()
         raise _unauthorized("Session expired; sign in again")
-    user = session.get(User, row.user_id)
-    if user is None or not user.is_active:
+    if not user.is_active:
         raise _unauthorized("User inactive")
     request.state.user = user  # for the audit entry of a later refusal (403/404/429)
     if via_cookie and request.method not in _SAFE_METHODS:
@@ -152,7 +184,12 @@ def get_current_auth(
                 status_code=status.HTTP_403_FORBIDDEN,
                 detail=f"Missing or wrong {CSRF_HEADER} header for a cookie-authenticated write",
             )
-    session.commit()  # end the read transaction: later writes start fresh (no stale snapshot)
+    if not keep_transaction or session.get_bind().dialect.name == "sqlite":
+        # end the read transaction: later writes start fresh (no stale SQLite snapshot)
+        session.commit()
+    # else (a sync read route on PostgreSQL, READ COMMITTED: every statement sees the latest
+    # commits) the route goes on in this transaction on this connection: no second pool
+    # checkout and pre-ping for a read that writes its audit entry
     return AuthContext(user, row, via_cookie)
 
 

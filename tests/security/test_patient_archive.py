@@ -94,3 +94,29 @@ def test_archive_and_its_audit_entry_are_one_transaction(client, auth):
     assert store.count_patients(engine, archived=True) == 1
     assert store.count_patients(engine, archived=False) == 0
     assert store.count_patients(engine) == 1
+
+
+def test_patient_read_has_an_etag_per_version_and_is_audited(client, auth):
+    """A read answers the stored version with ``ETag: "<id>.v<version>"`` (304 on a match);
+    after an edit the latest read is the new version (the serialised-version cache follows
+    the pointer), an old version stays readable, and every read is audited."""
+    p = client.post(f"{API}/patients/", json=PATIENT, headers=auth).json()
+    url = f"{API}/patients/{p['id']}"
+    first = client.get(url, headers=auth)
+    assert first.status_code == 200 and first.json()["version"] == 1
+    etag = first.headers["etag"]
+    assert etag == f'"{p["id"]}.v1"'
+    assert client.get(url, headers={**auth, "If-None-Match": etag}).status_code == 304
+    r = client.patch(url, json={"version": 1, "changes": {"hand_length_mm": 192}}, headers=auth)
+    assert r.status_code == 200
+    latest = client.get(url, headers={**auth, "If-None-Match": etag})
+    assert latest.status_code == 200 and latest.json()["hand_length_mm"] == 192
+    assert latest.headers["etag"] == f'"{p["id"]}.v2"'
+    old = client.get(url, params={"version": 1}, headers=auth).json()
+    assert old["version"] == 1 and old["hand_length_mm"] == 185
+    assert client.get(f"{API}/patients/nope", headers=auth).status_code == 404
+    entries = client.get(
+        f"{API}/utils/audit", params={"patient_id": p["id"], "limit": 100}, headers=auth
+    ).json()
+    details = [e["detail"] for e in entries if e["action"] == "patient.read"]
+    assert sorted(details) == ["v1", "v1", "v1", "v2"]

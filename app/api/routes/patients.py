@@ -7,17 +7,23 @@ nothing is written. Units as in :mod:`patients.model` (mm, deg, N, deg/s).
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, Request, status
+import sqlalchemy as sa
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session
 
-from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
+from app.api.deps import CurrentReader, CurrentUser, CurrentWriter, SessionDep, is_admin
 from app.core import audit
+from app.core.writes import begin_write
 from app.models import User
 from patients import store
+from patients.errors import PatientNotFound
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
+from patients.tables import PatientRow
 
 __all__ = ["PatientEdit", "PatientsPublic", "router"]
 
@@ -104,20 +110,72 @@ def create_patient(
     return store.create_patient(session, body, changed_by=user.username)
 
 
-@router.get("/{patient_id}", responses=_RESP)
+#: Serialised patient versions by (patient id, version). A stored version never changes
+#: (``patient_version`` rows are immutable), so the cache needs no invalidation.
+_JSON_CACHE: OrderedDict[tuple[str, int], bytes] = OrderedDict()
+_JSON_CACHE_SIZE = 2048
+_JSON_CACHE_LOCK = threading.Lock()
+
+
+def _patient_json(session: Session, patient_id: str, version: int | None) -> tuple[int, bytes]:
+    """``(version, JSON bytes)`` of one patient version, from the cache when it is there."""
+    if version is None:
+        current = session.execute(
+            sa.select(PatientRow.current_version).where(PatientRow.id == patient_id)
+        ).scalar_one_or_none()
+        if current is None:
+            raise PatientNotFound(patient_id)
+        version = int(current)
+    key = (patient_id, version)
+    with _JSON_CACHE_LOCK:
+        cached = _JSON_CACHE.get(key)
+        if cached is not None:
+            _JSON_CACHE.move_to_end(key)
+            return version, cached
+    body = store.get_patient(session, patient_id, version).model_dump_json().encode()
+    with _JSON_CACHE_LOCK:
+        _JSON_CACHE[key] = body
+        while len(_JSON_CACHE) > _JSON_CACHE_SIZE:
+            _JSON_CACHE.popitem(last=False)
+    return version, body
+
+
+@router.get(
+    "/{patient_id}",
+    response_model=PatientPublic,
+    responses={**_RESP, 304: {"description": "Not modified (If-None-Match)"}},
+)
 def read_patient(
     request: Request,
-    user: CurrentUser,
+    user: CurrentReader,
     session: SessionDep,
     patient_id: str = PatientId,
     version: int | None = Query(default=None, ge=1, le=2**31),
-) -> PatientPublic:
-    """One patient (latest version, or ``version``)."""
-    patient = store.get_patient(request.app.state.engine, patient_id, version)
+) -> Response:
+    """One patient (latest version, or ``version``).
+
+    The answer carries ``ETag: "<id>.v<version>"``; a request with that ``If-None-Match``
+    gets 304 without a body (still audited). The read and its audit entry are one
+    transaction.
+    """
+    if session.get_bind().dialect.name == "sqlite":
+        begin_write(session)  # one immediate transaction: read + audit entry
+    found, body = _patient_json(session, patient_id, version)
     audit.record(
-        session, request, user, "patient.read", patient_id=patient.id, detail=f"v{patient.version}"
+        session,
+        request,
+        user,
+        "patient.read",
+        patient_id=patient_id,
+        detail=f"v{found}",
+        commit=False,
     )
-    return patient
+    session.commit()
+    etag = f'"{patient_id}.v{found}"'
+    headers = {"ETag": etag}
+    if etag in request.headers.get("if-none-match", ""):
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    return Response(content=body, media_type="application/json", headers=headers)
 
 
 @router.get("/{patient_id}/history", responses=_RESP)

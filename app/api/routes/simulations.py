@@ -48,6 +48,7 @@ def _get_or_404(session: Session, sim_id: int) -> Simulation:
 @router.post(
     "/",
     status_code=status.HTTP_201_CREATED,
+    response_model=SimulationPublic,
     responses={
         401: {"description": "Not signed in"},
         404: {"description": "No such patient or plan"},
@@ -56,9 +57,19 @@ def _get_or_404(session: Session, sim_id: int) -> Simulation:
 )
 async def create_simulation(
     body: SimulationCreate, request: Request, user: CurrentWriter
-) -> SimulationPublic:
-    """Simulate a stored plan for a patient's current version; returns the results."""
-    return await request.app.state.planner.run(run_simulation, request, body, user)
+) -> Response:
+    """Simulate a stored plan for a patient's current version; returns the results.
+
+    The result is serialised on the simulation pool too, never on the event loop (a
+    thousand-point series would stall every other request for milliseconds)."""
+
+    def _run() -> bytes:
+        return run_simulation(request, body, user).model_dump_json().encode()
+
+    content = await request.app.state.planner.run(_run)
+    return Response(
+        content=content, status_code=status.HTTP_201_CREATED, media_type="application/json"
+    )
 
 
 @router.get("/", responses={401: {"description": "Not signed in"}})
