@@ -181,10 +181,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         from app.live import LiveManager
 
         app.state.live = LiveManager(app.state.viewer)
+        from app.live.feed import LiveFeedBus
+
+        # PostgreSQL: the live feed reaches streams on every worker (LISTEN/NOTIFY) and the
+        # live slot is owned in the database; SQLite: off (one worker)
+        app.state.live_bus = LiveFeedBus(app.state.engine, app.state.live)
+        await anyio.to_thread.run_sync(app.state.live_bus.start)
         try:
             yield
         finally:
             await anyio.to_thread.run_sync(app.state.live.close)  # live threads joined
+            await anyio.to_thread.run_sync(app.state.live_bus.close)
             if app.state.viewer is not None:
                 await anyio.to_thread.run_sync(app.state.viewer.stop)
             await anyio.to_thread.run_sync(app.state.planner.close)

@@ -30,6 +30,7 @@ __all__ = [
     "ElasticContact",
     "FreeContact",
     "IsometricContact",
+    "LiveOwner",
     "LoginAttempt",
     "LoginRequest",
     "Message",
@@ -626,3 +627,20 @@ class AuditLogPublic(BaseModel):
     patient_id: str | None
     detail: str | None
     client_ip: str | None
+
+
+class LiveOwner(SQLModel, table=True):
+    """The server's one live-session slot, shared by every worker (table ``live_owner``,
+    one row, ``slot = 1``): which worker runs the session (``owner``), its id, the patient,
+    the owner's heartbeat, and the session's info + overlay (JSON) for the other workers'
+    feeds. An owner whose heartbeat is older than ``app.live.feed.STALE_S`` has died."""
+
+    __tablename__: ClassVar[str] = "live_owner"  # type: ignore[misc]
+
+    slot: int = Field(primary_key=True)
+    owner: str | None = Field(default=None, max_length=200)
+    session_id: int | None = None
+    patient_id: str | None = Field(default=None, max_length=64)
+    heartbeat_at: datetime | None = Field(default=None, sa_type=_TZ)
+    session_json: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    next_id: int = 1

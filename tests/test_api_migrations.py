@@ -14,7 +14,15 @@ import app.models  # noqa: F401  (registers the service tables)
 import patients.tables  # noqa: F401
 from app.core.db import ALEMBIC_INI, make_engine, run_migrations
 
-SERVICE_TABLES = {"app_user", "auth_session", "plan", "simulation", "audit_log", "login_attempt"}
+SERVICE_TABLES = {
+    "app_user",
+    "auth_session",
+    "plan",
+    "simulation",
+    "audit_log",
+    "login_attempt",
+    "live_owner",
+}
 
 
 def _service_only(obj, name, type_, reflected, compare_to) -> bool:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -55,6 +56,7 @@ from app.live import (
     RosUnavailable,
     ros_available,
 )
+from app.live.feed import LiveFeedBus
 from app.models import AuthSession, Plan, Simulation, User
 from patients import store
 
@@ -124,6 +126,12 @@ def _field(field: str, msg: str, **ctx: Any) -> HTTPException:
 
 def _manager(request: Request) -> LiveManager:
     return request.app.state.live
+
+
+def _bus(request: Request) -> LiveFeedBus | None:
+    """The cross-worker live feed (PostgreSQL), or ``None`` (SQLite: one worker)."""
+    bus = getattr(request.app.state, "live_bus", None)
+    return bus if bus is not None and bus.enabled else None
 
 
 def stream_auth(
@@ -291,8 +299,15 @@ async def _start(
     user: User,
 ) -> dict[str, Any]:
     manager = _manager(request)
+    bus = _bus(request)
     try:
         session_id = await anyio.to_thread.run_sync(manager.reserve)
+        if bus is not None:  # the one slot of the server, across every worker
+            try:
+                session_id = await anyio.to_thread.run_sync(bus.claim, patient_id)
+            except BaseException:
+                manager.release()
+                raise
     except LiveError as error:
         source.stop()  # removes an uploaded bag
         code = http.HTTP_409_CONFLICT if isinstance(error, LiveBusy) else 503
@@ -318,8 +333,14 @@ def read_live(request: Request, _: CurrentUser) -> dict[str, Any]:
     """The live session (or ``null``), whether ROS is available here, and the limits."""
     session = _manager(request).current()
     ok, reason = ros_available()
+    info = session.info() if session is not None else None
+    bus = _bus(request)
+    if info is None and bus is not None:  # running in another worker
+        remote, _, status = bus.remote()
+        if remote is not None:
+            info = (status or {}).get("session") or remote.get("session")
     return {
-        "session": session.info() if session is not None else None,
+        "session": info,
         "ros": {"available": ok, "reason": reason},
         "limits": {
             "max_bag_bytes": MAX_BAG_BYTES,
@@ -390,6 +411,13 @@ async def stop_live(request: Request, user: CurrentUser) -> dict[str, Any]:
 
 def _stop(request: Request, user: User) -> dict[str, Any] | None:
     info = _manager(request).stop()
+    bus = _bus(request)
+    if info is not None and bus is not None:
+        bus.release(info["id"])  # the slot is free for every worker when this answers
+    elif info is None and bus is not None:  # running in another worker: ask it to stop
+        remote, _, _ = bus.remote()
+        if bus.request_stop() and remote is not None:
+            info = remote.get("session")
     if info is not None:
         with Session(request.app.state.engine) as db:
             audit.record(
@@ -420,6 +448,7 @@ async def live_stream(
     """Server-sent events of the live session at display rate (``EventSource`` reconnects
     after ``max_s``): ``session`` (with the planned ``overlay``), ``state``, ``status``."""
     manager = _manager(request)
+    bus = _bus(request)
     engine = request.app.state.engine
     auth_id = auth.auth_session.id or 0
 
@@ -440,22 +469,43 @@ async def live_stream(
                     yield _event("end", {"reason": "signed out or session expired"})
                     return
             session = manager.current()
-            sid = session.id if session is not None else None
-            if sid != shown:
-                shown, sent_seq = sid, None
-                info = await anyio.to_thread.run_sync(session.info) if session else None
-                overlay = session.overlay.to_dict() if session and session.overlay else None
-                yield _event("session", {"session": info, "overlay": overlay})
-            if session is not None:
-                entry = session.latest()
-                if entry is not None and (sid, entry[0].stamp) != sent_seq:
-                    sent_seq = (sid, entry[0].stamp)
-                    yield _event("state", session.payload(*entry))
-            if now >= next_status:
-                next_status = now + _STATUS_PERIOD_S
-                # percentiles over the bridge's latency windows: off the event loop
-                info = await anyio.to_thread.run_sync(session.info) if session else None
-                yield _event("status", {"session": info, "server_time": time.time()})
+            remote = state = status = None
+            if session is None and bus is not None:  # running in another worker
+                remote, state, status = bus.remote()
+            if remote is not None:
+                sid = (remote.get("session") or {}).get("id")
+                if sid != shown:
+                    shown, sent_seq = sid, None
+                    yield _event("session", remote)
+                if state is not None and (sid, state.get("stamp_s")) != sent_seq:
+                    sent_seq = (sid, state.get("stamp_s"))
+                    yield _event("state", state)
+                if now >= next_status:
+                    next_status = now + _STATUS_PERIOD_S
+                    yield _event(
+                        "status",
+                        {
+                            "session": (status or {}).get("session") or remote.get("session"),
+                            "server_time": time.time(),
+                        },
+                    )
+            else:
+                sid = session.id if session is not None else None
+                if sid != shown:
+                    shown, sent_seq = sid, None
+                    info = await anyio.to_thread.run_sync(session.info) if session else None
+                    overlay = session.overlay.to_dict() if session and session.overlay else None
+                    yield _event("session", {"session": info, "overlay": overlay})
+                if session is not None:
+                    entry = session.latest()
+                    if entry is not None and (sid, entry[0].stamp) != sent_seq:
+                        sent_seq = (sid, entry[0].stamp)
+                        yield _event("state", session.payload(*entry))
+                if now >= next_status:
+                    next_status = now + _STATUS_PERIOD_S
+                    # percentiles over the bridge's latency windows: off the event loop
+                    info = await anyio.to_thread.run_sync(session.info) if session else None
+                    yield _event("status", {"session": info, "server_time": time.time()})
             deadline += period
             delay = deadline - loop.time()
             if delay < -period:  # fell behind (loaded machine): skip, never queue
@@ -469,7 +519,12 @@ async def live_stream(
     return StreamingResponse(
         events(),
         media_type="text/event-stream",
-        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+        # which worker process serves this feed (operators, and the two-worker test)
+        headers={
+            "Cache-Control": "no-store",
+            "X-Accel-Buffering": "no",
+            "X-Exotwin-Worker": str(os.getpid()),
+        },
     )
 
 
