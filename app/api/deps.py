@@ -28,15 +28,17 @@ from app.models import AuthSession, User
 
 __all__ = [
     "AuthContext",
+    "BearerCredentials",
     "CurrentAuth",
-    "CurrentReader",
     "CurrentSuperuser",
     "CurrentUser",
     "CurrentWriter",
     "OptionalAuth",
+    "SessionCookie",
     "SessionDep",
     "SettingsDep",
     "as_utc",
+    "authenticate_reader",
     "client_ip",
     "get_current_auth",
     "get_current_superuser",
@@ -44,7 +46,6 @@ __all__ = [
     "get_current_writer",
     "get_db",
     "get_optional_auth",
-    "get_reading_user",
     "get_settings_dep",
     "is_admin",
 ]
@@ -129,20 +130,26 @@ def get_current_auth(
     return _authenticate(request, session, bearer, cookie, keep_transaction=False)
 
 
-def get_reading_user(
+BearerCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+SessionCookie = Annotated[str | None, Depends(_cookie)]
+
+
+def authenticate_reader(
     request: Request,
-    session: SessionDep,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    cookie: Annotated[str | None, Depends(_cookie)],
+    session: Session,
+    bearer: HTTPAuthorizationCredentials | None,
+    cookie: str | None,
 ) -> User:
-    """The signed-in user, for a *sync* read route that reads and audits in the request's
-    session: on PostgreSQL the session's transaction (and connection) is kept open for the
-    route, so a patient read is one pool checkout and one transaction (auth, read, audit
-    entry, commit). Not for async routes or streams (they would hold the connection)."""
+    """Authenticate inside the caller's thread and session, for a read that goes on in the
+    same transaction (on PostgreSQL the transaction is kept open: auth, read and audit
+    entry are one pool checkout and one commit).
+
+    Call it from the one worker-thread function that does the whole request (an ``async``
+    route hands that function to the thread pool once, with :data:`BearerCredentials` and
+    :data:`SessionCookie`): a connection must never be held while waiting for a thread
+    (issue 11's pool deadlock).
+    """
     return _authenticate(request, session, bearer, cookie, keep_transaction=True).user
-
-
-CurrentReader = Annotated[User, Depends(get_reading_user)]
 
 
 def _authenticate(

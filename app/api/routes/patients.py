@@ -11,12 +11,21 @@ import threading
 from collections import OrderedDict
 from typing import Any
 
+import anyio
 import sqlalchemy as sa
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session
 
-from app.api.deps import CurrentReader, CurrentUser, CurrentWriter, SessionDep, is_admin
+from app.api.deps import (
+    BearerCredentials,
+    CurrentUser,
+    CurrentWriter,
+    SessionCookie,
+    SessionDep,
+    authenticate_reader,
+    is_admin,
+)
 from app.core import audit
 from app.core.writes import begin_write
 from app.models import User
@@ -145,32 +154,42 @@ def _patient_json(session: Session, patient_id: str, version: int | None) -> tup
     response_model=PatientPublic,
     responses={**_RESP, 304: {"description": "Not modified (If-None-Match)"}},
 )
-def read_patient(
+async def read_patient(
     request: Request,
-    user: CurrentReader,
-    session: SessionDep,
+    bearer: BearerCredentials,
+    cookie: SessionCookie,
     patient_id: str = PatientId,
     version: int | None = Query(default=None, ge=1, le=2**31),
 ) -> Response:
     """One patient (latest version, or ``version``).
 
     The answer carries ``ETag: "<id>.v<version>"``; a request with that ``If-None-Match``
-    gets 304 without a body (still audited). The read and its audit entry are one
-    transaction.
+    gets 304 without a body (still audited). Sign-in check, read and audit entry run in one
+    worker-thread call and one transaction.
     """
-    if session.get_bind().dialect.name == "sqlite":
-        begin_write(session)  # one immediate transaction: read + audit entry
-    found, body = _patient_json(session, patient_id, version)
-    audit.record(
-        session,
-        request,
-        user,
-        "patient.read",
-        patient_id=patient_id,
-        detail=f"v{found}",
-        commit=False,
+    return await anyio.to_thread.run_sync(
+        _read_patient, request, bearer, cookie, patient_id, version
     )
-    session.commit()
+
+
+def _read_patient(
+    request: Request, bearer: Any, cookie: str | None, patient_id: str, version: int | None
+) -> Response:
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
+        user = authenticate_reader(request, session, bearer, cookie)
+        if session.get_bind().dialect.name == "sqlite":
+            begin_write(session)  # one immediate transaction: read + audit entry
+        found, body = _patient_json(session, patient_id, version)
+        audit.record(
+            session,
+            request,
+            user,
+            "patient.read",
+            patient_id=patient_id,
+            detail=f"v{found}",
+            commit=False,
+        )
+        session.commit()
     etag = f'"{patient_id}.v{found}"'
     headers = {"ETag": etag}
     if etag in request.headers.get("if-none-match", ""):
