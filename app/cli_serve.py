@@ -135,10 +135,17 @@ def _serve(args: argparse.Namespace) -> int:
         os.environ["EXOTWIN_VIEWER_ENABLED"] = "false"  # one 3D view per server, not per worker
         if url.startswith("sqlite"):
             print(
-                "exotwin: NOTE several workers on SQLite share one file lock; use PostgreSQL",
+                "exotwin: NOTE several workers on SQLite share one file lock, and the live "
+                "mirror's feed reaches only the worker that runs it; use PostgreSQL "
+                "(or one worker)",
                 file=sys.stderr,
             )
-        print(f"exotwin: {args.workers} worker processes (3D view and live mirror off)")
+            print(f"exotwin: {args.workers} worker processes (3D view off)")
+        else:
+            print(
+                f"exotwin: {args.workers} worker processes (3D view off; the live mirror "
+                "feeds every worker through PostgreSQL LISTEN/NOTIFY)"
+            )
         uvicorn.run(
             "app.main:create_app",
             factory=True,

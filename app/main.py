@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import anyio
 from fastapi import APIRouter, FastAPI, Request, Response
@@ -136,6 +137,50 @@ def _install_error_handlers(app: FastAPI) -> None:
         return _error(422, [{"loc": ["body", "patient_id"], "msg": str(exc), "type": "device_fit"}])
 
 
+class _SecurityHeaders:
+    """Content-Security-Policy, ``nosniff``, ``no-referrer``, ``DENY`` framing, and
+    ``Cache-Control: no-store`` on API answers — unless the route set its own."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope.get("path", "")
+        app = scope.get("app")
+
+        async def send_with_headers(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                viewer = getattr(app.state, "viewer", None) if app is not None else None
+                frame = viewer.url if viewer is not None and viewer.running else "'none'"
+                if path in DOCS_PATHS:
+                    policy = DOCS_CSP  # Swagger UI from this server only (app.docs)
+                else:
+                    policy = (
+                        "default-src 'self'; script-src 'self'; style-src 'self' "
+                        f"'unsafe-inline'; img-src 'self' data: blob:; frame-src {frame}; "
+                        "frame-ancestors 'none'; object-src 'none'; base-uri 'none'; "
+                        "form-action 'self'"
+                    )
+                headers = list(message.get("headers", []))
+                present = {k.lower() for k, _ in headers}
+                wanted = [
+                    (b"content-security-policy", policy),
+                    (b"x-content-type-options", "nosniff"),
+                    (b"referrer-policy", "no-referrer"),
+                    (b"x-frame-options", "DENY"),
+                ]
+                if path.startswith(API_PREFIX):
+                    wanted.append((b"cache-control", "no-store"))
+                headers += [(k, v.encode("latin-1")) for k, v in wanted if k not in present]
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app.
 
@@ -162,6 +207,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.engine = make_engine(
             url, pool_size=settings.db_pool_size(), max_overflow=4, pool_timeout=60
         )
+        from app.core.audit import ReadAuditBatcher
+
+        app.state.read_audit = ReadAuditBatcher(app.state.engine)
         app.state.login_limiter = DbLoginLimiter(
             app.state.engine, settings.login_max_attempts, settings.login_window_seconds
         )
@@ -196,6 +244,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await anyio.to_thread.run_sync(app.state.viewer.stop)
             await anyio.to_thread.run_sync(app.state.planner.close)
             app.state.hash_pool.close()
+            await anyio.to_thread.run_sync(app.state.read_audit.close)
             app.state.engine.dispose()
 
     app = FastAPI(
@@ -217,26 +266,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _install_error_handlers(app)
     app.include_router(api_router, prefix=API_PREFIX)
 
-    @app.middleware("http")
-    async def _security_headers(request: Request, call_next):  # type: ignore[no-untyped-def]
-        response: Response = await call_next(request)
-        viewer = getattr(request.app.state, "viewer", None)
-        frame = viewer.url if viewer is not None and viewer.running else "'none'"
-        if request.url.path in DOCS_PATHS:
-            policy = DOCS_CSP  # Swagger UI from this server only (app.docs)
-        else:
-            policy = (
-                "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
-                f"img-src 'self' data: blob:; frame-src {frame}; frame-ancestors 'none'; "
-                "object-src 'none'; base-uri 'none'; form-action 'self'"
-            )
-        response.headers.setdefault("Content-Security-Policy", policy)
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        response.headers.setdefault("Referrer-Policy", "no-referrer")
-        response.headers.setdefault("X-Frame-Options", "DENY")
-        if request.url.path.startswith(API_PREFIX):
-            response.headers.setdefault("Cache-Control", "no-store")
-        return response
+    # Security headers as a pure ASGI middleware (set on ``http.response.start``): a
+    # ``BaseHTTPMiddleware`` costs a task group and memory streams per request, a large
+    # share of a cheap request's CPU under load (issue 11's load targets).
+    app.add_middleware(_SecurityHeaders)  # type: ignore[arg-type]
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:

@@ -11,6 +11,8 @@ JSON at ``GET /api/v1/utils/audit/export``.
 from __future__ import annotations
 
 import hashlib
+import queue
+import threading
 from typing import Any
 
 from fastapi import Request
@@ -18,9 +20,17 @@ from sqlmodel import Session
 
 from app.core.guard import CONTROL_CHARS, json_safe
 from app.core.writes import begin_write
-from app.models import AuditLog, User
+from app.models import AuditLog, User, utcnow
 
-__all__ = ["at_commit", "record", "record_refusal", "safe_text", "unknown_username"]
+__all__ = [
+    "ReadAuditBatcher",
+    "at_commit",
+    "entry_values",
+    "record",
+    "record_refusal",
+    "safe_text",
+    "unknown_username",
+]
 
 
 def safe_text(value: str | None, limit: int) -> str | None:
@@ -118,3 +128,98 @@ def at_commit(
         record(sess, request, user, action, patient_id=pid, detail=detail, commit=False)
 
     event.listen(session, "before_commit", _add, once=True)
+
+
+def entry_values(
+    request: Request | None,
+    user: User | None,
+    action: str,
+    *,
+    patient_id: str | None = None,
+    detail: str | None = None,
+) -> dict[str, Any]:
+    """The column values of one audit entry (as :func:`record` writes them)."""
+    return {
+        "at": utcnow(),
+        "user_id": user.id if user is not None else None,
+        "username": safe_text(user.username if user is not None else "?", 64) or "?",
+        "action": action[:32],
+        "patient_id": safe_text(patient_id, 64),
+        "detail": safe_text(detail, 500) if detail else None,
+        "client_ip": request.client.host if request is not None and request.client else None,
+    }
+
+
+class ReadAuditBatcher:
+    """Group commit of *read* audit entries (``patient.read``): many concurrent reads share
+    one multi-row ``INSERT`` and one commit instead of one transaction each.
+
+    :meth:`record` returns only once the entry is committed (or raises), so no read is
+    answered without its entry — the batch only shares the commit. Changes never come
+    here: they write their entry in their own transaction (:func:`record`).
+
+    Args:
+        engine: The app's engine.
+        max_batch: Most entries in one ``INSERT``.
+    """
+
+    def __init__(self, engine: Any, max_batch: int = 500) -> None:
+        self.engine = engine
+        self.max_batch = max_batch
+        self._queue: queue.Queue[list[Any] | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="exotwin-audit", daemon=True)
+        self._thread.start()
+        self.batches = 0
+
+    def record(self, values: dict[str, Any], timeout_s: float = 60.0) -> None:
+        """Append one entry (:func:`entry_values`); wait until it is committed.
+
+        Raises:
+            RuntimeError: the entry was not committed within ``timeout_s``.
+            Exception: the database's error, if the batch failed.
+        """
+        item: list[Any] = [values, threading.Event(), None]
+        self._queue.put(item)
+        if not item[1].wait(timeout_s):
+            raise RuntimeError(f"the audit entry was not written within {timeout_s:g} s")
+        if item[2] is not None:
+            raise item[2]
+
+    def close(self) -> None:
+        """Write what is queued and stop the thread."""
+        self._queue.put(None)
+        self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        from sqlalchemy import insert
+
+        table = AuditLog.__table__  # type: ignore[attr-defined]
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch = [first]
+            stop = False
+            while len(batch) < self.max_batch:
+                try:
+                    more = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if more is None:
+                    stop = True
+                    break
+                batch.append(more)
+            error: BaseException | None = None
+            try:
+                with Session(self.engine) as session:
+                    begin_write(session)
+                    session.execute(insert(table), [item[0] for item in batch])
+                    session.commit()
+                self.batches += 1
+            except BaseException as exc:  # every waiting read gets the error (500)
+                error = exc
+            for item in batch:
+                item[2] = error
+                item[1].set()
+            if stop:
+                return

@@ -27,7 +27,6 @@ from app.api.deps import (
     is_admin,
 )
 from app.core import audit
-from app.core.writes import begin_write
 from app.models import User
 from patients import store
 from patients.errors import PatientNotFound
@@ -164,8 +163,9 @@ async def read_patient(
     """One patient (latest version, or ``version``).
 
     The answer carries ``ETag: "<id>.v<version>"``; a request with that ``If-None-Match``
-    gets 304 without a body (still audited). Sign-in check, read and audit entry run in one
-    worker-thread call and one transaction.
+    gets 304 without a body (still audited). Sign-in check and read run in one worker-thread
+    call and one transaction; the audit entry is committed (group commit with concurrent
+    reads, :class:`app.core.audit.ReadAuditBatcher`) before the answer is sent.
     """
     return await anyio.to_thread.run_sync(
         _read_patient, request, bearer, cookie, patient_id, version
@@ -177,19 +177,12 @@ def _read_patient(
 ) -> Response:
     with Session(request.app.state.engine, expire_on_commit=False) as session:
         user = authenticate_reader(request, session, bearer, cookie)
-        if session.get_bind().dialect.name == "sqlite":
-            begin_write(session)  # one immediate transaction: read + audit entry
         found, body = _patient_json(session, patient_id, version)
-        audit.record(
-            session,
-            request,
-            user,
-            "patient.read",
-            patient_id=patient_id,
-            detail=f"v{found}",
-            commit=False,
-        )
         session.commit()
+    # answered only once its audit entry is committed (shared with concurrent reads)
+    request.app.state.read_audit.record(
+        audit.entry_values(request, user, "patient.read", patient_id=patient_id, detail=f"v{found}")
+    )
     etag = f'"{patient_id}.v{found}"'
     headers = {"ETag": etag}
     if etag in request.headers.get("if-none-match", ""):
