@@ -95,7 +95,10 @@ class LiveFeedBus:
             thread = threading.Thread(target=target, name=f"exotwin-live-{name}", daemon=True)
             thread.start()
             self._threads.append(thread)
-        self._refresh_remote_session()
+        try:
+            self._refresh_remote_session()
+        except Exception as error:  # e.g. not migrated yet: the listener retries
+            log.warning("live feed: no live_owner row readable yet (%s)", error)
 
     def close(self) -> None:
         """Stop the threads and give the slot back if this worker holds it."""
