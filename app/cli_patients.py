@@ -155,7 +155,7 @@ def _add(args: argparse.Namespace, engine: Engine) -> int:
 
 
 def _list(args: argparse.Namespace, engine: Engine) -> int:
-    rows = store.list_patients(engine)
+    rows = store.list_patients(engine, archived=bool(getattr(args, "archived", False)))
     if args.json:
         print(json.dumps([r.model_dump(mode="json") for r in rows], indent=2))
         return EXIT_OK
@@ -253,6 +253,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     add.set_defaults(func=_command(_add))
 
     lst = sub.add_parser("list", help="list patients (latest versions)")
+    lst.add_argument("--archived", action="store_true", help="list the archived patients instead")
     lst.add_argument("--json", action="store_true", help="machine-readable output")
     _common(lst)
     lst.set_defaults(func=_command(_list))
