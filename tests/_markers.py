@@ -20,6 +20,7 @@ SLOW_MODULES = frozenset(
         "test_api_schemathesis",
         "test_api_security",
         "test_batch",
+        "test_browser_archive",
         "test_browser_goal",
         "test_browser_live",
         "test_browser_page",
