@@ -1,0 +1,132 @@
+"""Side-by-side server CPU per request (load-independent) of two checkouts of exotwin, e.g.
+the previous ``main`` and this branch: both served at once (one worker each, a throw-away
+PostgreSQL database each), bursts of 200 concurrent ``GET /patients/{id}`` and 200
+``GET /users/me`` alternated A/B; CPU = utime + stime of the server process tree.
+
+Usage::
+
+    PYTHONPATH=$PWD .venv/bin/python bench/bench_read_cpu.py --before /work/main --after .
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+import psycopg
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_load as b
+
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds of ``pid`` and its children (uvicorn's supervisor and worker)."""
+    pids = [pid]
+    with contextlib.suppress(OSError):
+        pids += [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    total = 0
+    for p in pids:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+        except OSError:
+            pass
+    return total / _TICK
+
+
+async def _cheap(url: str, h: dict[str, str], n: int) -> None:
+    async with httpx.AsyncClient(
+        base_url=url, timeout=120, limits=httpx.Limits(max_connections=n)
+    ) as c:
+        await asyncio.gather(*(c.get(f"{b.API}/users/me", headers=h) for _ in range(n)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--before", required=True, help="checkout A (e.g. /work/main)")
+    parser.add_argument("--after", default=".", help="checkout B (default: this one)")
+    parser.add_argument("--rounds", type=int, default=3)
+    args = parser.parse_args()
+    procs, dbs, servers = [], [], {}
+    try:
+        for name, repo in (("before", args.before), ("after", args.after)):
+            repo = str(Path(repo).resolve())
+            db = f"exotwin_cpu_{uuid.uuid4().hex[:8]}"
+            dbs.append(db)
+            with psycopg.connect(b.ADMIN_DSN, autocommit=True) as conn:
+                conn.execute(f'CREATE DATABASE "{db}"')
+            url_db = f"postgresql+psycopg://postgres@127.0.0.1:5432/{db}"
+            env = {**os.environ, "PYTHONPATH": repo, "EXOTWIN_DATA_DIR": tempfile.mkdtemp()}
+            exe = [sys.executable, "-m", "app.cli"]
+            subprocess.run(
+                [*exe, "users", "add", "loaduser", "--superuser", "--password-stdin",
+                 "--database-url", url_db],
+                input=b.PASSWORD + "\n", text=True, env=env, check=True, capture_output=True,
+                cwd=repo,
+            )  # fmt: skip
+            port = b._port()
+            proc = subprocess.Popen(
+                [*exe, "serve", "--port", str(port), "--no-viewer", "--database-url", url_db,
+                 "--log-level", "warning"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=repo,
+            )  # fmt: skip
+            procs.append(proc)
+            servers[name] = (f"http://127.0.0.1:{port}", proc.pid)
+        ctx = {}
+        for name, (url, spid) in servers.items():
+            deadline = time.monotonic() + 180
+            while True:
+                try:
+                    if httpx.get(f"{url}{b.API}/utils/health-check", timeout=2).is_success:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{name} server did not start")
+                time.sleep(0.3)
+            tok = httpx.post(
+                f"{url}{b.API}/login",
+                json={"username": "loaduser", "password": b.PASSWORD},
+                timeout=60,
+            ).json()
+            h = {"Authorization": f"Bearer {tok['access_token']}"}
+            pid = httpx.post(f"{url}{b.API}/patients/", json=b.PATIENT, headers=h, timeout=60)
+            ctx[name] = (url, h, pid.json()["id"], spid)
+            asyncio.run(b._reads(url, h, ctx[name][2], 50))  # warm
+        print("| round (load) | checkout | server CPU per read ms | per `GET /users/me` ms |")
+        print("|---|---|---:|---:|")
+        for r in range(args.rounds):
+            for name in ("before", "after"):
+                url, h, pid, spid = ctx[name]
+                load = Path("/proc/loadavg").read_text().split()[0]
+                c0 = _cpu_s(spid)
+                asyncio.run(b._reads(url, h, pid, 200))
+                c1 = _cpu_s(spid)
+                asyncio.run(_cheap(url, h, 200))
+                c2 = _cpu_s(spid)
+                print(f"| {r} ({load}) | {name} | {(c1 - c0) * 5:.1f} | {(c2 - c1) * 5:.1f} |")
+    finally:
+        for proc in procs:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for db in dbs:
+            with psycopg.connect(b.ADMIN_DSN, autocommit=True) as conn:
+                conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
+
+
+if __name__ == "__main__":
+    main()
