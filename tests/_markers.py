@@ -23,6 +23,7 @@ SLOW_MODULES = frozenset(
         "test_course",
         "test_course_migration",
         "test_browser_course",
+        "test_browser_archive",
         "test_browser_goal",
         "test_browser_live",
         "test_browser_page",
@@ -45,5 +46,8 @@ SLOW_MODULES = frozenset(
         "test_proxy_and_startup",  # tests/security/
         "test_roles_audit",  # tests/security/
         "test_viewer_gate",  # tests/security/
+        "test_patient_archive",  # tests/security/
+        "test_backup_restore",  # tests/security/
+        "test_workers",  # tests/security/
     }
 )

@@ -13,6 +13,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, text
 from sqlmodel import Session, SQLModel
 
@@ -31,6 +32,11 @@ def _config(url: str) -> Config:
     config.set_main_option("script_location", str(ALEMBIC_INI.parent / "alembic"))
     config.set_main_option("sqlalchemy.url", url)
     return config
+
+
+def _head() -> str | None:
+    """The newest revision of the migration scripts (what ``run_migrations`` reaches)."""
+    return ScriptDirectory.from_config(_config("sqlite://")).get_current_head()
 
 
 def _only_session_record(obj, name, type_, reflected, compare_to) -> bool:
@@ -68,7 +74,7 @@ def _upgrade_with_data(url: str, data_dir) -> None:
                 conn, opts={"compare_type": True, "include_object": _only_session_record}
             )
             assert compare_metadata(ctx, SQLModel.metadata) == []
-            assert ctx.get_current_revision() == "0004"
+            assert ctx.get_current_revision() == _head()
             assert conn.execute(text("SELECT count(*) FROM plan")).scalar() == 1
             assert conn.execute(text("SELECT count(*) FROM patient")).scalar() == 2
         rows = []

@@ -7,16 +7,31 @@ nothing is written. Units as in :mod:`patients.model` (mm, deg, N, deg/s).
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Path, Query, Request, status
+import anyio
+import sqlalchemy as sa
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from sqlmodel import Session
+from sqlmodel import Session, col
 
-from app.api.deps import CurrentUser, CurrentWriter, SessionDep
+from app.api.deps import (
+    BearerCredentials,
+    CurrentUser,
+    CurrentWriter,
+    SessionCookie,
+    SessionDep,
+    authenticate_reader,
+    is_admin,
+)
 from app.core import audit
+from app.models import User
 from patients import store
+from patients.errors import PatientNotFound
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
+from patients.tables import PatientRow
 
 __all__ = ["PatientEdit", "PatientsPublic", "router"]
 
@@ -61,12 +76,20 @@ def read_patients(
     session: SessionDep,
     skip: int = Query(default=0, ge=0, le=1_000_000),
     limit: int = Query(default=200, ge=1, le=1000),
+    archived: bool = Query(default=False, description="list the archived patients instead"),
 ) -> PatientsPublic:
-    """List patients (latest versions), by clinic code."""
+    """List patients (latest versions), by clinic code: the active ones, or the archived
+    ones with ``archived=true``."""
     engine = request.app.state.engine
-    rows = store.list_patients(engine, offset=skip, limit=limit)
-    count = len(store.list_patients(engine))
-    audit.record(session, request, user, "patient.list", detail=f"{len(rows)} patients")
+    rows = store.list_patients(engine, offset=skip, limit=limit, archived=archived)
+    count = store.count_patients(engine, archived=archived)
+    audit.record(
+        session,
+        request,
+        user,
+        "patient.list",
+        detail=f"{len(rows)} {'archived ' if archived else ''}patients",
+    )
     return PatientsPublic(data=rows, count=count)
 
 
@@ -98,20 +121,76 @@ def create_patient(
     return store.create_patient(session, body, changed_by=user.username)
 
 
-@router.get("/{patient_id}", responses=_RESP)
-def read_patient(
+#: Serialised patient versions by (patient id, version). A stored version never changes
+#: (``patient_version`` rows are immutable), so the cache needs no invalidation.
+_JSON_CACHE: OrderedDict[tuple[str, int], bytes] = OrderedDict()
+_JSON_CACHE_SIZE = 2048
+_JSON_CACHE_LOCK = threading.Lock()
+
+
+def _patient_json(session: Session, patient_id: str, version: int | None) -> tuple[int, bytes]:
+    """``(version, JSON bytes)`` of one patient version, from the cache when it is there."""
+    if version is None:
+        current = session.execute(
+            sa.select(col(PatientRow.current_version)).where(col(PatientRow.id) == patient_id)
+        ).scalar_one_or_none()
+        if current is None:
+            raise PatientNotFound(patient_id)
+        version = int(current)
+    key = (patient_id, version)
+    with _JSON_CACHE_LOCK:
+        cached = _JSON_CACHE.get(key)
+        if cached is not None:
+            _JSON_CACHE.move_to_end(key)
+            return version, cached
+    body = store.get_patient(session, patient_id, version).model_dump_json().encode()
+    with _JSON_CACHE_LOCK:
+        _JSON_CACHE[key] = body
+        while len(_JSON_CACHE) > _JSON_CACHE_SIZE:
+            _JSON_CACHE.popitem(last=False)
+    return version, body
+
+
+@router.get(
+    "/{patient_id}",
+    response_model=PatientPublic,
+    responses={**_RESP, 304: {"description": "Not modified (If-None-Match)"}},
+)
+async def read_patient(
     request: Request,
-    user: CurrentUser,
-    session: SessionDep,
+    bearer: BearerCredentials,
+    cookie: SessionCookie,
     patient_id: str = PatientId,
     version: int | None = Query(default=None, ge=1, le=2**31),
-) -> PatientPublic:
-    """One patient (latest version, or ``version``)."""
-    patient = store.get_patient(request.app.state.engine, patient_id, version)
-    audit.record(
-        session, request, user, "patient.read", patient_id=patient.id, detail=f"v{patient.version}"
+) -> Response:
+    """One patient (latest version, or ``version``).
+
+    The answer carries ``ETag: "<id>.v<version>"``; a request with that ``If-None-Match``
+    gets 304 without a body (still audited). Sign-in check and read run in one worker-thread
+    call and one transaction; the audit entry is committed (group commit with concurrent
+    reads, :class:`app.core.audit.ReadAuditBatcher`) before the answer is sent.
+    """
+    return await anyio.to_thread.run_sync(
+        _read_patient, request, bearer, cookie, patient_id, version
     )
-    return patient
+
+
+def _read_patient(
+    request: Request, bearer: Any, cookie: str | None, patient_id: str, version: int | None
+) -> Response:
+    with Session(request.app.state.engine, expire_on_commit=False) as session:
+        user = authenticate_reader(request, session, bearer, cookie)
+        found, body = _patient_json(session, patient_id, version)
+        session.commit()
+    # answered only once its audit entry is committed (shared with concurrent reads)
+    request.app.state.read_audit.record(
+        audit.entry_values(request, user, "patient.read", patient_id=patient_id, detail=f"v{found}")
+    )
+    etag = f'"{patient_id}.v{found}"'
+    headers = {"ETag": etag}
+    if etag in request.headers.get("if-none-match", ""):
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    return Response(content=body, media_type="application/json", headers=headers)
 
 
 @router.get("/{patient_id}/history", responses=_RESP)
@@ -191,3 +270,51 @@ def update_patient(
         )
     except ValidationError as exc:
         raise _unprocessable(exc, ("body", "changes")) from exc
+
+
+def _set_archived(
+    request: Request, user: User, session: Session, patient_id: str, archived: bool
+) -> store.PatientArchiveState:
+    what = "archive" if archived else "restore"
+    # the owner (who saved version 1) never changes, so checking before the write is exact
+    state = store.archive_state(session, patient_id)
+    if state.created_by != user.username and not is_admin(user):
+        raise HTTPException(
+            status_code=status.HTTP_403_FORBIDDEN,
+            detail=(
+                f"only the patient's owner ({state.created_by!r}, who created it) or an "
+                f"admin may {what} patient {state.code}"
+            ),
+        )
+    session.commit()
+    audit.at_commit(
+        session,
+        request,
+        user,
+        "patient.archive" if archived else "patient.restore",
+        patient_id=patient_id,
+    )
+    return store.archive_patient(session, patient_id, archived=archived, changed_by=user.username)
+
+
+_ARCHIVE_RESP: dict[int | str, dict[str, Any]] = {
+    **_RESP,
+    403: {"description": "Neither the patient's owner nor an admin (or read-only)"},
+}
+
+
+@router.post("/{patient_id}/archive", responses=_ARCHIVE_RESP)
+def archive_patient(
+    request: Request, user: CurrentWriter, session: SessionDep, patient_id: str = PatientId
+) -> store.PatientArchiveState:
+    """Archive a patient (owner — who created it — or admin; audited): hidden from the
+    default list, still readable by id with every version, plan and simulation; restorable."""
+    return _set_archived(request, user, session, patient_id, True)
+
+
+@router.post("/{patient_id}/restore", responses=_ARCHIVE_RESP)
+def restore_patient(
+    request: Request, user: CurrentWriter, session: SessionDep, patient_id: str = PatientId
+) -> store.PatientArchiveState:
+    """Restore an archived patient to the list (owner or admin; audited)."""
+    return _set_archived(request, user, session, patient_id, False)
