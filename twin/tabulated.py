@@ -12,7 +12,8 @@ A fully rotating crank (:attr:`Mechanism.period <twin.mechanism.Mechanism.period
 periodic table: one turn [θ0, θ0 + 2π] is tabulated and θ is wrapped into it (q is shifted
 back by the whole turns of each revolute joint), so a run may turn the crank any number of
 times. URDF joint damping enters the damping channel D(θ) as Σ_j d_j B_j²; URDF joint
-Coulomb friction adds one channel B_j per such joint (and then needs the Python loop).
+Coulomb friction adds one channel B_j per such joint. The compiled loop
+(:mod:`twin.tabulated_compiled`) runs both.
 """
 
 from __future__ import annotations
@@ -151,9 +152,9 @@ class TabulatedDynamics:
         for index, coulomb in dyn._friction_pairs:
             self._friction_channels.append((len(channels), coulomb))
             channels.append(direction[:, index])
-        #: Whether the compiled tabulated loop cannot run this table (it has no joint
-        #: Coulomb-friction channels and does not wrap θ): the Python loop runs it.
-        self.needs_python_loop = bool(self._friction_channels) or self.periodic
+        #: Whether the compiled tabulated loop cannot run this table: never since it wraps θ
+        #: (periodic tables) and has the joint Coulomb-friction channels (kept for callers).
+        self.needs_python_loop = False
         self._rhs_channels = len(channels)
 
         if self.periodic:

@@ -6,7 +6,10 @@ regime, the rigid isometric lock, end stops as events, the work integral) on the
 right-hand side of
 :class:`~twin.tabulated.TabulatedDynamics`; it is compiled with the θ-terms stage by
 :func:`twin.native.build` and used for ramp–hold–release profiles and sequences with the
-built-in friction and contact laws (anything else runs the Python loop).
+built-in friction and contact laws (anything else runs the Python loop), periodic tables
+(θ wrapped into the tabulated turn) and URDF joint Coulomb friction included.
+:meth:`TabulatedRK4.batch` runs the same loop for many parameter samples of one table
+(:func:`twin.analysis.batch.simulate_batch`).
 """
 
 from __future__ import annotations
@@ -32,6 +35,34 @@ def _declare(library) -> None:
     """ctypes signature of the run configuration (the other entry points: twin.native)."""
     if getattr(library, "_exo_tab_configured", False):
         return
+    library.exo_tab_extend.restype = None
+    library.exo_tab_extend.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.c_double,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_long,
+    ]
+    library.exo_tab_batch.restype = ctypes.c_long
+    library.exo_tab_batch.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_long,
+        ctypes.c_int,
+        ctypes.c_double,
+        ctypes.c_long,
+        ctypes.c_long,
+        ctypes.c_double,
+        ctypes.c_long,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+    ]
     library.exo_tab_configure.restype = None
     library.exo_tab_configure.argtypes = [
         ctypes.c_void_p,
@@ -65,7 +96,20 @@ class TabulatedRK4:
         knot_times, knot_torques = (np.ascontiguousarray(a, dtype=float) for a in profile.knots())
         points = np.ascontiguousarray(sorted(breakpoints), dtype=float)
         split = np.zeros(1, dtype=np.int64)  # unused by the adaptive loop (ABI kept)
-        self._keep = (coefficients, knot_times, knot_torques, points, split)
+        channels = [channel for channel, _ in table._friction_channels]
+        friction_channels = np.ascontiguousarray(channels, dtype=np.int64).reshape(-1)
+        friction_coulomb = np.ascontiguousarray(
+            [coulomb for _, coulomb in table._friction_channels], dtype=float
+        ).reshape(-1)
+        self._keep = (
+            coefficients,
+            knot_times,
+            knot_torques,
+            points,
+            split,
+            friction_channels,
+            friction_coulomb,
+        )
         _declare(library)
         friction, contact = dyn.friction, dyn.contact
         self._library = library
@@ -91,6 +135,14 @@ class TabulatedRK4:
                 0,
             )
         )
+        library.exo_tab_extend(
+            self._handle,
+            int(bool(table._with_contact)),
+            float(table._period),
+            friction_channels.ctypes.data,
+            friction_coulomb.ctypes.data,
+            len(friction_channels),
+        )
         self.table = table
 
     @classmethod
@@ -100,7 +152,6 @@ class TabulatedRK4:
         contact = type(dyn.contact)
         eligible = (
             type(table) is TabulatedDynamics
-            and not table.needs_python_loop  # periodic θ or joint Coulomb-friction channels
             and type(profile) in (RampHoldRelease, ProfileSequence)
             and type(dyn.friction) is CrankFriction
             and (
@@ -108,7 +159,7 @@ class TabulatedRK4:
                 or (
                     contact.gap is ContactModel.gap
                     and contact.force_magnitude is ContactModel.force_magnitude
-                    and table._rhs_channels == 7
+                    and table._rhs_channels >= 7
                 )
             )
         )
@@ -227,3 +278,68 @@ class TabulatedRK4:
         elif report is not None:
             report(steps)
         return result, int(info[11])
+
+    def batch(
+        self,
+        dt: float,
+        steps: int,
+        passive: tuple[np.ndarray, np.ndarray] | None,
+        params: np.ndarray,
+        tolerance: float = DEFAULT_TOLERANCE,
+        max_substeps: int = MAX_SUBSTEPS,
+        max_evaluations: int = MAX_EVALUATIONS,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The loop for many parameter samples of this table (``exo_tab_batch``).
+
+        Args:
+            dt: Output step [s].
+            steps: Output steps.
+            passive: ``None`` (the table's P(θ), D(θ)) or per-sample (values, slopes), each
+                (2·S, grid points): P [N·m] (row 2s) and D [N·m·s/rad] (row 2s + 1) at the
+                table's grid and their spline slopes; each cell's cubic is built from them
+                as :class:`scipy.interpolate.CubicHermiteSpline` does.
+            params: (S, 7): crank viscous b [N·m·s/rad], Coulomb f_c [N·m], contact k [N/m],
+                contact c [N·s/m], motor-torque scale, θ0 [rad], θ̇0 [rad/s].
+            tolerance, max_substeps, max_evaluations: As :meth:`integrate`.
+
+        Returns:
+            θ (S, steps + 1) [rad], θ̇ (S, steps + 1) [rad/s] and the summary (S, 12):
+            status (0 done, 1 end stop, 2 non-finite, 3 tolerance not met), last grid index,
+            stop (or failure) time [s], stop (or failure) θ [rad], peak |θ̇| [rad/s], peak
+            fingertip force [N], θ min and max [rad], max local error [rad], evaluations,
+            sub-steps, failure reason code.
+        """
+        params = np.ascontiguousarray(params, dtype=float)
+        samples = params.shape[0]
+        coefficients = self._keep[0].copy()  # the samples overwrite its P, D channels
+        cells = coefficients.shape[0]
+        pointers = [None, None, None]
+        if passive is not None:
+            values, slopes = (np.ascontiguousarray(a, dtype=float) for a in passive)
+            if values.shape != (2 * samples, cells + 1) or slopes.shape != values.shape:
+                raise ValueError(f"passive values and slopes must be ({2 * samples}, {cells + 1})")
+            dx = np.ascontiguousarray(np.diff(self.table.grid), dtype=float)
+            self._batch_passive = (values, slopes, dx)
+            pointers = [values.ctypes.data, slopes.ctypes.data, dx.ctypes.data]
+        self._batch_keep = coefficients  # the handle points at it from now on
+        rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
+        theta = np.empty((samples, steps + 1))
+        velocity = np.empty((samples, steps + 1))
+        summary = np.zeros((samples, 12))
+        self._library.exo_tab_batch(
+            self._handle,
+            coefficients.ctypes.data,
+            samples,
+            int(rigid),
+            tolerance,
+            max_substeps,
+            max_evaluations,
+            dt,
+            steps,
+            *pointers,
+            params.ctypes.data,
+            theta.ctypes.data,
+            velocity.ctypes.data,
+            summary.ctypes.data,
+        )
+        return theta, velocity, summary

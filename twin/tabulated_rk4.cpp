@@ -11,6 +11,14 @@
 // operations. The run state lives in the handle, so Python can drive it in chunks and
 // report progress between them. tests/test_native.py checks it against the Python loop.
 //
+// Periodic tables (a fully rotating crank) wrap θ into the tabulated turn as
+// TabulatedDynamics does and have no end stops; URDF joint Coulomb friction adds
+// f_j B_j tanh(B_j θ̇ / ε) per tabulated B_j channel. exo_tab_batch runs the same loop for
+// many parameter samples of one table (twin/analysis/batch.py): per sample the passive
+// channels P(θ), D(θ), crank friction, contact k and c, a motor-torque scale and the initial
+// state change, and the peaks (|θ̇|, fingertip force) and θ extremes are tracked over every
+// grid point and sub-step end.
+//
 // Units: SI throughout (rad, rad/s, s, N·m, m, J).
 
 #include <algorithm>
@@ -60,6 +68,8 @@ struct Run {
   std::size_t bp_index = 0;
   long events = 0, substeps = 0, rejected = 0, evaluations = 0, samples = 0;
   double max_error = 0.0;
+  // tracked for exo_tab_batch (Tabulated::track): over grid points and sub-step ends
+  double peak_speed = 0.0, peak_force = 0.0, theta_min = 0.0, theta_max = 0.0;
 };
 
 struct Tabulated {
@@ -77,8 +87,32 @@ struct Tabulated {
   long max_substeps = 20000, max_evaluations = 20000000;
   double* samples = nullptr;  // (capacity, 3): t, θ, θ̇ at sub-step ends off the grid
   long capacity = 0;
+  double period = 0.0;  // > 0: periodic table, θ wrapped into [low, high) (no end stops)
+  std::vector<long> friction_offsets;   // 4 · channel of each joint-friction B_j channel
+  std::vector<double> friction_coulomb;  // its f_j [N·m]
+  double torque_scale = 1.0;             // multiplier on τ_m(t) (batch samples)
+  long knot_hint = 0;                    // last knot segment used by profile()
+  bool track = false;                    // track peaks and θ extremes (exo_tab_batch)
   Run run;
 };
+
+// Python's float modulo (the sign of the divisor).
+inline double python_mod(double x, double y) {
+  double mod = std::fmod(x, y);
+  if (mod != 0.0) {
+    if ((y < 0.0) != (mod < 0.0)) mod += y;
+  } else {
+    mod = std::copysign(0.0, y);
+  }
+  return mod;
+}
+
+// θ wrapped into the tabulated turn outside it (TabulatedDynamics._wrap / the stage).
+inline double wrap(const Tabulated& T, double theta) {
+  if (T.period > 0.0 && !(T.low <= theta && theta < T.high))
+    return T.low + python_mod(theta - T.low, T.period);
+  return theta;
+}
 
 struct Eval {
   double a, p;
@@ -87,6 +121,7 @@ struct Eval {
 // TabulatedDynamics._make_stage. regime: −1 decide from the state, 0 off, 1 on.
 Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
   T.run.evaluations += 1;
+  theta = wrap(T, theta);
   const double x = (theta - T.low) * T.inverse_step;
   if (!(std::fabs(x) < 1e15)) throw OutOfTable{theta};
   long index = static_cast<long>(x);  // truncation toward zero, as Python's int()
@@ -108,6 +143,11 @@ Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
       if (force > 0.0 || regime == 1) load += force * slope;
     }
   }
+  for (std::size_t j = 0; j < T.friction_offsets.size(); ++j) {
+    const double* f = c + T.friction_offsets[j];
+    const double b = f[0] + s * (f[1] + s * (f[2] + s * f[3]));
+    load += b * T.friction_coulomb[j] * std::tanh(b * v * (1.0 / T.epsilon));
+  }
   const double net = tau - load;
   const double conservative =
       (c[4] + s * (c[5] + s * (c[6] + s * c[7]))) * v * v + (c[8] + s * (c[9] + s * (c[10] + s * c[11])));
@@ -115,6 +155,7 @@ Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
 }
 
 const double* cell(const Tabulated& T, double theta, double* s) {
+  theta = wrap(T, theta);
   long index = static_cast<long>((theta - T.low) / T.step);
   index = std::min(std::max(index, 0L), T.cells - 1);
   *s = theta - (T.low + index * T.step);
@@ -124,6 +165,7 @@ const double* cell(const Tabulated& T, double theta, double* s) {
 // Contact gap g = min(δ, δ + (c/k) δ̇) [m] (ContactModel.gap); −1 without contact.
 double gap(const Tabulated& T, double theta, double v) {
   if (!T.with_contact) return -1.0;
+  if (T.period > 0.0) theta = T.low + python_mod(theta - T.low, T.period);
   double s;
   const double* c = cell(T, theta, &s);
   const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
@@ -145,13 +187,23 @@ double inertia_at(const Tabulated& T, double theta) {
 }
 
 // τ_m(t) [N·m] from the knots (np.interp with zero outside; ties take the right value).
-double profile(const Tabulated& T, double t) {
+double profile(Tabulated& T, double t) {
   const std::vector<double>& x = T.knot_times;
+  const long last = static_cast<long>(x.size()) - 1;
   if (x.empty() || t < x.front() || t > x.back()) return 0.0;
-  const long j = static_cast<long>(std::upper_bound(x.begin(), x.end(), t) - x.begin()) - 1;
-  if (j >= static_cast<long>(x.size()) - 1) return T.knot_torques.back();
-  const double slope = (T.knot_torques[j + 1] - T.knot_torques[j]) / (x[j + 1] - x[j]);
-  return slope * (t - x[j]) + T.knot_torques[j];
+  // j = the last knot ≤ t (upper_bound − 1), found from the previous call's segment
+  long j = T.knot_hint;
+  if (!(j >= 0 && j <= last && x[j] <= t && (j == last || t < x[j + 1])))
+    j = static_cast<long>(std::upper_bound(x.begin(), x.end(), t) - x.begin()) - 1;
+  T.knot_hint = j;
+  double value;
+  if (j >= last) {
+    value = T.knot_torques.back();
+  } else {
+    const double slope = (T.knot_torques[j + 1] - T.knot_torques[j]) / (x[j + 1] - x[j]);
+    value = slope * (t - x[j]) + T.knot_torques[j];
+  }
+  return T.torque_scale == 1.0 ? value : T.torque_scale * value;
 }
 
 struct Step {
@@ -277,9 +329,36 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
                 long* events, double* info) {
   Tabulated& T = *static_cast<Tabulated*>(handle);
   Run& R = T.run;
-  const double low = T.low, high = T.high, h_min = kHMin * dt;
+  // a periodic table has no end stops (θ wraps): the run's range is unbounded
+  const double low = T.period > 0.0 ? -INFINITY : T.low;
+  const double high = T.period > 0.0 ? INFINITY : T.high;
+  const double h_min = kHMin * dt;
   int status = kDone;
+  // peaks of exo_tab_batch at a state on the path (grid point or sub-step end)
+  auto track = [&]() {
+    R.peak_speed = std::max(R.peak_speed, std::fabs(R.v));
+    R.theta_min = std::min(R.theta_min, R.theta);
+    R.theta_max = std::max(R.theta_max, R.theta);
+    if (!T.with_contact) return;
+    double force = 0.0;
+    if (R.locked) {  // statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ)
+      const long evaluations = R.evaluations;
+      force = inertia_at(T, R.theta) * stage(T, R.theta, 0.0, profile(T, R.t), 0).a /
+              slope_at(T, R.theta);
+      R.evaluations = evaluations;
+    } else if (!T.rigid) {  // ContactModel.force_magnitude on the tabulated δ, dδ/dθ
+      double s;
+      const double* c = cell(T, R.theta, &s);
+      const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
+      if (depth > 0.0) {
+        const double rate = (c[24] + s * (c[25] + s * (c[26] + s * c[27]))) * R.v;
+        force = std::max(T.stiffness * depth + T.damping * rate, 0.0);
+      }
+    }
+    R.peak_force = std::max(R.peak_force, force);
+  };
   auto record = [&]() {
+    if (T.track) track();
     out_theta[R.n] = R.theta;
     out_v[R.n] = R.v;
     out_work[R.n] = R.work;
@@ -331,6 +410,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
       R.h = dt;
       R.n = 0;
       R.t = 0.0;
+      R.theta_min = R.theta_max = R.theta;
       record();
     }
     const std::vector<double>& bp = T.breakpoints;
@@ -456,6 +536,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
           R.a = next.a;
           R.p = next.p;
           if (event != 0 || seg_end != t_next || !clipped) {
+            if (T.track) track();
             if (R.samples < T.capacity) {
               T.samples[3 * R.samples] = R.t;
               T.samples[3 * R.samples + 1] = R.theta;
@@ -511,6 +592,111 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
     return finish(kToleranceNotMet);
   }
   return finish(kDone);
+}
+
+// What the table needs beyond exo_tab_create: whether it has the contact channels (5, 6),
+// its period [rad] (0: not periodic) and its joint Coulomb-friction channels (channel
+// index and f_j [N·m] each).
+void exo_tab_extend(void* handle, int with_contact, double period, const long* friction_channels,
+                    const double* friction_coulomb, long n_friction) {
+  Tabulated& T = *static_cast<Tabulated*>(handle);
+  T.with_contact = with_contact != 0;
+  T.period = period;
+  T.friction_offsets.clear();
+  T.friction_coulomb.clear();
+  for (long j = 0; j < n_friction; ++j) {
+    T.friction_offsets.push_back(4 * friction_channels[j]);
+    T.friction_coulomb.push_back(friction_coulomb[j]);
+  }
+}
+
+// The loop for `samples` parameter samples of one table, one after the other.
+//
+// coefficients: the (cells, channels, 4) table the handle runs on, writable (its P and D
+//   channels are overwritten per sample when `passive` is given; the handle is pointed at it).
+// values, slopes: null, or (2·samples, cells + 1) grid values and spline slopes of P(θ)
+//   (row 2s) and D(θ) (row 2s + 1) per sample; each cell's cubic is built from them as
+//   scipy's CubicHermiteSpline does (the same operations), with dx (cells) the grid steps.
+// params: (samples, 7): crank viscous b, Coulomb f_c, contact k, contact c, motor-torque
+//   scale, θ0, θ̇0.
+// out_theta, out_v: (samples, steps + 1) grid states; after an end stop the last grid state
+//   is repeated with θ̇ = 0.
+// summary: (samples, 12): status, last grid index reached, stop time, stop θ, peak |θ̇|,
+//   peak fingertip force, θ min, θ max, max local error, evaluations, sub-steps, fail
+//   reason (with fail time and θ in stop time / stop θ).
+// Returns the number of samples that failed (status kNonFinite or kToleranceNotMet).
+long exo_tab_batch(void* handle, double* coefficients, long samples, int rigid, double tolerance,
+                   long max_substeps, long max_evaluations, double dt, long steps,
+                   const double* values, const double* slopes, const double* dx,
+                   const double* params, double* out_theta,
+                   double* out_v, double* summary) {
+  Tabulated& T = *static_cast<Tabulated*>(handle);
+  T.coefficients = coefficients;
+  T.track = true;
+  const long width = steps + 1;
+  std::vector<double> work(width), impact(width), locked(width);
+  long failed = 0;
+  for (long k = 0; k < samples; ++k) {
+    const double* p = params + 7 * k;
+    if (values != nullptr) {
+      for (int channel = 0; channel < 2; ++channel) {  // P → channel 3, D → channel 4
+        const double* y = values + (2 * k + channel) * (T.cells + 1);
+        const double* m = slopes + (2 * k + channel) * (T.cells + 1);
+        for (long i = 0; i < T.cells; ++i) {
+          double* c = coefficients + 4 * (T.channels * i) + 4 * (3 + channel);
+          const double slope = (y[i + 1] - y[i]) / dx[i];
+          const double t = (m[i] + m[i + 1] - 2 * slope) / dx[i];
+          c[0] = y[i];
+          c[1] = m[i];
+          c[2] = (slope - m[i]) / dx[i] - t;
+          c[3] = t / dx[i];
+        }
+      }
+    }
+    T.viscous = p[0];
+    T.coulomb = p[1];
+    T.stiffness = p[2];
+    T.damping = p[3];
+    T.torque_scale = p[4];
+    T.samples = nullptr;
+    T.capacity = 0;
+    T.rigid = rigid != 0;
+    T.tolerance = tolerance;
+    T.max_substeps = max_substeps;
+    T.max_evaluations = max_evaluations;
+    T.run = Run();
+    T.run.theta = p[5];
+    T.run.v = p[6];
+    T.knot_hint = 0;
+    double* theta_row = out_theta + width * k;
+    double* v_row = out_v + width * k;
+    long completed = -1, events = 0;
+    double info[12] = {0.0};
+    const int code = exo_tab_run(handle, dt, steps, steps, theta_row, v_row, work.data(),
+                                 impact.data(), locked.data(), &completed, &events, info);
+    const Run& R = T.run;
+    for (long n = std::max(completed + 1, 0L); n < width; ++n) {
+      theta_row[n] = completed >= 0 ? theta_row[completed] : p[5];
+      v_row[n] = 0.0;
+    }
+    double* out = summary + 12 * k;
+    out[0] = code;
+    out[1] = static_cast<double>(completed);
+    out[2] = code == kEndStop ? info[4] : info[6];
+    out[3] = code == kEndStop ? info[5] : info[7];
+    out[4] = R.peak_speed;
+    out[5] = R.peak_force;
+    out[6] = R.theta_min;
+    out[7] = R.theta_max;
+    out[8] = R.max_error;
+    out[9] = static_cast<double>(R.evaluations);
+    out[10] = static_cast<double>(R.substeps);
+    out[11] = info[8];
+    if (code == kNonFinite || code == kToleranceNotMet) ++failed;
+  }
+  T.track = false;
+  T.torque_scale = 1.0;
+  return failed;
 }
 
 }  // extern "C"

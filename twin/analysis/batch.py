@@ -30,18 +30,22 @@ step).
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import solve_banded
 
 from ..contact import ContactModel
-from ..exceptions import SpecError, StartsInContact
+from ..exceptions import SimulationDiverged, SpecError, StartsInContact, ToleranceNotMet
 from ..friction import CrankFriction
-from ..integrator import split_steps
+from ..integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, integrate
 from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_law
-from ..tabulated import TabulatedDynamics
+from ..tabulated import OutOfTable, TabulatedDynamics
+from ..tabulated_compiled import TabulatedRK4
 
 __all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
 
@@ -221,8 +225,14 @@ class BatchDynamics:
             mech.model.joints[mech.model.getJointId(name)].idx_q for name in self.human_joints
         ]
         self._v_index = list(mech.human_joint_indices)
-        self._coefficients = self._recover(grid)
+        #: Period of a fully rotating crank's table [rad] (0: θ is clipped to the table).
+        self.period = float(table._period)
+        self._winding = np.asarray(table._winding)[self._q_index] if self.period else np.zeros(0)
+        #: URDF joint damping d_j [N·m·s/rad] (every joint) and (joint, f_j [N·m]) pairs.
+        self._joint_damping = np.asarray(mech.joint_damping, dtype=float)
+        self._friction_pairs = list(dyn._friction_pairs)
         n_h = len(self.human_joints)
+        after = 3 + 2 * n_h + (2 if self.has_contact else 0)
         self._slices = {
             "inertia": 0,
             "gamma": 1,
@@ -231,18 +241,39 @@ class BatchDynamics:
             "B": slice(3 + n_h, 3 + 2 * n_h),
             "depth": 3 + 2 * n_h,
             "slope": 4 + 2 * n_h,
+            "urdf_damping": after,
+            "friction": slice(after + 1, after + 1 + len(self._friction_pairs)),
         }
+        self._coefficients = self._recover(grid)
 
     # ------------------------------------------------------------------ tables
     def _channels(self, theta: np.ndarray) -> np.ndarray:
         table = self.table
         rhs = table.rhs_channels(theta)
         q = table.configuration(theta)[:, self._q_index]
-        B = table.motion_direction(theta)[:, self._v_index]
+        direction = table.motion_direction(theta)
+        B = direction[:, self._v_index]
         parts = [rhs[:, :3], q, B]
         if self.has_contact:
             parts.append(rhs[:, 5:7])
+        # URDF joint damping Σ d_j B_j² (a cubic fit per cell) and the B_j of joints with
+        # URDF Coulomb friction (cubic Hermite: exact)
+        parts.append(((direction**2) @ self._joint_damping)[:, None])
+        parts += [direction[:, [index]] for index, _ in self._friction_pairs]
         return np.concatenate(parts, axis=1)
+
+    def wrap(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """θ [rad] inside the table and the whole turns taken off (periodic tables).
+
+        A non-periodic table clips θ to its range (zero turns).
+        """
+        theta = np.asarray(theta, dtype=float)
+        if not self.period:
+            return np.clip(theta, self.low, self.high), np.zeros(theta.shape)
+        turns = np.floor((theta - self.low) / self.period)
+        inside = (theta >= self.low) & (theta < self.high)
+        wrapped = np.where(inside, theta, self.low + np.mod(theta - self.low, self.period))
+        return wrapped, np.where(inside, 0.0, turns)
 
     def _recover(self, grid: np.ndarray) -> list[np.ndarray]:
         """Per-cell cubic coefficients (4 arrays (cells, K)) of the table's interpolants.
@@ -262,9 +293,11 @@ class BatchDynamics:
         """Interpolated channels at crank angles (n,) [rad] → (n, K) (θ clipped to the table).
 
         Columns: I_eff [kg·m²], Γ [kg·m²/rad], G [N·m], q_i [rad] per human joint, B_i per
-        human joint, then (with contact) δ [m] and dδ/dθ [m/rad].
+        human joint, then (with contact) δ [m] and dδ/dθ [m/rad], the URDF joint damping
+        Σ d_j B_j² [N·m·s/rad] and B_j of each joint with URDF Coulomb friction. A periodic
+        table wraps θ into its turn (q_i are then those of the wrapped angle).
         """
-        theta = np.clip(np.asarray(theta, dtype=float), self.low, self.high)
+        theta = self.wrap(theta)[0]
         index = ((theta - self.low) * (1.0 / self.step)).astype(np.intp)
         np.minimum(index, self.cells - 1, out=index)
         s = (theta - (self.low + index * self.step))[:, None]
@@ -332,8 +365,19 @@ class BatchDynamics:
         low, inverse_step, step = self.low, 1.0 / self.step, self.step
         c0, c1, c2, c3 = (np.ascontiguousarray(x.T) for x in self._coefficients)  # (K, cells)
         exp, tanh, maximum = np.exp, np.tanh, np.maximum
+        urdf_row = sl["urdf_damping"]
+        friction_rows = [
+            (row, coulomb_j)
+            for row, (_, coulomb_j) in zip(
+                range(sl["friction"].start, sl["friction"].stop), self._friction_pairs, strict=True
+            )
+        ]
+        period, wrap, winding = self.period, self.wrap, self._winding[:, None]
 
         def rhs(theta, theta_dot, torque):
+            turns = None
+            if period:
+                theta, turns = wrap(theta)
             index = ((theta - low) * inverse_step).astype(np.intp)
             s = theta - (low + index * step)
             v = c3.take(index, axis=1, mode="clip")
@@ -355,6 +399,9 @@ class BatchDynamics:
             load += coulomb * tanh(theta_dot * inverse_epsilon)
             load += v[1] * theta_dot * theta_dot
             load += v[2]
+            load += v[urdf_row] * theta_dot
+            for row, coulomb_j in friction_rows:
+                load += v[row] * coulomb_j * tanh(v[row] * theta_dot * inverse_epsilon)
             force = None
             if with_contact:
                 depth, slope = v[depth_row], v[slope_row]
@@ -365,6 +412,8 @@ class BatchDynamics:
                 load += force * slope
             load -= scale * torque
             load /= v[0]
+            if turns is not None:
+                q = q + turns * winding
             return -load, force, q.T
 
         return rhs
@@ -414,13 +463,17 @@ class BatchTrajectory:
         crank_velocity: θ̇ (steps, S) [rad/s] (zero after an end stop).
         motor_torque: τ_m per step before ``torque_scale`` (steps,) [N·m].
         end_stop_time: Time a sample reached an end stop (S,) [s], NaN if it did not.
-        peak_speed: max |θ̇| over the run per sample (S,) [rad/s].
-        peak_fingertip_force: max fingertip force per sample (S,) [N].
+        peak_speed: max |θ̇| per sample over the grid and every sub-step end (S,) [rad/s].
+        peak_fingertip_force: max fingertip force per sample, likewise (S,) [N] (the statics
+            force while a rigid hold is locked).
         joint_min: Smallest human joint angles per sample (S, n_h) [rad].
         joint_max: Largest human joint angles per sample (S, n_h) [rad].
         human_joints: Joint column names.
         params: The samples.
         dynamics: The batch model (for derived outputs).
+        max_local_error: Largest accepted local θ-error estimate per sample (S,) [rad].
+        evaluations: Right-hand-side evaluations per sample (S,).
+        compiled: Whether the compiled loop ran the samples (else the Python loop).
     """
 
     time: np.ndarray
@@ -435,6 +488,9 @@ class BatchTrajectory:
     human_joints: list[str]
     params: BatchParameters
     dynamics: BatchDynamics = field(repr=False)
+    max_local_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    evaluations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    compiled: bool = False
 
     @property
     def samples(self) -> int:
@@ -445,8 +501,9 @@ class BatchTrajectory:
         """Derived outputs at the step indices ``steps`` (n,), for every sample.
 
         Returns:
-            ``joint_angles`` (n, S, n_h) [rad], ``fingertip_force`` (n, S) [N],
-            ``cuff_forces`` (n, S, n_loops) [N] (magnitudes of the loop multipliers, as
+            ``joint_angles`` (n, S, n_h) [rad], ``fingertip_force`` (n, S) [N] (the statics
+            force while a rigid hold is locked), ``cuff_forces`` (n, S, n_loops) [N]
+            (magnitudes of the loop multipliers, as
             :meth:`twin.TabulatedDynamics.cuff_forces`) and ``crank_acceleration`` (n, S)
             [rad/s²].
         """
@@ -455,37 +512,279 @@ class BatchTrajectory:
         S, n_h, n_loops = self.samples, len(self.human_joints), table.mechanism.n_loops
         rhs = dyn.make_rhs(params)
         template = dyn.template(params)
-        joints = np.empty((len(steps), S, n_h))
-        tip = np.zeros((len(steps), S))
-        cuffs = np.empty((len(steps), S, n_loops))
-        accel = np.empty((len(steps), S))
-        ones = np.ones(S)
-        for row, n in enumerate(steps):
-            theta = np.clip(self.crank_angle[n], dyn.low, dyn.high)
-            theta_dot = self.crank_velocity[n]
-            acc, force, q = rhs(theta, theta_dot, self.motor_torque[n])
+        contact = table.dynamics.contact if table.dynamics.has_contact else None
+        rigid = contact is not None and contact.rigid
+        dissipative = list(table._dissipative_joints)
+        n = len(steps)
+        joints = np.empty((n, S, n_h))
+        tip = np.zeros((n, S))
+        accel = np.empty((n, S))
+        theta_all = self.crank_angle[steps]
+        velocity_all = self.crank_velocity[steps]
+        loads_all = []
+        zero = np.zeros(S)
+        for row, step in enumerate(steps):  # per-sample laws, vectorised over the samples
+            theta, theta_dot = theta_all[row], velocity_all[row]
+            acc, force, q = rhs(theta, theta_dot, self.motor_torque[step])
+            if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
+                held = (theta_dot == 0.0) & (theta >= contact.crank_angle - 1e-9)
+                if held.any():
+                    free = rhs(theta, zero, self.motor_torque[step])[0]
+                    inertia = dyn.channels(theta)[:, 0]
+                    slope = dyn.channels(theta)[:, dyn._slices["slope"]]
+                    statics = np.where(held, inertia * free / slope, 0.0)
+                    force = np.where(held, statics, 0.0 if force is None else force)
+                    acc = np.where(held, 0.0, acc)
             accel[row], joints[row] = acc, q
-            B = table.motion_direction(theta)[:, dyn._v_index]
+            B = dyn.channels(theta)[:, dyn._slices["B"]]
             taus = dyn.joint_torques(q, B * theta_dot[:, None], params, template)
             friction = params.viscous * theta_dot + params.coulomb * np.tanh(
                 theta_dot / dyn.epsilon
             )
-            motor = params.torque_scale * self.motor_torque[n]
-            loads = [acc, theta_dot**2, ones, -(motor - friction)]
+            motor = params.torque_scale * self.motor_torque[step]
+            loads = [acc, theta_dot**2, np.ones(S), -(motor - friction)]
             loads += [taus[:, i] for i in range(n_h)]
-            if force is not None:
+            if dissipative:
+                dissipation = table.dynamics.joint_dissipation(
+                    table.motion_direction(theta), theta_dot
+                )
+                loads += [dissipation[:, j] for j in dissipative]
+            if contact is not None:
+                force = np.zeros(S) if force is None else force
                 tip[row] = force
-                _, gradient = table.dynamics.contact.penetration(table.fingertip_position(theta))
+                _, gradient = contact.penetration(table.fingertip_position(theta))
                 loads += list((force[:, None] * gradient).T)
-            weights = np.stack(loads, axis=-1)
-            multipliers = np.einsum("smk,sk->sm", table.multiplier_operators(theta), weights)
-            cuffs[row] = np.linalg.norm(multipliers.reshape(S, n_loops, 3), axis=-1)
+            loads_all.append(np.stack(loads, axis=-1))
+        weights = np.stack(loads_all) if loads_all else np.zeros((0, S, 0))  # (n, S, k)
+        cuffs = np.empty((n, S, n_loops))
+        chunk = max(1, 20000 // max(S, 1))
+        for start in range(0, n, chunk):  # the interpolated operators, many rows per call
+            part = slice(start, min(n, start + chunk))
+            operators = table.multiplier_operators(theta_all[part])  # (r, S, m, k)
+            multipliers = np.einsum("rsmk,rsk->rsm", operators, weights[part])
+            cuffs[part] = np.linalg.norm(multipliers.reshape(-1, S, n_loops, 3), axis=-1)
         return {
             "joint_angles": joints,
             "fingertip_force": tip,
             "cuff_forces": cuffs,
             "crank_acceleration": accel,
         }
+
+
+def _spline_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Not-a-knot cubic-spline slopes at the nodes x (n ≥ 4) of the columns of y (n, m).
+
+    The linear system of :class:`scipy.interpolate.CubicSpline` (``bc_type="not-a-knot"``),
+    solved for many columns at once without building the per-cell polynomials.
+    """
+    dx = np.diff(x)
+    n = len(x)
+    dxr = dx[:, None]
+    slope = np.diff(y, axis=0) / dxr
+    A = np.zeros((3, n))
+    b = np.empty_like(y)
+    A[1, 1:-1] = 2 * (dx[:-1] + dx[1:])
+    A[0, 2:] = dx[:-1]
+    A[-1, :-2] = dx[1:]
+    b[1:-1] = 3 * (dxr[1:] * slope[:-1] + dxr[:-1] * slope[1:])
+    A[1, 0] = dx[1]
+    A[0, 1] = x[2] - x[0]
+    d = x[2] - x[0]
+    b[0] = ((dxr[0] + 2 * d) * dxr[1] * slope[0] + dxr[0] ** 2 * slope[1]) / d
+    A[1, -1] = dx[-2]
+    A[-1, -2] = x[-1] - x[-3]
+    d = x[-1] - x[-3]
+    b[-1] = (dxr[-1] ** 2 * slope[-2] + (2 * d + dxr[-1]) * dxr[-2] * slope[-1]) / d
+    return solve_banded((1, 1), A, b, overwrite_ab=True, overwrite_b=True, check_finite=False)
+
+
+def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
+    """Grid values and spline slopes of the functions P(θ) and D(θ) are combinations of.
+
+    Every sample's elastic torque at joint i is c e^{γ q_i} − a e^{−β q_i} + κ with
+    per-sample a, c, κ and per-joint β, γ, so P = Σ_i (c B_i e^{γ q_i} − a B_i e^{−β q_i}
+    + κ B_i) and D = Σ_i d_i B_i² + Σ_j d_j B_j² (URDF) are linear in per-sample weights
+    over 3 n_h + n_h + 1 fixed functions of θ; the not-a-knot spline is linear too, so a
+    sample's spline is the same combination of the functions' splines.
+
+    Returns:
+        (values, slopes), each (grid points, 4 n_h + 1): P's columns, then D's.
+    """
+    cached = getattr(dyn, "_basis_cache", None)
+    if cached is not None:
+        return cached
+    table = dyn.table
+    grid = np.asarray(table.grid, dtype=float)
+    q = table.configuration(grid)[:, dyn._q_index]  # (points, n_h)
+    direction = table.motion_direction(grid)
+    B = direction[:, dyn._v_index]
+    t = dyn.template(BatchParameters.nominal(table, 1, dyn.passive))
+    columns = []
+    for j in range(len(dyn.human_joints)):
+        columns += [B[:, j] * np.exp(q[:, j] * t.gamma[j]), B[:, j] * np.exp(q[:, j] * -t.beta[j])]
+        columns.append(B[:, j])
+    columns += [B[:, j] ** 2 for j in range(len(dyn.human_joints))]
+    columns.append((direction**2) @ dyn._joint_damping)
+    values = np.stack(columns, axis=1)
+    dyn._basis_cache = (values, _spline_slopes(grid, values))
+    return dyn._basis_cache
+
+
+def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
+    """Per-sample P(θ) [N·m] and D(θ) [N·m·s/rad] at the table's grid, as the serial table.
+
+    At the grid points P = Σ_i B_i τ_i(q_i) with each sample's scaled, shifted elastic law
+    and D = Σ_i d_i B_i² + Σ_j d_j B_j² (URDF), with the not-a-knot spline slopes of
+    :class:`~twin.tabulated.TabulatedDynamics`: a sample runs on the table a serial twin
+    with that sample's models would build (equal to round-off; :func:`_passive_basis`).
+
+    Returns:
+        (values, slopes), each (2·S, grid points): row 2s is P, 2s + 1 is D.
+    """
+    basis_values, basis_slopes = _passive_basis(dyn)
+    t = dyn.template(params)
+    S, n_h = params.samples, len(dyn.human_joints)
+    weights = np.zeros((S, 2, basis_values.shape[1]))  # (sample, P|D, basis)
+    weights[:, 0, 0 : 3 * n_h : 3] = t.c
+    weights[:, 0, 1 : 3 * n_h : 3] = -t.a
+    weights[:, 0, 2 : 3 * n_h : 3] = t.kappa
+    weights[:, 1, 3 * n_h : 4 * n_h] = params.joint_damping
+    weights[:, 1, 4 * n_h] = 1.0
+    weights = weights.reshape(2 * S, -1)
+    return weights @ basis_values.T, weights @ basis_slopes.T
+
+
+def _hermite(y: np.ndarray, m: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """Ascending power coefficients (cells, 4) of the cubic Hermite cells (scipy's operations)."""
+    slope = np.diff(y) / dx
+    t = (m[:-1] + m[1:] - 2 * slope) / dx
+    return np.stack([y[:-1], m[:-1], (slope - m[:-1]) / dx - t, t / dx], axis=1)
+
+
+def _sample_stage(table: TabulatedDynamics, passive, k: int, row: np.ndarray):
+    """A shallow copy of ``table`` carrying sample ``k``'s laws (the Python loop's model)."""
+    clone = copy.copy(table)
+    dyn = copy.copy(table.dynamics)
+    dyn.friction = dataclasses.replace(dyn.friction, viscous=float(row[0]), coulomb=float(row[1]))
+    if dyn.has_contact:
+        dyn.contact = dataclasses.replace(
+            dyn.contact, stiffness=float(row[2]), damping=float(row[3])
+        )
+    clone.dynamics = dyn
+    values, slopes = passive
+    dx = np.diff(np.asarray(table.grid, dtype=float))
+    rhs = table._rhs_coefficients.copy()  # (cells, 4, channels)
+    rhs[:, :, 3] = _hermite(values[2 * k], slopes[2 * k], dx)
+    rhs[:, :, 4] = _hermite(values[2 * k + 1], slopes[2 * k + 1], dx)
+    clone._rhs_coefficients = rhs
+    clone._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in rhs]
+    clone._stage = clone._make_stage()
+    return clone
+
+
+def _python_sample(clone, profile, scale, times, theta, theta_dot, limits):
+    """One sample through :func:`twin.integrator.integrate` → the row of the summary."""
+    dyn = clone.dynamics
+    contact, rigid = dyn.has_contact, dyn.has_contact and dyn.contact.rigid
+    bounds = (-math.inf, math.inf) if clone.periodic else clone.theta_range
+
+    def torque(t: float) -> float:
+        return scale * profile(t) if scale != 1.0 else profile(t)
+
+    result = integrate(
+        clone._stage,
+        torque,
+        times,
+        theta,
+        theta_dot,
+        bounds,
+        (OutOfTable,),
+        breakpoints=list(profile.breakpoints()) if hasattr(profile, "breakpoints") else [],
+        gap=clone.contact_gap if contact else None,
+        rigid=rigid,
+        slope=clone.contact_slope if rigid else None,
+        inertia=clone.effective_inertia if rigid else None,
+        tolerance=limits[0],
+        max_substeps=limits[1],
+        max_evaluations=limits[2],
+    )
+    grid_theta = np.asarray(result.crank_angle, dtype=float)
+    grid_v = np.asarray(result.crank_velocity, dtype=float)
+    extra = np.asarray(result.samples, dtype=float).reshape(-1, 3)
+    path_theta = np.concatenate([grid_theta, extra[:, 1]])
+    path_v = np.concatenate([grid_v, extra[:, 2]])
+    force = 0.0
+    if contact:
+        channels = clone.rhs_channels(path_theta)
+        if not rigid:
+            depth, rate = channels[:, 5], channels[:, 6] * path_v
+            force = float(
+                np.max(
+                    np.where(
+                        depth > 0.0,
+                        np.maximum(dyn.contact.stiffness * depth + dyn.contact.damping * rate, 0.0),
+                        0.0,
+                    )
+                )
+            )
+        locked = np.asarray(result.locked, dtype=bool)
+        if locked.any():
+            held = grid_theta[locked]
+            motor = np.array([torque(float(t)) for t in times[: len(locked)][locked]])
+            free = np.array(
+                [clone._stage(th, 0.0, m, False)[0] for th, m in zip(held, motor, strict=True)]
+            )
+            c = clone.rhs_channels(held)
+            force = max(force, float(np.max(c[:, 0] * free / c[:, 6])))
+    status = 1 if result.end_stop else 0
+    return (
+        grid_theta,
+        grid_v,
+        [
+            status,
+            len(grid_theta) - 1,
+            result.stop_time if result.end_stop else math.nan,
+            result.stop_theta if result.end_stop else math.nan,
+            float(np.max(np.abs(path_v))),
+            force,
+            float(path_theta.min()),
+            float(path_theta.max()),
+            result.max_local_error,
+            result.evaluations,
+            result.substeps,
+            0,
+        ],
+    )
+
+
+def _joint_extremes(dyn: BatchDynamics, low: np.ndarray, high: np.ndarray):
+    """Human joint angle extremes (S, n_h) over each sample's visited crank interval [rad].
+
+    The path is continuous, so it visits every θ in [θ_min, θ_max]; the extremes of q_i(θ)
+    there are taken at the table's nodes inside the interval and at its ends.
+    """
+    table = dyn.table
+    ends = np.concatenate([low, high])
+    q_ends = table.configuration(ends)[:, dyn._q_index]
+    S = len(low)
+    q_low, q_high = q_ends[:S], q_ends[S:]
+    lowest, highest = np.minimum(q_low, q_high), np.maximum(q_low, q_high)
+    grid = np.asarray(table.grid, dtype=float)
+    if not dyn.period:
+        nodes = table.configuration(grid)[:, dyn._q_index]  # (points, n_h)
+        inside = (grid[None, :] >= low[:, None]) & (grid[None, :] <= high[:, None])  # (S, p)
+        big = np.where(inside[:, :, None], nodes[None], np.inf).min(axis=1)
+        small = np.where(inside[:, :, None], nodes[None], -np.inf).max(axis=1)
+        return np.minimum(lowest, big), np.maximum(highest, small)
+    step = grid[1] - grid[0]
+    for k in range(S):  # a rotating crank: the nodes of every turn it covers
+        first = math.ceil((low[k] - grid[0]) / step)
+        last = math.floor((high[k] - grid[0]) / step)
+        if last >= first:
+            q = table.configuration(grid[0] + np.arange(first, last + 1) * step)[:, dyn._q_index]
+            lowest[k] = np.minimum(lowest[k], q.min(axis=0))
+            highest[k] = np.maximum(highest[k], q.max(axis=0))
+    return lowest, highest
 
 
 def simulate_batch(
@@ -498,170 +797,147 @@ def simulate_batch(
     theta_dot0: float | np.ndarray = 0.0,
     passive: Sequence | None = None,
     dynamics: BatchDynamics | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_substeps: int = MAX_SUBSTEPS,
+    max_evaluations: int = MAX_EVALUATIONS,
 ) -> BatchTrajectory:
     """Integrate every sample of ``params`` under one motor-torque profile.
+
+    Each sample runs the error-controlled loop of :func:`twin.simulate` (Dormand–Prince 5(4),
+    sub-steps at profile breakpoints, contact events, the rigid hold, end stops) on the
+    table a serial twin with that sample's models would build: the compiled loop for
+    ramp–hold–release profiles and sequences, the Python loop otherwise.
 
     Args:
         table: The tabulated twin.
         profile: Motor torque [N·m] as a function of time [s] (``sample`` used if present).
         duration: Simulated time [s].
         params: The samples.
-        dt: Step [s].
+        dt: Output step [s] (the integrator sub-steps inside it as the tolerance needs).
         theta0: Initial crank angle [rad] (scalar or (S,)).
         theta_dot0: Initial crank velocity [rad/s] (scalar or (S,)).
         passive: Base passive models (default: the table's).
         dynamics: A prebuilt :class:`BatchDynamics` of this table (skips the set-up).
+        tolerance: Local error per unit step [rad/s], as :func:`twin.simulate`.
+        max_substeps: Work limit per output step, as :func:`twin.simulate`.
+        max_evaluations: Work limit per sample, as :func:`twin.simulate`.
 
     Returns:
         The batch trajectory.
 
     Raises:
         SpecError: Bad arguments (the initial angle outside the table included).
+        StartsInContact: A sample starts past the isometric hold pose.
+        ToleranceNotMet: A sample cannot meet the tolerance within the work limit (the
+            message names the sample).
+        SimulationDiverged: A sample's state became non-finite.
     """
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
         raise SpecError(f"duration must be a finite number > 0 s, got {duration!r}")
     if not (isinstance(dt, int | float) and 0 < dt <= 0.05):
         raise SpecError(f"dt must be in (0, 0.05] s, got {dt!r}")
+    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
+        raise SpecError(f"tolerance must be a finite number > 0 rad/s, got {tolerance!r}")
     dyn = dynamics if dynamics is not None else BatchDynamics(table, passive)
     S = params.samples
     theta = _column(theta0, S, "theta0")
     theta_dot = _column(theta_dot0, S, "theta_dot0")
-    if np.any(theta < dyn.low - 1e-12) or np.any(theta > dyn.high + 1e-12):
+    if not dyn.period and (np.any(theta < dyn.low - 1e-12) or np.any(theta > dyn.high + 1e-12)):
         raise SpecError(
             f"initial crank angle outside the table [{dyn.low:.4f}, {dyn.high:.4f}] rad"
         )
     steps = max(1, round(duration / dt))
     times = np.arange(steps + 1) * dt
     if hasattr(profile, "sample"):
-        tau_full, tau_half = profile.sample(times), profile.sample(times[:-1] + 0.5 * dt)
+        tau_full = np.asarray(profile.sample(times), dtype=float)
     else:
         tau_full = np.array([profile(float(t)) for t in times])
-        tau_half = np.array([profile(float(t) + 0.5 * dt) for t in times[:-1]])
-    if not (np.all(np.isfinite(tau_full)) and np.all(np.isfinite(tau_half))):
+    if not np.all(np.isfinite(tau_full)):
         raise SpecError("the torque profile returned a non-finite value")
-    splits = split_steps(
-        profile.breakpoints() if hasattr(profile, "breakpoints") else [], dt, times[-1]
-    )
-    rhs = dyn.make_rhs(params)
-    low, high = dyn.low - 1e-12, dyn.high + 1e-12
     contact = table.dynamics.contact if table.dynamics.has_contact else None
-    rigid = contact is not None and contact.rigid
-    hold = float(contact.crank_angle) if rigid else math.inf
-    locked = np.zeros(S, dtype=bool)
-    if rigid:
-        if np.any(theta > hold + 1e-12):
-            first = float(theta[theta > hold + 1e-12][0])
+    if contact is not None:
+        depth = dyn.channels(theta)[:, dyn._slices["depth"]]
+        if np.any(depth > 1e-9):  # as simulate refuses a start inside the contact
+            first = int(np.flatnonzero(depth > 1e-9)[0])
+            what = "isometric hold (past the hold pose)" if contact.rigid else "elastic object"
             raise StartsInContact(
-                first,
-                hold,
-                float(contact.crank_depth(first)),
-                "isometric hold (past the hold pose)",
+                float(theta[first]),
+                float(getattr(contact, "crank_angle", math.nan)),
+                float(depth[first]),
+                what,
             )
-        hold_inertia, hold_slope = table.effective_inertia(hold), table.contact_slope(hold)
-
-    angles = np.empty((steps + 1, S))
-    velocities = np.empty((steps + 1, S))
-    alive = np.ones(S, dtype=bool)
-    stop_time = np.full(S, np.nan)
-    a1, force, q = rhs(theta, theta_dot, tau_full[0])
-    peak_speed = np.abs(theta_dot)
-    peak_force = force.copy() if force is not None else np.zeros(S)
-
-    def lock_and_release(theta, theta_dot, a_grid, motor_index):
-        """The rigid hold at a grid point: lock arrivals, release pulls, statics force."""
-        arrive = alive & ~locked & (theta >= hold)
-        locked[arrive] = True
-        theta = np.where(arrive, hold, theta)
-        theta_dot = np.where(locked, 0.0, theta_dot)
-        a_free = rhs(theta, np.zeros(S), tau_full[motor_index])[0]
-        release = locked & ~arrive & (a_free < 0.0)
-        locked[release] = False
-        held = np.where(locked, hold_inertia * a_free / hold_slope, 0.0)
-        np.maximum(peak_force, held, out=peak_force)
-        return theta, theta_dot, np.where(locked, 0.0, np.where(release, a_free, a_grid))
-
-    if rigid:
-        theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, 0)
-    joint_min, joint_max = q.copy(), q.copy()
-    angles[0], velocities[0] = theta, theta_dot
-    half = 0.5 * dt
-
-    def rk4(t, th, thd, h, a_start):
-        tm = profile(t + 0.5 * h)
-        v2 = thd + 0.5 * h * a_start
-        t2 = th + 0.5 * h * thd
-        a2 = rhs(t2, v2, tm)[0]
-        v3 = thd + 0.5 * h * a2
-        t3 = th + 0.5 * h * v2
-        a3 = rhs(t3, v3, tm)[0]
-        v4 = thd + h * a3
-        t4 = th + h * v3
-        a4 = rhs(t4, v4, profile(t + h))[0]
-        out = (t2 < low) | (t2 > high) | (t3 < low) | (t3 > high) | (t4 < low) | (t4 > high)
-        return (
-            th + h * (thd + 2.0 * v2 + 2.0 * v3 + v4) / 6.0,
-            thd + h * (a_start + 2.0 * a2 + 2.0 * a3 + a4) / 6.0,
-            out,
+    passive_channels = _passive_channels(dyn, params)
+    rows = np.column_stack(
+        [
+            params.viscous,
+            params.coulomb,
+            params.contact_stiffness,
+            params.contact_damping,
+            params.torque_scale,
+            theta,
+            theta_dot,
+        ]
+    )
+    breakpoints = list(profile.breakpoints()) if hasattr(profile, "breakpoints") else []
+    compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
+    limits = (float(tolerance), int(max_substeps), int(max_evaluations))
+    if compiled is not None:
+        angles, velocities, summary = compiled.batch(dt, steps, passive_channels, rows, *limits)
+    else:
+        angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))
+        summary = np.zeros((S, 12))
+        for k in range(S):
+            try:
+                grid_theta, grid_v, summary[k] = _python_sample(
+                    _sample_stage(table, passive_channels, k, rows[k]),
+                    profile,
+                    float(rows[k, 4]),
+                    times,
+                    float(theta[k]),
+                    float(theta_dot[k]),
+                    limits,
+                )
+            except ToleranceNotMet as error:
+                raise ToleranceNotMet(
+                    error.tolerance, error.time, error.theta, f"batch sample {k}: {error.reason}"
+                ) from error
+            except FloatingPointError as error:
+                raise SimulationDiverged(math.nan, f"batch sample {k}: {error}") from error
+            count = len(grid_theta)
+            angles[k, :count], velocities[k, :count] = grid_theta, grid_v
+            angles[k, count:], velocities[k, count:] = grid_theta[-1], 0.0
+    status = summary[:, 0].astype(int)
+    for k in np.flatnonzero(status >= 2):
+        if status[k] == 2:
+            raise SimulationDiverged(
+                math.nan, f"batch sample {k}: non-finite crank state at t = {summary[k, 2]:.6f} s"
+            )
+        reason = {
+            1: f"more than {max_substeps} sub-steps within the output step of {dt:g} s "
+            "(max_substeps)",
+            2: f"more than {max_evaluations} right-hand-side evaluations",
+            3: f"the sub-step fell below {1e-10 * dt:.3g} s",
+            4: "the model failed outside the tabulated range",
+        }.get(int(summary[k, 11]), "the work limit was hit")
+        raise ToleranceNotMet(
+            tolerance, float(summary[k, 2]), float(summary[k, 3]), f"batch sample {k}: {reason}"
         )
-
-    for n in range(steps):
-        if n in splits:
-            th, thd, out = theta, theta_dot, np.zeros(S, dtype=bool)
-            start, a_start = 0.0, a1
-            for end in [*splits[n], dt]:
-                h = end - start
-                if h > 1e-15:
-                    if start > 0.0:
-                        a_start = rhs(th, thd, profile(n * dt + start))[0]
-                    th, thd, bad = rk4(n * dt + start, th, thd, h, a_start)
-                    out |= bad
-                start = end
-            theta_next, theta_dot_next = th, thd
-        else:
-            tau_mid = tau_half[n]
-            v2 = theta_dot + half * a1
-            t2 = theta + half * theta_dot
-            a2 = rhs(t2, v2, tau_mid)[0]
-            v3 = theta_dot + half * a2
-            t3 = theta + half * v2
-            a3 = rhs(t3, v3, tau_mid)[0]
-            v4 = theta_dot + dt * a3
-            t4 = theta + dt * v3
-            a4 = rhs(t4, v4, tau_full[n + 1])[0]
-            theta_next = theta + dt * (theta_dot + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
-            theta_dot_next = theta_dot + dt * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
-            out = (t2 < low) | (t2 > high) | (t3 < low) | (t3 > high) | (t4 < low) | (t4 > high)
-        out |= (theta_next < low) | (theta_next > high) | ~np.isfinite(theta_next)
-        stopped = out & alive
-        if stopped.any():
-            alive &= ~stopped
-            stop_time[stopped] = times[n]
-        frozen = ~alive | locked
-        if frozen.any():
-            theta_next[frozen] = theta[frozen]
-            theta_dot_next[frozen] = 0.0
-        theta, theta_dot = theta_next, theta_dot_next
-        a1, force, q = rhs(theta, theta_dot, tau_full[n + 1])
-        if rigid:
-            theta, theta_dot, a1 = lock_and_release(theta, theta_dot, a1, n + 1)
-        angles[n + 1], velocities[n + 1] = theta, theta_dot
-        np.maximum(peak_speed, np.abs(theta_dot), out=peak_speed)
-        if force is not None:
-            np.maximum(peak_force, force, out=peak_force)
-        np.minimum(joint_min, q, out=joint_min)
-        np.maximum(joint_max, q, out=joint_max)
-
+    stop_time = np.where(status == 1, summary[:, 2], np.nan)
+    joint_min, joint_max = _joint_extremes(dyn, summary[:, 6], summary[:, 7])
     return BatchTrajectory(
         time=times,
-        crank_angle=angles,
-        crank_velocity=velocities,
+        crank_angle=angles.T,
+        crank_velocity=velocities.T,
         motor_torque=tau_full,
         end_stop_time=stop_time,
-        peak_speed=peak_speed,
-        peak_fingertip_force=peak_force,
+        peak_speed=summary[:, 4].copy(),
+        peak_fingertip_force=summary[:, 5].copy(),
         joint_min=joint_min,
         joint_max=joint_max,
         human_joints=list(dyn.human_joints),
         params=params,
         dynamics=dyn,
+        max_local_error=summary[:, 8].copy(),
+        evaluations=summary[:, 9].astype(int),
+        compiled=compiled is not None,
     )
