@@ -174,7 +174,7 @@ def test_joint_dynamics_in_the_tabulated_model_match_direct():
     mech = Mechanism.from_strings(damped_fourbar(damping, friction), SPEC)
     dyn = ReducedDynamics(mech, friction=CrankFriction(epsilon=0.1))
     table = dyn.tabulate(points=1025)
-    assert table.periodic and table.needs_python_loop  # friction channels, wrapped θ
+    assert table.periodic and table._friction_channels  # wrapped θ, friction channels
     rng = np.random.default_rng(4)
     thetas = rng.uniform(-10.0, 10.0, 40)
     velocities = rng.uniform(-6.0, 6.0, 40)

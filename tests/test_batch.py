@@ -1,8 +1,14 @@
-"""The vectorised batch twin reproduces the serial tabulated twin, sample by sample."""
+"""The batch twin reproduces the serial tabulated twin, sample by sample.
+
+Each sample runs the serial run's error-controlled loop (compiled, or the Python loop for
+profiles without knots) on the table a serial twin with that sample's models builds, so a
+sample equals the serial run of the same inputs to round-off.
+"""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +25,7 @@ from twin import (
 )
 from twin.analysis.batch import BatchDynamics, BatchParameters, simulate_batch
 from twin.analysis.inverse import rest_crank_angle
+from twin.exceptions import StartsInContact, ToleranceNotMet
 
 MCP = ("mcp", 1.01, 0.05, 3.39, 0.05, 70.96, 13.68)
 PIP = ("pip", 0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31)
@@ -96,19 +103,19 @@ def test_identical_samples_equal_simulate_in_free_motion(free_table):
         free_table, PROFILE, DURATION, BatchParameters.nominal(free_table, 3), theta0=0.8
     )
     assert serial.termination is None and np.all(np.isnan(run.end_stop_time))
-    for s in range(3):
-        np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=1e-9)
-        # simulate is error controlled now, the batch is fixed-step RK4: RK4's own error
-        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=5e-6)
+    assert run.compiled
+    for s in range(3):  # the same loop on the same table: equal to round-off
+        np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=1e-12)
+        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=1e-10)
     steps = np.arange(0, len(serial.time), 97)
     out = run.outputs(steps)
     np.testing.assert_allclose(out["cuff_forces"][:, 1], serial.cuff_force_norms[steps], atol=1e-6)
     np.testing.assert_allclose(
         out["joint_angles"][:, 2, 0], serial.joint_angles["mcp"][steps], atol=1e-9
     )
-    np.testing.assert_allclose(
-        run.peak_speed, np.abs(serial.crank_velocity).max(), rtol=1e-8, atol=1e-10
-    )
+    np.testing.assert_allclose(run.peak_speed, serial.peak_crank_speed, rtol=1e-10)
+    assert np.all(run.max_local_error > 0.0)
+    assert run.max_local_error[0] == pytest.approx(serial.max_local_error, rel=1e-6)
 
 
 def test_identical_samples_equal_simulate_with_contact(contact_table):
@@ -117,13 +124,12 @@ def test_identical_samples_equal_simulate_with_contact(contact_table):
         contact_table, PROFILE, DURATION, BatchParameters.nominal(contact_table, 2), theta0=0.8
     )
     assert serial.fingertip_force_norm.max() > 0.3  # the object is really pressed
-    # the batch is fixed-step RK4 and does not split contact events per sample (O(Δt²)
-    # locally at engagement), the serial run is error controlled: measured 3e-5 rad and
-    # 0.6 % on the peak force with the geared nominal device; bounded here at 2x that
-    np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=1e-4)
-    assert run.peak_fingertip_force[0] == pytest.approx(
-        serial.fingertip_force_norm.max(), rel=1.2e-2
-    )
+    # contact onset and release located per sample, as the serial run does
+    np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=1e-11)
+    np.testing.assert_allclose(run.crank_velocity[:, 0], serial.crank_velocity, atol=1e-9)
+    # the peak over the sub-steps (the serial run's), from the tabulated depth channel
+    assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-7)
+    assert run.peak_speed[0] == pytest.approx(serial.peak_crank_speed, rel=1e-10)
 
 
 def test_per_sample_parameters_equal_a_twin_built_with_them(nominal_mechanism, free_table):
@@ -150,7 +156,8 @@ def test_per_sample_parameters_equal_a_twin_built_with_them(nominal_mechanism, f
         ).tabulate((-0.44, 1.84))
         serial = simulate(table, PROFILE, DURATION, theta0=0.8)
         assert serial.termination is None
-        np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=2e-7)
+        np.testing.assert_allclose(run.crank_angle[:, s], serial.crank_angle, atol=1e-11)
+        np.testing.assert_allclose(run.crank_velocity[:, s], serial.crank_velocity, atol=1e-9)
     assert np.abs(run.crank_angle[:, 0] - run.crank_angle[:, 1]).max() > 1e-2  # they matter
 
 
@@ -161,7 +168,8 @@ def test_contact_stiffness_per_sample(nominal_mechanism, contact_table):
     serial = simulate(
         _dynamics(nominal_mechanism, stiff).tabulate((-0.44, 1.84)), PROFILE, DURATION, theta0=0.8
     )
-    np.testing.assert_allclose(run.crank_angle[:, 1], serial.crank_angle, atol=1.2e-4)
+    np.testing.assert_allclose(run.crank_angle[:, 1], serial.crank_angle, atol=1e-11)
+    assert run.peak_fingertip_force[1] == pytest.approx(serial.peak_fingertip_force, rel=1e-7)
     assert run.peak_fingertip_force[1] > run.peak_fingertip_force[0]
 
 
@@ -172,8 +180,8 @@ def test_end_stop_freezes_the_sample_like_simulate_ends_the_run(free_table):
     params = BatchParameters.nominal(free_table, 2).replace(torque_scale=[1.0, 0.1])
     run = simulate_batch(free_table, strong, 2.0, params, theta0=0.8)
     n = len(serial.time)
-    assert run.end_stop_time[0] == pytest.approx(serial.time[-1], abs=1e-12)
-    np.testing.assert_allclose(run.crank_angle[:n, 0], serial.crank_angle, atol=1e-9)
+    assert run.end_stop_time[0] == pytest.approx(serial.end_stop_time, abs=1e-12)
+    np.testing.assert_allclose(run.crank_angle[:n, 0], serial.crank_angle, atol=1e-12)
     assert np.all(run.crank_angle[n:, 0] == run.crank_angle[n - 1, 0])  # frozen
     assert np.all(run.crank_velocity[n:, 0] == 0.0)
     assert np.isnan(run.end_stop_time[1])
@@ -192,3 +200,132 @@ def test_rest_angles_and_bad_arguments(free_table):
         params.replace(stiffnes=1.0)
     with pytest.raises(SpecError, match="finite"):
         params.replace(viscous=[math.nan, 0.0])
+
+
+class _KnotlessProfile:
+    """PROFILE as a plain callable with breakpoints (no knots): the Python loop runs it."""
+
+    def __init__(self, profile, scale: float = 1.0):
+        self.profile, self.scale = profile, scale
+
+    def __call__(self, time: float) -> float:
+        return self.scale * self.profile(time)
+
+    def breakpoints(self):
+        return self.profile.breakpoints()
+
+
+def test_the_python_loop_runs_what_the_compiled_loop_cannot_and_agrees(
+    nominal_mechanism, contact_table
+):
+    params = BatchParameters.nominal(contact_table, 2).replace(
+        contact_stiffness=[2500.0, 4000.0], torque_scale=[1.0, 0.8], viscous=[1e-3, 3e-3]
+    )
+    compiled = simulate_batch(contact_table, PROFILE, DURATION, params, theta0=0.8)
+    python = simulate_batch(contact_table, _KnotlessProfile(PROFILE), DURATION, params, theta0=0.8)
+    assert compiled.compiled and not python.compiled
+    np.testing.assert_allclose(python.crank_angle, compiled.crank_angle, atol=1e-11)
+    np.testing.assert_allclose(python.crank_velocity, compiled.crank_velocity, atol=1e-9)
+    np.testing.assert_allclose(
+        python.peak_fingertip_force, compiled.peak_fingertip_force, rtol=1e-8
+    )
+    np.testing.assert_allclose(python.peak_speed, compiled.peak_speed, rtol=1e-10)
+    # sample 1 is the serial run of a twin with its k, b and the scaled profile
+    stiff = ElasticObject.touching_at(nominal_mechanism, 1.0, 0.02, 4000.0, 2.0)
+    table = _dynamics(nominal_mechanism, stiff, friction=(3e-3, 3e-3)).tabulate((-0.44, 1.84))
+    scaled = RampHoldRelease(0.07 * 0.8, 0.5003, 1.0, 0.5, rest=0.3)
+    serial = simulate(table, scaled, DURATION, theta0=0.8)
+    assert serial.termination is None
+    np.testing.assert_allclose(compiled.crank_angle[:, 1], serial.crank_angle, atol=1e-10)
+    assert compiled.peak_fingertip_force[1] == pytest.approx(serial.peak_fingertip_force, rel=1e-7)
+
+
+def test_a_sample_that_cannot_meet_the_tolerance_is_named(free_table):
+    params = BatchParameters.nominal(free_table, 2)
+    with pytest.raises(ToleranceNotMet, match="batch sample 0: more than 50 right-hand-side"):
+        simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8, max_evaluations=50)
+    with pytest.raises(SpecError, match="tolerance"):
+        simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8, tolerance=0.0)
+
+
+def test_a_tighter_tolerance_changes_the_batch_like_the_serial_run(free_table):
+    params = BatchParameters.nominal(free_table, 1)
+    loose = simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8, tolerance=1e-5)
+    serial = simulate(free_table, PROFILE, DURATION, theta0=0.8, tolerance=1e-5)
+    np.testing.assert_allclose(loose.crank_angle[:, 0], serial.crank_angle, atol=1e-12)
+    tight = simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8)
+    assert loose.evaluations[0] < tight.evaluations[0]
+
+
+def test_a_start_inside_the_object_is_refused_and_uncertainty_starts_at_the_contact(
+    contact_table,
+):
+    from twin.analysis.inverse import PlanLimits
+    from twin.analysis.uncertainty import run_uncertainty
+
+    batch = BatchDynamics(contact_table)
+    params = BatchParameters.nominal(contact_table, 2)
+    with pytest.raises(StartsInContact):
+        simulate_batch(contact_table, PROFILE, 0.5, params, theta0=1.2, dynamics=batch)
+    start = batch.contact_start(np.array([0.8, 1.2]))
+    assert start[0] == 0.8
+    depth = batch.channels(start)[:, batch._slices["depth"]]
+    assert depth[1] <= 0.0 and 0.9 < start[1] < 1.2
+    assert batch.channels(np.array([start[1] + 1e-12]))[0, batch._slices["depth"]] > 0.0
+    # samples resting inside the object (a large rest shift) start at its surface
+    shifted = params.replace(rest_shift=[[0.0] * 3, [math.radians(60.0)] * 3])
+    limits = PlanLimits(50.0, 50.0, 50.0, {})
+    result = run_uncertainty(contact_table, PROFILE, shifted, limits, DURATION, dynamics=batch)
+    assert result.extra["started_at_contact"] == 1
+
+
+# ------------------------------------------------------------------ rotating cranks
+CONTINUOUS = Path(__file__).resolve().parent / "urdf" / "continuous_crank.urdf"
+
+
+def test_a_fully_rotating_crank_batch_wraps_theta_over_five_turns():
+    from twin import Mechanism
+
+    mech = Mechanism.from_urdf(CONTINUOUS)
+    dyn = ReducedDynamics(mech, gravity=(0.0, 0.0, -9.81), friction=CrankFriction(1e-6, 0, 0.05))
+    table = dyn.tabulate(points=2049)
+    assert table.periodic
+    profile = RampHoldRelease(2e-3, 0.1, 0.2, 0.1)
+    params = BatchParameters.nominal(table, 2).replace(torque_scale=[1.0, 0.5])
+    run = simulate_batch(table, profile, 0.4, params, theta_dot0=90.0)
+    serial = simulate(table, profile, 0.4, theta_dot0=90.0)
+    assert run.compiled and serial.termination is None
+    assert np.all(np.isnan(run.end_stop_time))  # no end stop after one turn
+    assert run.crank_angle[-1, 0] > 5 * 2.0 * math.pi
+    np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=1e-10)
+    np.testing.assert_allclose(run.crank_velocity[:, 0], serial.crank_velocity, atol=1e-8)
+    # and the direct model over the same turns (the table's interpolation error)
+    direct = simulate(dyn, profile, 0.4, theta_dot0=90.0, mode="direct")
+    scale = np.abs(direct.crank_angle).max()
+    assert np.abs(run.crank_angle[:, 0] - direct.crank_angle).max() <= 1e-6 * scale
+    assert run.crank_angle[-1, 1] < run.crank_angle[-1, 0]
+
+
+def test_urdf_joint_damping_and_friction_in_the_batch_equal_the_serial_run():
+    from test_actuator import SPEC, damped_fourbar
+
+    from twin import ClosureSpec, Mechanism
+
+    mech = Mechanism.from_strings(damped_fourbar((3e-4, 2e-4, 5e-4), (1e-3, 5e-4, 2e-3)), SPEC)
+    assert isinstance(SPEC, ClosureSpec)
+    dyn = ReducedDynamics(mech, gravity=(0.0, -9.81, 0.0), friction=CrankFriction(epsilon=0.1))
+    table = dyn.tabulate(points=1025)
+    assert table._friction_channels and table.periodic
+    profile = RampHoldRelease(0.02, 0.1, 0.3, 0.1)
+    params = BatchParameters.nominal(table, 1)
+    run = simulate_batch(table, profile, 0.8, params, theta_dot0=20.0)
+    serial = simulate(table, profile, 0.8, theta_dot0=20.0)
+    np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=1e-11)
+    # the dissipation matters: without the URDF <dynamics> the run differs
+    bare = ReducedDynamics(
+        Mechanism.from_strings(damped_fourbar((0, 0, 0)), SPEC),
+        gravity=(0.0, -9.81, 0.0),
+        friction=CrankFriction(epsilon=0.1),
+    ).tabulate(points=1025)
+    free = simulate_batch(bare, profile, 0.8, BatchParameters.nominal(bare, 1), theta_dot0=20.0)
+    assert np.abs(free.crank_angle[:, 0] - run.crank_angle[:, 0]).max() > 1e-2

@@ -365,13 +365,16 @@ def test_the_batch_holds_the_rigid_hold_like_simulate(nominal_mechanism):
     run = simulate_batch(table, profile, profile.duration, params)
     assert serial.locked.any()
     steps = len(serial.time)  # the serial run may end at an end stop; compare up to there
-    held = run.crank_angle[:steps, 0] == 0.7
-    # the same hold: locked at the pose while serial is locked (release to one sub-step)
-    assert np.mean(held == serial.locked) > 0.995
-    assert np.abs(run.crank_angle[:steps, 0] - serial.crank_angle).max() <= 1e-3
+    # the same loop (lock located as an event, release on τ_m(t)): the serial states
+    np.testing.assert_allclose(run.crank_angle[:steps, 0], serial.crank_angle, atol=1e-11)
+    np.testing.assert_allclose(run.crank_velocity[:steps, 0], serial.crank_velocity, atol=1e-9)
+    held = (run.crank_velocity[:steps, 0] == 0.0) & (run.crank_angle[:steps, 0] >= 0.7 - 1e-9)
+    assert np.array_equal(held, serial.locked)
     if serial.termination is not None:  # and the batch stops at the same end stop
-        assert run.end_stop_time[0] == pytest.approx(serial.end_stop_time, abs=2e-3)
+        assert run.end_stop_time[0] == pytest.approx(serial.end_stop_time, abs=1e-12)
     # the held force is statics at the hold pose: the same peak, and half the torque less
-    assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-6)
+    assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-9)
     assert run.peak_fingertip_force[1] < run.peak_fingertip_force[0]
-    assert run.crank_angle.max() <= 0.7 + 1e-12  # never through the hold
+    tip = run.outputs(np.arange(steps))["fingertip_force"][:, 0]
+    np.testing.assert_allclose(tip, serial.fingertip_force_norm, rtol=1e-7, atol=1e-9)
+    assert run.crank_angle.max() <= 0.7 + 1e-9  # never through the hold

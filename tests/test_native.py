@@ -260,7 +260,7 @@ def _both_loops(table, profile, duration, dt=1e-3, theta0=0.0, theta_dot0=0.0):
         times,
         theta0,
         theta_dot0,
-        table.theta_range,
+        (-np.inf, np.inf) if table.periodic else table.theta_range,
         (OutOfTable,),
         breakpoints=breakpoints,
         gap=table.contact_gap if contact else None,
@@ -361,3 +361,38 @@ def test_profiles_without_knots_run_the_python_loop(object_table):
     assert TabulatedRK4.for_run(object_table, custom, 1e-3, [], 1.0) is None
     trajectory = simulate(object_table, custom, 0.3, 1e-3)
     assert len(trajectory) == 301 and trajectory.crank_angle[-1] > 0.0
+
+
+def test_compiled_loop_matches_python_with_joint_friction_on_a_rotating_crank():
+    """URDF <dynamics damping friction> (joint Coulomb-friction channels) and a periodic
+    table (θ wrapped over several turns) in the compiled loop: the Python loop's states."""
+    from test_actuator import SPEC, damped_fourbar
+
+    from twin import Mechanism
+
+    mech = Mechanism.from_strings(damped_fourbar((3e-4, 2e-4, 5e-4), (1e-3, 5e-4, 2e-3)), SPEC)
+    dyn = ReducedDynamics(mech, gravity=(0.0, -9.81, 0.0), friction=CrankFriction(epsilon=0.1))
+    table = dyn.tabulate(points=1025)
+    assert table.periodic and len(table._friction_channels) == 3
+    profile = ProfileSequence(
+        [RampHoldRelease(0.03, 0.1, 0.3, 0.1), RampHoldRelease(-0.02, 0.1, 0.2, 0.1)]
+    )
+    fast, slow = _both_loops(table, profile, profile.duration, theta_dot0=25.0)
+    assert not fast.end_stop and not slow.end_stop
+    assert max(fast.crank_angle) > 4 * np.pi  # more than two turns: wrapped, no end stop
+    np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(fast.crank_velocity, slow.crank_velocity, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.work, slow.work, rtol=0, atol=1e-12)
+    assert abs(fast.substeps - slow.substeps) <= max(2, slow.substeps // 1000)
+    # and the friction really acts: the same run without it differs
+    bare = ReducedDynamics(
+        Mechanism.from_strings(damped_fourbar((3e-4, 2e-4, 5e-4)), SPEC),
+        gravity=(0.0, -9.81, 0.0),
+        friction=CrankFriction(epsilon=0.1),
+    ).tabulate(points=1025)
+    assert not bare._friction_channels
+    other, _ = _both_loops(bare, profile, profile.duration, theta_dot0=25.0)
+    assert np.abs(np.array(other.crank_angle) - np.array(fast.crank_angle)).max() > 1e-3
+    # simulate takes the compiled loop for it now
+    run = simulate(table, profile, profile.duration, theta_dot0=25.0)
+    np.testing.assert_allclose(run.crank_angle, fast.crank_angle, rtol=0, atol=1e-12)

@@ -446,6 +446,40 @@ class BatchDynamics:
                 theta = np.clip(theta - step, grid[k], grid[k + 1])
         return theta
 
+    def contact_start(self, theta) -> np.ndarray:
+        """Start angles [rad] outside the contact: θ, or the contact onset below it.
+
+        A sample whose θ [rad] is inside the contact (δ > 0: resting inside the elastic
+        object or past the hold pose) is moved down to where δ turns positive (the largest
+        angle below θ with δ ≤ 0, by bisection to 1e-14 rad); the others keep θ.
+        """
+        theta = np.array(theta, dtype=float)
+        if not self.has_contact:
+            return theta
+        row = self._slices["depth"]
+        inside = self.channels(theta)[:, row] > 0.0
+        if not inside.any():
+            return theta
+        grid = np.asarray(self.table.grid, dtype=float)
+        depth = self.channels(grid)[:, row]
+        outside = np.flatnonzero(depth <= 0.0)
+        if not len(outside):
+            raise SpecError("the contact covers the whole crank range: no start outside it")
+        high = theta[inside]
+        below = np.searchsorted(grid[outside], high, side="right") - 1
+        if np.any(below < 0):
+            raise SpecError("no crank angle below the rest pose is outside the contact")
+        low = grid[outside][below]
+        for _ in range(60):  # bisection: δ(low) ≤ 0 < δ(high)
+            middle = 0.5 * (low + high)
+            positive = self.channels(middle)[:, row] > 0.0
+            high = np.where(positive, middle, high)
+            low = np.where(positive, low, middle)
+            if np.all(high - low <= 1e-14):
+                break
+        theta[inside] = low
+        return theta
+
     def acceleration(self, theta, theta_dot, motor_torque, params: BatchParameters) -> np.ndarray:
         """θ̈ [rad/s²] per sample at θ [rad], θ̇ [rad/s], τ_m [N·m] (arrays (S,))."""
         theta = np.asarray(theta, dtype=float)

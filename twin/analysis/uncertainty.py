@@ -224,7 +224,10 @@ def run_uncertainty(
         params: The samples (e.g. :func:`prior_samples`, :func:`identified_samples`).
         limits: Limits whose exceedance is counted.
         duration: Simulated time [s] (default: the profile's).
-        theta0: Initial crank angle [rad] (default: each sample's own rest angle).
+        theta0: Initial crank angle [rad] (default: each sample's own rest angle; a sample
+            whose rest pose is inside the contact starts where the contact begins, counted
+            in ``extra["started_at_contact"]``). An explicit angle inside the contact is
+            refused (:class:`~twin.exceptions.StartsInContact`), as :func:`twin.simulate`.
         dt: Step [s].
         output_points: Time samples of the bands (cuff forces are evaluated there;
             speed, fingertip force and joint angles are checked at every step).
@@ -243,7 +246,13 @@ def run_uncertainty(
     if output_points < 2 or bins < 2:
         raise SpecError("output_points and bins must be ≥ 2")
     dynamics = dynamics if dynamics is not None else BatchDynamics(table, passive)
-    start = dynamics.rest_angles(params) if theta0 is None else float(theta0)
+    at_contact = 0
+    if theta0 is None:  # each sample at its own rest angle, or at the contact if inside it
+        rest = dynamics.rest_angles(params)
+        start = dynamics.contact_start(rest)
+        at_contact = int(np.count_nonzero(start != rest))
+    else:
+        start = float(theta0)
     run = simulate_batch(table, profile, duration, params, dt, start, dynamics=dynamics)
     integrated = time.perf_counter() - started
     steps = len(run.time)
@@ -312,4 +321,5 @@ def run_uncertainty(
         exceedance=exceedance,
         compute_s=time.perf_counter() - started,
         integrate_s=integrated,
+        extra={"started_at_contact": at_contact},
     )
