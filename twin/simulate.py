@@ -492,34 +492,38 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
             report=_reporter(progress, steps),
         )
     count = len(result.crank_angle)
-    theta_arr = np.array(result.crank_angle)
-    velocity_arr = np.array(result.crank_velocity)
-    motor = torque_full[:count]
-    acceleration = table.acceleration_array(theta_arr, velocity_arr, motor)
-    channels = table.rhs_channels(theta_arr)
-    fingertip = table.fingertip_force(theta_arr, velocity_arr)
+    samples = np.array(result.samples, dtype=float).reshape(-1, 3)
+    # the grid rows and the sub-step samples (peaks between grid points) evaluated together:
+    # one interpolation per output quantity
+    theta_all = np.concatenate([np.asarray(result.crank_angle, dtype=float), samples[:, 1]])
+    velocity_all = np.concatenate([np.asarray(result.crank_velocity, dtype=float), samples[:, 2]])
+    motor_all = np.concatenate([torque_full[:count], _profile_at(profile, samples[:, 0])])
+    channels_all = table.rhs_channels(theta_all)
+    acceleration_all = table.acceleration_array(
+        theta_all, velocity_all, motor_all, channels=channels_all
+    )
+    fingertip_all = table.fingertip_force(theta_all, velocity_all)
+    theta_arr, velocity_arr, motor = theta_all[:count], velocity_all[:count], motor_all[:count]
+    channels = channels_all[:count]
     locked = np.array(result.locked, dtype=bool)
     if locked.any():  # statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ) along ∇δ
-        free = acceleration[locked]
-        force = channels[locked, 0] * free / channels[locked, 6]
-        _, gradient = dyn.contact.penetration(table.fingertip_position(theta_arr[locked]))
-        fingertip[locked] = force[:, None] * gradient
-        acceleration[locked] = 0.0
-    cuffs = table.cuff_forces(theta_arr, velocity_arr, acceleration, motor, fingertip)
-    samples = np.array(result.samples, dtype=float).reshape(-1, 3)
-    sample_tip = sample_cuffs = np.zeros((0, 3))
-    if len(samples):
-        s_theta, s_velocity = samples[:, 1], samples[:, 2]
-        s_motor = _profile_at(profile, samples[:, 0])
-        s_acceleration = table.acceleration_array(s_theta, s_velocity, s_motor)
-        sample_tip = table.fingertip_force(s_theta, s_velocity)
-        sample_cuffs = table.cuff_forces(s_theta, s_velocity, s_acceleration, s_motor, sample_tip)
+        rows = np.flatnonzero(locked)
+        free = acceleration_all[rows]
+        force = channels[rows, 0] * free / channels[rows, 6]
+        _, gradient = dyn.contact.penetration(table.fingertip_position(theta_arr[rows]))
+        fingertip_all[rows] = force[:, None] * gradient
+        acceleration_all[rows] = 0.0
+    cuffs_all = table.cuff_forces(
+        theta_all, velocity_all, acceleration_all, motor_all, fingertip_all
+    )
+    acceleration, fingertip, cuffs = (
+        acceleration_all[:count],
+        fingertip_all[:count],
+        cuffs_all[:count],
+    )
+    sample_tip, sample_cuffs = fingertip_all[count:], cuffs_all[count:]
     q = table.configuration(theta_arr)
     mechanism = table.mechanism
-    # the interpolated q is checked against Φ at ~200 evenly spaced steps (and interpolated
-    # between them); tests check every step
-    checked = np.unique(np.linspace(0, count - 1, min(count, 200)).astype(int))
-    residual = np.array([mechanism.closure_residual(q[i]) for i in checked])
     return _trajectory(
         mechanism,
         "tabulated",
@@ -533,7 +537,7 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
         q=q,
         fingertip_force=fingertip,
         cuff_forces=cuffs,
-        closure_residual=np.interp(np.arange(count), checked, residual),
+        closure_residual=table.closure_residual_along(theta_arr),
         **_evidence(
             result, channels[:, 0], velocity_arr, table.gravity_potential(theta_arr), tolerance
         ),

@@ -131,6 +131,9 @@ class TabulatedDynamics:
         # passive loads folded into θ-only channels: P(θ) elastic, D(θ) damping
         elastic = np.zeros(len(grid))
         damping = np.zeros(len(grid))
+        n_h = len(mech.human_joints)
+        joint_elastic_grid = np.zeros((len(grid), n_h))  # τ_i(q_i(θ), 0) per human joint
+        joint_damping_grid = np.zeros((len(grid), n_h))  # d_i B_i: τ_i's part per unit θ̇
         for slot, model in zip(dyn._passive_slots, dyn.passive, strict=True):
             angles = human_angles[:, slot]
             if has_builtin_law(model):
@@ -138,6 +141,8 @@ class TabulatedDynamics:
             else:  # a custom law is tabulated iff it is elastic(q) + d q̇ with d = .damping
                 joint_elastic = _separable_torque(model, angles)
             elastic += human_directions[:, slot] * joint_elastic
+            joint_elastic_grid[:, slot] += joint_elastic
+            joint_damping_grid[:, slot] += model.damping * human_directions[:, slot]
             damping += model.damping * human_directions[:, slot] ** 2
         damping += (direction**2) @ mech.joint_damping  # URDF joint damping Σ d_j B_j²
         channels = [inertia, gamma, gravity, elastic, damping]
@@ -198,6 +203,22 @@ class TabulatedDynamics:
                 columns += list(terms.fingertip_jacobian)  # rows of J_ce = columns of J_ceᵀ
             operators.append(pinv @ np.stack(columns, axis=1))
         self._operators = CubicSpline(grid, np.array(operators), axis=0)
+        # the same operators with the table's passive loads folded in (θ-only): columns
+        # Λ_a, Λ_v, Λ_g + Σ Λ_i τ_i(q_i, 0), Λ_θ, Σ Λ_i d_i B_i (per unit θ̇), the URDF
+        # dissipation columns and Λ_ce: what cuff_forces evaluates (fewer channels)
+        ops = np.array(operators)  # (points, m, k)
+        human = ops[:, :, 4 : 4 + n_h]
+        folded = [
+            ops[:, :, 0],
+            ops[:, :, 1],
+            ops[:, :, 2] + np.einsum("pmi,pi->pm", human, joint_elastic_grid),
+            ops[:, :, 3],
+            np.einsum("pmi,pi->pm", human, joint_damping_grid),
+        ]
+        rest = ops[:, :, 4 + n_h :]
+        self._folded_operators = CubicSpline(
+            grid, np.concatenate([np.stack(folded, axis=-1), rest], axis=-1), axis=0
+        )
 
     # ------------------------------------------------------------------ scalar fast path
     def _make_acceleration(self):
@@ -286,6 +307,24 @@ class TabulatedDynamics:
 
         return stage
 
+    def closure_residual_along(self, theta) -> np.ndarray:
+        """Loop gap of the interpolated q(θ) in θ's table cell [m], vectorised over θ [rad].
+
+        The interpolated configuration's gap depends on θ alone: it vanishes at the grid
+        nodes and peaks mid-cell. Φ is evaluated once per table at every cell's midpoint and
+        each θ reads its cell's value (a per-cell bound, the largest gap in that cell up to
+        the interpolation error's shape), wrapped into the turn for a periodic table.
+        """
+        if getattr(self, "_cell_residual", None) is None:
+            middles = 0.5 * (self.grid[:-1] + self.grid[1:])
+            q = self.configuration(middles)
+            self._cell_residual = np.array([self.mechanism.closure_residual(row) for row in q])
+        low = self.theta_range[0]
+        theta = self._wrap(np.asarray(theta, dtype=float))
+        cells = len(self._cell_residual)
+        index = np.clip(((theta - low) / self._step).astype(int), 0, cells - 1)
+        return self._cell_residual[index]
+
     def gravity_potential(self, theta) -> np.ndarray:
         """Gravity potential ∫ G dθ from the table's low end [J] (…), vectorised."""
         return self._potential(self._wrap(np.asarray(theta, dtype=float)))
@@ -348,10 +387,13 @@ class TabulatedDynamics:
         c = self._rhs_coefficients[index]  # (…, 4, channels)
         return c[..., 0, :] + s * (c[..., 1, :] + s * (c[..., 2, :] + s * c[..., 3, :]))
 
-    def acceleration_array(self, theta, theta_dot, motor_torque) -> np.ndarray:
-        """Vectorised :meth:`acceleration` over arrays of states → θ̈ [rad/s²]."""
+    def acceleration_array(self, theta, theta_dot, motor_torque, channels=None) -> np.ndarray:
+        """Vectorised :meth:`acceleration` over arrays of states → θ̈ [rad/s²].
+
+        ``channels``: :meth:`rhs_channels` at ``theta`` when the caller has them already.
+        """
         theta_dot = np.asarray(theta_dot, dtype=float)
-        c = self.rhs_channels(theta)
+        c = self.rhs_channels(theta) if channels is None else channels
         friction = self.dynamics.friction.torque(theta_dot)
         load = friction + c[..., 1] * theta_dot**2 + c[..., 2] + c[..., 3] + c[..., 4] * theta_dot
         inverse_epsilon = 1.0 / self.dynamics.friction.epsilon
@@ -423,17 +465,17 @@ class TabulatedDynamics:
         statics force).
         """
         theta = np.asarray(theta, dtype=float)
-        operators = self.multiplier_operators(theta)
-        n_h = len(self.mechanism.human_joints)
-        friction = self.dynamics.friction.torque(np.asarray(theta_dot, dtype=float))
+        theta_dot = np.asarray(theta_dot, dtype=float)
+        # the table's passive loads are folded into the operators (_folded_operators)
+        operators = self._folded_operators(self._wrap(theta))
+        friction = self.dynamics.friction.torque(theta_dot)
         loads = [
             np.asarray(theta_ddot, dtype=float),
-            np.asarray(theta_dot, dtype=float) ** 2,
+            theta_dot**2,
             np.ones_like(theta),
             -(np.asarray(motor_torque, dtype=float) - friction),
+            theta_dot,
         ]
-        joint_torques = self.human_joint_torques(theta, theta_dot)
-        loads += [joint_torques[..., i] for i in range(n_h)]
         if self._dissipative_joints:
             dissipation = self.dynamics.joint_dissipation(self.motion_direction(theta), theta_dot)
             loads += [dissipation[..., j] for j in self._dissipative_joints]
