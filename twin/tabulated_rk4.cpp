@@ -81,6 +81,7 @@ struct Tabulated {
   double viscous, coulomb, epsilon;  // crank friction [N·m·s/rad], [N·m], [rad/s]
   double stiffness, damping;         // contact k [N/m], c [N·s/m]
   std::vector<double> knot_times, knot_torques;  // piecewise-linear τ_m(t)
+  std::vector<double> knot_slopes;               // per segment (np.interp's slope)
   std::vector<double> breakpoints;               // sorted [s]
   bool rigid = false;
   double tolerance = 1e-8;
@@ -200,8 +201,7 @@ double profile(Tabulated& T, double t) {
   if (j >= last) {
     value = T.knot_torques.back();
   } else {
-    const double slope = (T.knot_torques[j + 1] - T.knot_torques[j]) / (x[j + 1] - x[j]);
-    value = slope * (t - x[j]) + T.knot_torques[j];
+    value = T.knot_slopes[j] * (t - x[j]) + T.knot_torques[j];
   }
   return T.torque_scale == 1.0 ? value : T.torque_scale * value;
 }
@@ -293,6 +293,9 @@ void* exo_tab_create(const double* coefficients, long cells, int channels, doubl
   T->damping = damping;
   T->knot_times.assign(knot_times, knot_times + n_knots);
   T->knot_torques.assign(knot_torques, knot_torques + n_knots);
+  for (long j = 0; j + 1 < n_knots; ++j)
+    T->knot_slopes.push_back((knot_torques[j + 1] - knot_torques[j]) /
+                             (knot_times[j + 1] - knot_times[j]));
   T->breakpoints.assign(breakpoints, breakpoints + n_breakpoints);
   std::sort(T->breakpoints.begin(), T->breakpoints.end());
   return T;
