@@ -1,8 +1,11 @@
 """Benchmarks of identification, inverse planning and the uncertainty batch (issue 5).
 
 Prints Markdown tables:
-1. the batch twin: 500 parameter samples × a 5 s plan at 1 kHz (integration alone and the
-   whole uncertainty run with bands and exceedance), against 500 serial ``simulate`` runs;
+1. the batch twin: 500 parameter samples × a 5 s plan at 1 kHz, every sample error
+   controlled (DP5(4), the compiled loop per sample): integration alone and the whole
+   uncertainty run with bands and exceedance, wall and CPU time (the CPU time is less
+   sensitive to the shared machine's load), against 500 serial ``simulate`` runs, and how
+   far sample 0 is from the serial run of the same inputs;
 2. inverse planning: wall time and simulations per target (tables prebuilt, as the service
    caches them);
 3. identification: fit time of an 11 s session at 1 kHz and the coverage of its intervals
@@ -33,7 +36,7 @@ from twin import (
     ReducedDynamics,
     simulate,
 )
-from twin.analysis.batch import BatchDynamics, simulate_batch
+from twin.analysis.batch import BatchDynamics, BatchParameters, simulate_batch
 from twin.analysis.identify import identify, synthetic_dataset
 from twin.analysis.inverse import Infeasible, PlanLimits, Target, plan_inverse, rest_crank_angle
 from twin.analysis.uncertainty import prior_samples, run_uncertainty
@@ -77,6 +80,16 @@ def timed(function, repeat: int = 3) -> tuple[float, object]:
     return statistics.median(times), result
 
 
+def timed_cpu(function, repeat: int = 3) -> tuple[float, object]:
+    """Median process CPU time [s] of ``function`` (less sensitive to a loaded machine)."""
+    times, result = [], None
+    for _ in range(repeat):
+        start = time.process_time()
+        result = function()
+        times.append(time.process_time() - start)
+    return statistics.median(times), result
+
+
 def main() -> None:
     mech = Mechanism.from_urdf(REPO / "urdf" / "exo_finger.urdf")
     friction = CrankFriction(1e-3, 3e-3, 0.05)
@@ -89,15 +102,16 @@ def main() -> None:
         f"Python {platform.python_version()}, load average {os.getloadavg()[0]:.1f} at start\n"
     )
 
-    print("## Uncertainty batch: 500 samples × 5 s plan at 1 kHz (5001 steps, RK4)\n")
+    print("## Uncertainty batch: 500 samples × 5 s plan at 1 kHz (5001 steps, DP5(4) per sample)\n")
     print(
-        "| scenario | integration (batch) | whole run (bands, map, exceedance) | 500 × serial `simulate` (est.) | speed-up |"
+        "| scenario | integration (batch) | whole run (bands, map, exceedance) | whole run, CPU | "
+        "500 × serial `simulate` (est.) | speed-up | sample 0 vs serial run |"
     )
-    print("|---|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for name, table in (("free motion", free), ("elastic object", touching)):
         params = prior_samples(table, 500, seed=1)
         batch = BatchDynamics(table)
-        theta0 = batch.rest_angles(params)
+        theta0 = batch.contact_start(batch.rest_angles(params))
         integrate, _ = timed(
             lambda t=table, p=params, b=batch, s=theta0: simulate_batch(
                 t, PLAN, PLAN.duration, p, theta0=s, dynamics=b
@@ -106,14 +120,26 @@ def main() -> None:
         whole, _ = timed(
             lambda t=table, p=params, b=batch: run_uncertainty(t, PLAN, p, LIMITS, dynamics=b)
         )
-        serial, _ = timed(
+        cpu, _ = timed_cpu(
+            lambda t=table, p=params, b=batch: run_uncertainty(t, PLAN, p, LIMITS, dynamics=b)
+        )
+        serial, reference = timed(
             lambda t=table: simulate(t, PLAN, PLAN.duration, theta0=rest_crank_angle(t)), 10
         )
-        print(
-            f"| {name} | {integrate:.2f} s | {whole:.2f} s | {500 * serial:.1f} s | "
-            f"{500 * serial / whole:.0f}× |"
+        one = simulate_batch(
+            table,
+            PLAN,
+            PLAN.duration,
+            BatchParameters.nominal(table, 1),
+            theta0=rest_crank_angle(table),
+            dynamics=batch,
         )
-    print(f"\n(target ≤ 2 s; load average now {os.getloadavg()[0]:.1f})\n")
+        gap = float(np.abs(one.crank_angle[:, 0] - reference.crank_angle).max())
+        print(
+            f"| {name} | {integrate:.2f} s | {whole:.2f} s | {cpu:.2f} s | {500 * serial:.1f} s | "
+            f"{500 * serial / whole:.0f}× | {gap:.1e} rad |"
+        )
+    print(f"\n(target ≤ 0.5 s; load average now {os.getloadavg()[0]:.1f})\n")
 
     print("## Inverse planning (tables prebuilt; target ≤ 1 s)\n")
     print("| target | contact | result | peak torque | simulations | wall time (median of 3) |")

@@ -15,6 +15,7 @@ which both README commands run) and is also timed with the Python stage.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -34,6 +35,7 @@ from twin import (
     healthy_index_passive,
     simulate,
 )
+from twin.tabulated_compiled import TabulatedRK4
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = RampHoldRelease(peak_torque=0.3, ramp_up=0.5, hold=1.5, ramp_down=0.5)
@@ -355,6 +357,14 @@ def main() -> None:
     build = min(_timed(lambda: dyn.tabulate()) for _ in range(2))
     plan = ProfileSequence([RampHoldRelease(0.3, 0.5, 1.5, 0.5, rest=0.5)], repetitions=4)
     times = [_timed(lambda: simulate(table, plan, 10.0, 1e-3)) for _ in range(7)]
+    cpu = []
+    for _ in range(7):
+        start = time.process_time()
+        run = simulate(table, plan, 10.0, 1e-3)
+        cpu.append(time.process_time() - start)
+    compiled = TabulatedRK4.for_run(table, plan, 1e-3, list(plan.breakpoints()), 10.0)
+    grid = np.arange(10001) * 1e-3
+    loop = [_timed(lambda: compiled.integrate(grid, 0.0, 0.0)) for _ in range(7)]
     print("## Tabulated twin (docs/model/reduced-dynamics.md)\n")
     print("| what | wall time |")
     print("|---|---:|")
@@ -362,6 +372,13 @@ def main() -> None:
     print(
         f"| 10 s plan at 1 kHz (10 001 steps, all outputs) | median {statistics.median(times) * 1e3:.0f} ms, best {min(times) * 1e3:.0f} ms |"
     )
+    print(
+        f"| the same, process CPU time | median {statistics.median(cpu) * 1e3:.1f} ms, best {min(cpu) * 1e3:.1f} ms |"
+    )
+    print(
+        f"| of which the compiled loop | median {statistics.median(loop) * 1e3:.1f} ms ({run.substeps} sub-steps, {run.substeps - 10000} sub-step samples for the peaks) |"
+    )
+    print(f"\n(target ≤ 20 ms; load average now {os.getloadavg()[0]:.1f})")
 
 
 if __name__ == "__main__":

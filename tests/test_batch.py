@@ -244,6 +244,9 @@ def test_a_sample_that_cannot_meet_the_tolerance_is_named(free_table):
     params = BatchParameters.nominal(free_table, 2)
     with pytest.raises(ToleranceNotMet, match="batch sample 0: more than 50 right-hand-side"):
         simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8, max_evaluations=50)
+    with pytest.raises(ToleranceNotMet, match="batch sample 0: more than 50 right-hand-side"):
+        knotless = _KnotlessProfile(PROFILE)
+        simulate_batch(free_table, knotless, DURATION, params, theta0=0.8, max_evaluations=50)
     with pytest.raises(SpecError, match="tolerance"):
         simulate_batch(free_table, PROFILE, DURATION, params, theta0=0.8, tolerance=0.0)
 

@@ -118,12 +118,14 @@ class ToleranceNotMet(TwinError):
         tolerance: Requested local error per unit step [rad/s].
         time: Simulation time where it gave up [s].
         theta: Crank angle there [rad].
+        reason: Which work limit was hit.
     """
 
     def __init__(self, tolerance: float, time: float, theta: float, reason: str):
         self.tolerance = float(tolerance)
         self.time = float(time)
         self.theta = float(theta)
+        self.reason = reason
         super().__init__(
             f"the integrator cannot meet tolerance={self.tolerance:g} rad per second simulated "
             f"at t = {self.time:.6f} s, crank angle {self.theta:.6f} rad: {reason}; this is "

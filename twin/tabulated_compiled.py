@@ -313,7 +313,7 @@ class TabulatedRK4:
         samples = params.shape[0]
         coefficients = self._keep[0].copy()  # the samples overwrite its P, D channels
         cells = coefficients.shape[0]
-        pointers = [None, None, None]
+        pointers: list[int | None] = [None, None, None]
         if passive is not None:
             values, slopes = (np.ascontiguousarray(a, dtype=float) for a in passive)
             if values.shape != (2 * samples, cells + 1) or slopes.shape != values.shape:

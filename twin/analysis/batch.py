@@ -1,31 +1,32 @@
-"""Vectorised RK4 over a batch of parameter samples on top of one tabulated twin.
+"""Many parameter samples of one tabulated twin, each run error controlled.
 
-Every θ-only term (I_eff, Γ, G, the human joint angles q_i(θ) and their motion directions
-B_i(θ), the contact depth δ(θ) and dδ/dθ) is read from the table's own interpolants once,
-re-expressed as per-cell cubic coefficients, and evaluated for all samples at once. The
-per-sample parameters are the ones a patient and a session are uncertain about:
+The per-sample parameters are the ones a patient and a session are uncertain about:
 
 * per human joint: a stiffness scale s_i (dimensionless) and a rest-angle shift δ_i [rad]
   applied to the base passive model, τ_i = s_i τ_i⁰(q_i − δ_i) + d_i q̇_i, and the damping
-  d_i [N·m·s/rad]; the passive torque is recomputed per sample from q_i(θ) and B_i(θ)
-  (the table's baked P(θ) channel holds the nominal patient only);
+  d_i [N·m·s/rad];
 * crank friction b [N·m·s/rad] and f_c [N·m] (the tanh scale ε is the table's);
 * contact stiffness k [N/m] and damping c [N·s/m] (the geometry is the table's);
 * a scale on the motor-torque profile (dimensionless), for sweeps over the peak torque.
 
-The integrator is the classic RK4 of :func:`twin.simulate`, with steps split exactly at the
-profile's breakpoints (common to all samples). Contact engagement is not split per sample
-(the serial integrator locates each event by regula falsi): across an engagement step the
-local error is O(Δt²) instead of O(Δt⁵). A sample that leaves the table (an end stop) is
-frozen at its last state, like :func:`twin.simulate` ends its run there.
+Every sample runs the loop of :func:`twin.simulate` (:mod:`twin.integrator`: Dormand–Prince
+5(4) with adaptive sub-steps inside each output step, sub-steps ending at profile
+breakpoints, contact onset/release located per sample, the rigid isometric hold, end stops
+as events, the work limit) on the table a serial twin with that sample's models would
+build: the passive channels P(θ) = Σ B_i τ_i(q_i) and D(θ) = Σ d_i B_i² + Σ d_j B_j² (URDF
+joint damping) are the sample's, splined like :class:`~twin.tabulated.TabulatedDynamics`
+does, and every other channel (URDF joint Coulomb friction, a periodic crank's wrap) is the
+table's. Ramp–hold–release profiles and sequences run in the compiled loop
+(``exo_tab_batch`` in ``twin/tabulated_rk4.cpp``, one sample after the other, no Python per
+sample); other profiles run :func:`~twin.integrator.integrate` per sample. A sample
+therefore equals the serial run of the same inputs to round-off (tests/test_batch.py).
 
-Unlike :func:`twin.simulate` this loop is not error controlled (issue 10 item 6 is open):
-at Δt = 1 ms it agrees with the converged serial run to ~1e-9 rad in free motion and
-~5e-5 rad through contact (tests/test_batch.py). The rigid isometric hold is modelled per
-sample at the grid points: a sample that reaches the hold angle within a step locks there
-(θ = θ_hold, θ̇ = 0), its force is the statics at the hold pose, and it releases at the
-first grid point where that force would turn negative (lock and release to within one
-step).
+The peaks (|θ̇|, fingertip force) are taken over every grid point and sub-step end, as the
+serial run's; the fingertip force of a locked rigid hold is its statics. A sample that
+reaches an end stop is frozen at its last grid state (its ``end_stop_time`` is the event's
+time), like :func:`twin.simulate` ends its run there. :class:`BatchDynamics` evaluates the
+right-hand side for all samples at once (vectorised, from the table's cubics): the rest
+angles and the derived outputs (joint angles, forces, cuff forces) use it.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import numpy as np
 from scipy.linalg import solve_banded
@@ -233,7 +235,8 @@ class BatchDynamics:
         self._friction_pairs = list(dyn._friction_pairs)
         n_h = len(self.human_joints)
         after = 3 + 2 * n_h + (2 if self.has_contact else 0)
-        self._slices = {
+        self._basis_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._slices: dict[str, Any] = {
             "inertia": 0,
             "gamma": 1,
             "gravity": 2,
@@ -561,7 +564,8 @@ class BatchTrajectory:
             theta, theta_dot = theta_all[row], velocity_all[row]
             acc, force, q = rhs(theta, theta_dot, self.motor_torque[step])
             if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
-                held = (theta_dot == 0.0) & (theta >= contact.crank_angle - 1e-9)
+                hold_angle = float(cast(Any, contact).crank_angle)
+                held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
                 if held.any():
                     free = rhs(theta, zero, self.motor_torque[step])[0]
                     inertia = dyn.channels(theta)[:, 0]
@@ -644,9 +648,8 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         (values, slopes), each (grid points, 4 n_h + 1): P's columns, then D's.
     """
-    cached = getattr(dyn, "_basis_cache", None)
-    if cached is not None:
-        return cached
+    if dyn._basis_cache is not None:
+        return dyn._basis_cache
     table = dyn.table
     grid = np.asarray(table.grid, dtype=float)
     q = table.configuration(grid)[:, dyn._q_index]  # (points, n_h)
@@ -660,8 +663,9 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     columns += [B[:, j] ** 2 for j in range(len(dyn.human_joints))]
     columns.append((direction**2) @ dyn._joint_damping)
     values = np.stack(columns, axis=1)
-    dyn._basis_cache = (values, _spline_slopes(grid, values))
-    return dyn._basis_cache
+    cache = (values, _spline_slopes(grid, values))
+    dyn._basis_cache = cache
+    return cache
 
 
 def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
@@ -684,8 +688,8 @@ def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
     weights[:, 0, 2 : 3 * n_h : 3] = t.kappa
     weights[:, 1, 3 * n_h : 4 * n_h] = params.joint_damping
     weights[:, 1, 4 * n_h] = 1.0
-    weights = weights.reshape(2 * S, -1)
-    return weights @ basis_values.T, weights @ basis_slopes.T
+    rows = weights.reshape(2 * S, -1)
+    return rows @ basis_values.T, rows @ basis_slopes.T
 
 
 def _hermite(y: np.ndarray, m: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -702,7 +706,7 @@ def _sample_stage(table: TabulatedDynamics, passive, k: int, row: np.ndarray):
     dyn.friction = dataclasses.replace(dyn.friction, viscous=float(row[0]), coulomb=float(row[1]))
     if dyn.has_contact:
         dyn.contact = dataclasses.replace(
-            dyn.contact, stiffness=float(row[2]), damping=float(row[3])
+            cast(Any, dyn.contact), stiffness=float(row[2]), damping=float(row[3])
         )
     clone.dynamics = dyn
     values, slopes = passive
@@ -941,7 +945,7 @@ def simulate_batch(
             angles[k, :count], velocities[k, :count] = grid_theta, grid_v
             angles[k, count:], velocities[k, count:] = grid_theta[-1], 0.0
     status = summary[:, 0].astype(int)
-    for k in np.flatnonzero(status >= 2):
+    for k in (int(index) for index in np.flatnonzero(status >= 2)):
         if status[k] == 2:
             raise SimulationDiverged(
                 math.nan, f"batch sample {k}: non-finite crank state at t = {summary[k, 2]:.6f} s"

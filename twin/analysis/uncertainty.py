@@ -247,6 +247,7 @@ def run_uncertainty(
         raise SpecError("output_points and bins must be ≥ 2")
     dynamics = dynamics if dynamics is not None else BatchDynamics(table, passive)
     at_contact = 0
+    start: float | np.ndarray
     if theta0 is None:  # each sample at its own rest angle, or at the contact if inside it
         rest = dynamics.rest_angles(params)
         start = dynamics.contact_start(rest)
