@@ -364,7 +364,11 @@ def main() -> None:
         cpu.append(time.process_time() - start)
     compiled = TabulatedRK4.for_run(table, plan, 1e-3, list(plan.breakpoints()), 10.0)
     grid = np.arange(10001) * 1e-3
-    loop = [_timed(lambda: compiled.integrate(grid, 0.0, 0.0)) for _ in range(7)]
+    loop = []
+    for _ in range(7):
+        start = time.process_time()
+        compiled.integrate(grid, 0.0, 0.0)
+        loop.append(time.process_time() - start)
     print("## Tabulated twin (docs/model/reduced-dynamics.md)\n")
     print("| what | wall time |")
     print("|---|---:|")
@@ -376,7 +380,7 @@ def main() -> None:
         f"| the same, process CPU time | median {statistics.median(cpu) * 1e3:.1f} ms, best {min(cpu) * 1e3:.1f} ms |"
     )
     print(
-        f"| of which the compiled loop | median {statistics.median(loop) * 1e3:.1f} ms ({run.substeps} sub-steps, {run.substeps - 10000} sub-step samples for the peaks) |"
+        f"| of which the compiled loop, process CPU time | median {statistics.median(loop) * 1e3:.1f} ms ({run.substeps} sub-steps, {run.substeps - 10000} sub-step samples for the peaks) |"
     )
     print(f"\n(target ≤ 20 ms; load average now {os.getloadavg()[0]:.1f})")
 

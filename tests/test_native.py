@@ -396,3 +396,28 @@ def test_compiled_loop_matches_python_with_joint_friction_on_a_rotating_crank():
     # simulate takes the compiled loop for it now
     run = simulate(table, profile, profile.duration, theta_dot0=25.0)
     np.testing.assert_allclose(run.crank_angle, fast.crank_angle, rtol=0, atol=1e-12)
+
+
+def test_compiled_cuff_force_products_equal_the_tables(object_table):
+    """The compiled operator products (simulate's tabulated outputs) equal the interpolated
+    operators applied in numpy, at random states, the grid nodes and both range ends."""
+    from twin.tabulated_compiled import cuff_forces
+
+    rng = np.random.default_rng(7)
+    low, high = object_table.theta_range
+    theta = np.concatenate([rng.uniform(low, high, 500), object_table.grid[::64], [low, high]])
+    n = len(theta)
+    speed, acceleration = rng.uniform(-3, 3, n), rng.uniform(-50, 50, n)
+    torque = rng.uniform(-0.3, 0.3, n)
+    want = object_table.cuff_forces(theta, speed, acceleration, torque)
+    got = cuff_forces(object_table, theta, speed, acceleration, torque)
+    assert np.abs(want).max() > 1.0  # real loads
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    # a rigid hold's statics force replaces the contact law's
+    force = rng.uniform(-2, 2, (n, 3))
+    np.testing.assert_allclose(
+        cuff_forces(object_table, theta, speed, acceleration, torque, force),
+        object_table.cuff_forces(theta, speed, acceleration, torque, force),
+        rtol=0,
+        atol=1e-12 * np.abs(want).max(),
+    )

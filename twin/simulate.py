@@ -36,6 +36,7 @@ from .exceptions import ClosureFailed, SimulationDiverged, SpecError, StartsInCo
 from .integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, integrate
 from .tabulated import OutOfTable, TabulatedDynamics
 from .tabulated_compiled import TabulatedRK4
+from .tabulated_compiled import cuff_forces as compiled_cuff_forces
 
 __all__ = ["MAX_STEPS", "Trajectory", "simulate"]
 
@@ -513,8 +514,8 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
         _, gradient = dyn.contact.penetration(table.fingertip_position(theta_arr[rows]))
         fingertip_all[rows] = force[:, None] * gradient
         acceleration_all[rows] = 0.0
-    cuffs_all = table.cuff_forces(
-        theta_all, velocity_all, acceleration_all, motor_all, fingertip_all
+    cuffs_all = compiled_cuff_forces(
+        table, theta_all, velocity_all, acceleration_all, motor_all, fingertip_all
     )
     acceleration, fingertip, cuffs = (
         acceleration_all[:count],

@@ -219,6 +219,8 @@ class TabulatedDynamics:
         self._folded_operators = CubicSpline(
             grid, np.concatenate([np.stack(folded, axis=-1), rest], axis=-1), axis=0
         )
+        #: Their cells for the compiled products (twin.tabulated_compiled.cuff_forces).
+        self._compiled_operators: tuple | None = None
 
     # ------------------------------------------------------------------ scalar fast path
     def _make_acceleration(self):
@@ -456,18 +458,10 @@ class TabulatedDynamics:
             self.fingertip_position(theta), self.fingertip_lever(theta), theta_dot
         )
 
-    def cuff_forces(
-        self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None
-    ) -> np.ndarray:
-        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N].
-
-        ``fingertip_force`` (…, 3) [N] replaces the contact law's force (a rigid hold's
-        statics force).
-        """
+    def cuff_loads(self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None):
+        """Loads (…, k) the folded cuff operators act on (see :meth:`cuff_forces`)."""
         theta = np.asarray(theta, dtype=float)
         theta_dot = np.asarray(theta_dot, dtype=float)
-        # the table's passive loads are folded into the operators (_folded_operators)
-        operators = self._folded_operators(self._wrap(theta))
         friction = self.dynamics.friction.torque(theta_dot)
         loads = [
             np.asarray(theta_ddot, dtype=float),
@@ -486,7 +480,20 @@ class TabulatedDynamics:
                 else np.asarray(fingertip_force, dtype=float)
             )
             loads += [force[..., i] for i in range(3)]
-        weights = np.stack(np.broadcast_arrays(*loads), axis=-1)  # (…, k)
+        return np.stack(np.broadcast_arrays(*loads), axis=-1)
+
+    def cuff_forces(
+        self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None
+    ) -> np.ndarray:
+        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N].
+
+        ``fingertip_force`` (…, 3) [N] replaces the contact law's force (a rigid hold's
+        statics force). The table's passive loads are folded into the operators
+        (``_folded_operators``: Λ_g + Σ Λ_i τ_i(q_i, 0) and Σ Λ_i d_i B_i per unit θ̇).
+        """
+        theta = np.asarray(theta, dtype=float)
+        weights = self.cuff_loads(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
+        operators = self._folded_operators(self._wrap(theta))
         multipliers = np.matmul(operators, weights[..., None])[..., 0]
         return -multipliers.reshape(*theta.shape, -1, 3)
 

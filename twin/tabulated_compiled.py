@@ -26,7 +26,7 @@ from .native import OK, NativeUnavailable, load, status
 from .profiles import ProfileSequence, RampHoldRelease
 from .tabulated import OutOfTable, TabulatedDynamics
 
-__all__ = ["TabulatedRK4"]
+__all__ = ["TabulatedRK4", "cuff_forces"]
 
 _END_STOP, _NON_FINITE, _TOLERANCE = 1, 2, 3
 
@@ -63,6 +63,18 @@ def _declare(library) -> None:
         ctypes.c_void_p,
         ctypes.c_void_p,
     ]
+    library.exo_tab_products.restype = None
+    library.exo_tab_products.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_long,
+        ctypes.c_long,
+        ctypes.c_long,
+        ctypes.c_long,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+    ]
     library.exo_tab_configure.restype = None
     library.exo_tab_configure.argtypes = [
         ctypes.c_void_p,
@@ -76,6 +88,48 @@ def _declare(library) -> None:
         ctypes.c_long,
     ]
     library._exo_tab_configured = True
+
+
+def cuff_forces(table, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None):
+    """:meth:`TabulatedDynamics.cuff_forces <twin.tabulated.TabulatedDynamics.cuff_forces>`
+    with the operator products compiled (``exo_tab_products``), for flat arrays (n,).
+
+    The same interpolant (the folded operators' cubic cells) evaluated and applied in one
+    pass per state; without the compiled library the table's own method runs.
+
+    Returns:
+        (n, n_loops, 3) [N].
+    """
+    library = load()
+    theta = np.ascontiguousarray(theta, dtype=float)
+    if library is None or type(table) is not TabulatedDynamics or theta.ndim != 1:
+        return table.cuff_forces(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
+    _declare(library)
+    spline = table._folded_operators
+    cached = table._compiled_operators
+    if cached is None:
+        c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
+        ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
+        cached = (ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3])
+        table._compiled_operators = cached
+    coefficients, breakpoints, rows, cols = cached
+    weights = np.ascontiguousarray(
+        table.cuff_loads(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
+    )
+    wrapped = np.ascontiguousarray(table._wrap(theta))
+    out = np.empty((len(theta), rows))
+    library.exo_tab_products(
+        coefficients.ctypes.data,
+        breakpoints.ctypes.data,
+        len(breakpoints) - 1,
+        rows,
+        cols,
+        len(theta),
+        wrapped.ctypes.data,
+        weights.ctypes.data,
+        out.ctypes.data,
+    )
+    return -out.reshape(len(theta), -1, 3)
 
 
 class TabulatedRK4:

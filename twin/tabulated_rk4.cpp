@@ -597,6 +597,37 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
   return finish(kDone);
 }
 
+// λ = Λ(θ) w at n crank angles: Λ a cubic spline of (rows × cols) operators on the grid
+// breakpoints (cells + 1), coefficients (cells, 4, rows · cols) in ascending powers of
+// θ − x_k; the interval of each θ as scipy's PPoly picks it (x_k ≤ θ < x_k+1, the last
+// cell closed; θ already inside the grid). weights (n, cols), out (n, rows).
+void exo_tab_products(const double* coefficients, const double* breakpoints, long cells,
+                      long rows, long cols, long n, const double* theta, const double* weights,
+                      double* out) {
+  const double low = breakpoints[0];
+  const double step = (breakpoints[cells] - low) / static_cast<double>(cells);
+  const long size = rows * cols;
+  for (long p = 0; p < n; ++p) {
+    const double x = theta[p];
+    long k = static_cast<long>((x - low) / step);
+    k = std::min(std::max(k, 0L), cells - 1);
+    while (k > 0 && x < breakpoints[k]) --k;
+    while (k < cells - 1 && x >= breakpoints[k + 1]) ++k;
+    const double s = x - breakpoints[k];
+    const double* c = coefficients + 4 * size * k;
+    const double* w = weights + cols * p;
+    double* o = out + rows * p;
+    for (long r = 0; r < rows; ++r) {
+      double sum = 0.0;
+      for (long j = 0; j < cols; ++j) {
+        const long i = r * cols + j;
+        sum += (c[i] + s * (c[size + i] + s * (c[2 * size + i] + s * c[3 * size + i]))) * w[j];
+      }
+      o[r] = sum;
+    }
+  }
+}
+
 // What the table needs beyond exo_tab_create: whether it has the contact channels (5, 6),
 // its period [rad] (0: not periodic) and its joint Coulomb-friction channels (channel
 // index and f_j [N·m] each).
