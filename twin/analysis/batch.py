@@ -563,18 +563,19 @@ class BatchTrajectory:
         for row, step in enumerate(steps):  # per-sample laws, vectorised over the samples
             theta, theta_dot = theta_all[row], velocity_all[row]
             acc, force, q = rhs(theta, theta_dot, self.motor_torque[step])
+            channels = dyn.channels(theta)
             if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
                 hold_angle = float(cast(Any, contact).crank_angle)
                 held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
                 if held.any():
                     free = rhs(theta, zero, self.motor_torque[step])[0]
-                    inertia = dyn.channels(theta)[:, 0]
-                    slope = dyn.channels(theta)[:, dyn._slices["slope"]]
+                    inertia = channels[:, 0]
+                    slope = channels[:, dyn._slices["slope"]]
                     statics = np.where(held, inertia * free / slope, 0.0)
                     force = np.where(held, statics, 0.0 if force is None else force)
                     acc = np.where(held, 0.0, acc)
             accel[row], joints[row] = acc, q
-            B = dyn.channels(theta)[:, dyn._slices["B"]]
+            B = channels[:, dyn._slices["B"]]
             taus = dyn.joint_torques(q, B * theta_dot[:, None], params, template)
             friction = params.viscous * theta_dot + params.coulomb * np.tanh(
                 theta_dot / dyn.epsilon
