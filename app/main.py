@@ -23,8 +23,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import Scope
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
+from app.api.routes import course as course_routes
 from app.api.routes import goals as goal_routes
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.guard import RequestGuard, json_safe
@@ -55,6 +57,7 @@ api_router.include_router(simulations.router)
 api_router.include_router(goal_routes.router)
 api_router.include_router(analysis.router)
 api_router.include_router(mirror.router)
+api_router.include_router(course_routes.router)
 api_router.include_router(utils.router)
 
 
@@ -169,6 +172,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.login_hash_concurrency, settings.login_queue_max
         )
         app.state.planner = Planner(settings)
+        from app.session_records import purge_expired_recordings
+
+        await anyio.to_thread.run_sync(
+            purge_expired_recordings,
+            app.state.engine,
+            settings.data_dir,
+            settings.recording_retention_days,
+        )
         app.state.viewer = None
         if settings.viewer_enabled:
             viewer = Viewer(settings.viewer_host, settings.viewer_port)
@@ -211,7 +222,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(api_router, prefix=API_PREFIX)
 
     @app.middleware("http")
-    async def _security_headers(request: Request, call_next):  # type: ignore[no-untyped-def]
+    async def _security_headers(request: Request, call_next):
         response: Response = await call_next(request)
         viewer = getattr(request.app.state, "viewer", None)
         frame = viewer.url if viewer is not None and viewer.running else "'none'"
@@ -241,12 +252,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
-    async def _guard_refused(scope: dict, status: int, reason: str) -> None:
-        await _audit_refusal(Request(scope), status, reason)  # type: ignore[arg-type]
+    async def _guard_refused(scope: Scope, status: int, reason: str) -> None:
+        await _audit_refusal(Request(scope), status, reason)
 
     # Outermost of the app's own middleware: before routing, body parsing and sign-in.
     app.add_middleware(
-        RequestGuard,  # type: ignore[arg-type]
+        RequestGuard,
         max_json_body_bytes=settings.max_json_body_bytes,
         max_upload_body_bytes=settings.max_upload_body_bytes,
         on_refused=_guard_refused,

@@ -44,7 +44,13 @@ from scipy.linalg import solve_banded
 from ..contact import ContactModel
 from ..exceptions import SimulationDiverged, SpecError, StartsInContact, ToleranceNotMet
 from ..friction import CrankFriction
-from ..integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, integrate
+from ..integrator import (
+    DEFAULT_TOLERANCE,
+    MAX_EVALUATIONS,
+    MAX_SUBSTEPS,
+    Integration,
+    integrate,
+)
 from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_law
 from ..tabulated import OutOfTable, TabulatedDynamics
 from ..tabulated_compiled import TabulatedRK4
@@ -730,7 +736,7 @@ def _python_sample(clone, profile, scale, times, theta, theta_dot, limits):
     def torque(t: float) -> float:
         return scale * profile(t) if scale != 1.0 else profile(t)
 
-    result = integrate(
+    result: Integration[None] = integrate(
         clone._stage,
         torque,
         times,
