@@ -12,7 +12,8 @@ A fully rotating crank (:attr:`Mechanism.period <twin.mechanism.Mechanism.period
 periodic table: one turn [θ0, θ0 + 2π] is tabulated and θ is wrapped into it (q is shifted
 back by the whole turns of each revolute joint), so a run may turn the crank any number of
 times. URDF joint damping enters the damping channel D(θ) as Σ_j d_j B_j²; URDF joint
-Coulomb friction adds one channel B_j per such joint (and then needs the Python loop).
+Coulomb friction adds one channel B_j per such joint. The compiled loop
+(:mod:`twin.tabulated_compiled`) runs both.
 """
 
 from __future__ import annotations
@@ -130,6 +131,9 @@ class TabulatedDynamics:
         # passive loads folded into θ-only channels: P(θ) elastic, D(θ) damping
         elastic = np.zeros(len(grid))
         damping = np.zeros(len(grid))
+        n_h = len(mech.human_joints)
+        joint_elastic_grid = np.zeros((len(grid), n_h))  # τ_i(q_i(θ), 0) per human joint
+        joint_damping_grid = np.zeros((len(grid), n_h))  # d_i B_i: τ_i's part per unit θ̇
         for slot, model in zip(dyn._passive_slots, dyn.passive, strict=True):
             angles = human_angles[:, slot]
             if has_builtin_law(model):
@@ -137,6 +141,8 @@ class TabulatedDynamics:
             else:  # a custom law is tabulated iff it is elastic(q) + d q̇ with d = .damping
                 joint_elastic = _separable_torque(model, angles)
             elastic += human_directions[:, slot] * joint_elastic
+            joint_elastic_grid[:, slot] += joint_elastic
+            joint_damping_grid[:, slot] += model.damping * human_directions[:, slot]
             damping += model.damping * human_directions[:, slot] ** 2
         damping += (direction**2) @ mech.joint_damping  # URDF joint damping Σ d_j B_j²
         channels = [inertia, gamma, gravity, elastic, damping]
@@ -151,9 +157,9 @@ class TabulatedDynamics:
         for index, coulomb in dyn._friction_pairs:
             self._friction_channels.append((len(channels), coulomb))
             channels.append(direction[:, index])
-        #: Whether the compiled tabulated loop cannot run this table (it has no joint
-        #: Coulomb-friction channels and does not wrap θ): the Python loop runs it.
-        self.needs_python_loop = bool(self._friction_channels) or self.periodic
+        #: Whether the compiled tabulated loop cannot run this table: never since it wraps θ
+        #: (periodic tables) and has the joint Coulomb-friction channels (kept for callers).
+        self.needs_python_loop = False
         self._rhs_channels = len(channels)
 
         if self.periodic:
@@ -197,6 +203,24 @@ class TabulatedDynamics:
                 columns += list(terms.fingertip_jacobian)  # rows of J_ce = columns of J_ceᵀ
             operators.append(pinv @ np.stack(columns, axis=1))
         self._operators = CubicSpline(grid, np.array(operators), axis=0)
+        # the same operators with the table's passive loads folded in (θ-only): columns
+        # Λ_a, Λ_v, Λ_g + Σ Λ_i τ_i(q_i, 0), Λ_θ, Σ Λ_i d_i B_i (per unit θ̇), the URDF
+        # dissipation columns and Λ_ce: what cuff_forces evaluates (fewer channels)
+        ops = np.array(operators)  # (points, m, k)
+        human = ops[:, :, 4 : 4 + n_h]
+        folded = [
+            ops[:, :, 0],
+            ops[:, :, 1],
+            ops[:, :, 2] + np.einsum("pmi,pi->pm", human, joint_elastic_grid),
+            ops[:, :, 3],
+            np.einsum("pmi,pi->pm", human, joint_damping_grid),
+        ]
+        rest = ops[:, :, 4 + n_h :]
+        self._folded_operators = CubicSpline(
+            grid, np.concatenate([np.stack(folded, axis=-1), rest], axis=-1), axis=0
+        )
+        #: Their cells for the compiled products (twin.tabulated_compiled.cuff_forces).
+        self._compiled_operators: tuple | None = None
 
     # ------------------------------------------------------------------ scalar fast path
     def _make_acceleration(self):
@@ -285,6 +309,24 @@ class TabulatedDynamics:
 
         return stage
 
+    def closure_residual_along(self, theta) -> np.ndarray:
+        """Loop gap of the interpolated q(θ) in θ's table cell [m], vectorised over θ [rad].
+
+        The interpolated configuration's gap depends on θ alone: it vanishes at the grid
+        nodes and peaks mid-cell. Φ is evaluated once per table at every cell's midpoint and
+        each θ reads its cell's value (a per-cell bound, the largest gap in that cell up to
+        the interpolation error's shape), wrapped into the turn for a periodic table.
+        """
+        if getattr(self, "_cell_residual", None) is None:
+            middles = 0.5 * (self.grid[:-1] + self.grid[1:])
+            q = self.configuration(middles)
+            self._cell_residual = np.array([self.mechanism.closure_residual(row) for row in q])
+        low = self.theta_range[0]
+        theta = self._wrap(np.asarray(theta, dtype=float))
+        cells = len(self._cell_residual)
+        index = np.clip(((theta - low) / self._step).astype(int), 0, cells - 1)
+        return self._cell_residual[index]
+
     def gravity_potential(self, theta) -> np.ndarray:
         """Gravity potential ∫ G dθ from the table's low end [J] (…), vectorised."""
         return self._potential(self._wrap(np.asarray(theta, dtype=float)))
@@ -347,10 +389,13 @@ class TabulatedDynamics:
         c = self._rhs_coefficients[index]  # (…, 4, channels)
         return c[..., 0, :] + s * (c[..., 1, :] + s * (c[..., 2, :] + s * c[..., 3, :]))
 
-    def acceleration_array(self, theta, theta_dot, motor_torque) -> np.ndarray:
-        """Vectorised :meth:`acceleration` over arrays of states → θ̈ [rad/s²]."""
+    def acceleration_array(self, theta, theta_dot, motor_torque, channels=None) -> np.ndarray:
+        """Vectorised :meth:`acceleration` over arrays of states → θ̈ [rad/s²].
+
+        ``channels``: :meth:`rhs_channels` at ``theta`` when the caller has them already.
+        """
         theta_dot = np.asarray(theta_dot, dtype=float)
-        c = self.rhs_channels(theta)
+        c = self.rhs_channels(theta) if channels is None else channels
         friction = self.dynamics.friction.torque(theta_dot)
         load = friction + c[..., 1] * theta_dot**2 + c[..., 2] + c[..., 3] + c[..., 4] * theta_dot
         inverse_epsilon = 1.0 / self.dynamics.friction.epsilon
@@ -413,26 +458,18 @@ class TabulatedDynamics:
             self.fingertip_position(theta), self.fingertip_lever(theta), theta_dot
         )
 
-    def cuff_forces(
-        self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None
-    ) -> np.ndarray:
-        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N].
-
-        ``fingertip_force`` (…, 3) [N] replaces the contact law's force (a rigid hold's
-        statics force).
-        """
+    def cuff_loads(self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None):
+        """Loads (…, k) the folded cuff operators act on (see :meth:`cuff_forces`)."""
         theta = np.asarray(theta, dtype=float)
-        operators = self.multiplier_operators(theta)
-        n_h = len(self.mechanism.human_joints)
-        friction = self.dynamics.friction.torque(np.asarray(theta_dot, dtype=float))
+        theta_dot = np.asarray(theta_dot, dtype=float)
+        friction = self.dynamics.friction.torque(theta_dot)
         loads = [
             np.asarray(theta_ddot, dtype=float),
-            np.asarray(theta_dot, dtype=float) ** 2,
+            theta_dot**2,
             np.ones_like(theta),
             -(np.asarray(motor_torque, dtype=float) - friction),
+            theta_dot,
         ]
-        joint_torques = self.human_joint_torques(theta, theta_dot)
-        loads += [joint_torques[..., i] for i in range(n_h)]
         if self._dissipative_joints:
             dissipation = self.dynamics.joint_dissipation(self.motion_direction(theta), theta_dot)
             loads += [dissipation[..., j] for j in self._dissipative_joints]
@@ -443,7 +480,20 @@ class TabulatedDynamics:
                 else np.asarray(fingertip_force, dtype=float)
             )
             loads += [force[..., i] for i in range(3)]
-        weights = np.stack(np.broadcast_arrays(*loads), axis=-1)  # (…, k)
+        return np.stack(np.broadcast_arrays(*loads), axis=-1)
+
+    def cuff_forces(
+        self, theta, theta_dot, theta_ddot, motor_torque, fingertip_force=None
+    ) -> np.ndarray:
+        """Force of the linkage on the finger at each loop, (…, n_loops, 3) [N].
+
+        ``fingertip_force`` (…, 3) [N] replaces the contact law's force (a rigid hold's
+        statics force). The table's passive loads are folded into the operators
+        (``_folded_operators``: Λ_g + Σ Λ_i τ_i(q_i, 0) and Σ Λ_i d_i B_i per unit θ̇).
+        """
+        theta = np.asarray(theta, dtype=float)
+        weights = self.cuff_loads(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
+        operators = self._folded_operators(self._wrap(theta))
         multipliers = np.matmul(operators, weights[..., None])[..., 0]
         return -multipliers.reshape(*theta.shape, -1, 3)
 
