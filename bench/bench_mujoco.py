@@ -294,9 +294,14 @@ def tree_dynamics_difference(m: mujoco.MjModel, model: pin.Model, seed: int = 0)
 # ---------------------------------------------------------------------------- ours
 
 
-def our_dynamics() -> ReducedDynamics:
+class PythonLoopDynamics(ReducedDynamics):
+    """The same model run by the Python DP5(4) loop (a subclass never takes the compiled
+    direct loop, ``twin.direct_compiled.needs_python_loop``): the pre-compiled-loop cost."""
+
+
+def our_dynamics(kind: type[ReducedDynamics] = ReducedDynamics) -> ReducedDynamics:
     mech = Mechanism.from_urdf(REPO / "urdf" / "exo_finger.urdf")
-    return ReducedDynamics(mech, gravity=GRAVITY, friction=CrankFriction(viscous=CRANK_DAMPING))
+    return kind(mech, gravity=GRAVITY, friction=CrankFriction(viscous=CRANK_DAMPING))
 
 
 def run_ours(dyn, dt: float):
@@ -348,7 +353,8 @@ def main() -> None:
     default = MujocoSetting("MuJoCo defaults (Euler)", dt)
     m_default = default.model(xml)
     m_rk4 = MujocoSetting("MuJoCo RK4", dt, "RK4").model(xml)
-    keys = ("rollout", "loop", "rk4", "direct", "tab")
+    python_dyn = our_dynamics(PythonLoopDynamics)
+    keys = ("rollout", "loop", "rk4", "direct", "direct_py", "tab")
     samples: dict[str, list[float]] = {k: [] for k in keys}
     gaps: dict[str, float] = {}
     for _ in range(repeats):
@@ -362,6 +368,10 @@ def main() -> None:
         trajectory, wall = run_ours(dyn, dt)
         samples["direct"].append(wall / steps)
         gaps["direct"] = float(trajectory.closure_residual.max())
+        evaluations = trajectory.evaluations / steps
+        trajectory, wall = run_ours(python_dyn, dt)
+        samples["direct_py"].append(wall / steps)
+        gaps["direct_py"] = float(trajectory.closure_residual.max())
         trajectory, wall = run_ours(table, dt)
         samples["tab"].append(wall / steps)
         gaps["tab"] = float(trajectory.closure_residual.max())
@@ -386,7 +396,11 @@ def main() -> None:
         ("MuJoCo `mj_step`, defaults, `mujoco.rollout` (C loop)", "rollout"),
         ("MuJoCo `mj_step`, defaults, Python loop", "loop"),
         ("MuJoCo `mj_step`, RK4 (4 stages like ours), rollout", "rk4"),
-        ('ours, `simulate(..., mode="direct")`', "direct"),
+        (
+            f'ours, `simulate(..., mode="direct")`, compiled loop ({evaluations:.1f} stages/step)',
+            "direct",
+        ),
+        ("ours, direct, Python DP5(4) loop (custom-law path)", "direct_py"),
         ("ours, tabulated (table built once: " + _ms(table_build) + ")", "tab"),
     ]
     for label, key in rows:

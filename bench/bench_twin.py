@@ -34,19 +34,28 @@ from twin import (
     healthy_index_passive,
     simulate,
 )
+from twin.direct_compiled import needs_python_loop
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = RampHoldRelease(peak_torque=0.3, ramp_up=0.5, hold=1.5, ramp_down=0.5)
 DURATION = 3.0
 
 
-def scenario(native: bool | None = None) -> ReducedDynamics:
+class PythonLoopDynamics(ReducedDynamics):
+    """The same model run by the Python DP5(4) loop (a subclass never takes the compiled
+    direct loop, ``twin.direct_compiled.needs_python_loop``)."""
+
+
+def scenario(
+    native: bool | None = None, kind: type[ReducedDynamics] = ReducedDynamics
+) -> ReducedDynamics:
     """The paper's excitation: ramp–hold–release into an elastic object, passive finger.
 
-    ``native`` picks the θ-terms stage of the direct model (None: compiled if built).
+    ``native`` picks the θ-terms stage of the direct model (None: compiled if built);
+    ``kind`` the class (:class:`PythonLoopDynamics`: the Python loop on the same stage).
     """
     mech = Mechanism.from_urdf(REPO / "urdf" / "exo_finger.urdf")
-    return ReducedDynamics(
+    return kind(
         mech,
         friction=CrankFriction(viscous=1e-3),
         passive=healthy_index_passive(damping=5e-3),
@@ -247,6 +256,10 @@ def main() -> None:
     python_step = wall_per_step(
         lambda: simulate(python_dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=2
     )
+    loop_dyn = scenario(kind=PythonLoopDynamics)
+    python_loop_step = wall_per_step(
+        lambda: simulate(loop_dyn, PROFILE, DURATION, 1e-3, mode="direct"), steps, repeat=2
+    )
     tabulated_step = wall_per_step(
         lambda: simulate(table, PROFILE, DURATION, 1e-3), steps, repeat=5
     )
@@ -260,7 +273,10 @@ def main() -> None:
     )
     stage = "compiled θ-terms stage" if dyn.uses_native else "Python stage: compiled one NOT built"
     print(
-        f"| ours, direct (Gauss-Newton, exact Ḃ, DP5(4) error control: {direct_run.evaluations / steps:.1f} closures/step; {stage}) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+        f"| ours, direct (Gauss-Newton, exact Ḃ, DP5(4) error control: {direct_run.evaluations / steps:.1f} closures/step; {stage}; whole loop compiled: {needs_python_loop(dyn, PROFILE) or 'yes'}) | {direct_step * 1e6:8.1f} µs | {paper_step / direct_step:.1f}× | {direct_run.closure_residual.max():.1e} m |"
+    )
+    print(
+        f"| ours, direct, Python DP5(4) loop on the compiled θ-terms stage (custom-law path) | {python_loop_step * 1e6:8.1f} µs | {paper_step / python_loop_step:.1f}× | |"
     )
     python_run = simulate(python_dyn, PROFILE, DURATION, 1e-3, mode="direct")
     print(

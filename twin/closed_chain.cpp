@@ -14,6 +14,7 @@
 
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/energy.hpp>
 #include <pinocchio/algorithm/frames.hpp>
 #include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/joint-configuration.hpp>
@@ -395,6 +396,18 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   c.last_B = c.B;
   c.last_dB = c.dB;
   return kOk;
+}
+
+}  // extern "C"
+
+extern "C" {
+
+// Potential energy of gravity at q [J] (pinocchio::computePotentialEnergy, as the Python
+// twin's energy balance), for the compiled direct loop (twin/direct_dp5.cpp).
+double exo_chain_potential(void* handle, const double* q) {
+  Chain& c = *static_cast<Chain*>(handle);
+  const VectorXd config = Eigen::Map<const VectorXd>(q, c.model.nq);
+  return pinocchio::computePotentialEnergy(c.model, c.data, config);
 }
 
 }  // extern "C"

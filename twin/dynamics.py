@@ -595,15 +595,67 @@ class ReducedDynamics:
         Returns:
             (fingertip force (n, 3) [N], cuff forces (n, n_loops, 3) [N]).
         """
-        mech = self.mechanism
         n, nv = len(terms), self.model.nv
+        stacked = {
+            "constraint_jacobian": np.array([t.constraint_jacobian for t in terms]).reshape(
+                n, -1, nv
+            ),
+            "mass_matrix": np.array([t.mass_matrix for t in terms]).reshape(n, nv, nv),
+            "motion_direction": np.array([t.motion_direction for t in terms]).reshape(n, nv),
+            "velocity_bias": np.array([t.velocity_bias for t in terms]).reshape(n, nv),
+            "gravity_vector": np.array([t.gravity_vector for t in terms]).reshape(n, nv),
+        }
+        if self.passive:
+            stacked["human_angles"] = np.array([t.human_angles for t in terms]).reshape(n, -1)
+            stacked["human_directions"] = np.array([t.human_directions for t in terms]).reshape(
+                n, -1
+            )
+        if self._has_contact:
+            stacked["fingertip_position"] = np.array([t.fingertip_position for t in terms]).reshape(
+                n, 3
+            )
+            stacked["fingertip_lever"] = np.array([t.fingertip_lever for t in terms]).reshape(n, 3)
+            stacked["fingertip_jacobian"] = np.array([t.fingertip_jacobian for t in terms]).reshape(
+                n, 3, nv
+            )
+        return self.loads_and_cuff_forces_stacked(
+            stacked, theta_dot, theta_ddot, motor_torque, fingertip_force
+        )
+
+    def loads_and_cuff_forces_stacked(
+        self,
+        stacked: dict[str, np.ndarray],
+        theta_dot: np.ndarray,
+        theta_ddot: np.ndarray,
+        motor_torque: np.ndarray,
+        fingertip_force: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`loads_and_cuff_forces` on θ-terms stacked per field (n, …) arrays.
+
+        Args:
+            stacked: ``constraint_jacobian`` (n, 3·n_loops, nv), ``mass_matrix`` (n, nv, nv),
+                ``motion_direction``, ``velocity_bias``, ``gravity_vector`` (n, nv); with
+                passive models ``human_angles`` [rad] and ``human_directions`` (n, n_h); with
+                a contact ``fingertip_position`` [m], ``fingertip_lever`` [m/rad] (n, 3) and
+                ``fingertip_jacobian`` (n, 3, nv) [m/rad] (the fields of
+                :class:`ThetaTerms`, one row per state).
+            theta_dot: θ̇ per state (n,) [rad/s].
+            theta_ddot: θ̈ per state (n,) [rad/s²].
+            motor_torque: τ_m per state (n,) [N·m].
+            fingertip_force: Replaces the contact law's fingertip force (n, 3) [N].
+
+        Returns:
+            (fingertip force (n, 3) [N], cuff forces (n, n_loops, 3) [N]).
+        """
+        mech = self.mechanism
+        jacobian = stacked["constraint_jacobian"]
+        n, nv = len(jacobian), self.model.nv
         theta_dot = np.asarray(theta_dot, dtype=float)
         theta_ddot = np.asarray(theta_ddot, dtype=float)
-        jacobian = np.array([t.constraint_jacobian for t in terms]).reshape(n, -1, nv)
-        mass = np.array([t.mass_matrix for t in terms]).reshape(n, nv, nv)
-        direction = np.array([t.motion_direction for t in terms]).reshape(n, nv)
-        bias = np.array([t.velocity_bias for t in terms]).reshape(n, nv)
-        gravity = np.array([t.gravity_vector for t in terms]).reshape(n, nv)
+        mass = stacked["mass_matrix"]
+        direction = stacked["motion_direction"]
+        bias = stacked["velocity_bias"]
+        gravity = stacked["gravity_vector"]
         generalized = np.zeros((n, nv))
         generalized[:, self._theta_v] = np.asarray(motor_torque, dtype=float) - np.asarray(
             self.friction.torque(theta_dot), dtype=float
@@ -611,21 +663,18 @@ class ReducedDynamics:
         if self.has_joint_dissipation:
             generalized -= self.joint_dissipation(direction, theta_dot)
         if self.passive:
-            angles = np.array([t.human_angles for t in terms]).reshape(n, -1)
-            directions = np.array([t.human_directions for t in terms]).reshape(n, -1)
+            angles, directions = stacked["human_angles"], stacked["human_directions"]
             generalized[:, self._human_v] -= self.human_joint_torques(angles, directions, theta_dot)
         given = fingertip_force
         fingertip_force = np.zeros((n, 3))
         if self._has_contact:
-            tip = np.array([t.fingertip_position for t in terms]).reshape(n, 3)
-            lever = np.array([t.fingertip_lever for t in terms]).reshape(n, 3)
+            tip, lever = stacked["fingertip_position"], stacked["fingertip_lever"]
             fingertip_force = (
                 self.contact.fingertip_force(tip, lever, theta_dot)
                 if given is None
                 else np.asarray(given, dtype=float).reshape(n, 3)
             )
-            tip_jacobian = np.array([t.fingertip_jacobian for t in terms]).reshape(n, 3, nv)
-            generalized -= np.einsum("nij,ni->nj", tip_jacobian, fingertip_force)
+            generalized -= np.einsum("nij,ni->nj", stacked["fingertip_jacobian"], fingertip_force)
         rhs = (
             np.einsum("nij,nj->ni", mass, direction) * theta_ddot[:, None]
             + bias * (theta_dot**2)[:, None]

@@ -51,7 +51,11 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("closed_chain.cpp")
-SOURCES = (SOURCE, Path(__file__).with_name("tabulated_rk4.cpp"))
+SOURCES = (
+    SOURCE,
+    Path(__file__).with_name("tabulated_rk4.cpp"),
+    Path(__file__).with_name("direct_dp5.cpp"),
+)
 
 #: Pinocchio joint short names the compiled stage rebuilds, with their type codes
 #: (the same table as ``exo_chain_create`` in closed_chain.cpp).

@@ -31,9 +31,16 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from .direct_compiled import DirectDP5, DirectRun
 from .dynamics import ReducedDynamics, ThetaTerms
 from .exceptions import ClosureFailed, SimulationDiverged, SpecError, StartsInContact
-from .integrator import DEFAULT_TOLERANCE, MAX_EVALUATIONS, MAX_SUBSTEPS, integrate
+from .integrator import (
+    DEFAULT_TOLERANCE,
+    MAX_EVALUATIONS,
+    MAX_SUBSTEPS,
+    Integration,
+    integrate,
+)
 from .tabulated import OutOfTable, TabulatedDynamics
 from .tabulated_compiled import TabulatedRK4
 
@@ -541,9 +548,11 @@ def _run_tabulated(table, profile, times, torque_full, theta, theta_dot, progres
     )
 
 
-def _run_direct(
-    dyn: ReducedDynamics, profile, times, torque_full, theta, theta_dot, progress, limits
-):
+def _python_direct_loop(
+    dyn: ReducedDynamics, profile, times, theta, theta_dot, limits, progress=None
+) -> Integration:
+    """The direct run's integration in Python (:func:`twin.integrator.integrate` on the
+    θ-terms stage): the reference the compiled loop (twin/direct_dp5.cpp) follows."""
     steps = len(times) - 1
     tolerance, max_substeps, max_evaluations = limits
     dyn.reset()
@@ -566,7 +575,7 @@ def _run_direct(
         return dyn.contact.normal_kinematics(terms.fingertip_position, terms.fingertip_lever)[1]
 
     reachable = dyn.mechanism.reachable_range()
-    result = integrate(
+    return integrate(
         stage,
         profile,
         times,
@@ -587,6 +596,23 @@ def _run_direct(
         payload=theta_terms,
         report=_reporter(progress, steps),
     )
+
+
+def _run_direct(
+    dyn: ReducedDynamics, profile, times, torque_full, theta, theta_dot, progress, limits
+):
+    steps = len(times) - 1
+    tolerance = limits[0]
+    compiled = DirectDP5.for_run(dyn, profile)
+    if compiled is not None:  # the same loop, compiled (twin/direct_dp5.cpp)
+        run = compiled.integrate(
+            times, theta, theta_dot, *limits, report=_reporter(progress, steps)
+        )
+        if run is not None:  # None: a singular closure, which the Python path handles
+            return _direct_trajectory(dyn, profile, times, torque_full, run, tolerance)
+    theta_terms, from_terms = dyn.theta_terms, dyn.acceleration_from_terms
+    reachable = dyn.mechanism.reachable_range()
+    result = _python_direct_loop(dyn, profile, times, theta, theta_dot, limits, progress)
     count = len(result.payloads)
     terms = result.payloads
     velocity = np.array(result.crank_velocity)
@@ -647,6 +673,84 @@ def _run_direct(
         cuff_forces=cuff_forces,
         closure_residual=np.array([t.closure_residual for t in terms]),
         **_evidence(result, [t.effective_inertia for t in terms], velocity, potential, tolerance),
+        **_peaks(fingertip_force, cuff_forces, velocity, sample_tip, sample_cuffs, samples[:, 2]),
+    )
+
+
+def _stacked_terms(dyn: ReducedDynamics, buffers: np.ndarray) -> dict[str, np.ndarray]:
+    """The θ-terms buffers of the compiled loop (rows, size) as stacked ThetaTerms fields."""
+    assert dyn._native is not None
+    q, b, _, a, m, scalars, tip, lever, g, bias, jac, _ = dyn._native.layout.slices
+    n, nv = len(buffers), dyn.model.nv
+    configuration = buffers[:, q]
+    direction = buffers[:, b]
+    return {
+        "q": configuration,
+        "motion_direction": direction,
+        "constraint_jacobian": buffers[:, a].reshape(n, -1, nv),
+        "mass_matrix": buffers[:, m].reshape(n, nv, nv),
+        "scalars": buffers[:, scalars],  # residual, I_eff, Γ, G
+        "fingertip_position": buffers[:, tip],
+        "fingertip_lever": buffers[:, lever],
+        "gravity_vector": buffers[:, g],
+        "velocity_bias": buffers[:, bias],
+        "fingertip_jacobian": buffers[:, jac].reshape(n, 3, nv),
+        "human_angles": configuration[:, dyn._human_q],
+        "human_directions": direction[:, dyn._human_v],
+    }
+
+
+def _direct_trajectory(
+    dyn: ReducedDynamics, profile, times, torque_full, run: DirectRun, tolerance
+):
+    """The direct trajectory from the compiled loop's rows (as :func:`_run_direct` builds it)."""
+    result = run.integration
+    count = len(result.crank_angle)
+    rows = _stacked_terms(dyn, run.row_terms)
+    velocity = np.asarray(result.crank_velocity)
+    motor = torque_full[:count]
+    locked = np.asarray(result.locked, dtype=bool)
+    acceleration = np.array(run.acceleration)
+    given = None
+    if locked.any():  # statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ) along ∇δ
+        given = np.zeros((count, 3))
+        _, gradient = dyn.contact.penetration(rows["fingertip_position"][locked])
+        slope = (gradient * rows["fingertip_lever"][locked]).sum(axis=-1)
+        force = rows["scalars"][locked, 1] * run.free_acceleration[locked] / slope
+        given[locked] = force[:, None] * gradient
+        if not locked.all():
+            free_rows = ~locked
+            given[free_rows] = dyn.contact.fingertip_force(
+                rows["fingertip_position"][free_rows],
+                rows["fingertip_lever"][free_rows],
+                velocity[free_rows],
+            )
+    fingertip_force, cuff_forces = dyn.loads_and_cuff_forces_stacked(
+        rows, velocity, acceleration, motor, given
+    )
+    samples = np.asarray(result.samples, dtype=float).reshape(-1, 3)
+    sample_tip = sample_cuffs = np.zeros((0, 3))
+    if len(samples):
+        s_motor = _profile_at(profile, samples[:, 0])
+        sample_tip, sample_cuffs = dyn.loads_and_cuff_forces_stacked(
+            _stacked_terms(dyn, run.sample_terms), samples[:, 2], run.sample_acceleration, s_motor
+        )
+    reachable = dyn.mechanism.reachable_range()
+    return _trajectory(
+        dyn.mechanism,
+        "direct",
+        float(times[1] - times[0]),
+        _termination(result, reachable),
+        time=times[:count],
+        crank_angle=np.array(result.crank_angle),
+        crank_velocity=velocity,
+        crank_acceleration=acceleration,
+        motor_torque=motor,
+        q=rows["q"],
+        fingertip_force=fingertip_force,
+        cuff_forces=cuff_forces,
+        closure_residual=rows["scalars"][:, 0],
+        **_evidence(result, rows["scalars"][:, 1], velocity, run.potential, tolerance),
         **_peaks(fingertip_force, cuff_forces, velocity, sample_tip, sample_cuffs, samples[:, 2]),
     )
 
