@@ -68,6 +68,10 @@ struct Chain {
   bool profiling = false;
   double section_ns[6] = {0, 0, 0, 0, 0, 0};
   double profiled_calls = 0;
+  // light evaluations (the compiled direct loop's stages, twin/direct_dp5.cpp): I_eff, Γ, G
+  // from the spatial velocities and accelerations at q̇ = B, q̈ = dB/dθ (no CRBA / RNEA), and
+  // only q, B, dB/dθ, the scalars, fingertip position and lever written
+  bool light = false;
   // work buffers
   Data::Matrix6x J6;
   MatrixXd A, A_dep, normal;
@@ -223,6 +227,9 @@ void exo_chain_destroy(void* handle) { delete static_cast<Chain*>(handle); }
 
 void exo_chain_forget(void* handle) { static_cast<Chain*>(handle)->has_last = false; }
 
+// Light evaluations on (1) or off (0): see Chain::light.
+void exo_chain_light(void* handle, int on) { static_cast<Chain*>(handle)->light = on != 0; }
+
 // Switch the per-section timing on or off; if `out` is given, copy the accumulated times
 // [ns] of closure, B, fingertip, dB/dθ, rigid-body terms, output, then the number of
 // timed calls (7 values), and reset them.
@@ -360,6 +367,42 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   c.dB.setZero();
   solve_dependent(c, -c.drift, c.dB);
   mark(3);
+  if (c.light) {
+    // q̇ = B, q̈ = dB/dθ: I_eff = Σ vᵢᵀ Iᵢ vᵢ (+ armature), Γ = Bᵀ(M dB/dθ + C(q, B) B)
+    // = Σ vᵢᵀ Iᵢ aᵢ (+ armature) since vᵢ · (vᵢ ×* Iᵢ vᵢ) = 0, G = Bᵀ g(q) = −Σ mᵢ g · ṗ_com,i
+    pinocchio::forwardKinematics(model, data, c.q, c.B, c.dB);
+    const Eigen::Vector3d g = model.gravity.linear();
+    double inertia = 0.0, velocity_coefficient = 0.0, gravity_torque = 0.0;
+    for (JointIndex i = 1; i < static_cast<JointIndex>(model.njoints); ++i) {
+      const pinocchio::Inertia& body = model.inertias[i];
+      const pinocchio::Motion& v = data.v[i];
+      inertia += body.vtiv(v);
+      velocity_coefficient += v.toVector().dot((body * data.a[i]).toVector());
+      const Eigen::Vector3d com_velocity =
+          data.oMi[i].rotation() * (v.linear() + v.angular().cross(body.lever()));
+      gravity_torque -= body.mass() * g.dot(com_velocity);
+    }
+    for (int j = 0; j < nv; ++j) {
+      inertia += model.armature[j] * c.B[j] * c.B[j];
+      velocity_coefficient += model.armature[j] * c.B[j] * c.dB[j];
+    }
+    mark(4);
+    Eigen::Map<VectorXd>(out, nq) = c.q;
+    Eigen::Map<VectorXd>(out + nq, nv) = c.B;
+    Eigen::Map<VectorXd>(out + nq + nv, nv) = c.dB;
+    double* o = out + nq + 2 * nv + rows * nv + nv * nv;
+    o[0] = residual; o[1] = inertia; o[2] = velocity_coefficient; o[3] = gravity_torque;
+    Eigen::Map<Eigen::Vector3d>{o + 4} = tip;
+    Eigen::Map<Eigen::Vector3d>{o + 7} = lever;
+    mark(5);
+    if (c.profiling) c.profiled_calls += 1;
+    c.has_last = true;
+    c.last_theta = theta;
+    c.last_q = c.q;
+    c.last_B = c.B;
+    c.last_dB = c.dB;
+    return kOk;
+  }
   // rigid-body terms
   pinocchio::crba(model, data, c.q);
   data.M.triangularView<Eigen::StrictlyLower>() = data.M.transpose().triangularView<Eigen::StrictlyLower>();

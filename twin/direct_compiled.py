@@ -14,7 +14,7 @@ need no closure in Python.
 
 :func:`needs_python_loop` names why a run takes the Python loop instead: the compiled stage
 is not in use, a profile without knots, a friction, passive or contact model with its own
-law (a subclass or another type), or a fully rotating crank (periodic branch).
+law (a subclass or another type), or a ``ReducedDynamics`` subclass.
 """
 
 from __future__ import annotations
@@ -78,7 +78,12 @@ def _declare(library: ctypes.CDLL) -> bool:
         long,
         pointer,
         long,
+        ctypes.c_int,
+        double,
+        pointer,
     ]
+    library.exo_chain_light.restype = None
+    library.exo_chain_light.argtypes = [pointer, ctypes.c_int]
     library.exo_direct_destroy.restype = None
     library.exo_direct_destroy.argtypes = [pointer]
     library.exo_direct_configure.restype = None
@@ -90,7 +95,7 @@ def _declare(library: ctypes.CDLL) -> bool:
     library.exo_direct_copy.argtypes = [pointer] * 5
     library.exo_direct_run.restype = ctypes.c_int
     library.exo_direct_run.argtypes = [pointer, double, long, long, long_p, long_p, pointer]
-    library._exo_direct_configured = True
+    setattr(library, "_exo_direct_configured", True)  # noqa: B010 (a CDLL attribute)
     return True
 
 
@@ -122,8 +127,6 @@ def needs_python_loop(dynamics: ReducedDynamics, profile: object) -> str | None:
             return f"custom passive law {type(model).__name__}"
     if type(dynamics.contact) not in (FreeMotion, ElasticObject, IsometricHold):
         return f"custom contact law {type(dynamics.contact).__name__}"
-    if dynamics.mechanism.period is not None:
-        return "a fully rotating crank (periodic branch: the Python loop winds the table)"
     return None
 
 
@@ -178,7 +181,7 @@ class DirectDP5:
             raise NativeUnavailable(dynamics.native_status)
         mech = dynamics.mechanism
         low, high = mech.reachable_range()
-        mech._branch_guess(0.5 * (low + high))  # builds the continuation table
+        mech._branch_guess(mech.reference_angle)  # builds the continuation table
         assert mech._sweep is not None
         thetas, configurations = (np.ascontiguousarray(a, dtype=float) for a in mech._sweep)
         friction = dynamics.friction
@@ -206,6 +209,7 @@ class DirectDP5:
             kind = 2
             params = [contact.crank_angle, contact.reach, *contact.normal, 0.0, 0.0, 0.0]
         contact_params = np.ascontiguousarray(params, dtype=float)
+        winding = np.ascontiguousarray(mech._winding, dtype=float)
         knot_times, knot_torques = (np.ascontiguousarray(a, dtype=float) for a in profile.knots())
         points = np.ascontiguousarray(sorted(profile.breakpoints()), dtype=float)
         self._keep = (
@@ -219,12 +223,13 @@ class DirectDP5:
             knot_times,
             knot_torques,
             points,
+            winding,
             native,  # the chain handle must outlive this loop
         )
         model = dynamics.model
         self._library = library
         self.dynamics = dynamics
-        self._handle = ctypes.c_void_p(
+        self._handle: ctypes.c_void_p | None = ctypes.c_void_p(
             library.exo_direct_create(
                 native._handle,
                 model.nq,
@@ -253,6 +258,9 @@ class DirectDP5:
                 len(knot_times),
                 points.ctypes.data,
                 len(points),
+                int(mech.period is not None),
+                float(mech.reference_angle),
+                winding.ctypes.data,
             )
         )
         self._size = native.layout.size
@@ -310,6 +318,7 @@ class DirectDP5:
         steps = len(times) - 1
         dt = float(times[1] - times[0])
         library, handle = self._library, self._handle
+        assert handle is not None
         self.dynamics.reset()
         library.exo_direct_configure(
             handle, tolerance, max_substeps, max_evaluations, float(theta), float(theta_dot)

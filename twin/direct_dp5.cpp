@@ -29,6 +29,7 @@ extern "C" {
 int exo_chain_terms(void* handle, double theta, const double* guess, double tolerance,
                     int max_iterations, double* out);
 void exo_chain_forget(void* handle);
+void exo_chain_light(void* handle, int on);
 double exo_chain_potential(void* handle, const double* q);
 }
 
@@ -105,11 +106,14 @@ struct Direct {
   // the mechanism's continuation table (Mechanism._branch_guess)
   std::vector<double> sweep_thetas, sweep_q;
   double sweep_step = 0.02;
+  bool periodic = false;          // a fully rotating crank: the table covers one turn
+  double reference_angle = 0.0;   // [rad], start of the table's turn
+  std::vector<double> winding;    // q(θ + 2π) − q(θ) (nq)
   double sweep_low = 0.0, sweep_high = 0.0;
   // one-entry cache of θ-terms (ReducedDynamics._last)
   bool has_last = false;
   double last_theta = 0.0;
-  std::vector<double> last, work_buffer, guess;
+  std::vector<double> last, work_buffer, guess, full;
   // load laws
   double viscous = 0.0, coulomb = 0.0, epsilon = 0.05, inverse_epsilon = 20.0;
   std::vector<double> joint_damping;  // nv
@@ -138,6 +142,11 @@ struct Direct {
 const double* branch_guess(Direct& D, double theta) {
   if (!(D.sweep_low - 1e-9 <= theta && theta <= D.sweep_high + 1e-9))
     throw StageFailed{theta, 1, NAN, 0.0, 0.0};
+  long turns = 0;
+  if (D.periodic) {  // Mechanism._periodic_shift
+    turns = static_cast<long>(std::floor((theta - D.reference_angle) / (2.0 * M_PI)));
+    theta = theta - turns * (2.0 * M_PI);
+  }
   const long count = static_cast<long>(D.sweep_thetas.size());
   long index = static_cast<long>(std::nearbyint((theta - D.sweep_thetas[0]) / D.sweep_step));
   index = std::min(std::max(index, 0L), count - 1);
@@ -151,7 +160,11 @@ const double* branch_guess(Direct& D, double theta) {
       }
     }
   }
-  return D.sweep_q.data() + D.nq * index;
+  const double* q = D.sweep_q.data() + D.nq * index;
+  std::copy(q, q + D.nq, D.guess.begin());
+  if (turns != 0)  // Mechanism.wind
+    for (int k = 0; k < D.nq; ++k) D.guess[k] = q[k] + turns * D.winding[k];
+  return D.guess.data();
 }
 
 // ReducedDynamics.theta_terms on the compiled stage: the buffer of exo_chain_terms at θ.
@@ -167,9 +180,8 @@ const double* terms(Direct& D, double theta) {
   }
   if (code != kOk) {
     const double* guess = branch_guess(D, theta);
-    std::copy(guess, guess + D.nq, D.guess.begin());
     D.run.closures += 1;
-    code = exo_chain_terms(D.chain, theta, D.guess.data(), D.closure_tolerance, 30, out);
+    code = exo_chain_terms(D.chain, theta, guess, D.closure_tolerance, 30, out);
     const double* payload = out + D.off_payload;
     if (code == kLimit) throw StageFailed{theta, 2, payload[0], payload[1], payload[2]};
     if (code == kNotConverged) throw StageFailed{theta, 3, payload[0], 0.0, 0.0};
@@ -179,6 +191,16 @@ const double* terms(Direct& D, double theta) {
   D.last_theta = theta;
   D.has_last = true;
   return D.last.data();
+}
+
+// The whole θ-terms buffer at the (already closed) θ of the cache: the outputs' rows.
+const double* full_terms(Direct& D, double theta) {
+  const double* o = terms(D, theta);
+  exo_chain_light(D.chain, 0);
+  const int code = exo_chain_terms(D.chain, theta, o, D.closure_tolerance, 30, D.full.data());
+  exo_chain_light(D.chain, 1);
+  if (code != kOk) throw Singular{theta};
+  return D.full.data();
 }
 
 // ContactModel.normal_kinematics of the elastic cylinder: (δ [m], dδ/dθ [m/rad]).
@@ -363,7 +385,8 @@ extern "C" {
 // joint damping (nv) and friction (n_friction pairs of velocity index, f_j), passive laws
 // (n_passive × 10: kind, q index, v index, 7 parameters), the contact (kind 0 none,
 // 1 elastic: cx, cz, r, k, c; 2 hold: θ_hold, |J_ce B|_hold, normal (3) — contact_params
-// holds 8 numbers in that order), τ_m(t) knots and breakpoints.
+// holds 8 numbers in that order), τ_m(t) knots and breakpoints; a periodic branch (flag, the
+// reference angle [rad] where the table's turn starts, the winding q(θ + 2π) − q(θ), nq).
 void* exo_direct_create(void* chain, int nq, int nv, int rows, double low, double high,
                         double closure_tolerance, const double* sweep_thetas,
                         const double* sweep_q, long n_sweep, double sweep_step, double viscous,
@@ -372,7 +395,8 @@ void* exo_direct_create(void* chain, int nq, int nv, int rows, double low, doubl
                         int n_friction, const double* passive, int n_passive, int contact,
                         const double* contact_params, const double* knot_times,
                         const double* knot_torques, long n_knots, const double* breakpoints,
-                        long n_breakpoints) {
+                        long n_breakpoints, int periodic, double reference_angle,
+                        const double* winding) {
   Direct* D = new Direct;
   D->chain = chain;
   D->nq = nq;
@@ -390,12 +414,16 @@ void* exo_direct_create(void* chain, int nq, int nv, int rows, double low, doubl
   D->sweep_thetas.assign(sweep_thetas, sweep_thetas + n_sweep);
   D->sweep_q.assign(sweep_q, sweep_q + n_sweep * nq);
   D->sweep_step = sweep_step;
+  D->periodic = periodic != 0;
+  D->reference_angle = reference_angle;
+  D->winding.assign(winding, winding + nq);
   // the range _branch_guess checks against is the reachable range
   D->sweep_low = low;
   D->sweep_high = high;
   D->last.assign(D->size, 0.0);
   D->work_buffer.assign(D->size, 0.0);
   D->guess.assign(nq, 0.0);
+  D->full.assign(D->size, 0.0);
   D->viscous = viscous;
   D->coulomb = coulomb;
   D->epsilon = epsilon;
@@ -491,7 +519,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
     into.insert(into.end(), o, o + D.size);
   };
   auto record = [&]() {
-    const double* o = terms(D, R.theta);
+    const double* o = full_terms(D, R.theta);
     const double tau = profile(D, static_cast<double>(R.n) * dt);
     const double accel = R.locked ? 0.0 : acceleration(D, o, R.v, tau, -1);
     const double free = R.locked ? acceleration(D, o, 0.0, tau, 0) : NAN;
@@ -503,13 +531,15 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
     *completed = R.n;
   };
   auto sample = [&]() {
-    const double* o = terms(D, R.theta);
+    const double* o = full_terms(D, R.theta);
     const double accel = acceleration(D, o, R.v, profile(D, R.t), -1);
     const double row[4] = {R.t, R.theta, R.v, accel};
     D.sample_state.insert(D.sample_state.end(), row, row + 4);
     keep(D.sample_terms, o);
   };
+  exo_chain_light(D.chain, 1);
   auto finish = [&](int code) {
+    exo_chain_light(D.chain, 0);  // the chain serves ReducedDynamics.theta_terms again
     info[0] = static_cast<double>(R.substeps);
     info[1] = static_cast<double>(R.rejected);
     info[2] = static_cast<double>(R.evaluations);

@@ -606,7 +606,13 @@ def _run_direct(
     compiled = DirectDP5.for_run(dyn, profile)
     if compiled is not None:  # the same loop, compiled (twin/direct_dp5.cpp)
         run = compiled.integrate(
-            times, theta, theta_dot, *limits, report=_reporter(progress, steps)
+            times,
+            theta,
+            theta_dot,
+            tolerance,
+            limits[1],
+            limits[2],
+            report=_reporter(progress, steps),
         )
         if run is not None:  # None: a singular closure, which the Python path handles
             return _direct_trajectory(dyn, profile, times, torque_full, run, tolerance)
