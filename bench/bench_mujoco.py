@@ -119,11 +119,13 @@ def mjcf_from_mechanism(
         kind, axis = _joint_kind(model.joints[j])
         i = inertia.inertia
         damping = crank_damping if name == mechanism.independent_joint else 0.0
+        # reflected rotor inertia (the nominal gearmotor's N²J on the crank): MuJoCo's armature
+        armature = float(model.armature[model.joints[j].idx_v])
         lines = [
             f'{indent}<body name="{name}_body" pos="{_vec(placement.translation)}" '
             f'quat="{_vec((quat.w, quat.x, quat.y, quat.z))}">',
             f'{indent}  <joint name="{name}" type="{kind}" axis="{_vec(axis)}" '
-            f'damping="{damping:.17g}"/>',
+            f'damping="{damping:.17g}" armature="{armature:.17g}"/>',
             f'{indent}  <inertial pos="{_vec(inertia.lever)}" mass="{inertia.mass:.17g}" '
             f'fullinertia="{_vec((i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]))}"/>',
         ]

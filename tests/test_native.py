@@ -207,7 +207,7 @@ def test_build_errors_are_reported(monkeypatch, tmp_path):
     with pytest.raises(native_stage.NativeUnavailable, match="no C\\+\\+ compiler"):
         native_stage.build()
     monkeypatch.setenv("CXX", "false")
-    failed = r"compiling closed_chain\.cpp and tabulated_rk4\.cpp failed"
+    failed = r"compiling closed_chain\.cpp, tabulated_rk4\.cpp and direct_dp5\.cpp failed"
     with pytest.raises(native_stage.NativeUnavailable, match=failed):
         native_stage.build()
     assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))

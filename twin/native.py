@@ -167,7 +167,8 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         if result.returncode != 0:
             partial.unlink(missing_ok=True)
             tail = "\n".join(result.stderr.strip().splitlines()[-15:])
-            names = " and ".join(source.name for source in SOURCES)
+            *first, last = (source.name for source in SOURCES)
+            names = f"{', '.join(first)} and {last}"
             raise NativeUnavailable(f"compiling {names} failed:\n{tail}")
         partial.replace(target)
         if verbose:
