@@ -27,7 +27,8 @@ Prints Markdown tables:
    refsafe off — 4× more accurate here than the 2·Δt floor, 7× than 0.5·Δt —, solimp
    d = 0.9999 (MuJoCo's maximum), 1000 iterations, tolerance 1e-15) vs ours at several Δt;
 3. cost at equal accuracy: for each MuJoCo setting, the cheapest of ours that is at least as
-   accurate, and the ratio.
+   accurate (output grids 0.1–20 ms at the default tolerance, and 10/20 ms at the looser
+   tolerances 1e-6 and 1e-5 rad/s), and the ratio.
 
 Run: ``.venv/bin/python bench/bench_mujoco.py`` (about 3 min on a quiet 2-core machine;
 MuJoCo comes with the ``bench`` extra: ``pip install -e '.[bench]'``). ``--quick`` runs
@@ -50,6 +51,7 @@ import pinocchio as pin
 from mujoco import rollout
 
 from twin import CrankFriction, Mechanism, RampHoldRelease, ReducedDynamics, simulate
+from twin.integrator import DEFAULT_TOLERANCE
 
 REPO = Path(__file__).resolve().parents[1]
 GRAVITY = (9.81, 0.0, 0.0)  # m/s², hand hanging, fingers pointing down
@@ -57,6 +59,7 @@ CRANK_DAMPING = 5e-3  # N·m·s/rad
 PROFILE = RampHoldRelease(peak_torque=0.02, ramp_up=0.3, hold=0.7, ramp_down=0.3, rest=0.7)
 DURATION = PROFILE.duration  # 2 s
 REFERENCE_DT = 2e-5  # s
+LOOSE_TOLERANCES = (1e-6, 1e-5)  # rad/s, besides the default 1e-8
 
 # ---------------------------------------------------------------------------- the MJCF
 
@@ -306,9 +309,9 @@ def our_dynamics(kind: type[ReducedDynamics] = ReducedDynamics) -> ReducedDynami
     return kind(mech, gravity=GRAVITY, friction=CrankFriction(viscous=CRANK_DAMPING))
 
 
-def run_ours(dyn, dt: float):
+def run_ours(dyn, dt: float, tolerance: float = DEFAULT_TOLERANCE):
     start = time.perf_counter()
-    trajectory = simulate(dyn, PROFILE, DURATION, dt)
+    trajectory = simulate(dyn, PROFILE, DURATION, dt, tolerance=tolerance)
     wall = time.perf_counter() - start
     if trajectory.termination is not None:
         raise RuntimeError(trajectory.termination)
@@ -430,6 +433,13 @@ def main() -> None:
     # every configuration once per repetition, repetitions interleaved
     jobs: list[tuple[str, object]] = [("mujoco", setting) for setting in settings]
     jobs += [(mode, step) for mode in ("direct", "tabulated") for step in ours_dts]
+    # looser tolerances on coarse grids: ours at MuJoCo's accuracies rather than far beyond
+    jobs += [
+        (mode, (step, tolerance))
+        for mode in ("direct", "tabulated")
+        for step in (2e-2, 1e-2)
+        for tolerance in LOOSE_TOLERANCES
+    ]
     models = {setting: setting.model(xml) for setting in settings}
     walls: dict[tuple[str, object], list[float]] = {job: [] for job in jobs}
     last: dict[tuple[str, object], object] = {}
@@ -441,7 +451,8 @@ def main() -> None:
                 walls[job].append(run.wall)
                 last[job] = run
             else:
-                trajectory, wall = run_ours(dyn if kind == "direct" else table, what)
+                step, tolerance = what if isinstance(what, tuple) else (what, DEFAULT_TOLERANCE)
+                trajectory, wall = run_ours(dyn if kind == "direct" else table, step, tolerance)
                 walls[job].append(wall)
                 last[job] = trajectory
     mj_rows, our_rows = [], []
@@ -456,7 +467,10 @@ def main() -> None:
         else:
             trajectory = last[job]
             error = theta_error(trajectory.time[1:], trajectory.crank_angle[1:], reference)
-            label = f"ours, {kind}, {what * 1e3:g} ms"
+            step, tolerance = what if isinstance(what, tuple) else (what, DEFAULT_TOLERANCE)
+            label = f"ours, {kind}, {step * 1e3:g} ms"
+            if tolerance != DEFAULT_TOLERANCE:
+                label += f", tolerance {tolerance:g}"
             our_rows.append((label, error, cost, float(trajectory.closure_residual.max())))
     # physics agreement at the step the service uses: MuJoCo stiffest vs ours, both at 1 ms
     stiffest_1ms = next(s for s in settings if s.tight and s.dt == 1e-3)
@@ -492,7 +506,7 @@ def main() -> None:
                 continue
             best = min(good, key=lambda r: r[2])
             cells += [
-                f"{best[0].split(', ')[-1]} ({_err(best[1])}, {_ms(best[2])})",
+                f"{best[0].split(f', {mode}, ')[-1]} ({_err(best[1])}, {_ms(best[2])})",
                 f"{best[2] / cost:.2f}×",
             ]
         print(f"| {label} ({_err(error)}, {_ms(cost)}) | " + " | ".join(cells) + " |")
