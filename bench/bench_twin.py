@@ -317,7 +317,7 @@ def main() -> None:
             else:
                 print(f"| {name} | |")
         print(
-            f"| Python around it (RK4, loads, contact-event check, ctypes) | {(wall - compiled_total) * 1e6:6.2f} µs |"
+            f"| the rest (the loop around the stages, loads, events, outputs; Python only where the run falls back) | {(wall - compiled_total) * 1e6:6.2f} µs |"
         )
         print(f"| whole step (this run, timing on) | {wall * 1e6:6.2f} µs |")
         print()
