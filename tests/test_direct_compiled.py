@@ -60,12 +60,22 @@ def both_loops(dyn, profile, duration, dt=1e-3, theta0=0.0, theta_dot0=0.0, limi
 
 def assert_same_steps(fast, slow, theta_atol=1e-11, velocity_atol=1e-8):
     assert len(fast.crank_angle) == len(slow.crank_angle)
-    assert fast.events == slow.events
+    assert fast.end_stop == slow.end_stop
+    if fast.end_stop:
+        # the boundary is reached as an event, or a stage fails within 1e-9 rad of it (the
+        # same stop; which of the two happens is decided at round-off)
+        assert abs(fast.events - slow.events) <= 1
+        assert fast.stop_theta == pytest.approx(slow.stop_theta, abs=1e-9)
+        assert fast.stop_time == pytest.approx(slow.stop_time, abs=1e-9)
+    else:
+        assert fast.events == slow.events
     # the same adaptive step sequence: a step-size decision that sits on the acceptance
     # threshold may fall either way at round-off (fast runs: a few sub-steps in hundreds)
     slack = max(5, slow.substeps // 50)
     assert abs(fast.substeps - slow.substeps) <= slack
-    assert abs(fast.evaluations - slow.evaluations) <= 7 * slack
+    # (locating the boundary as an event costs Illinois probes of 6 evaluations each)
+    probes = 6 * 20 if fast.end_stop else 0
+    assert abs(fast.evaluations - slow.evaluations) <= 7 * slack + probes
     np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=theta_atol)
     np.testing.assert_allclose(fast.crank_velocity, slow.crank_velocity, rtol=0, atol=velocity_atol)
     np.testing.assert_allclose(fast.work, slow.work, rtol=1e-9, atol=1e-13)

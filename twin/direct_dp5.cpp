@@ -112,6 +112,9 @@ struct Direct {
   double sweep_low = 0.0, sweep_high = 0.0;
   // one-entry cache of θ-terms (ReducedDynamics._last)
   bool has_last = false;
+  bool last_full = false;  // the cached buffer is a whole one (not a light stage's)
+  bool want_full = false;  // the next closure is a whole evaluation (a stage at a grid row)
+  bool full_next = false;  // the sub-step being tried ends on the output grid
   double last_theta = 0.0;
   std::vector<double> last, work_buffer, guess, full;
   // load laws
@@ -173,6 +176,15 @@ const double* terms(Direct& D, double theta) {
   if (!(D.low - 1e-9 <= theta && theta <= D.high + 1e-9))
     throw StageFailed{theta, 1, NAN, 0.0, 0.0};
   double* out = D.work_buffer.data();
+  const bool whole = D.want_full;
+  if (whole) exo_chain_light(D.chain, 0);
+  struct Relight {  // back to light stages however this returns
+    void* chain;
+    bool on;
+    ~Relight() {
+      if (on) exo_chain_light(chain, 1);
+    }
+  } relight{D.chain, whole};
   int code = -1;
   if (D.has_last && std::fabs(theta - D.last_theta) <= kPredictorReach) {
     D.run.closures += 1;
@@ -190,12 +202,14 @@ const double* terms(Direct& D, double theta) {
   D.last.swap(D.work_buffer);
   D.last_theta = theta;
   D.has_last = true;
+  D.last_full = whole;
   return D.last.data();
 }
 
 // The whole θ-terms buffer at the (already closed) θ of the cache: the outputs' rows.
 const double* full_terms(Direct& D, double theta) {
   const double* o = terms(D, theta);
+  if (D.last_full) return o;  // the step's last stage was already a whole evaluation
   exo_chain_light(D.chain, 0);
   const int code = exo_chain_terms(D.chain, theta, o, D.closure_tolerance, 30, D.full.data());
   exo_chain_light(D.chain, 1);
@@ -328,7 +342,10 @@ Step dp5(Direct& T, double t, double theta, double v, double work, double h, dou
   out.theta = theta + h * (kB1 * v + kB3 * v3 + kB4 * v4 + kB5 * v5 + kB6 * v6);
   out.v = v + h * (kB1 * a1 + kB3 * k3.a + kB4 * k4.a + kB5 * k5.a + kB6 * k6.a);
   out.work = work + h * (kB1 * p1 + kB3 * k3.p + kB4 * k4.p + kB5 * k5.p + kB6 * k6.p);
+  // the FSAL stage of a sub-step that ends on the grid is the row's θ: a whole evaluation
+  T.want_full = T.full_next;
   const Eval k7 = stage(T, out.theta, out.v, profile(T, t + h), regime);
+  T.want_full = false;
   out.a = k7.a;
   out.p = k7.p;
   out.e_theta = h * (kE1 * v + kE3 * v3 + kE4 * v4 + kE5 * v5 + kE6 * v6 + kE7 * out.v);
@@ -475,6 +492,7 @@ void exo_direct_configure(void* handle, double tolerance, long max_substeps,
   D.run.theta = theta0;
   D.run.v = theta_dot0;
   D.has_last = false;
+  D.last_full = D.want_full = D.full_next = false;
   exo_chain_forget(D.chain);
   D.row_state.clear();
   D.row_terms.clear();
@@ -632,8 +650,12 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
           double h = clipped ? remaining : R.h;
           Step next;
           try {
+            D.full_next = clipped && seg_end == t_next;
             next = dp5(D, R.t, R.theta, R.v, R.work, h, R.a, R.p, R.regime);
+            D.full_next = false;
           } catch (const StageFailed& error) {
+            D.full_next = false;
+            D.want_full = false;
             const double bad = error.theta;
             const bool at_end = bad >= high - kStopZone || bad <= low + kStopZone;
             if (at_end && (std::min(high - R.theta, R.theta - low) <= kStopReach || h <= h_min)) {
