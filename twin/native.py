@@ -51,7 +51,11 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("closed_chain.cpp")
-SOURCES = (SOURCE, Path(__file__).with_name("tabulated_rk4.cpp"))
+SOURCES = (
+    SOURCE,
+    Path(__file__).with_name("tabulated_rk4.cpp"),
+    Path(__file__).with_name("direct_dp5.cpp"),
+)
 
 #: Pinocchio joint short names the compiled stage rebuilds, with their type codes
 #: (the same table as ``exo_chain_create`` in closed_chain.cpp).
@@ -163,7 +167,8 @@ def build(force: bool = False, verbose: bool = False) -> Path:
         if result.returncode != 0:
             partial.unlink(missing_ok=True)
             tail = "\n".join(result.stderr.strip().splitlines()[-15:])
-            names = " and ".join(source.name for source in SOURCES)
+            *first, last = (source.name for source in SOURCES)
+            names = f"{', '.join(first)} and {last}"
             raise NativeUnavailable(f"compiling {names} failed:\n{tail}")
         partial.replace(target)
         if verbose:
