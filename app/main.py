@@ -31,6 +31,7 @@ from app.core.guard import RequestGuard, json_safe
 from app.core.security import DbLoginLimiter, PasswordHashPool
 from app.docs import DOCS_CSP, DOCS_PATHS, install_offline_docs
 from app.planning import Planner
+from patients import store
 from patients.errors import (
     DeviceFitError,
     DuplicatePatientCode,
@@ -113,11 +114,33 @@ def _install_error_handlers(app: FastAPI) -> None:
         return _error(404, str(exc))
 
     @app.exception_handler(VersionConflict)
-    async def _conflict(_: Request, exc: VersionConflict) -> JSONResponse:
+    async def _conflict(request: Request, exc: VersionConflict) -> JSONResponse:
+        # In the clinic's words: the patient's clinic code (not its id), and the edit is kept
+        # in the page to reapply over the stored version.
+        try:
+            found = await anyio.to_thread.run_sync(
+                store.get_patient, request.app.state.engine, exc.patient_id
+            )
+            code = found.code
+        except PatientNotFound:
+            code = None
+        message = str(exc)
+        if code is not None:
+            now = (
+                f"the stored one is version {exc.current_version}"
+                if exc.current_version is not None
+                else "it changed"
+            )
+            message = (
+                f"patient {code} was changed by someone else (your edit is based on version "
+                f"{exc.expected_version}, {now}); nothing was saved and your edit is kept: "
+                "review it and save again to apply it over the stored version"
+            )
         return _error(
             409,
             {
-                "message": str(exc),
+                "message": message,
+                "code": code,
                 "expected_version": exc.expected_version,
                 "current_version": exc.current_version,
             },

@@ -14,7 +14,7 @@ from app.core import audit
 from app.core.writes import begin_write
 from app.models import LIMITS, Plan, Simulation, SimulationCreate, SimulationPublic, User
 from app.planning import TwinInputError
-from app.plans_common import plan_duration_s
+from app.plans_common import plan_duration_s, plan_snapshot
 from patients import store
 from twin import TwinError
 
@@ -41,7 +41,9 @@ def run_simulation(request: Request, body: SimulationCreate, user: User) -> Simu
     """Run a stored plan for a patient's current version and store the result.
 
     The blocking part of ``POST /simulations`` and ``POST /plans/goal`` (runs on the
-    planner pool); bad bounds and twin refusals are 422 naming the field.
+    planner pool); bad bounds and twin refusals are 422 naming the field. The stored
+    summary's ``plan`` is the plan version that ran (:func:`app.plans_common.plan_snapshot`:
+    name, version, label, segments, …), so later renames or versions relabel nothing.
     """
     engine = request.app.state.engine
     planner = request.app.state.planner
@@ -52,6 +54,7 @@ def run_simulation(request: Request, body: SimulationCreate, user: User) -> Simu
             raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
         segments, repetitions, contact = plan.segments, plan.repetitions, plan.contact
         plan_version, plan_name = plan.version, plan.name
+        snapshot = plan_snapshot(plan)
     duration = plan_duration_s(segments, repetitions)
     if duration > LIMITS["plan_duration_s_max"]:
         raise field_error(
@@ -105,7 +108,8 @@ def run_simulation(request: Request, body: SimulationCreate, user: User) -> Simu
             dt_s=body.dt_s,
             duration_s=outcome.duration_s,
             compute_ms=outcome.compute_ms,
-            summary=outcome.summary,
+            # the plan version this run ran (its label survives renames and new versions)
+            summary={**outcome.summary, "plan": snapshot},
             warnings=outcome.warnings,
             result=outcome.result,
         )

@@ -15,6 +15,11 @@ class ApiError extends Error {
 }
 
 // ---------------------------------------------------------------- numbers and words
+/** Text made safe for innerHTML. */
+function escText(value) {
+  return String(value).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+}
+
 /** A number for people: at most `digits` decimals, no float noise ("3.5326000000000004" → "3.53"). */
 function fmt(x, digits = 1) {
   if (x === null || x === undefined || !Number.isFinite(Number(x))) return "–";
@@ -346,6 +351,11 @@ async function savePatient(ev) {
   } catch (e) {
     setPatientFormBusy(false);
     showApiErrors(e, "patient-error");
+    if (e.status === 409 && e.detail && e.detail.current_version) {
+      // keep the user's edit in the form; saving again applies it over the stored version
+      $("p-version").value = e.detail.current_version;
+      $("patient-error").textContent += ` Press “Save patient” again to apply your edit over version ${e.detail.current_version}.`;
+    }
     return;
   }
   setPatientFormBusy(false);
@@ -613,8 +623,9 @@ function contactChanged() {
 }
 
 async function loadPlans(selectId) {
-  const res = await api("GET", "/plans/");
+  const [res, archived] = await Promise.all([api("GET", "/plans/"), api("GET", "/plans/?archived=true")]);
   state.plans = res.data;
+  showArchived(archived.data);
   const sel = $("plan-select");
   sel.innerHTML = '<option value="">— new plan —</option>';
   const kinds = { free: "free motion", elastic: "elastic object", isometric: "isometric hold" };
@@ -625,6 +636,50 @@ async function loadPlans(selectId) {
     sel.appendChild(o);
   }
   if (selectId) sel.value = String(selectId);
+  planSelected();
+}
+
+/** The archive button follows the selected plan (owner or admin may archive). */
+function planSelected() {
+  const p = state.plans.find((x) => String(x.id) === $("plan-select").value);
+  const mine = p && state.user && (p.owner_id === state.user.id || state.user.role === "admin");
+  $("plan-archive").hidden = !mine;
+}
+
+function showArchived(plans) {
+  const ul = $("archived-list");
+  ul.innerHTML = "";
+  $("plan-archived-count").textContent = String(plans.length);
+  for (const p of plans) {
+    const li = document.createElement("li");
+    const b = document.createElement("button");
+    b.type = "button"; b.textContent = "Restore"; b.setAttribute("aria-label", `Restore plan “${p.name}”`);
+    b.addEventListener("click", () => archivePlan(p, false));
+    li.append(`${p.name} · v${p.version} · ${fmt(p.duration_s, 2)} s `, b);
+    ul.appendChild(li);
+  }
+}
+
+async function archivePlan(p, archive = true) {
+  $("plan-error").textContent = ""; $("plan-ok").textContent = "";
+  if (!p) return;
+  try {
+    await api("POST", `/plans/${p.id}/${archive ? "archive" : "restore"}`);
+  } catch (e) { showApiErrors(e, "plan-error"); return; }
+  await loadPlans(archive ? null : p.id);
+  if (!archive) fillPlanForm(state.plans.find((x) => x.id === p.id));
+  $("plan-ok").textContent = archive
+    ? `Archived plan “${p.name}”: its runs are kept; restore it from “Archived plans”.`
+    : `Restored plan “${p.name}”.`;
+}
+
+/** After a 409, keep the user's edit and rebase on the stored version (saving again reapplies it). */
+async function keepEditAfterConflict(e, errorId) {
+  if (e.status !== 409) return;
+  const id = $("plan-select").value;
+  await loadPlans(id || null);
+  const cur = state.plans.find((p) => String(p.id) === id);
+  if (cur) $(errorId).textContent += ` Your edit is still in the editor: press the button again to apply it over version ${cur.version}.`;
 }
 
 async function savePlan() {
@@ -644,10 +699,14 @@ async function savePlan() {
     }
   } catch (e) {
     showApiErrors(e, "plan-error");
+    await keepEditAfterConflict(e, "plan-error");
     return null;
   }
+  const before = id ? state.plans.find((p) => String(p.id) === id) : null;
   await loadPlans(plan.id);
-  $("plan-ok").textContent = `Saved plan “${plan.name}” (version ${plan.version}).`;
+  $("plan-ok").textContent = before && before.version === plan.version
+    ? `Plan “${plan.name}” unchanged (version ${plan.version}).`
+    : `Saved plan “${plan.name}” (version ${plan.version}).`;
   return plan;
 }
 
@@ -764,12 +823,15 @@ async function runGoals() {
     showSim(res.simulation);
     drawTorquePreview();
     runStatus(res.simulation, performance.now() - t0);
-    $("plan-ok").textContent = `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
+    $("plan-ok").textContent = cur && cur.version === res.plan.version
+      ? `Plan “${res.plan.name}” unchanged (version ${res.plan.version}); this is a new run of it.`
+      : `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
     await Promise.all([loadPlans(res.plan.id), loadSims()]);  // lists after the plots
     if (state.viewer) api("POST", `/simulations/${res.simulation.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
     $("run-status").textContent = "";
     showApiErrors(e, "run-error");
+    await keepEditAfterConflict(e, "run-error");
   } finally {
     $("run-btn").disabled = false;
   }
@@ -1010,6 +1072,13 @@ function drawJoints(sim) {
     `<th scope="col">passive ROM (°)</th><th scope="col">target</th></tr></thead><tbody>${rows}</tbody></table>`;
 }
 
+/** The label of the plan version a run ran (kept by the run: renaming the plan relabels nothing). */
+function runLabel(s) {
+  const p = s.summary && s.summary.plan;
+  if (p) return `${p.name} · v${p.version} · ${fmt(p.duration_s, 2)} s`;
+  return `plan ${s.plan_id} v${s.plan_version}`;
+}
+
 async function loadSims() {
   if (!state.patient) return;
   const res = await api("GET", `/simulations/?patient_id=${encodeURIComponent(state.patient.id)}`);
@@ -1018,9 +1087,8 @@ async function loadSims() {
     const sel = $(id), prev = sel.value;
     sel.innerHTML = "";
     for (const s of res.data) {
-      const plan = state.plans.find((p) => p.id === s.plan_id);
       const o = document.createElement("option");
-      o.value = s.id; o.textContent = `#${s.id} · ${plan ? plan.name : "plan " + s.plan_id} v${s.plan_version} · ${new Date(s.created_at).toLocaleTimeString()}`;
+      o.value = s.id; o.textContent = `#${s.id} · ${runLabel(s)} · ${new Date(s.created_at).toLocaleTimeString()}`;
       sel.appendChild(o);
     }
     if (prev) sel.value = prev;
@@ -1028,29 +1096,69 @@ async function loadSims() {
   if (res.data.length > 1 && !$("cmp-b").dataset.touched) $("cmp-b").selectedIndex = 1;
 }
 
+const CONTACT_WORDS = { free: "nothing (free motion)", elastic: "an elastic object", isometric: "an isometric hold" };
+
+/** A plan version's parameters in clinical words, one line per segment (goals when planned by goal). */
+function planWords(p) {
+  if (!p) return ["–"];
+  const goals = p.notes && p.notes.startsWith("Planned by goal:")
+    ? p.notes.slice("Planned by goal:".length).split(/;\s*(?=\d+\. )/).map((x) => x.trim()).filter(Boolean) : null;
+  const lines = goals || p.segments.map((g, i) => `${i + 1}. motor ${fmt(g.peak_torque_nm, 3)} N·m (${g.peak_torque_nm >= 0 ? "flexion" : "extension"}), ` +
+    `ramp ${fmt(g.ramp_up_s, 2)} s, hold ${fmt(g.hold_s, 2)} s, release ${fmt(g.ramp_down_s, 2)} s, rest ${fmt(g.rest_s, 2)} s`);
+  const c = p.contact || { kind: "free" };
+  const contact = c.kind === "elastic" ? `an elastic object ${fmt(c.size_mm, 0)} mm, ${fmt(c.stiffness_n_per_mm, 2)} N/mm`
+    : CONTACT_WORDS[c.kind] || c.kind;
+  return [...lines, `× ${p.repetitions} repetition(s), ${fmt(p.duration_s, 2)} s; the fingertip meets ${contact}`];
+}
+
+/** The comparison rows: [label, A cell, B cell] (cells are text; "\n" separates lines). */
+function compareRows(a, b) {
+  const cell = (f) => [f(a), f(b)];
+  const range = (j) => (s) => { const v = s.result.joint_ranges_deg[j], rom = s.result.patient_rom_deg[j];
+    return v ? `${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°)` : "–"; };
+  const joints = [...new Set([...Object.keys(a.result.joint_ranges_deg), ...Object.keys(b.result.joint_ranges_deg)])];
+  const cuffs = [...new Set([...Object.keys(a.result.series.cuff_force_n), ...Object.keys(b.result.series.cuff_force_n)])];
+  const warn = (s) => s.warnings.length ? s.warnings.map((w) => `${severity(w) === "stop" ? "STOP" : "CAUTION"}: ${warningText(w, s)}`).join("\n") : "none (within limits)";
+  return [
+    ["plan (version run)", ...cell(runLabel)],
+    ["parameters", ...cell((s) => planWords(s.summary.plan).join("\n"))],
+    ["patient version", ...cell((s) => `v${s.patient_version}`)],
+    ...joints.map((j) => [`${JOINT_LABEL[j] || j} range`, ...cell(range(j))]),
+    ["peak fingertip force", ...cell((s) => `${fmt(s.summary.peak_fingertip_force_n, 2)} N (limit ${fmt((s.result.limits || {}).max_fingertip_force_n)} N)`)],
+    ...cuffs.map((c) => [`peak cuff force, ${c}`, ...cell((s) => { const ys = s.result.series.cuff_force_n[c];
+      return ys ? `${fmt(peakOf(ys), 2)} N (limit ${fmt((s.result.limits || {}).max_cuff_force_n)} N)` : "–"; })]),
+    ["peak movement speed", ...cell((s) => `${fmt(s.summary.peak_crank_speed_deg_s, 0)}°/s`)],
+    ["simulated", ...cell((s) => `${fmt(s.duration_s, 2)} s of ${fmt(s.summary.planned_duration_s ?? s.duration_s, 2)} s`)],
+    ["warnings", ...cell(warn)],
+  ];
+}
+
 async function compare() {
   const [a, b] = await Promise.all([api("GET", `/simulations/${$("cmp-a").value}`), api("GET", `/simulations/${$("cmp-b").value}`)]);
-  const range = (s, j) => { const v = s.result.joint_ranges_deg[j]; return v ? `${fmt(v.min, 0)}–${fmt(v.max, 0)}` : "–"; };
-  const rows = [["", `A #${a.id}`, `B #${b.id}`],
-    ["peak fingertip force (N)", fmt(a.summary.peak_fingertip_force_n, 2), fmt(b.summary.peak_fingertip_force_n, 2)],
-    ["peak cuff force (N)", fmt(a.summary.peak_cuff_force_n, 2), fmt(b.summary.peak_cuff_force_n, 2)],
-    ["peak movement speed (°/s)", fmt(a.summary.peak_crank_speed_deg_s, 0), fmt(b.summary.peak_crank_speed_deg_s, 0)],
-    ...["mcp", "pip", "dip"].map((j) => [`${JOINT_LABEL[j]} range (°)`, range(a, j), range(b, j)]),
-    ["warnings", a.warnings.length, b.warnings.length]];
-  $("cmp-table").innerHTML = '<table class="data"><caption class="visually-hidden">Comparison of two simulations</caption>' +
-    rows.map((r, i) => "<tr>" + r.map((c, k) => (i === 0 || k === 0 ? `<th scope="${i === 0 ? "col" : "row"}">${c}</th>` : `<td>${c}</td>`)).join("") + "</tr>").join("") + "</table>";
-  Plotly.react("plot-cmp-force", [a, b].map((s, i) => ({ x: s.result.series.joint_angles_deg.pip, y: s.result.force_angle_map.fingertip_force_n,
-    mode: "lines", name: `${i ? "B" : "A"} #${s.id}` })), { title: { text: "Fingertip force against PIP flexion" },
-    xaxis: { title: { text: "PIP flexion (°)" } }, yaxis: { title: { text: "force (N)" } } }, PLOT_CFG);
+  const rows = compareRows(a, b);
+  const td = (x) => `<td>${escText(x).replace(/\n/g, "<br>")}</td>`;
+  $("cmp-table").innerHTML = '<table class="data" id="cmp-data"><caption class="visually-hidden">Comparison of two simulations</caption>' +
+    `<thead><tr><th scope="col"></th><th scope="col">A · run #${a.id}</th><th scope="col">B · run #${b.id}</th></tr></thead><tbody>` +
+    rows.map(([k, x, y]) => `<tr class="${x !== y ? "differs" : ""}" data-row="${escText(k)}"><th scope="row">${escText(k)}</th>${td(x)}${td(y)}</tr>`).join("") +
+    "</tbody></table>";
+  if (!window.Plotly) return;
+  const dash = (i) => (i ? "dash" : "solid");
+  const lim = a.result.limits || {};
+  const fx = [a, b].flatMap((s) => s.result.series.joint_angles_deg.pip.filter((x) => x !== null));
+  const force = [a, b].map((s, i) => ({ x: s.result.series.joint_angles_deg.pip, y: s.result.force_angle_map.fingertip_force_n,
+    mode: "lines", name: `${i ? "B" : "A"} #${s.id} fingertip`, line: { dash: dash(i), color: "#ff7f0e" } }));
+  if (lim.max_fingertip_force_n !== undefined && fx.length) force.push(limitTrace(Math.min(...fx), Math.max(...fx), lim.max_fingertip_force_n, `fingertip force limit ${fmt(lim.max_fingertip_force_n)} N`, "#d62728"));
+  Plotly.react("plot-cmp-force", force, { title: { text: "Fingertip force against PIP flexion" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    legend: { orientation: "h", y: -0.25 }, xaxis: { title: { text: "PIP flexion (°)" } }, yaxis: { title: { text: "force (N)" }, rangemode: "tozero" } }, PLOT_CFG);
   const traces = [];
   [a, b].forEach((s, i) => {
     for (const [j, ys] of Object.entries(s.result.series.joint_angles_deg)) {
       traces.push({ x: s.result.series.time_s, y: ys, mode: "lines", name: `${i ? "B" : "A"} ${JOINT_LABEL[j] || j}`,
-        line: { color: JOINT_COLORS[j], dash: i ? "dash" : "solid" } });
+        line: { color: JOINT_COLORS[j], dash: dash(i) } });
     }
   });
-  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles over time" },
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } }, PLOT_CFG);
+  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles over time (A solid, B dashed)" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    legend: { orientation: "h", y: -0.25 }, xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } }, PLOT_CFG);
 }
 
 // ---------------------------------------------------------------- 3D view
@@ -1080,7 +1188,9 @@ document.addEventListener("DOMContentLoaded", async () => {
     const p = state.plans.find((x) => String(x.id) === $("plan-select").value);
     state.goalRun = null;
     if (p) fillPlanForm(p);
+    planSelected();
   });
+  $("plan-archive").addEventListener("click", () => archivePlan(state.plans.find((x) => String(x.id) === $("plan-select").value)));
   $("plan-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     if (mode() === "torque") await savePlan(); else await run();

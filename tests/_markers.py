@@ -10,6 +10,7 @@ SLOW_MODULES = frozenset(
     {
         "test_api_analysis",
         "test_api_goals",
+        "test_api_plan_history",
         "test_api_cli",
         "test_api_errors",
         "test_api_flow",

@@ -19,10 +19,9 @@ import time
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
-from sqlalchemy import update
 from sqlmodel import Session
 
-from app.api.deps import CurrentUser, CurrentWriter, is_admin
+from app.api.deps import CurrentUser, CurrentWriter
 from app.core import audit
 from app.core.writes import begin_write
 from app.goal_planning import (
@@ -33,8 +32,8 @@ from app.goal_planning import (
     describe_goal,
     joint_map,
 )
-from app.models import LIMITS, Plan, SimulationCreate, User, utcnow
-from app.plans_common import plan_duration_s, plan_public
+from app.models import LIMITS, Plan, SimulationCreate, User
+from app.plans_common import plan_duration_s, plan_public, save_plan_edit
 from app.simulation_runs import run_simulation
 from patients import store
 
@@ -51,86 +50,34 @@ def _unprocessable(loc: list[Any], msg: str, kind: str, **ctx: Any) -> HTTPExcep
 
 
 def _save_plan(request: Request, body: GoalPlanRequest, segments: list[dict], user: User) -> Plan:
+    """A new plan, or the goals applied to ``plan_id`` (a new version only when they change
+    something; :func:`app.plans_common.save_plan_edit`)."""
     notes = "Planned by goal: " + "; ".join(
         f"{i + 1}. {describe_goal(g)}" for i, g in enumerate(body.goals)
     )
-    contact = body.contact.model_dump()
+    values: dict[str, Any] = {
+        "name": body.name,
+        "segments": segments,
+        "repetitions": body.repetitions,
+        "contact": body.contact.model_dump(),
+        "notes": notes[:2000],
+    }
     with Session(request.app.state.engine, expire_on_commit=False) as session:
-        begin_write(session)
-        if body.plan_id is None:
-            plan = Plan(
-                name=body.name,
-                segments=segments,
-                repetitions=body.repetitions,
-                contact=contact,
-                notes=notes[:2000],
-                owner_id=user.id or 0,
+        if body.plan_id is not None:
+            plan, _ = save_plan_edit(
+                session, request, user, body.plan_id, body.plan_version, values, " (by goal)"
             )
-            session.add(plan)
-            session.flush()
-            audit.record(
-                session,
-                request,
-                user,
-                "plan.create",
-                detail=f"plan {plan.id} v1 (by goal)",
-                commit=False,
-            )
-            session.commit()
-            session.refresh(plan)
             return plan
-        stored = session.get(Plan, body.plan_id)
-        if stored is None:
-            raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
-        plan = stored
-        if plan.owner_id != user.id and not is_admin(user):
-            raise HTTPException(
-                status_code=status.HTTP_403_FORBIDDEN,
-                detail=f"only the plan's owner (user {plan.owner_id}) or an admin may edit "
-                f"plan {plan.id}",
-            )
-        if plan.archived_at is not None:
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={"message": f"plan “{plan.name}” is archived: restore it to edit it"},
-            )
-        expected = body.plan_version
-        if expected is None or expected != plan.version:
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={
-                    "message": f"plan “{plan.name}” was changed by someone else (your edit is "
-                    f"based on version {expected}, the stored one is {plan.version}); your "
-                    "goals are kept in the editor: save them as a new plan or reapply",
-                    "expected_version": expected,
-                    "current_version": plan.version,
-                },
-            )
-        result = session.execute(
-            update(Plan)
-            .where(Plan.id == body.plan_id, Plan.version == expected)  # type: ignore[arg-type]
-            .values(
-                name=body.name,
-                segments=segments,
-                repetitions=body.repetitions,
-                contact=contact,
-                notes=notes[:2000],
-                version=plan.version + 1,
-                updated_at=utcnow(),
-            )
-        )
-        if result.rowcount != 1:  # type: ignore[attr-defined]
-            session.rollback()
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={"message": f"plan {body.plan_id} was changed concurrently; reapply"},
-            )
+        begin_write(session)
+        plan = Plan(**values, owner_id=user.id or 0)
+        session.add(plan)
+        session.flush()
         audit.record(
             session,
             request,
             user,
-            "plan.update",
-            detail=f"plan {plan.id} v{plan.version + 1} (by goal)",
+            "plan.create",
+            detail=f"plan {plan.id} v1 (by goal)",
             commit=False,
         )
         session.commit()

@@ -15,10 +15,9 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, status
-from sqlalchemy import update
 from sqlmodel import func, select
 
-from app.api.deps import CurrentUser, CurrentWriter, SessionDep, is_admin
+from app.api.deps import CurrentUser, CurrentWriter, SessionDep
 from app.core import audit
 from app.core.writes import begin_write
 from app.models import (
@@ -34,7 +33,7 @@ from app.models import (
     User,
     utcnow,
 )
-from app.plans_common import plan_duration_s, plan_public
+from app.plans_common import check_plan_owner, plan_duration_s, plan_public, save_plan_edit
 
 __all__ = ["get_plan_or_404", "plan_public", "router"]
 
@@ -78,14 +77,7 @@ def get_plan_or_404(session: SessionDep, plan_id: int) -> Plan:
 
 
 def _check_owner(plan: Plan, user: User, what: str) -> None:
-    if plan.owner_id != user.id and not is_admin(user):
-        raise HTTPException(
-            status_code=status.HTTP_403_FORBIDDEN,
-            detail=(
-                f"only the plan's owner (user {plan.owner_id}) or an admin may {what} "
-                f"plan {plan.id}"
-            ),
-        )
+    check_plan_owner(plan, user, what)
 
 
 @router.get("/", responses={401: {"description": "Not signed in"}})
@@ -155,23 +147,9 @@ def update_plan(
     session: SessionDep,
     plan_id: int = PlanId,
 ) -> PlanPublic:
-    """Edit a plan (owner or admin); ``version`` must be the stored one, the result gets
-    version + 1."""
-    begin_write(session)
+    """Edit a plan (owner or admin); ``version`` must be the stored one. A change gets
+    version + 1; an edit that changes nothing answers the stored version unchanged."""
     plan = get_plan_or_404(session, plan_id)
-    _check_owner(plan, user, "edit")
-    if body.version != plan.version:
-        raise HTTPException(
-            status_code=status.HTTP_409_CONFLICT,
-            detail={
-                "message": (
-                    f"plan {plan_id} was changed by someone else: your edit is based on "
-                    f"version {body.version}, the stored version is {plan.version}; reload"
-                ),
-                "expected_version": body.version,
-                "current_version": plan.version,
-            },
-        )
     segments = (
         body.segments
         if body.segments is not None
@@ -179,42 +157,19 @@ def update_plan(
     )
     repetitions = body.repetitions if body.repetitions is not None else plan.repetitions
     _check_duration(segments, repetitions)
-    # Compare-and-set on the version so two concurrent writers cannot both win.
-    updates: dict[str, Any] = {"version": plan.version + 1, "updated_at": utcnow()}
+    values: dict[str, Any] = {}
     if body.name is not None:
-        updates["name"] = body.name
+        values["name"] = body.name
     if body.segments is not None:
-        updates["segments"] = [s.model_dump() for s in body.segments]
+        values["segments"] = [s.model_dump() for s in body.segments]
     if body.repetitions is not None:
-        updates["repetitions"] = body.repetitions
+        values["repetitions"] = body.repetitions
     if body.contact is not None:
-        updates["contact"] = body.contact.model_dump()
+        values["contact"] = body.contact.model_dump()
     if body.notes is not None:
-        updates["notes"] = body.notes
-    result = session.execute(
-        update(Plan).where(Plan.id == plan_id, Plan.version == body.version).values(**updates)
-    )
-    if result.rowcount != 1:
-        session.rollback()
-        raise HTTPException(
-            status_code=status.HTTP_409_CONFLICT,
-            detail={
-                "message": f"plan {plan_id} was changed concurrently; reload",
-                "expected_version": body.version,
-                "current_version": None,
-            },
-        )
-    audit.record(
-        session,
-        request,
-        user,
-        "plan.update",
-        detail=f"plan {plan_id} v{body.version} -> v{body.version + 1}: "
-        + ", ".join(sorted(k for k in body.model_fields_set if k != "version")),
-        commit=False,
-    )
+        values["notes"] = body.notes
     session.commit()
-    session.refresh(plan)
+    plan, _ = save_plan_edit(session, request, user, plan_id, body.version, values)
     out = plan_public(plan)
     session.commit()
     return out
