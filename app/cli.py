@@ -19,6 +19,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "app.cli_patients",
     "app.cli_ros",
     "app.cli_serve",
+    "app.cli_demo",
 )
 
 

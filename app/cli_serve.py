@@ -125,8 +125,14 @@ def _serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     if _user_count(url) == 0:
-        print("exotwin: no users yet — create the first one (in another terminal):")
-        print(f"    {_command_name()} users add YOUR_NAME --superuser")
+        # the command for *this* server's database (its data folder or URL), not ./var
+        where = f" --database-url '{_hide(url)}'" if settings.database_url else ""
+        env = "" if settings.database_url else f"EXOTWIN_DATA_DIR='{settings.data_dir}' "
+        print(
+            "exotwin: no users yet — open the page on this machine to create the first admin "
+            "(first-run page), or in another terminal:"
+        )
+        print(f"    {env}{_command_name()} users add YOUR_NAME --superuser{where}")
     print(f"exotwin: planning page on http://{args.host}:{args.port}/  (API docs: /docs)")
     if args.workers > 1:
         # Each worker builds its own app from the environment (spawned processes).

@@ -26,6 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.routes import analysis, login, mirror, patients, plans, simulations, users, utils
 from app.api.routes import goals as goal_routes
+from app.api.routes import setup as setup_routes
 from app.core.config import REPO_ROOT, Settings, get_settings
 from app.core.guard import RequestGuard, json_safe
 from app.core.security import DbLoginLimiter, PasswordHashPool
@@ -57,6 +58,7 @@ api_router.include_router(goal_routes.router)
 api_router.include_router(analysis.router)
 api_router.include_router(mirror.router)
 api_router.include_router(utils.router)
+api_router.include_router(setup_routes.router)
 
 
 def plotly_js_path() -> Path:

@@ -8,6 +8,10 @@ if ! command -v chromium >/dev/null 2>&1; then
     echo "exotwin: installing Debian's chromium for the browser tests" >&2
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null
 fi
+if ! command -v pdftoppm >/dev/null 2>&1; then
+    echo "exotwin: installing Debian's poppler-utils for the PDF report test" >&2
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq poppler-utils) >/dev/null
+fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .

@@ -257,6 +257,38 @@ async function login(ev) {
   }
 }
 
+/** A server without users shows the first-run form (or, off this machine, the command). */
+async function firstRun() {
+  const setup = await api("GET", "/setup/status");
+  if (!setup.needs_admin) return;
+  $("login-section").hidden = true;
+  $("setup-section").hidden = false;
+  $("setup-form").hidden = !setup.here;
+  $("setup-command").textContent = (setup.here ? "Or, in a terminal on the server: " :
+    "Accounts can be created from this page only on the server's own machine. In a terminal on the server: ") + setup.command;
+  if (setup.here) $("setup-username").focus();
+}
+
+async function createFirstAdmin(ev) {
+  ev.preventDefault();
+  $("setup-error").textContent = "";
+  if ($("setup-password").value !== $("setup-password2").value) { $("setup-error").textContent = "The two passwords differ."; return; }
+  const username = $("setup-username").value.trim();
+  try {
+    const body = { username, password: $("setup-password").value };
+    if ($("setup-fullname").value.trim()) body.full_name = $("setup-fullname").value.trim();
+    await api("POST", "/setup/admin", body);
+    const tok = await api("POST", "/login", { username, password: $("setup-password").value });
+    $("setup-password").value = ""; $("setup-password2").value = "";
+    state.csrf = tok.csrf_token;
+    $("setup-section").hidden = true;
+    await showApp(await api("GET", "/login/session"));
+  } catch (e) {
+    $("setup-error").textContent = e.message;
+    if (e.status === 409) { $("setup-section").hidden = true; $("login-section").hidden = false; }
+  }
+}
+
 async function logout() {
   try { await api("POST", "/logout"); } catch (_) { /* already signed out */ }
   location.reload();
@@ -761,6 +793,7 @@ function drawProfile(plan, title) {
 
 // ---------------------------------------------------------------- run
 async function run() {
+  state.uncToken = (state.uncToken || 0) + 1;  // a new run makes the running check stale
   $("run-error").textContent = ""; $("plan-error").textContent = ""; $("plan-ok").textContent = "";
   clearFieldErrors($("plan-form"));
   if (!state.patient) { $("run-error").textContent = "Choose or create a patient first (1 · Patient)."; return; }
@@ -782,6 +815,7 @@ async function runTorque() {
     state.goalRun = null;
     runStatus(sim, performance.now() - t0);
     showSim(sim);
+    reconcile(sim);
     await loadSims();
     if (state.viewer) api("POST", `/simulations/${sim.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
@@ -813,6 +847,7 @@ async function runGoals() {
   const id = $("plan-select").value;
   const cur = id && state.plans.find((p) => String(p.id) === id);
   if (cur && goalsFromNotes(cur.notes)) { body.plan_id = cur.id; body.plan_version = cur.version; }
+  state.goalBody = { ...body, plan_id: undefined, plan_version: undefined };
   $("run-btn").disabled = true;
   $("run-status").textContent = "Finding the motor assistance for the goals and simulating…";
   try {
@@ -821,6 +856,7 @@ async function runGoals() {
     state.goalRun = res;
     showDerived(res);
     showSim(res.simulation);
+    reconcile(res.simulation);
     drawTorquePreview();
     runStatus(res.simulation, performance.now() - t0);
     $("plan-ok").textContent = cur && cur.version === res.plan.version
@@ -857,6 +893,119 @@ function showDerived(res) {
       (g.adjustments.length ? ` (${g.adjustments.join("; ")})` : "");
   });
   $("goal-derived").textContent = lines.join("\n");
+}
+
+// ---------------------------------------------------------------- reconciled verdict
+const RISK_WORDS = {
+  max_fingertip_force: "exceed the fingertip-force limit", max_cuff_force: "exceed the cuff-force limit",
+  max_crank_speed: "exceed the movement-speed limit", end_stop: "drive the device into its end stop",
+};
+const riskWords = (code) => (code.startsWith("rom:") ? `exceed the ${JOINT_LABEL[code.slice(4)] || code.slice(4)} ROM` : RISK_WORDS[code] || code.replace(/_/g, " "));
+const pctText = (p) => (p > 0 && p < 0.01 ? "< 1 %" : `${fmt(100 * p, p < 0.1 ? 1 : 0)} %`);
+const bandMax = (band) => Math.max(...band.p95.filter((x) => x !== null));
+
+/** The goals of the shown run stated on `joint` in degrees (indexes into the request's goals). */
+function jointGoals(sim, joint) {
+  const body = state.goalRun && state.goalRun.simulation.id === sim.id ? state.goalBody : null;
+  if (!body) return null;
+  const idx = body.goals.map((g, i) => (g.kind === "joint_angle" && g.joint === joint ? i : -1)).filter((i) => i >= 0);
+  return idx.length ? { body, idx, target: Math.max(...idx.map((i) => body.goals[i].angle_deg)) } : null;
+}
+
+/** Degrees to lower a joint target so its 95th-percentile peak stays inside the ROM: the
+ * spread of the peak over the rest angle scales with the excursion (a softer finger moves
+ * further for the same assistance). An estimate, checked by running it (findLowering). */
+function loweringEstimate(unc, joint, target, rest, romMax) {
+  const p95 = bandMax(unc.joint_angles_deg[joint]);
+  const ratio = Math.max(1, (p95 - rest) / Math.max(1, target - rest));
+  const safe = rest + (romMax - rest) / ratio - 1;  // 1° more: the band's p95 is pointwise
+  return Math.max(1, Math.ceil(target - safe));
+}
+
+/** Finds, by running them over the same uncertainty, how many degrees lower the goal must be
+ * for the risk `code` (rom:<joint>) to drop under 5 %: {n, to, p} or null (not found / not a joint goal). */
+async function findLowering(sim, unc, code, body0, token) {
+  const joint = code.slice(4), goals = jointGoals(sim, joint);
+  if (!goals) return null;
+  const rom = sim.result.patient_rom_deg[joint], rest = sim.result.series.joint_angles_deg[joint][0];
+  let n = loweringEstimate(unc, joint, goals.target, rest, rom.max);
+  for (let k = 0; k < 4 && token === state.uncToken; k++) {
+    if (goals.target - n <= rest + 1) return null;
+    const body = JSON.parse(JSON.stringify(goals.body));
+    for (const i of goals.idx) body.goals[i].angle_deg = Math.round(body.goals[i].angle_deg - n);
+    const derived = await api("POST", "/plans/goal/derive", body);
+    const u = await api("POST", "/simulations/uncertainty", { ...body0, plan_id: undefined, segments: derived.segments,
+      repetitions: body.repetitions, contact: body.contact });
+    const p = u.exceedance[code] ? u.exceedance[code].probability : 0;
+    if (p < 0.05) return { n, to: goals.target - n, p, samples: u.samples };
+    n += loweringEstimate(u, joint, goals.target - n, rest, rom.max);
+  }
+  return null;
+}
+
+/** One verdict from the nominal run and the uncertainty run: {level: ok|caution|stop, text}. */
+function verdictText(sim, unc) {
+  const stops = sim.warnings.filter((w) => severity(w) === "stop").length + (sim.summary.termination && !sim.warnings.some((w) => w.code === "end_stop") ? 1 : 0);
+  const nominal = sim.warnings.length || sim.summary.termination
+    ? `outside the limits for the nominal patient (${sim.warnings.length || 1} warning(s) below)` : "within limits for the nominal patient";
+  const risks = Object.entries(unc.exceedance).filter(([k, e]) => k !== "any" && e.probability >= 0.05).sort((a, b) => b[1].probability - a[1].probability);
+  const spread = $("unc-source").value === "identified" ? "the identified parameter uncertainty"
+    : `the stiffness and rest-angle uncertainty (σ ${fmt(num("unc-stiff"), 0)} %, ${fmt(num("unc-shift"), 0)}°)`;
+  let rest;
+  if (!risks.length) rest = `under 5 % chance to exceed any limit given ${spread} (${pctText(unc.exceedance.any.probability)} for any limit, ${unc.samples} samples)`;
+  else rest = risks.map(([k, e], i) => `${pctText(e.probability)} chance to ${riskWords(k)}${i === 0 ? ` given ${spread}` : ""}`).join("; ") + ` (${unc.samples} samples)`;
+  const level = stops ? "stop" : sim.warnings.length || risks.length ? "caution" : "ok";
+  const top = risks.length && risks[0][0].startsWith("rom:") ? risks[0][0] : null;
+  return { level, top, text: `${nominal.charAt(0).toUpperCase() + nominal.slice(1)}; ${rest}.` };
+}
+
+/** Runs the shown plan over the patient's uncertainty, with progress, then states one verdict. */
+async function reconcile(sim) {
+  const token = state.uncToken = (state.uncToken || 0) + 1;
+  const box = $("verdict-text"), bar = $("unc-progress");
+  box.className = "verdict"; box.textContent = ""; bar.hidden = false;
+  const samples = Math.min(2000, Math.max(20, num("unc-samples") || 500));
+  const t0 = performance.now();
+  const tick = () => { if (token === state.uncToken) $("unc-progress-text").textContent = `Checking the plan over ${samples} samples of the patient's uncertainty… ${fmt((performance.now() - t0) / 1000, 1)} s`; };
+  tick();
+  const timer = setInterval(tick, 100);
+  try {
+    const body = { patient_id: sim.patient_id, plan_id: sim.plan_id, samples, source: $("unc-source").value,
+      stiffness_sd_pct: num("unc-stiff"), rest_shift_sd_deg: num("unc-shift") };
+    const unc = await api("POST", "/simulations/uncertainty", body);
+    if (token !== state.uncToken) return;
+    const v = verdictText(sim, unc);
+    box.className = `verdict ${v.level}`;
+    box.textContent = v.text;
+    box.dataset.ms = String(Math.round(performance.now() - t0));
+    state.unc = { simId: sim.id, unc, verdict: v };
+    const checked = `Checked over ${unc.samples} samples in ${fmt((performance.now() - t0) / 1000, 1)} s.`;
+    if (!v.top || !jointGoals(sim, v.top.slice(4))) { $("unc-progress-text").textContent = checked; return; }
+    clearInterval(timer);
+    const t1 = performance.now();
+    const joint = JOINT_LABEL[v.top.slice(4)];
+    const search = setInterval(() => { if (token === state.uncToken) $("unc-progress-text").textContent =
+      `${checked} Finding how much lower the ${joint} target must be… ${fmt((performance.now() - t1) / 1000, 1)} s`; }, 100);
+    try {
+      const low = await findLowering(sim, unc, v.top, body, token);
+      if (token !== state.uncToken) return;
+      const tail = low ? ` Lowering the ${joint} target by ${low.n}° (to ${fmt(low.to, 0)}°) brings it under 5 % (checked: ${pctText(low.p)} over ${low.samples} samples).`
+        : ` No lower ${joint} target that brings it under 5 % was found: reduce the goal or measure the patient's stiffness.`;
+      box.textContent = v.text.replace(/\.$/, "") + " —" + tail.replace(/^ Lowering/, " lowering").replace(/^ No/, " no");
+      state.unc.lowering = low;
+    } finally {
+      clearInterval(search);
+    }
+    $("unc-progress-text").textContent = `${checked} Lower target checked in ${fmt((performance.now() - t1) / 1000, 1)} s.`;
+  } catch (e) {
+    if (token !== state.uncToken) return;
+    box.className = "verdict caution";
+    box.textContent = `The nominal run is shown; the check over the uncertainty failed: ${e.message}`;
+    $("unc-progress-text").textContent = "";
+  } finally {
+    clearInterval(timer);
+    if (token === state.uncToken) bar.hidden = true;
+  }
 }
 
 // ---------------------------------------------------------------- results
@@ -950,6 +1099,7 @@ function showSim(sim) {
   $("downloads").hidden = false;
   $("csv-link").href = `${API}/simulations/${sim.id}/csv`;
   $("report-link").href = `${API}/simulations/${sim.id}/report.png`;
+  $("report-pdf-link").href = `${API}/simulations/${sim.id}/report.pdf`;
   showWarnings(sim);
   $("ranges").textContent = "Predicted ranges: " + Object.entries(r.joint_ranges_deg).map(([j, v]) =>
     `${JOINT_LABEL[j] || j} ${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(r.patient_rom_deg[j].min, 0)}–${fmt(r.patient_rom_deg[j].max, 0)}°)`).join(" · ");
@@ -1206,6 +1356,8 @@ document.addEventListener("DOMContentLoaded", async () => {
   $("run-btn").addEventListener("click", run);
   $("cmp-b").addEventListener("change", () => { $("cmp-b").dataset.touched = "1"; });
   $("cmp-btn").addEventListener("click", () => compare().catch((e) => { $("cmp-table").textContent = e.message; }));
+  $("setup-form").addEventListener("submit", createFirstAdmin);
   const status = await api("GET", "/login/status");
   if (status.signed_in) await showApp(status.session);
+  else await firstRun();
 });

@@ -85,11 +85,10 @@ def _save_plan(request: Request, body: GoalPlanRequest, segments: list[dict], us
         return plan
 
 
-def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[str, Any]:
-    started = time.perf_counter()
-    engine = request.app.state.engine
+def _derive(request: Request, body: GoalPlanRequest) -> tuple[Any, list[Any]]:
+    """The patient and the derived segments of ``body``'s goals (422 at an infeasible goal)."""
     planner = request.app.state.planner
-    patient = store.get_patient(engine, body.patient_id)  # 404 via PatientNotFound
+    patient = store.get_patient(request.app.state.engine, body.patient_id)  # 404
     contact = body.contact.model_dump()
     try:
         derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
@@ -109,6 +108,12 @@ def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[
             unit=exc.unit,
             best=exc.best,
         ) from exc
+    return patient, derived
+
+
+def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[str, Any]:
+    started = time.perf_counter()
+    patient, derived = _derive(request, body)
     segments = [d.segment for d in derived]
     duration = plan_duration_s(segments, body.repetitions)
     if duration > LIMITS["plan_duration_s_max"]:
@@ -146,6 +151,28 @@ async def plan_by_goal(
 ) -> dict[str, Any]:
     """Derive the motor plan from the goals, save it, simulate it; plan + run + goals met."""
     return await request.app.state.planner.run(_run_goal_plan, request, body, user)
+
+
+def _derive_only(request: Request, body: GoalPlanRequest) -> dict[str, Any]:
+    _, derived = _derive(request, body)
+    segments = [d.segment for d in derived]
+    return {"segments": segments, "duration_s": plan_duration_s(segments, body.repetitions)}
+
+
+@router.post(
+    "/plans/goal/derive",
+    responses={
+        401: {"description": "Not signed in"},
+        404: {"description": "No such patient"},
+        422: {"description": "Bad goal (field and range named), or infeasible (binding limit)"},
+    },
+)
+async def derive_goal_plan(
+    body: GoalPlanRequest, request: Request, _: CurrentUser
+) -> dict[str, Any]:
+    """The motor segments the goals give for the patient, without saving or simulating
+    anything (the page checks a lowered target over the uncertainty with them)."""
+    return await request.app.state.planner.run(_derive_only, request, body)
 
 
 def _joint_map(request: Request, patient_id: str) -> dict[str, Any]:

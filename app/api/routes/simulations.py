@@ -1,4 +1,5 @@
-"""Simulations of a stored plan for a patient: run, list, read, CSV, PNG report, 3D view.
+"""Simulations of a stored plan for a patient: run, list, read, CSV, PNG and PDF reports,
+3D view.
 
 Simulations run on the planner's thread pool (never on the event loop), in the twin's
 tabulated mode with the tabulation cached per patient version and contact scenario.
@@ -24,6 +25,7 @@ from app.models import (
     User,
 )
 from app.report import csv_text, report_png
+from app.report_pdf import report_pdf
 from app.simulation_runs import MAX_STEPS, run_simulation, simulation_public
 from patients import store
 
@@ -155,7 +157,8 @@ def _render_report(request: Request, sim_id: int, user: User) -> bytes:
             detail=f"sim {sim_id}",
         )
         patient = store.get_patient(engine, sim.patient_id, sim.patient_version)
-        plan_name = plan.name if plan else str(sim.plan_id)
+        snapshot = sim.summary.get("plan")  # the plan version that ran (renames don't relabel)
+        plan_name = snapshot["label"] if snapshot else plan.name if plan else str(sim.plan_id)
         title = f"exotwin plan report — patient {patient.code}, plan {plan_name}"
         lines = [
             f"Simulation #{sim.id}, {sim.created_at:%Y-%m-%d %H:%M} UTC, by {user.username}; "
@@ -182,6 +185,39 @@ async def download_report(request: Request, user: CurrentUser, sim_id: int = Sim
         png,
         media_type="image/png",
         headers={"Content-Disposition": f'attachment; filename="exotwin-report-{sim_id}.png"'},
+    )
+
+
+def _render_pdf(request: Request, sim_id: int, user: User) -> bytes:
+    engine = request.app.state.engine
+    with Session(engine) as session:
+        sim = _get_or_404(session, sim_id)
+        audit.record(
+            session,
+            request,
+            user,
+            "simulation.report",
+            patient_id=sim.patient_id,
+            detail=f"sim {sim_id} (pdf)",
+        )
+        patient = store.get_patient(engine, sim.patient_id, sim.patient_version)
+        return report_pdf(sim, patient, user.full_name or user.username)
+
+
+@router.get(
+    "/{sim_id}/report.pdf",
+    responses={**_RESP, 200: {"content": {"application/pdf": {}}, "description": "PDF"}},
+    response_class=Response,
+)
+async def download_report_pdf(request: Request, user: CurrentUser, sim_id: int = SimId) -> Response:
+    """The printable one-page plan report (PDF): patient code, plan version, predicted
+    ranges and forces against the limits, warnings, measured/prior status of each patient
+    parameter, disclaimer."""
+    pdf = await request.app.state.planner.run(_render_pdf, request, sim_id, user)
+    return Response(
+        pdf,
+        media_type="application/pdf",
+        headers={"Content-Disposition": f'attachment; filename="exotwin-report-{sim_id}.pdf"'},
     )
 
 
