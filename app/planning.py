@@ -408,6 +408,9 @@ class Planner:
         self._executor = ThreadPoolExecutor(
             max_workers=max(1, settings.simulation_workers), thread_name_prefix="exotwin-sim"
         )
+        # Long analyses (the page's 500-sample uncertainty check after each run) get a pool
+        # of their own, so that they never hold a worker an interactive run is waiting for.
+        self._background = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exotwin-bg")
         self._cache: OrderedDict[tuple[str, int], FittedPatient] = OrderedDict()
         self._lock = threading.Lock()
         self._key_locks: dict[tuple[Any, ...], threading.Lock] = {}
@@ -416,6 +419,7 @@ class Planner:
     def close(self) -> None:
         """Stop the thread pool (waits for running simulations)."""
         self._executor.shutdown(wait=True, cancel_futures=True)
+        self._background.shutdown(wait=True, cancel_futures=True)
 
     # -- cache ----------------------------------------------------------------------------
     def _key_lock(self, key: tuple[Any, ...]) -> threading.Lock:
@@ -470,6 +474,32 @@ class Planner:
         """Run ``fn(*args)`` on the simulation pool without blocking the event loop."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self._executor, lambda: fn(*args))
+
+    async def run_background(
+        self, fn: Callable[..., Any], *args: Any, gone: Callable[[], Any] | None = None
+    ) -> Any:
+        """Run a long analysis ``fn(*args)`` on the one-thread background pool (queued behind
+        the other analyses, never in front of an interactive run).
+
+        Args:
+            fn: The blocking job.
+            *args: Its arguments.
+            gone: An async callable answering whether the client has gone (e.g.
+                ``request.is_disconnected``): a job whose client left while it was queued
+                is skipped (``None`` is returned) instead of computed for nobody.
+        """
+        loop = asyncio.get_running_loop()
+
+        def job() -> Any:
+            if gone is not None:
+                try:
+                    if asyncio.run_coroutine_threadsafe(gone(), loop).result(timeout=2.0):
+                        return None
+                except Exception:  # cannot tell: compute it
+                    pass
+            return fn(*args)
+
+        return await loop.run_in_executor(self._background, job)
 
     def simulate(
         self,

@@ -6,9 +6,12 @@ creates a user and a patient, then drives Debian's chromium (Playwright,
 hold 3 s", press **Plan and simulate**, wait until the verdict and the three result plots
 are drawn. The first session is cold (patient fitted and tabulated), later ones warm.
 Then, on one page, repeated "Plan and simulate" clicks with alternating targets (each one
-derives, saves and simulates a plan). Prints Markdown tables. Usage::
+derives, saves and simulates a plan; the reconciled-verdict check of the previous run may
+still be running on the background pool). Finally a few runs each timed until their
+reconciled verdict (the 500-sample uncertainty check) is shown. Prints Markdown tables.
+Usage::
 
-    .venv/bin/python bench/bench_goal_page.py [--sessions 4] [--runs 20]
+    .venv/bin/python bench/bench_goal_page.py [--sessions 4] [--runs 20] [--verdicts 3]
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from sqlmodel import Session
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from app.api.routes.users import create_user  # noqa: E402
+from app.core.accounts import create_user  # noqa: E402
 from app.core.config import Settings  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.models import UserCreate  # noqa: E402
@@ -43,6 +46,11 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 DRAWN = """() => ['plot-force-angle', 'plot-forces', 'plot-joints'].every(id => {
   const g = document.getElementById(id); return g.data && g.data.length > 0; })
   && document.querySelectorAll('#warnings li').length > 0"""
+
+
+def _has_verdict() -> bool:
+    """Whether this page runs the reconciled verdict (``#unc-progress``)."""
+    return 'id="unc-progress"' in (REPO / "static" / "index.html").read_text()
 
 
 def _free_port() -> int:
@@ -116,10 +124,49 @@ def _runs(browser, url: str, patient_id: str, n: int) -> list[float]:
     return times
 
 
+def _verdicts(browser, url: str, patient_id: str, n: int) -> list[tuple[float, float]]:
+    """(Run → plots, Run → reconciled verdict) [s] for ``n`` runs, each waiting for its
+    verdict (500-sample uncertainty check, progress shown) before the next click."""
+    context = browser.new_context(viewport={"width": 1280, "height": 900}, bypass_csp=True)
+    pg = context.new_page()
+    pg.goto(url)
+    pg.fill("#username", "bench")
+    pg.fill("#password", PASSWORD)
+    pg.click("#login-btn")
+    pg.wait_for_selector(f"#patient-select option[value='{patient_id}']", state="attached")
+    pg.select_option("#patient-select", patient_id)
+    pg.wait_for_function("document.getElementById('patient-info').textContent.length > 0")
+    out = []
+    for i in range(n):
+        target = str(50 + i)
+        pg.fill("#goals tbody tr:first-child input[data-k=value]", target)
+        t0 = time.perf_counter()
+        pg.click("#run-btn")
+        pg.wait_for_function(
+            f"""() => document.getElementById('plot-joints').data
+                   .some(t => t.name === 'PIP target {target}°')""",
+            timeout=120_000,
+        )
+        plots = time.perf_counter() - t0
+        pg.wait_for_function(
+            "document.getElementById('unc-progress-text').textContent.startsWith('Checked over')",
+            timeout=300_000,
+        )
+        out.append((plots, time.perf_counter() - t0))
+        pg.wait_for_function(  # the lower-target search (if any) finishes before the next run
+            "document.getElementById('unc-progress').hidden", timeout=300_000
+        )
+    context.close()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sessions", type=int, default=4, help="browser sessions (1st cold)")
     parser.add_argument("--runs", type=int, default=20, help="'Plan and simulate' clicks")
+    parser.add_argument(
+        "--verdicts", type=int, default=3, help="runs timed until their reconciled verdict"
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         app = create_app(Settings(data_dir=Path(tmp), viewer_enabled=False))
@@ -147,6 +194,11 @@ def main(argv: list[str] | None = None) -> int:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
                 sessions = [_session(browser, url, patient["id"]) for _ in range(args.sessions)]
                 runs = _runs(browser, url, patient["id"], args.runs)
+                verdicts = (
+                    _verdicts(browser, url, patient["id"], args.verdicts)
+                    if args.verdicts and _has_verdict()
+                    else []
+                )
                 browser.close()
         finally:
             server.should_exit = True
@@ -167,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| p50 of {len(runs)} | {1e3 * _pct(runs, 50):.0f} |")
     print(f"| p95 of {len(runs)} | {1e3 * _pct(runs, 95):.0f} |")
     print(f"| max | {1e3 * max(runs):.0f} |")
+    if verdicts:
+        print("\n| run, waiting for its verdict (500-sample uncertainty) | → plots | → verdict |")
+        print("|---|---:|---:|")
+        for k, (plots, verdict) in enumerate(verdicts, 1):
+            print(f"| {k} | {1e3 * plots:.0f} ms | {verdict:.2f} s |")
     return 0
 
 

@@ -59,12 +59,12 @@ function formatDetail(detail) {
   return String(detail);
 }
 
-async function api(method, path, body) {
+async function api(method, path, body, signal) {
   const headers = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
   if (state.csrf && method !== "GET") headers["X-CSRF-Token"] = state.csrf;
   const resp = await fetch(API + path, {
-    method, headers, credentials: "same-origin", body: body === undefined ? undefined : JSON.stringify(body),
+    method, headers, credentials: "same-origin", body: body === undefined ? undefined : JSON.stringify(body), signal,
   });
   const text = await resp.text();
   let data = null;
@@ -794,6 +794,7 @@ function drawProfile(plan, title) {
 // ---------------------------------------------------------------- run
 async function run() {
   state.uncToken = (state.uncToken || 0) + 1;  // a new run makes the running check stale
+  if (state.uncAbort) state.uncAbort.abort();  // and frees its connection (the server skips it)
   $("run-error").textContent = ""; $("plan-error").textContent = ""; $("plan-ok").textContent = "";
   clearFieldErrors($("plan-form"));
   if (!state.patient) { $("run-error").textContent = "Choose or create a patient first (1 · Patient)."; return; }
@@ -924,7 +925,7 @@ function loweringEstimate(unc, joint, target, rest, romMax) {
 
 /** Finds, by running them over the same uncertainty, how many degrees lower the goal must be
  * for the risk `code` (rom:<joint>) to drop under 5 %: {n, to, p} or null (not found / not a joint goal). */
-async function findLowering(sim, unc, code, body0, token) {
+async function findLowering(sim, unc, code, body0, token, signal) {
   const joint = code.slice(4), goals = jointGoals(sim, joint);
   if (!goals) return null;
   const rom = sim.result.patient_rom_deg[joint], rest = sim.result.series.joint_angles_deg[joint][0];
@@ -933,9 +934,9 @@ async function findLowering(sim, unc, code, body0, token) {
     if (goals.target - n <= rest + 1) return null;
     const body = JSON.parse(JSON.stringify(goals.body));
     for (const i of goals.idx) body.goals[i].angle_deg = Math.round(body.goals[i].angle_deg - n);
-    const derived = await api("POST", "/plans/goal/derive", body);
+    const derived = await api("POST", "/plans/goal/derive", body, signal);
     const u = await api("POST", "/simulations/uncertainty", { ...body0, plan_id: undefined, segments: derived.segments,
-      repetitions: body.repetitions, contact: body.contact });
+      repetitions: body.repetitions, contact: body.contact }, signal);
     const p = u.exceedance[code] ? u.exceedance[code].probability : 0;
     if (p < 0.05) return { n, to: goals.target - n, p, samples: u.samples };
     n += loweringEstimate(u, joint, goals.target - n, rest, rom.max);
@@ -962,6 +963,8 @@ function verdictText(sim, unc) {
 /** Runs the shown plan over the patient's uncertainty, with progress, then states one verdict. */
 async function reconcile(sim) {
   const token = state.uncToken = (state.uncToken || 0) + 1;
+  if (state.uncAbort) state.uncAbort.abort();
+  const abort = state.uncAbort = new AbortController();
   const box = $("verdict-text"), bar = $("unc-progress");
   box.className = "verdict"; box.textContent = ""; bar.hidden = false;
   const samples = Math.min(2000, Math.max(20, num("unc-samples") || 500));
@@ -972,7 +975,7 @@ async function reconcile(sim) {
   try {
     const body = { patient_id: sim.patient_id, plan_id: sim.plan_id, samples, source: $("unc-source").value,
       stiffness_sd_pct: num("unc-stiff"), rest_shift_sd_deg: num("unc-shift") };
-    const unc = await api("POST", "/simulations/uncertainty", body);
+    const unc = await api("POST", "/simulations/uncertainty", body, abort.signal);
     if (token !== state.uncToken) return;
     const v = verdictText(sim, unc);
     box.className = `verdict ${v.level}`;
@@ -987,7 +990,7 @@ async function reconcile(sim) {
     const search = setInterval(() => { if (token === state.uncToken) $("unc-progress-text").textContent =
       `${checked} Finding how much lower the ${joint} target must be… ${fmt((performance.now() - t1) / 1000, 1)} s`; }, 100);
     try {
-      const low = await findLowering(sim, unc, v.top, body, token);
+      const low = await findLowering(sim, unc, v.top, body, token, abort.signal);
       if (token !== state.uncToken) return;
       const tail = low ? ` Lowering the ${joint} target by ${low.n}° (to ${fmt(low.to, 0)}°) brings it under 5 % (checked: ${pctText(low.p)} over ${low.samples} samples).`
         : ` No lower ${joint} target that brings it under 5 % was found: reduce the goal or measure the patient's stiffness.`;
@@ -1072,7 +1075,7 @@ function showWarnings(sim) {
   if (!items.length) {
     const li = document.createElement("li"); li.className = "ok";
     li.innerHTML = '<span class="sev">OK</span>';
-    li.append("Within the patient's ROM and force/speed limits.");
+    li.append("Within the patient's ROM and force/speed limits (nominal patient).");
     ul.appendChild(li);
   }
   for (const { w, sev } of items) {

@@ -206,3 +206,39 @@ def test_history_compare_and_reconciled_verdict(server, browser):
     assert httpx.get(url, headers=_bob(server.url)).json()["archived_at"] is None
     assert [e for e in errors if "status of 409" not in e] == [], errors
     pg.context.close()
+
+
+def test_first_run_page_creates_the_admin(browser, tmp_path):
+    with LiveServer(make_settings(tmp_path / "fresh")) as live:  # no users at all
+        pg = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+        pg.set_default_timeout(60_000)
+        pg.goto(live.url)
+        expect(pg.locator("#setup-section")).to_be_visible()
+        expect(pg.locator("#login-section")).to_be_hidden()
+        expect(pg.locator("#setup-username")).to_be_focused()
+        expect(pg.locator("#setup-command")).to_contain_text(
+            f"EXOTWIN_DATA_DIR='{tmp_path / 'fresh'}' exotwin users add"
+        )
+        results = Axe().run(pg)
+        serious = [
+            v["id"]
+            for v in results.response["violations"]
+            if v["impact"] in ("serious", "critical")
+        ]
+        assert serious == [], serious
+        pg.fill("#setup-username", "head")
+        pg.fill("#setup-password", "plum sextant harbour 42")
+        pg.fill("#setup-password2", "plum sextant harbour 41")
+        pg.click("#setup-btn")
+        expect(pg.locator("#setup-error")).to_have_text("The two passwords differ.")
+        pg.fill("#setup-password2", "plum sextant harbour 42")
+        pg.click("#setup-btn")
+        expect(pg.locator("#app-section")).to_be_visible()
+        expect(pg.locator("#user-name")).to_have_text("head")
+        # a second visitor gets the sign-in form, not the first-run form
+        other = browser.new_context().new_page()
+        other.goto(live.url)
+        expect(other.locator("#login-section")).to_be_visible()
+        expect(other.locator("#setup-section")).to_be_hidden()
+        other.context.close()
+        pg.context.close()

@@ -664,4 +664,10 @@ async def uncertainty(
     user: CurrentUser,
 ) -> dict[str, Any]:
     """Bands (5/50/95 %) and limit-exceedance probabilities of a plan over the uncertainty."""
-    return await request.app.state.planner.run(_run_uncertainty, request, body, user)
+    # on the background pool: the page runs it after every run, it must not delay the next
+    out = await request.app.state.planner.run_background(
+        _run_uncertainty, request, body, user, gone=request.is_disconnected
+    )
+    if out is None:  # the client left while the job was queued (the page ran another plan)
+        raise HTTPException(status_code=499, detail="the client closed the request")
+    return out

@@ -15,7 +15,11 @@ or N and whose ``ctx`` carries ``{binding, value, limit, unit, best}``.
 
 from __future__ import annotations
 
+import copy
+import json
+import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
@@ -85,13 +89,46 @@ def _save_plan(request: Request, body: GoalPlanRequest, segments: list[dict], us
         return plan
 
 
+#: Derived plans kept per app (patient version, goals, contact, speed cap → segments): the
+#: derivation is a deterministic function of them, and running the same goals again (or
+#: alternating between two targets) is what a therapist does most.
+_DERIVED_CACHE = 64
+_derived_lock = threading.Lock()
+
+
+def _derive_cached(request: Request, patient: Any, body: GoalPlanRequest, contact: dict) -> list:
+    key = json.dumps(
+        [
+            patient.id,
+            patient.version,
+            [g.model_dump(mode="json") for g in body.goals],
+            contact,
+            body.speed_cap_deg_s,
+        ],
+        sort_keys=True,
+    )
+    planner = request.app.state.planner
+    with _derived_lock:
+        cache = getattr(request.app.state, "goal_derivations", None)
+        if cache is None:
+            cache = request.app.state.goal_derivations = OrderedDict()
+        if key in cache:
+            cache.move_to_end(key)
+            return copy.deepcopy(cache[key])
+    derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
+    with _derived_lock:
+        cache[key] = copy.deepcopy(derived)
+        while len(cache) > _DERIVED_CACHE:
+            cache.popitem(last=False)
+    return derived
+
+
 def _derive(request: Request, body: GoalPlanRequest) -> tuple[Any, list[Any]]:
     """The patient and the derived segments of ``body``'s goals (422 at an infeasible goal)."""
-    planner = request.app.state.planner
     patient = store.get_patient(request.app.state.engine, body.patient_id)  # 404
     contact = body.contact.model_dump()
     try:
-        derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
+        derived = _derive_cached(request, patient, body, contact)
     except GoalInfeasible as exc:
         loc: list[Any] = (
             ["body", "contact", "kind"]
