@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import socket
 import statistics
 import sys
@@ -46,6 +47,10 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 DRAWN = """() => ['plot-force-angle', 'plot-forces', 'plot-joints'].every(id => {
   const g = document.getElementById(id); return g.data && g.data.length > 0; })
   && document.querySelectorAll('#warnings li').length > 0"""
+
+
+#: (server compute of the simulation [ms], page's POST round trip [ms]) per timed run.
+SPLIT: list[tuple[float, float]] = []
 
 
 def _has_verdict() -> bool:
@@ -120,6 +125,10 @@ def _runs(browser, url: str, patient_id: str, n: int) -> list[float]:
                    .some(t => t.name === 'PIP target {target}°')"""
         )
         times.append(time.perf_counter() - t0)
+        status = pg.evaluate("document.getElementById('run-status').textContent")
+        found = re.search(r"simulated in (\d+) ms \(round trip (\d+) ms\)", status)
+        if found:
+            SPLIT.append((float(found.group(1)), float(found.group(2))))
     context.close()
     return times
 
@@ -143,7 +152,7 @@ def _verdicts(browser, url: str, patient_id: str, n: int) -> list[tuple[float, f
         t0 = time.perf_counter()
         pg.click("#run-btn")
         pg.wait_for_function(
-            f"""() => document.getElementById('plot-joints').data
+            f"""() => (document.getElementById('plot-joints').data || [])
                    .some(t => t.name === 'PIP target {target}°')""",
             timeout=120_000,
         )
@@ -219,6 +228,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| p50 of {len(runs)} | {1e3 * _pct(runs, 50):.0f} |")
     print(f"| p95 of {len(runs)} | {1e3 * _pct(runs, 95):.0f} |")
     print(f"| max | {1e3 * max(runs):.0f} |")
+    if SPLIT:
+        rtt = [r for _, r in SPLIT]
+        sim = [c for c, _ in SPLIT]
+        print(
+            f"| of which the POST round trip (derive + save + simulate + store), p50 / p95 | "
+            f"{_pct(rtt, 50):.0f} / {_pct(rtt, 95):.0f} |"
+        )
+        print(f"| of which the simulation itself, p50 | {_pct(sim, 50):.0f} |")
     if verdicts:
         print("\n| run, waiting for its verdict (500-sample uncertainty) | → plots | → verdict |")
         print("|---|---:|---:|")

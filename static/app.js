@@ -960,6 +960,9 @@ function verdictText(sim, unc) {
   return { level, top, text: `${nominal.charAt(0).toUpperCase() + nominal.slice(1)}; ${rest}.` };
 }
 
+/** Delay before the uncertainty check of a run starts (ms): another run within it cancels it. */
+const CHECK_GRACE_MS = 1000;
+
 /** Runs the shown plan over the patient's uncertainty, with progress, then states one verdict. */
 async function reconcile(sim) {
   const token = state.uncToken = (state.uncToken || 0) + 1;
@@ -973,6 +976,10 @@ async function reconcile(sim) {
   tick();
   const timer = setInterval(tick, 100);
   try {
+    // a short grace before the expensive check: a therapist still clicking through plans
+    // (another run within it) starts no check that would compete with the next run
+    await new Promise((resolve) => setTimeout(resolve, CHECK_GRACE_MS));
+    if (token !== state.uncToken) return;
     const body = { patient_id: sim.patient_id, plan_id: sim.plan_id, samples, source: $("unc-source").value,
       stiffness_sd_pct: num("unc-stiff"), rest_shift_sd_deg: num("unc-shift") };
     const unc = await api("POST", "/simulations/uncertainty", body, abort.signal);

@@ -87,6 +87,12 @@ def create_first_admin(body: FirstAdmin, request: Request, session: SessionDep) 
             detail="the first admin can be created from the page only on the server's own "
             f"machine (http://127.0.0.1/…); elsewhere run: {_hint(request)}",
         )
+    if _users(session) > 0:  # the common refusal first: no password hashing for it
+        session.commit()
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail="this server already has users: sign in, or ask an admin for an account",
+        )
     try:
         check_password_policy(body.password, [body.username, body.full_name or ""])
     except ValueError as exc:
@@ -99,7 +105,7 @@ def create_first_admin(body: FirstAdmin, request: Request, session: SessionDep) 
     begin_write(session)
     if session.get_bind().dialect.name == "postgresql":
         session.execute(text("SELECT pg_advisory_xact_lock(7301)"))  # one first run at a time
-    if _users(session) > 0:
+    if _users(session) > 0:  # again inside the write transaction: two first runs at once
         session.rollback()
         raise HTTPException(
             status_code=status.HTTP_409_CONFLICT,
