@@ -167,10 +167,11 @@ def create_demo(settings: Any, owner: str | None = None) -> DemoResult:
         if owner is None:
             user = next((u for u in users if u.role == "admin"), users[0])
         else:
-            user = next((u for u in users if u.username == owner), None)
-            if user is None:
+            found = next((u for u in users if u.username == owner), None)
+            if found is None:
                 names = ", ".join(u.username for u in users)
                 raise SystemExit(f"exotwin demo: no user {owner!r}; users: {names}")
+            user = found
         existing = [p for p in store.list_patients(engine) if p.code == DEMO_CODE]
         if existing:
             patient = store.get_patient(engine, existing[0].id)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import re
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +34,10 @@ _AAOS = {"mcp": "0–90°", "pip": "0–100°", "dip": "0–90°"}
 _RAD = re.compile(r"\[(-?[\d.]+), (-?[\d.]+)\] rad")
 
 
-def _n(x: float, digits: int = 1) -> str:
+def _n(x: float | None, digits: int = 1) -> str:
     """A number for people: at most ``digits`` decimals, no trailing zeros or float noise."""
+    if x is None:
+        return "–"
     text = f"{float(x):.{digits}f}"
     return text.rstrip("0").rstrip(".") if "." in text else text
 
@@ -312,7 +315,7 @@ def report_pdf(sim: Any, patient: Any, user_name: str) -> bytes:
     return bytes(out)
 
 
-def _table(pdf: Any, rows: list[tuple[str, ...]], widths: tuple[float, ...]) -> None:
+def _table(pdf: Any, rows: Sequence[tuple[str, ...]], widths: tuple[float, ...]) -> None:
     for i, row in enumerate(rows):
         pdf.set_font("DejaVu", "B" if i == 0 else "", 7.5)
         for text, w in zip(row, widths, strict=True):
