@@ -15,6 +15,11 @@ class ApiError extends Error {
 }
 
 // ---------------------------------------------------------------- numbers and words
+/** Text made safe for innerHTML. */
+function escText(value) {
+  return String(value).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+}
+
 /** A number for people: at most `digits` decimals, no float noise ("3.5326000000000004" → "3.53"). */
 function fmt(x, digits = 1) {
   if (x === null || x === undefined || !Number.isFinite(Number(x))) return "–";
@@ -54,12 +59,12 @@ function formatDetail(detail) {
   return String(detail);
 }
 
-async function api(method, path, body) {
+async function api(method, path, body, signal) {
   const headers = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
   if (state.csrf && method !== "GET") headers["X-CSRF-Token"] = state.csrf;
   const resp = await fetch(API + path, {
-    method, headers, credentials: "same-origin", body: body === undefined ? undefined : JSON.stringify(body),
+    method, headers, credentials: "same-origin", body: body === undefined ? undefined : JSON.stringify(body), signal,
   });
   const text = await resp.text();
   let data = null;
@@ -252,6 +257,38 @@ async function login(ev) {
   }
 }
 
+/** A server without users shows the first-run form (or, off this machine, the command). */
+async function firstRun() {
+  const setup = await api("GET", "/setup/status");
+  if (!setup.needs_admin) return;
+  $("login-section").hidden = true;
+  $("setup-section").hidden = false;
+  $("setup-form").hidden = !setup.here;
+  $("setup-command").textContent = (setup.here ? "Or, in a terminal on the server: " :
+    "Accounts can be created from this page only on the server's own machine. In a terminal on the server: ") + setup.command;
+  if (setup.here) $("setup-username").focus();
+}
+
+async function createFirstAdmin(ev) {
+  ev.preventDefault();
+  $("setup-error").textContent = "";
+  if ($("setup-password").value !== $("setup-password2").value) { $("setup-error").textContent = "The two passwords differ."; return; }
+  const username = $("setup-username").value.trim();
+  try {
+    const body = { username, password: $("setup-password").value };
+    if ($("setup-fullname").value.trim()) body.full_name = $("setup-fullname").value.trim();
+    await api("POST", "/setup/admin", body);
+    const tok = await api("POST", "/login", { username, password: $("setup-password").value });
+    $("setup-password").value = ""; $("setup-password2").value = "";
+    state.csrf = tok.csrf_token;
+    $("setup-section").hidden = true;
+    await showApp(await api("GET", "/login/session"));
+  } catch (e) {
+    $("setup-error").textContent = e.message;
+    if (e.status === 409) { $("setup-section").hidden = true; $("login-section").hidden = false; }
+  }
+}
+
 async function logout() {
   try { await api("POST", "/logout"); } catch (_) { /* already signed out */ }
   location.reload();
@@ -371,6 +408,11 @@ async function savePatient(ev) {
   } catch (e) {
     setPatientFormBusy(false);
     showApiErrors(e, "patient-error");
+    if (e.status === 409 && e.detail && e.detail.current_version) {
+      // keep the user's edit in the form; saving again applies it over the stored version
+      $("p-version").value = e.detail.current_version;
+      $("patient-error").textContent += ` Press “Save patient” again to apply your edit over version ${e.detail.current_version}.`;
+    }
     return;
   }
   setPatientFormBusy(false);
@@ -638,8 +680,9 @@ function contactChanged() {
 }
 
 async function loadPlans(selectId) {
-  const res = await api("GET", "/plans/");
+  const [res, archived] = await Promise.all([api("GET", "/plans/"), api("GET", "/plans/?archived=true")]);
   state.plans = res.data;
+  showArchived(archived.data);
   const sel = $("plan-select");
   sel.innerHTML = '<option value="">— new plan —</option>';
   const kinds = { free: "free motion", elastic: "elastic object", isometric: "isometric hold" };
@@ -650,6 +693,50 @@ async function loadPlans(selectId) {
     sel.appendChild(o);
   }
   if (selectId) sel.value = String(selectId);
+  planSelected();
+}
+
+/** The archive button follows the selected plan (owner or admin may archive). */
+function planSelected() {
+  const p = state.plans.find((x) => String(x.id) === $("plan-select").value);
+  const mine = p && state.user && (p.owner_id === state.user.id || state.user.role === "admin");
+  $("plan-archive").hidden = !mine;
+}
+
+function showArchived(plans) {
+  const ul = $("archived-list");
+  ul.innerHTML = "";
+  $("plan-archived-count").textContent = String(plans.length);
+  for (const p of plans) {
+    const li = document.createElement("li");
+    const b = document.createElement("button");
+    b.type = "button"; b.textContent = "Restore"; b.setAttribute("aria-label", `Restore plan “${p.name}”`);
+    b.addEventListener("click", () => archivePlan(p, false));
+    li.append(`${p.name} · v${p.version} · ${fmt(p.duration_s, 2)} s `, b);
+    ul.appendChild(li);
+  }
+}
+
+async function archivePlan(p, archive = true) {
+  $("plan-error").textContent = ""; $("plan-ok").textContent = "";
+  if (!p) return;
+  try {
+    await api("POST", `/plans/${p.id}/${archive ? "archive" : "restore"}`);
+  } catch (e) { showApiErrors(e, "plan-error"); return; }
+  await loadPlans(archive ? null : p.id);
+  if (!archive) fillPlanForm(state.plans.find((x) => x.id === p.id));
+  $("plan-ok").textContent = archive
+    ? `Archived plan “${p.name}”: its runs are kept; restore it from “Archived plans”.`
+    : `Restored plan “${p.name}”.`;
+}
+
+/** After a 409, keep the user's edit and rebase on the stored version (saving again reapplies it). */
+async function keepEditAfterConflict(e, errorId) {
+  if (e.status !== 409) return;
+  const id = $("plan-select").value;
+  await loadPlans(id || null);
+  const cur = state.plans.find((p) => String(p.id) === id);
+  if (cur) $(errorId).textContent += ` Your edit is still in the editor: press the button again to apply it over version ${cur.version}.`;
 }
 
 async function savePlan() {
@@ -669,10 +756,14 @@ async function savePlan() {
     }
   } catch (e) {
     showApiErrors(e, "plan-error");
+    await keepEditAfterConflict(e, "plan-error");
     return null;
   }
+  const before = id ? state.plans.find((p) => String(p.id) === id) : null;
   await loadPlans(plan.id);
-  $("plan-ok").textContent = `Saved plan “${plan.name}” (version ${plan.version}).`;
+  $("plan-ok").textContent = before && before.version === plan.version
+    ? `Plan “${plan.name}” unchanged (version ${plan.version}).`
+    : `Saved plan “${plan.name}” (version ${plan.version}).`;
   return plan;
 }
 
@@ -727,6 +818,8 @@ function drawProfile(plan, title) {
 
 // ---------------------------------------------------------------- run
 async function run() {
+  state.uncToken = (state.uncToken || 0) + 1;  // a new run makes the running check stale
+  if (state.uncAbort) state.uncAbort.abort();  // and frees its connection (the server skips it)
   $("run-error").textContent = ""; $("plan-error").textContent = ""; $("plan-ok").textContent = "";
   clearFieldErrors($("plan-form"));
   if (!state.patient) { $("run-error").textContent = "Choose or create a patient first (1 · Patient)."; return; }
@@ -748,6 +841,7 @@ async function runTorque() {
     state.goalRun = null;
     runStatus(sim, performance.now() - t0);
     showSim(sim);
+    reconcile(sim);
     await loadSims();
     if (state.viewer) api("POST", `/simulations/${sim.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
@@ -779,6 +873,7 @@ async function runGoals() {
   const id = $("plan-select").value;
   const cur = id && state.plans.find((p) => String(p.id) === id);
   if (cur && goalsFromNotes(cur.notes)) { body.plan_id = cur.id; body.plan_version = cur.version; }
+  state.goalBody = { ...body, plan_id: undefined, plan_version: undefined };
   $("run-btn").disabled = true;
   $("run-status").textContent = "Finding the motor assistance for the goals and simulating…";
   try {
@@ -787,14 +882,18 @@ async function runGoals() {
     state.goalRun = res;
     showDerived(res);
     showSim(res.simulation);
+    reconcile(res.simulation);
     drawTorquePreview();
     runStatus(res.simulation, performance.now() - t0);
-    $("plan-ok").textContent = `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
+    $("plan-ok").textContent = cur && cur.version === res.plan.version
+      ? `Plan “${res.plan.name}” unchanged (version ${res.plan.version}); this is a new run of it.`
+      : `Saved plan “${res.plan.name}” (version ${res.plan.version}).`;
     await Promise.all([loadPlans(res.plan.id), loadSims()]);  // lists after the plots
     if (state.viewer) api("POST", `/simulations/${res.simulation.id}/view`).catch((e) => console.warn("3D view:", e.message));
   } catch (e) {
     $("run-status").textContent = "";
     showApiErrors(e, "run-error");
+    await keepEditAfterConflict(e, "run-error");
   } finally {
     $("run-btn").disabled = false;
   }
@@ -820,6 +919,128 @@ function showDerived(res) {
       (g.adjustments.length ? ` (${g.adjustments.join("; ")})` : "");
   });
   $("goal-derived").textContent = lines.join("\n");
+}
+
+// ---------------------------------------------------------------- reconciled verdict
+const RISK_WORDS = {
+  max_fingertip_force: "exceed the fingertip-force limit", max_cuff_force: "exceed the cuff-force limit",
+  max_crank_speed: "exceed the movement-speed limit", end_stop: "drive the device into its end stop",
+};
+const riskWords = (code) => (code.startsWith("rom:") ? `exceed the ${JOINT_LABEL[code.slice(4)] || code.slice(4)} ROM` : RISK_WORDS[code] || code.replace(/_/g, " "));
+const pctText = (p) => (p > 0 && p < 0.01 ? "< 1 %" : `${fmt(100 * p, p < 0.1 ? 1 : 0)} %`);
+const bandMax = (band) => Math.max(...band.p95.filter((x) => x !== null));
+
+/** The goals of the shown run stated on `joint` in degrees (indexes into the request's goals). */
+function jointGoals(sim, joint) {
+  const body = state.goalRun && state.goalRun.simulation.id === sim.id ? state.goalBody : null;
+  if (!body) return null;
+  const idx = body.goals.map((g, i) => (g.kind === "joint_angle" && g.joint === joint ? i : -1)).filter((i) => i >= 0);
+  return idx.length ? { body, idx, target: Math.max(...idx.map((i) => body.goals[i].angle_deg)) } : null;
+}
+
+/** Degrees to lower a joint target so its 95th-percentile peak stays inside the ROM: the
+ * spread of the peak over the rest angle scales with the excursion (a softer finger moves
+ * further for the same assistance). An estimate, checked by running it (findLowering). */
+function loweringEstimate(unc, joint, target, rest, romMax) {
+  const p95 = bandMax(unc.joint_angles_deg[joint]);
+  const ratio = Math.max(1, (p95 - rest) / Math.max(1, target - rest));
+  const safe = rest + (romMax - rest) / ratio - 1;  // 1° more: the band's p95 is pointwise
+  return Math.max(1, Math.ceil(target - safe));
+}
+
+/** Finds, by running them over the same uncertainty, how many degrees lower the goal must be
+ * for the risk `code` (rom:<joint>) to drop under 5 %: {n, to, p} or null (not found / not a joint goal). */
+async function findLowering(sim, unc, code, body0, token, signal) {
+  const joint = code.slice(4), goals = jointGoals(sim, joint);
+  if (!goals) return null;
+  const rom = sim.result.patient_rom_deg[joint], rest = sim.result.series.joint_angles_deg[joint][0];
+  let n = loweringEstimate(unc, joint, goals.target, rest, rom.max);
+  for (let k = 0; k < 4 && token === state.uncToken; k++) {
+    if (goals.target - n <= rest + 1) return null;
+    const body = JSON.parse(JSON.stringify(goals.body));
+    for (const i of goals.idx) body.goals[i].angle_deg = Math.round(body.goals[i].angle_deg - n);
+    const derived = await api("POST", "/plans/goal/derive", body, signal);
+    const u = await api("POST", "/simulations/uncertainty", { ...body0, plan_id: undefined, segments: derived.segments,
+      repetitions: body.repetitions, contact: body.contact }, signal);
+    const p = u.exceedance[code] ? u.exceedance[code].probability : 0;
+    if (p < 0.05) return { n, to: goals.target - n, p, samples: u.samples };
+    n += loweringEstimate(u, joint, goals.target - n, rest, rom.max);
+  }
+  return null;
+}
+
+/** One verdict from the nominal run and the uncertainty run: {level: ok|caution|stop, text}. */
+function verdictText(sim, unc) {
+  const stops = sim.warnings.filter((w) => severity(w) === "stop").length + (sim.summary.termination && !sim.warnings.some((w) => w.code === "end_stop") ? 1 : 0);
+  const nominal = sim.warnings.length || sim.summary.termination
+    ? `outside the limits for the nominal patient (${sim.warnings.length || 1} warning(s) below)` : "within limits for the nominal patient";
+  const risks = Object.entries(unc.exceedance).filter(([k, e]) => k !== "any" && e.probability >= 0.05).sort((a, b) => b[1].probability - a[1].probability);
+  const spread = $("unc-source").value === "identified" ? "the identified parameter uncertainty"
+    : `the stiffness and rest-angle uncertainty (σ ${fmt(num("unc-stiff"), 0)} %, ${fmt(num("unc-shift"), 0)}°)`;
+  let rest;
+  if (!risks.length) rest = `under 5 % chance to exceed any limit given ${spread} (${pctText(unc.exceedance.any.probability)} for any limit, ${unc.samples} samples)`;
+  else rest = risks.map(([k, e], i) => `${pctText(e.probability)} chance to ${riskWords(k)}${i === 0 ? ` given ${spread}` : ""}`).join("; ") + ` (${unc.samples} samples)`;
+  const level = stops ? "stop" : sim.warnings.length || risks.length ? "caution" : "ok";
+  const top = risks.length && risks[0][0].startsWith("rom:") ? risks[0][0] : null;
+  return { level, top, text: `${nominal.charAt(0).toUpperCase() + nominal.slice(1)}; ${rest}.` };
+}
+
+/** Delay before the uncertainty check of a run starts (ms): another run within it cancels it. */
+const CHECK_GRACE_MS = 1000;
+
+/** Runs the shown plan over the patient's uncertainty, with progress, then states one verdict. */
+async function reconcile(sim) {
+  const token = state.uncToken = (state.uncToken || 0) + 1;
+  if (state.uncAbort) state.uncAbort.abort();
+  const abort = state.uncAbort = new AbortController();
+  const box = $("verdict-text"), bar = $("unc-progress");
+  box.className = "verdict"; box.textContent = ""; bar.hidden = false;
+  const samples = Math.min(2000, Math.max(20, num("unc-samples") || 500));
+  const t0 = performance.now();
+  const tick = () => { if (token === state.uncToken) $("unc-progress-text").textContent = `Checking the plan over ${samples} samples of the patient's uncertainty… ${fmt((performance.now() - t0) / 1000, 1)} s`; };
+  tick();
+  const timer = setInterval(tick, 100);
+  try {
+    // a short grace before the expensive check: a therapist still clicking through plans
+    // (another run within it) starts no check that would compete with the next run
+    await new Promise((resolve) => setTimeout(resolve, CHECK_GRACE_MS));
+    if (token !== state.uncToken) return;
+    const body = { patient_id: sim.patient_id, plan_id: sim.plan_id, samples, source: $("unc-source").value,
+      stiffness_sd_pct: num("unc-stiff"), rest_shift_sd_deg: num("unc-shift") };
+    const unc = await api("POST", "/simulations/uncertainty", body, abort.signal);
+    if (token !== state.uncToken) return;
+    const v = verdictText(sim, unc);
+    box.className = `verdict ${v.level}`;
+    box.textContent = v.text;
+    box.dataset.ms = String(Math.round(performance.now() - t0));
+    state.unc = { simId: sim.id, unc, verdict: v };
+    const checked = `Checked over ${unc.samples} samples in ${fmt((performance.now() - t0) / 1000, 1)} s.`;
+    if (!v.top || !jointGoals(sim, v.top.slice(4))) { $("unc-progress-text").textContent = checked; return; }
+    clearInterval(timer);
+    const t1 = performance.now();
+    const joint = JOINT_LABEL[v.top.slice(4)];
+    const search = setInterval(() => { if (token === state.uncToken) $("unc-progress-text").textContent =
+      `${checked} Finding how much lower the ${joint} target must be… ${fmt((performance.now() - t1) / 1000, 1)} s`; }, 100);
+    try {
+      const low = await findLowering(sim, unc, v.top, body, token, abort.signal);
+      if (token !== state.uncToken) return;
+      const tail = low ? ` Lowering the ${joint} target by ${low.n}° (to ${fmt(low.to, 0)}°) brings it under 5 % (checked: ${pctText(low.p)} over ${low.samples} samples).`
+        : ` No lower ${joint} target that brings it under 5 % was found: reduce the goal or measure the patient's stiffness.`;
+      box.textContent = v.text.replace(/\.$/, "") + " —" + tail.replace(/^ Lowering/, " lowering").replace(/^ No/, " no");
+      state.unc.lowering = low;
+    } finally {
+      clearInterval(search);
+    }
+    $("unc-progress-text").textContent = `${checked} Lower target checked in ${fmt((performance.now() - t1) / 1000, 1)} s.`;
+  } catch (e) {
+    if (token !== state.uncToken) return;
+    box.className = "verdict caution";
+    box.textContent = `The nominal run is shown; the check over the uncertainty failed: ${e.message}`;
+    $("unc-progress-text").textContent = "";
+  } finally {
+    clearInterval(timer);
+    if (token === state.uncToken) bar.hidden = true;
+  }
 }
 
 // ---------------------------------------------------------------- results
@@ -886,7 +1107,7 @@ function showWarnings(sim) {
   if (!items.length) {
     const li = document.createElement("li"); li.className = "ok";
     li.innerHTML = '<span class="sev">OK</span>';
-    li.append("Within the patient's ROM and force/speed limits.");
+    li.append("Within the patient's ROM and force/speed limits (nominal patient).");
     ul.appendChild(li);
   }
   for (const { w, sev } of items) {
@@ -913,6 +1134,7 @@ function showSim(sim) {
   $("downloads").hidden = false;
   $("csv-link").href = `${API}/simulations/${sim.id}/csv`;
   $("report-link").href = `${API}/simulations/${sim.id}/report.png`;
+  $("report-pdf-link").href = `${API}/simulations/${sim.id}/report.pdf`;
   showWarnings(sim);
   $("ranges").textContent = "Predicted ranges: " + Object.entries(r.joint_ranges_deg).map(([j, v]) =>
     `${JOINT_LABEL[j] || j} ${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(r.patient_rom_deg[j].min, 0)}–${fmt(r.patient_rom_deg[j].max, 0)}°)`).join(" · ");
@@ -1035,6 +1257,13 @@ function drawJoints(sim) {
     `<th scope="col">passive ROM (°)</th><th scope="col">target</th></tr></thead><tbody>${rows}</tbody></table>`;
 }
 
+/** The label of the plan version a run ran (kept by the run: renaming the plan relabels nothing). */
+function runLabel(s) {
+  const p = s.summary && s.summary.plan;
+  if (p) return `${p.name} · v${p.version} · ${fmt(p.duration_s, 2)} s`;
+  return `plan ${s.plan_id} v${s.plan_version}`;
+}
+
 async function loadSims() {
   if (!state.patient) return;
   const res = await api("GET", `/simulations/?patient_id=${encodeURIComponent(state.patient.id)}`);
@@ -1043,9 +1272,8 @@ async function loadSims() {
     const sel = $(id), prev = sel.value;
     sel.innerHTML = "";
     for (const s of res.data) {
-      const plan = state.plans.find((p) => p.id === s.plan_id);
       const o = document.createElement("option");
-      o.value = s.id; o.textContent = `#${s.id} · ${plan ? plan.name : "plan " + s.plan_id} v${s.plan_version} · ${new Date(s.created_at).toLocaleTimeString()}`;
+      o.value = s.id; o.textContent = `#${s.id} · ${runLabel(s)} · ${new Date(s.created_at).toLocaleTimeString()}`;
       sel.appendChild(o);
     }
     if (prev) sel.value = prev;
@@ -1053,29 +1281,69 @@ async function loadSims() {
   if (res.data.length > 1 && !$("cmp-b").dataset.touched) $("cmp-b").selectedIndex = 1;
 }
 
+const CONTACT_WORDS = { free: "nothing (free motion)", elastic: "an elastic object", isometric: "an isometric hold" };
+
+/** A plan version's parameters in clinical words, one line per segment (goals when planned by goal). */
+function planWords(p) {
+  if (!p) return ["–"];
+  const goals = p.notes && p.notes.startsWith("Planned by goal:")
+    ? p.notes.slice("Planned by goal:".length).split(/;\s*(?=\d+\. )/).map((x) => x.trim()).filter(Boolean) : null;
+  const lines = goals || p.segments.map((g, i) => `${i + 1}. motor ${fmt(g.peak_torque_nm, 3)} N·m (${g.peak_torque_nm >= 0 ? "flexion" : "extension"}), ` +
+    `ramp ${fmt(g.ramp_up_s, 2)} s, hold ${fmt(g.hold_s, 2)} s, release ${fmt(g.ramp_down_s, 2)} s, rest ${fmt(g.rest_s, 2)} s`);
+  const c = p.contact || { kind: "free" };
+  const contact = c.kind === "elastic" ? `an elastic object ${fmt(c.size_mm, 0)} mm, ${fmt(c.stiffness_n_per_mm, 2)} N/mm`
+    : CONTACT_WORDS[c.kind] || c.kind;
+  return [...lines, `× ${p.repetitions} repetition(s), ${fmt(p.duration_s, 2)} s; the fingertip meets ${contact}`];
+}
+
+/** The comparison rows: [label, A cell, B cell] (cells are text; "\n" separates lines). */
+function compareRows(a, b) {
+  const cell = (f) => [f(a), f(b)];
+  const range = (j) => (s) => { const v = s.result.joint_ranges_deg[j], rom = s.result.patient_rom_deg[j];
+    return v ? `${fmt(v.min, 0)}–${fmt(v.max, 0)}° (ROM ${fmt(rom.min, 0)}–${fmt(rom.max, 0)}°)` : "–"; };
+  const joints = [...new Set([...Object.keys(a.result.joint_ranges_deg), ...Object.keys(b.result.joint_ranges_deg)])];
+  const cuffs = [...new Set([...Object.keys(a.result.series.cuff_force_n), ...Object.keys(b.result.series.cuff_force_n)])];
+  const warn = (s) => s.warnings.length ? s.warnings.map((w) => `${severity(w) === "stop" ? "STOP" : "CAUTION"}: ${warningText(w, s)}`).join("\n") : "none (within limits)";
+  return [
+    ["plan (version run)", ...cell(runLabel)],
+    ["parameters", ...cell((s) => planWords(s.summary.plan).join("\n"))],
+    ["patient version", ...cell((s) => `v${s.patient_version}`)],
+    ...joints.map((j) => [`${JOINT_LABEL[j] || j} range`, ...cell(range(j))]),
+    ["peak fingertip force", ...cell((s) => `${fmt(s.summary.peak_fingertip_force_n, 2)} N (limit ${fmt((s.result.limits || {}).max_fingertip_force_n)} N)`)],
+    ...cuffs.map((c) => [`peak cuff force, ${c}`, ...cell((s) => { const ys = s.result.series.cuff_force_n[c];
+      return ys ? `${fmt(peakOf(ys), 2)} N (limit ${fmt((s.result.limits || {}).max_cuff_force_n)} N)` : "–"; })]),
+    ["peak movement speed", ...cell((s) => `${fmt(s.summary.peak_crank_speed_deg_s, 0)}°/s`)],
+    ["simulated", ...cell((s) => `${fmt(s.duration_s, 2)} s of ${fmt(s.summary.planned_duration_s ?? s.duration_s, 2)} s`)],
+    ["warnings", ...cell(warn)],
+  ];
+}
+
 async function compare() {
   const [a, b] = await Promise.all([api("GET", `/simulations/${$("cmp-a").value}`), api("GET", `/simulations/${$("cmp-b").value}`)]);
-  const range = (s, j) => { const v = s.result.joint_ranges_deg[j]; return v ? `${fmt(v.min, 0)}–${fmt(v.max, 0)}` : "–"; };
-  const rows = [["", `A #${a.id}`, `B #${b.id}`],
-    ["peak fingertip force (N)", fmt(a.summary.peak_fingertip_force_n, 2), fmt(b.summary.peak_fingertip_force_n, 2)],
-    ["peak cuff force (N)", fmt(a.summary.peak_cuff_force_n, 2), fmt(b.summary.peak_cuff_force_n, 2)],
-    ["peak movement speed (°/s)", fmt(a.summary.peak_crank_speed_deg_s, 0), fmt(b.summary.peak_crank_speed_deg_s, 0)],
-    ...["mcp", "pip", "dip"].map((j) => [`${JOINT_LABEL[j]} range (°)`, range(a, j), range(b, j)]),
-    ["warnings", a.warnings.length, b.warnings.length]];
-  $("cmp-table").innerHTML = '<table class="data"><caption class="visually-hidden">Comparison of two simulations</caption>' +
-    rows.map((r, i) => "<tr>" + r.map((c, k) => (i === 0 || k === 0 ? `<th scope="${i === 0 ? "col" : "row"}">${c}</th>` : `<td>${c}</td>`)).join("") + "</tr>").join("") + "</table>";
-  Plotly.react("plot-cmp-force", [a, b].map((s, i) => ({ x: s.result.series.joint_angles_deg.pip, y: s.result.force_angle_map.fingertip_force_n,
-    mode: "lines", name: `${i ? "B" : "A"} #${s.id}` })), { title: { text: "Fingertip force against PIP flexion" },
-    xaxis: { title: { text: "PIP flexion (°)" } }, yaxis: { title: { text: "force (N)" } } }, PLOT_CFG);
+  const rows = compareRows(a, b);
+  const td = (x) => `<td>${escText(x).replace(/\n/g, "<br>")}</td>`;
+  $("cmp-table").innerHTML = '<table class="data" id="cmp-data"><caption class="visually-hidden">Comparison of two simulations</caption>' +
+    `<thead><tr><th scope="col"></th><th scope="col">A · run #${a.id}</th><th scope="col">B · run #${b.id}</th></tr></thead><tbody>` +
+    rows.map(([k, x, y]) => `<tr class="${x !== y ? "differs" : ""}" data-row="${escText(k)}"><th scope="row">${escText(k)}</th>${td(x)}${td(y)}</tr>`).join("") +
+    "</tbody></table>";
+  if (!window.Plotly) return;
+  const dash = (i) => (i ? "dash" : "solid");
+  const lim = a.result.limits || {};
+  const fx = [a, b].flatMap((s) => s.result.series.joint_angles_deg.pip.filter((x) => x !== null));
+  const force = [a, b].map((s, i) => ({ x: s.result.series.joint_angles_deg.pip, y: s.result.force_angle_map.fingertip_force_n,
+    mode: "lines", name: `${i ? "B" : "A"} #${s.id} fingertip`, line: { dash: dash(i), color: "#ff7f0e" } }));
+  if (lim.max_fingertip_force_n !== undefined && fx.length) force.push(limitTrace(Math.min(...fx), Math.max(...fx), lim.max_fingertip_force_n, `fingertip force limit ${fmt(lim.max_fingertip_force_n)} N`, "#d62728"));
+  Plotly.react("plot-cmp-force", force, { title: { text: "Fingertip force against PIP flexion" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    legend: { orientation: "h", y: -0.25 }, xaxis: { title: { text: "PIP flexion (°)" } }, yaxis: { title: { text: "force (N)" }, rangemode: "tozero" } }, PLOT_CFG);
   const traces = [];
   [a, b].forEach((s, i) => {
     for (const [j, ys] of Object.entries(s.result.series.joint_angles_deg)) {
       traces.push({ x: s.result.series.time_s, y: ys, mode: "lines", name: `${i ? "B" : "A"} ${JOINT_LABEL[j] || j}`,
-        line: { color: JOINT_COLORS[j], dash: i ? "dash" : "solid" } });
+        line: { color: JOINT_COLORS[j], dash: dash(i) } });
     }
   });
-  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles over time" },
-    xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } }, PLOT_CFG);
+  Plotly.react("plot-cmp-joints", traces, { title: { text: "Joint angles over time (A solid, B dashed)" }, margin: { t: 36, l: 60, r: 10, b: 44 },
+    legend: { orientation: "h", y: -0.25 }, xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "flexion (°)" } } }, PLOT_CFG);
 }
 
 // ---------------------------------------------------------------- 3D view
@@ -1107,7 +1375,9 @@ document.addEventListener("DOMContentLoaded", async () => {
     const p = state.plans.find((x) => String(x.id) === $("plan-select").value);
     state.goalRun = null;
     if (p) fillPlanForm(p);
+    planSelected();
   });
+  $("plan-archive").addEventListener("click", () => archivePlan(state.plans.find((x) => String(x.id) === $("plan-select").value)));
   $("plan-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     if (mode() === "torque") await savePlan(); else await run();
@@ -1123,6 +1393,8 @@ document.addEventListener("DOMContentLoaded", async () => {
   $("run-btn").addEventListener("click", run);
   $("cmp-b").addEventListener("change", () => { $("cmp-b").dataset.touched = "1"; });
   $("cmp-btn").addEventListener("click", () => compare().catch((e) => { $("cmp-table").textContent = e.message; }));
+  $("setup-form").addEventListener("submit", createFirstAdmin);
   const status = await api("GET", "/login/status");
   if (status.signed_in) await showApp(status.session);
+  else await firstRun();
 });

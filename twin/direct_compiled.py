@@ -23,6 +23,7 @@ import ctypes
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -367,19 +368,21 @@ class DirectDP5:
             sample_state.ctypes.data,
             sample_terms.ctypes.data,
         )
-        result = Integration(  # arrays where the Python loop has lists (same values)
-            crank_angle=row_state[:, 0],  # type: ignore[arg-type]
-            crank_velocity=row_state[:, 1],  # type: ignore[arg-type]
-            work=row_state[:, 2],  # type: ignore[arg-type]
-            impact_loss=row_state[:, 3],  # type: ignore[arg-type]
-            locked=row_state[:, 4] > 0.5,  # type: ignore[arg-type]
-            events=events.value,
-            max_local_error=float(info[3]),
-            evaluations=int(info[2]),
-            substeps=int(info[0]),
-            rejected=int(info[1]),
-            jumps=int(info[17]),
-            samples=sample_state[:, :3],  # type: ignore[arg-type]
+        result: Integration[Any] = (
+            Integration(  # arrays where the Python loop has lists (same values)
+                crank_angle=row_state[:, 0],
+                crank_velocity=row_state[:, 1],
+                work=row_state[:, 2],
+                impact_loss=row_state[:, 3],
+                locked=row_state[:, 4] > 0.5,
+                events=events.value,
+                max_local_error=float(info[3]),
+                evaluations=int(info[2]),
+                substeps=int(info[0]),
+                rejected=int(info[1]),
+                jumps=int(info[17]),
+                samples=sample_state[:, :3],
+            )
         )
         if code == _END_STOP:
             result.end_stop = True

@@ -15,14 +15,17 @@ or N and whose ``ctx`` carries ``{binding, value, limit, unit, best}``.
 
 from __future__ import annotations
 
+import copy
+import json
+import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
-from sqlalchemy import update
 from sqlmodel import Session
 
-from app.api.deps import CurrentUser, CurrentWriter, is_admin
+from app.api.deps import CurrentUser, CurrentWriter
 from app.core import audit
 from app.core.writes import begin_write
 from app.goal_planning import (
@@ -33,8 +36,8 @@ from app.goal_planning import (
     describe_goal,
     joint_map,
 )
-from app.models import LIMITS, Plan, SimulationCreate, User, utcnow
-from app.plans_common import plan_duration_s, plan_public
+from app.models import LIMITS, Plan, SimulationCreate, User
+from app.plans_common import plan_duration_s, plan_public, save_plan_edit
 from app.simulation_runs import run_simulation
 from patients import store
 
@@ -51,86 +54,34 @@ def _unprocessable(loc: list[Any], msg: str, kind: str, **ctx: Any) -> HTTPExcep
 
 
 def _save_plan(request: Request, body: GoalPlanRequest, segments: list[dict], user: User) -> Plan:
+    """A new plan, or the goals applied to ``plan_id`` (a new version only when they change
+    something; :func:`app.plans_common.save_plan_edit`)."""
     notes = "Planned by goal: " + "; ".join(
         f"{i + 1}. {describe_goal(g)}" for i, g in enumerate(body.goals)
     )
-    contact = body.contact.model_dump()
+    values: dict[str, Any] = {
+        "name": body.name,
+        "segments": segments,
+        "repetitions": body.repetitions,
+        "contact": body.contact.model_dump(),
+        "notes": notes[:2000],
+    }
     with Session(request.app.state.engine, expire_on_commit=False) as session:
-        begin_write(session)
-        if body.plan_id is None:
-            plan = Plan(
-                name=body.name,
-                segments=segments,
-                repetitions=body.repetitions,
-                contact=contact,
-                notes=notes[:2000],
-                owner_id=user.id or 0,
+        if body.plan_id is not None:
+            plan, _ = save_plan_edit(
+                session, request, user, body.plan_id, body.plan_version, values, " (by goal)"
             )
-            session.add(plan)
-            session.flush()
-            audit.record(
-                session,
-                request,
-                user,
-                "plan.create",
-                detail=f"plan {plan.id} v1 (by goal)",
-                commit=False,
-            )
-            session.commit()
-            session.refresh(plan)
             return plan
-        stored = session.get(Plan, body.plan_id)
-        if stored is None:
-            raise HTTPException(status_code=404, detail=f"plan {body.plan_id} does not exist")
-        plan = stored
-        if plan.owner_id != user.id and not is_admin(user):
-            raise HTTPException(
-                status_code=status.HTTP_403_FORBIDDEN,
-                detail=f"only the plan's owner (user {plan.owner_id}) or an admin may edit "
-                f"plan {plan.id}",
-            )
-        if plan.archived_at is not None:
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={"message": f"plan “{plan.name}” is archived: restore it to edit it"},
-            )
-        expected = body.plan_version
-        if expected is None or expected != plan.version:
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={
-                    "message": f"plan “{plan.name}” was changed by someone else (your edit is "
-                    f"based on version {expected}, the stored one is {plan.version}); your "
-                    "goals are kept in the editor: save them as a new plan or reapply",
-                    "expected_version": expected,
-                    "current_version": plan.version,
-                },
-            )
-        result = session.execute(
-            update(Plan)
-            .where(Plan.id == body.plan_id, Plan.version == expected)  # type: ignore[arg-type]
-            .values(
-                name=body.name,
-                segments=segments,
-                repetitions=body.repetitions,
-                contact=contact,
-                notes=notes[:2000],
-                version=plan.version + 1,
-                updated_at=utcnow(),
-            )
-        )
-        if result.rowcount != 1:  # type: ignore[attr-defined]
-            session.rollback()
-            raise HTTPException(
-                status_code=status.HTTP_409_CONFLICT,
-                detail={"message": f"plan {body.plan_id} was changed concurrently; reapply"},
-            )
+        begin_write(session)
+        plan = Plan(**values, owner_id=user.id or 0)
+        session.add(plan)
+        session.flush()
         audit.record(
             session,
             request,
             user,
-            "plan.update",
-            detail=f"plan {plan.id} v{plan.version + 1} (by goal)",
+            "plan.create",
+            detail=f"plan {plan.id} v1 (by goal)",
             commit=False,
         )
         session.commit()
@@ -138,14 +89,46 @@ def _save_plan(request: Request, body: GoalPlanRequest, segments: list[dict], us
         return plan
 
 
-def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[str, Any]:
-    started = time.perf_counter()
-    engine = request.app.state.engine
+#: Derived plans kept per app (patient version, goals, contact, speed cap → segments): the
+#: derivation is a deterministic function of them, and running the same goals again (or
+#: alternating between two targets) is what a therapist does most.
+_DERIVED_CACHE = 64
+_derived_lock = threading.Lock()
+
+
+def _derive_cached(request: Request, patient: Any, body: GoalPlanRequest, contact: dict) -> list:
+    key = json.dumps(
+        [
+            patient.id,
+            patient.version,
+            [g.model_dump(mode="json") for g in body.goals],
+            contact,
+            body.speed_cap_deg_s,
+        ],
+        sort_keys=True,
+    )
     planner = request.app.state.planner
-    patient = store.get_patient(engine, body.patient_id)  # 404 via PatientNotFound
+    with _derived_lock:
+        cache = getattr(request.app.state, "goal_derivations", None)
+        if cache is None:
+            cache = request.app.state.goal_derivations = OrderedDict()
+        if key in cache:
+            cache.move_to_end(key)
+            return copy.deepcopy(cache[key])
+    derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
+    with _derived_lock:
+        cache[key] = copy.deepcopy(derived)
+        while len(cache) > _DERIVED_CACHE:
+            cache.popitem(last=False)
+    return derived
+
+
+def _derive(request: Request, body: GoalPlanRequest) -> tuple[Any, list[Any]]:
+    """The patient and the derived segments of ``body``'s goals (422 at an infeasible goal)."""
+    patient = store.get_patient(request.app.state.engine, body.patient_id)  # 404
     contact = body.contact.model_dump()
     try:
-        derived = derive_segments(planner, patient, body.goals, contact, body.speed_cap_deg_s)
+        derived = _derive_cached(request, patient, body, contact)
     except GoalInfeasible as exc:
         loc: list[Any] = (
             ["body", "contact", "kind"]
@@ -162,6 +145,12 @@ def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[
             unit=exc.unit,
             best=exc.best,
         ) from exc
+    return patient, derived
+
+
+def _run_goal_plan(request: Request, body: GoalPlanRequest, user: User) -> dict[str, Any]:
+    started = time.perf_counter()
+    patient, derived = _derive(request, body)
     segments = [d.segment for d in derived]
     duration = plan_duration_s(segments, body.repetitions)
     if duration > LIMITS["plan_duration_s_max"]:
@@ -199,6 +188,28 @@ async def plan_by_goal(
 ) -> dict[str, Any]:
     """Derive the motor plan from the goals, save it, simulate it; plan + run + goals met."""
     return await request.app.state.planner.run(_run_goal_plan, request, body, user)
+
+
+def _derive_only(request: Request, body: GoalPlanRequest) -> dict[str, Any]:
+    _, derived = _derive(request, body)
+    segments = [d.segment for d in derived]
+    return {"segments": segments, "duration_s": plan_duration_s(segments, body.repetitions)}
+
+
+@router.post(
+    "/plans/goal/derive",
+    responses={
+        401: {"description": "Not signed in"},
+        404: {"description": "No such patient"},
+        422: {"description": "Bad goal (field and range named), or infeasible (binding limit)"},
+    },
+)
+async def derive_goal_plan(
+    body: GoalPlanRequest, request: Request, _: CurrentUser
+) -> dict[str, Any]:
+    """The motor segments the goals give for the patient, without saving or simulating
+    anything (the page checks a lowered target over the uncertainty with them)."""
+    return await request.app.state.planner.run(_derive_only, request, body)
 
 
 def _joint_map(request: Request, patient_id: str) -> dict[str, Any]:
