@@ -53,6 +53,38 @@ _OUTPUTS = {
 }
 
 
+def _thread_cpu(pid: int) -> dict[str, tuple[str, float]]:
+    """CPU time [s] of each thread of process ``pid`` (Linux ``/proc``): tid → (name, s)."""
+    out: dict[str, tuple[str, float]] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                text = f.read()
+        except OSError:
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text[text.rindex(")") + 2 :].split()
+        out[tid] = (name, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def _thread_cpu_delta(
+    before: dict[str, tuple[str, float]], after: dict[str, tuple[str, float]]
+) -> dict[str, float]:
+    """CPU time [s] per thread name between two :func:`_thread_cpu` snapshots."""
+    totals: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        spent = cpu - before.get(tid, (name, 0.0))[1]
+        if spent > 0:
+            totals[name] = totals.get(name, 0.0) + spent
+    return dict(sorted(totals.items(), key=lambda item: -item[1]))
+
+
 def _busy() -> subprocess.Popen:
     """A neighbour process spinning one core."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -144,7 +176,9 @@ def run(
                     (0.01,),
                 )
             )
+        before = _thread_cpu(bridge.pid)
         published_at = player.play(records)
+        threads = _thread_cpu_delta(before, _thread_cpu(bridge.pid))
         time.sleep(0.5)
     finally:
         if spinner is not None:
@@ -189,6 +223,7 @@ def run(
         "end_to_end_lag_ms_p95": float(np.percentile(lag, 95)) if lag.size else None,
         "device_late_ms_p95": float(np.percentile(late, 95)),
         "max_batch": final["bridge"]["max_batch"],
+        "cpu_ms_per_message_by_thread": {name: spent * 1e3 / n for name, spent in threads.items()},
         "load_average_1min": os.getloadavg()[0],
     }
 

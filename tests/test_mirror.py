@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import astuple
 from pathlib import Path
 
 import numpy as np
@@ -423,3 +424,71 @@ def test_a_device_without_velocity_is_held_to_the_speed_limit_only():
     assert mirror.feed(DeviceSample(1.51, 1.68, 0.5, 0.0)) is not None
     assert mirror.feed(DeviceSample(1.511, 1.62, 0.5, 0.0)) is None
     assert mirror.counters().rejected == {"spike": 2}
+
+
+def _fault_session() -> list[tuple[DeviceSample, int]]:
+    """Clean 1 kHz samples with every kind of fault mixed in (sequence numbers attached)."""
+    rows = [
+        DeviceSample(s.stamp, s.crank_angle, s.crank_velocity, s.motor_torque)
+        for s in stream(100.0, 40)
+    ]
+    rows += [
+        DeviceSample(3700.0, 0.3, 0.5, 0.01),  # future stamp
+        DeviceSample(100.040, math.nan, 0.5, 0.01),  # NaN
+        DeviceSample(100.040, 0.22, math.inf, 0.01),  # inf velocity
+        DeviceSample(100.040, 0.22, 0.5, 99.0),  # torque beyond the limit
+        DeviceSample(100.040, 9.0, 0.5, 0.01),  # angle beyond the reachable range
+        DeviceSample(100.039, 0.2195, 0.5, 0.01),  # duplicate stamp
+        DeviceSample(100.030, 0.215, 0.5, 0.01),  # late delivery
+        DeviceSample(100.040, 1.5, 0.5, 0.01),  # spike
+        DeviceSample(0.0, 0.22, 0.5, 0.01),  # no stamp
+    ]
+    rows += stream(100.040, 30, theta0=0.22)
+    rows += stream(102.5, 20, theta0=0.24)  # a 2.4 s gap
+    rows += stream(10.0, 30, theta0=0.25)  # a clock reset
+    rows += stream(10.03, 20, theta0=0.9, speed=0.0)  # a re-zeroed encoder
+    sequenced = [(s, k + 1) for k, s in enumerate(rows)]
+    first = sequenced[19][0]  # the same message number again, 0.5 ms later
+    sequenced.insert(20, (DeviceSample(first.stamp + 5e-4, *astuple(first)[1:]), 20))
+    return sequenced
+
+
+def test_the_fast_admission_path_decides_exactly_like_the_general_one():
+    general, general_lines = logged_mirror()
+    fast, fast_lines = logged_mirror()
+    for sample, sequence in _fault_session():
+        a = general.admit_joint_state(
+            sample.stamp,
+            ["crank"],
+            [sample.crank_angle],
+            [sample.crank_velocity],
+            [sample.motor_torque],
+            sequence=sequence,
+        )
+        b = fast.admit_crank(
+            sample.stamp, sample.crank_angle, sample.crank_velocity, sample.motor_torque, sequence
+        )
+        assert a == b, (sample, sequence)
+        if a:
+            x, y = general.evaluate_latest(), fast.evaluate_latest()
+            assert (x.stamp, x.gap_before) == (y.stamp, y.gap_before)
+            np.testing.assert_array_equal(x.joint_positions, y.joint_positions)
+            assert x.torque_error == y.torque_error or (
+                math.isnan(x.torque_error) and math.isnan(y.torque_error)
+            )
+    assert general.counters() == fast.counters()
+    c = fast.counters()
+    assert c.resyncs == 2 and c.gaps == 1 and c.accepted > 130
+    assert set(c.rejected) >= {
+        "future_stamp",
+        "non_finite",
+        "out_of_range",
+        "duplicate_stamp",
+        "duplicate_message",
+        "out_of_order",
+        "spike",
+        "missing_stamp",
+    }
+    assert [line.split(":")[0] for line in general_lines] == [
+        line.split(":")[0] for line in fast_lines
+    ]

@@ -38,6 +38,7 @@ from app.live.ros_bridge import (
     MirrorBridge,
     MirrorListener,
     Spinner,
+    parse_joint_state,
     record_message,
     seconds_to_stamp,
 )
@@ -598,6 +599,60 @@ def test_serialized_messages_in_and_out_match_rclpy():
         assert (w.wrench.force.x, w.wrench.force.y, w.wrench.force.z) == (1.0, 2.0, 3.0)
         assert (w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z) == (0.0, 0.0, 0.0)
     assert deserialize_message(float64_cdr(-0.125), Float64).data == -0.125
+
+
+@pytest.mark.parametrize("frame_id", ["", "b", "base_link", "abcdefg"])
+@pytest.mark.parametrize(
+    "names", [["crank"], ["a", "crank"], ["crank", "mcp_joint", "x"], ["ü", "cr", "crank"]]
+)
+def test_the_fast_crank_reader_agrees_with_the_cdr_parser_or_declines(frame_id, names):
+    from rclpy.serialization import serialize_message
+
+    from app.live.ros_bridge import CdrError, _CrankLayout
+
+    def raw(stamp: float, k: float, n: int | None = None, name_list=names) -> bytes:
+        m = len(name_list) if n is None else n
+        msg = _msg(
+            stamp,
+            name_list,
+            [0.1 * i + k for i in range(len(name_list))],
+            [1.0 + i - k for i in range(m)],
+            [-0.5 * i + 2 * k for i in range(m)],
+        )
+        msg.header.frame_id = frame_id
+        return serialize_message(msg)
+
+    first = raw(1_700_000_000.5, 0.0)
+    layout = _CrankLayout(first, "crank")
+    # the CDR padding is not part of the layout (senders need not clear it)
+    scrambled = bytearray(first)
+    end = layout.segments[-1][0] + len(layout.segments[-1][1])  # after the position count
+    padding = [
+        k
+        for k in range(12, end)
+        if not any(start <= k < start + len(part) for start, part in layout.segments)
+    ]
+    for k in padding:
+        scrambled[k] ^= 0x5A
+    assert layout.read(bytes(scrambled)) == layout.read(first) is not None
+    assert len(padding) == sum(-(len(n.encode()) + 1) % 4 for n in [frame_id, *names])
+    index = names.index("crank")
+    for k, stamp in enumerate((1_700_000_000.501, 1_700_000_001.0, 12.25)):
+        message = raw(stamp, 0.01 * k)
+        sec, nanosec, _, positions, velocities, efforts = parse_joint_state(message)
+        expected = (sec, nanosec, positions[index], velocities[index], efforts[index])
+        assert layout.read(message) == expected
+    # any other layout is declined (and goes to the general parser)
+    assert layout.read(raw(1.0, 0.0, n=0)) is None  # no velocities / efforts
+    assert layout.read(raw(1.0, 0.0, name_list=[*names[:-1], names[-1] + "x"])) is None
+    assert layout.read(raw(1.0, 0.0, name_list=[*names, "extra"])) is None
+    message = raw(1.0, 0.0)
+    assert layout.read(message[:-1]) is None
+    assert layout.read(b"\x01" + message[1:]) is None  # big-endian encapsulation
+    with pytest.raises(CdrError):
+        _CrankLayout(raw(1.0, 0.0, n=0), "crank")
+    with pytest.raises(CdrError):
+        _CrankLayout(message, "other")
 
 
 def test_a_mirror_that_falls_behind_drops_oldest_first_and_says_so(context):

@@ -409,9 +409,10 @@ RejectCallback = Callable[[SampleError], None]
 
 
 LogSink = Callable[[str], None]
-_Pending = tuple[DeviceSample, float | None, float | None, bool, float]
-"""An admitted sample not evaluated yet: (sample, previous stamp [s], previous velocity
-[rad/s], gap before it, wall time it arrived [s])."""
+_Pending = tuple[float, float, float, float, float | None, float | None, bool, float]
+"""An admitted sample not evaluated yet: (stamp [s], crank angle [rad], crank velocity
+[rad/s], motor torque [N·m], previous stamp [s], previous velocity [rad/s], gap before it,
+wall time it arrived [s]) — plain floats, so admitting a sample allocates no objects."""
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -498,6 +499,13 @@ class Mirror:
             joint = model.joints[model.getJointId(name)]
             self._joint_slots.append((joint.idx_q, joint.nq, joint.idx_v))
         self.speed_limit = self._speed_limit()
+        cfg = self.config
+        # the fast path's limits (admit_crank), precomputed once
+        self._angle_bounds = (
+            self.reachable[0] - cfg.angle_margin,
+            self.reachable[1] + cfg.angle_margin,
+        )
+        self._fast_gap = min(cfg.max_gap, cfg.max_clock_jump)
         self.log = _RateLimitedLog(log or _LOGGER.warning, self.config.log_interval)
         self._lock = threading.Lock()
         self._feed_lock = threading.Lock()
@@ -678,6 +686,88 @@ class Mirror:
         with self._feed_lock:
             return self._admit(sample, started, sequence)
 
+    def admit_crank(
+        self,
+        stamp: float,
+        crank_angle: float,
+        crank_velocity: float,
+        motor_torque: float,
+        sequence: int | None = None,
+    ) -> bool:
+        """Validate one crank sample (already extracted from its message) without running
+        the twin: the live bridge's per-message path.
+
+        The common case — a sample that follows the anchor within ``max_gap``, inside every
+        limit, consistent with the reported velocity, no fault candidates held — is decided
+        inline (a handful of float comparisons, no objects made); anything else takes the
+        general path of :meth:`feed` (same counters, reasons and log lines, so the result is
+        the same either way).
+
+        Args:
+            stamp: Header stamp [s].
+            crank_angle: θ [rad].
+            crank_velocity: θ̇ [rad/s].
+            motor_torque: Commanded τ [N·m].
+            sequence: The publisher's message sequence number, if known.
+
+        Returns:
+            Whether the sample was accepted (it is then what :meth:`evaluate_latest`
+            evaluates).
+        """
+        started = time.perf_counter()
+        with self._feed_lock:
+            anchor = self._anchor
+            if anchor is not None and not self._candidates:
+                cfg = self.config
+                dt = stamp - anchor.stamp
+                lo, hi = self._angle_bounds
+                # NaN fails every comparison and ±inf the limits: both take the general path
+                if (
+                    0.0 < dt <= self._fast_gap
+                    and dt < cfg.report_gap
+                    and stamp != 0.0
+                    and lo <= crank_angle <= hi
+                    and -cfg.max_velocity <= crank_velocity <= cfg.max_velocity
+                    and -cfg.max_torque <= motor_torque <= cfg.max_torque
+                    and (sequence is None or sequence != anchor.sequence)
+                ):
+                    step = crank_angle - anchor.angle
+                    v0 = anchor.velocity
+                    tolerance = cfg.spike_tolerance
+                    if abs(step) <= self.speed_limit * dt + tolerance and (
+                        (v0 == 0.0 and crank_velocity == 0.0)
+                        or abs(step - 0.5 * (v0 + crank_velocity) * dt) <= tolerance
+                    ):
+                        with self._lock:
+                            self._pending = (
+                                stamp,
+                                crank_angle,
+                                crank_velocity,
+                                motor_torque,
+                                anchor.stamp,
+                                v0,
+                                False,
+                                started,
+                            )
+                            anchor.stamp = stamp
+                            anchor.angle = crank_angle
+                            anchor.velocity = crank_velocity
+                            anchor.sequence = sequence
+                            counters = self._counters
+                            counters.received += 1
+                            counters.accepted += 1
+                        return True
+            # the general path (first sample, faults, gaps, resynchronisation)
+            with self._lock:
+                self._counters.received += 1
+            if stamp == 0.0:
+                self._reject(SampleError(RejectReason.MISSING_STAMP, "header stamp is 0"))
+                return False
+            sample = DeviceSample(
+                float(stamp), float(crank_angle), float(crank_velocity), float(motor_torque)
+            )
+            return self._admit(sample, started, sequence)
+
     def evaluate_latest(self) -> MirrorState | None:
         """Run the twin on the newest admitted sample not evaluated yet.
 
@@ -848,7 +938,16 @@ class Mirror:
         prev_velocity = None if gap or anchor is None else anchor.velocity
         with self._lock:
             self._anchor = _Anchor(s.stamp, s.crank_angle, s.crank_velocity, sequence)
-            self._pending = (s, prev_stamp, prev_velocity, gap, started)
+            self._pending = (
+                s.stamp,
+                s.crank_angle,
+                s.crank_velocity,
+                s.motor_torque,
+                prev_stamp,
+                prev_velocity,
+                gap,
+                started,
+            )
             self._counters.accepted += 1
             if resynced:
                 self._counters.resyncs += 1
@@ -918,7 +1017,8 @@ class Mirror:
             last_q = self._last_q
         if pending is None:
             return None
-        s, prev_stamp, prev_velocity, gap, started = pending
+        stamp, angle, velocity, torque, prev_stamp, prev_velocity, gap, started = pending
+        s = DeviceSample(stamp, angle, velocity, torque)
         try:
             state = self._evaluate(s, last_q, prev_stamp, prev_velocity, gap, started)
         except SampleError as error:

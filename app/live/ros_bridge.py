@@ -45,7 +45,8 @@ callback stops the node. Outputs nobody subscribes to are not serialised (checke
 
 Threads: the device subscription sits on a helper node (``<name>_input``) that no executor
 spins; one thread waits on it — and on its QoS event handlers — alone, takes every queued
-message (a batch), validates each and evaluates/publishes the newest when an output is due
+message (a batch), validates each and evaluates/publishes the newest at the output rate — the
+input that crosses an output deadline is published right after it is taken, no timer
 (:class:`_DeviceLoop`; rclpy's executor rebuilds its wait set on every wake-up). Every wait
 blocks: an untaken QoS event keeps a DDS wait set triggered, which is why the handlers are in
 the loop's wait set. The main node (parameters, status timer, output QoS events) spins in an
@@ -140,6 +141,19 @@ DESCRIPTION_QOS = QoSProfile(
 """QoS of ``robot_description`` and ``mirror_status`` (latched, as robot_state_publisher)."""
 
 
+def _name_os_thread(name: str) -> None:
+    """Give the calling thread an OS-visible name (``/proc``, ``top -H``; Linux, ≤ 15 bytes).
+
+    Python 3.11 names threads only for itself; the benchmark attributes CPU time per thread
+    through ``/proc/PID/task/*/comm``. Best effort: nothing happens elsewhere.
+    """
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+
+
 def device_qos(reliability: str = "best_effort", depth: int = 1000) -> QoSProfile:
     """QoS of the device subscription.
 
@@ -232,6 +246,87 @@ def parse_joint_state(raw: bytes) -> tuple[int, int, list[str], Any, Any, Any]:
     except UnicodeDecodeError as error:
         raise CdrError(f"joint name is not UTF-8: {error}") from None
     return sec, nanosec, names, arrays[0], arrays[1], arrays[2]
+
+
+class _CrankLayout:
+    """Where the crank's numbers sit in a device's serialized ``JointState``.
+
+    A device sends the same frame_id and joint names in every message, so everything up to
+    the position values is the same bytes each time (but for the CDR padding, which senders
+    need not clear) and every number the mirror needs is at a fixed offset. :meth:`read`
+    checks that a message has that length and those bytes and reads stamp, θ, θ̇ and τ with
+    one precompiled :class:`struct.Struct` call — no names decoded, no arrays or message
+    objects made. Anything else (another layout, a malformed message) returns ``None`` and
+    takes the general parser.
+
+    Args:
+        raw: A well-formed serialized JointState (see :func:`parse_joint_state`).
+        crank: The crank's joint name.
+
+    Raises:
+        CdrError: ``raw`` is malformed or has no position, velocity and effort for
+            ``crank``.
+    """
+
+    __slots__ = ("count", "segments", "size", "struct")
+
+    def __init__(self, raw: bytes, crank: str):
+        _, _, names, positions, velocities, efforts = parse_joint_state(raw)
+        count = len(names)
+        if crank not in names or not len(positions) == len(velocities) == len(efforts) == count:
+            raise CdrError("no position, velocity and effort for the crank")
+        index = names.index(crank)
+        fixed: list[tuple[int, int]] = []  # [start, stop) in ``raw`` of bytes that must match
+        # offsets below are in ``view`` (the payload after the 4-byte encapsulation header)
+        view = memoryview(raw)[4:]
+
+        def keep(start: int, stop: int) -> None:  # bytes [start, stop) of view must match
+            start, stop = start + 4, stop + 4
+            if fixed and fixed[-1][1] == start:
+                fixed[-1] = (fixed[-1][0], stop)
+            else:
+                fixed.append((start, stop))
+
+        (length,) = _U32.unpack_from(view, 8)
+        keep(8, 12 + length)  # frame_id: length and characters
+        offset = (12 + length + 3) & ~3
+        keep(offset, offset + 4)  # name count
+        offset += 4
+        for _ in range(count):
+            offset = (offset + 3) & ~3
+            (length,) = _U32.unpack_from(view, offset)
+            keep(offset, offset + 4 + length)  # name: length and characters
+            offset += 4 + length
+        counts, values = [], []
+        for _ in range(3):  # positions, velocities, efforts (each: count, pad, doubles)
+            offset = (offset + 3) & ~3
+            counts.append(offset)
+            offset = ((offset + 4) + 7) & ~7
+            values.append(offset + 8 * index)
+            offset += 8 * count
+        keep(counts[0], counts[0] + 4)  # position count
+        fields = [(4, "i"), (8, "I"), (values[0] + 4, "d"), (counts[1] + 4, "I")]
+        fields += [(values[1] + 4, "d"), (counts[2] + 4, "I"), (values[2] + 4, "d")]
+        fmt, at = "<", 0
+        for start, code in fields:
+            fmt += f"{start - at}x{code}" if start > at else code
+            at = start + struct.calcsize("<" + code)
+        self.segments = tuple((start, bytes(raw[start:stop])) for start, stop in fixed)
+        self.size = len(raw)
+        self.count = count
+        self.struct = struct.Struct(fmt)
+
+    def read(self, raw: bytes) -> tuple[int, int, float, float, float] | None:
+        """``(sec, nanosec, θ, θ̇, τ)`` if ``raw`` has this layout, else ``None``."""
+        if len(raw) != self.size or raw[1] != 1 or raw[0] != 0:
+            return None
+        for start, part in self.segments:
+            if not raw.startswith(part, start):
+                return None
+        sec, nanosec, angle, n_velocity, velocity, n_effort, effort = self.struct.unpack_from(raw)
+        if n_velocity != self.count or n_effort != self.count:
+            return None
+        return sec, nanosec, angle, velocity, effort
 
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"  # little-endian plain CDR
@@ -582,7 +677,8 @@ class MirrorBridge:
             ),
         )
         self._admitted_stamp: tuple[int, int] | None = None
-        self._admitted_source: float | None = None
+        self._admitted_source: int | None = None  # DDS source timestamp [ns]
+        self._layout: _CrankLayout | None = None
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
@@ -629,10 +725,30 @@ class MirrorBridge:
 
     def _on_device(self, msg: Any, info: Any) -> None:
         """One device message (serialized or a ``JointState``): counted and validated (the
-        twin runs in :meth:`_output`)."""
+        twin runs in :meth:`_output`).
+
+        The per-message path: a message with the device's usual layout is read with one
+        precompiled struct call (:class:`_CrankLayout`) and validated inline
+        (:meth:`Mirror.admit_crank`); the first message, and any other layout, takes the
+        general parser (and teaches the fast path the layout once it is accepted).
+        """
         try:
             sequence = self._count_transport(info)
-            if isinstance(msg, bytes | bytearray | memoryview):
+            layout = self._layout
+            if layout is not None and type(msg) is bytes:
+                crank = layout.read(msg)
+                if crank is not None:
+                    sec, nanosec, angle, velocity, effort = crank
+                    if self.mirror.admit_crank(
+                        sec + nanosec * 1e-9, angle, velocity, effort, sequence
+                    ):
+                        self._admitted_stamp = (sec, nanosec)
+                        self._admitted_source = info.get("source_timestamp")
+                        if self._output_period == 0.0:
+                            self._output(time.perf_counter())
+                    return
+            raw = msg if isinstance(msg, bytes | bytearray | memoryview) else None
+            if raw is not None:
                 try:
                     sec, nanosec, names, positions, velocities, efforts = parse_joint_state(msg)
                 except CdrError:
@@ -655,8 +771,12 @@ class MirrorBridge:
             )
             if admitted:
                 self._admitted_stamp = (sec, nanosec)
-                source = info.get("source_timestamp") if isinstance(info, dict) else None
-                self._admitted_source = source * 1e-9 if source else None
+                self._admitted_source = (
+                    info.get("source_timestamp") if isinstance(info, dict) else None
+                )
+                if raw is not None:
+                    with contextlib.suppress(CdrError):  # learn the device's layout
+                        self._layout = _CrankLayout(bytes(raw), self._crank)
                 if self._output_period == 0.0:
                     self._output(time.perf_counter())
         except Exception as error:  # the node must survive anything a message can cause
@@ -666,11 +786,10 @@ class MirrorBridge:
                 f"device message dropped: {error!r}", throttle_duration_sec=1.0
             )
 
-    def _output_due(self, now: float) -> float | None:
-        """Seconds until the pending sample's outputs are due (``None``: nothing pending)."""
-        if self._admitted_stamp is None:
-            return None
-        return max(0.0, self._next_output - now)
+    def _output_due(self, now: float) -> tuple[float, bool]:
+        """Seconds until the next output deadline (negative when overdue), and whether an
+        accepted sample waits for its outputs."""
+        return self._next_output - now, self._admitted_stamp is not None
 
     def _output(self, received: float) -> None:
         """Evaluate the newest accepted sample and publish its outputs."""
@@ -684,15 +803,16 @@ class MirrorBridge:
             self._publish(state, TimeMsg(sec=admitted[0], nanosec=admitted[1]))
             done = time.perf_counter()
             if self._output_period:
+                # the next deadline on the same grid; after a silence a new grid from now
                 upcoming = self._next_output + self._output_period
-                self._next_output = upcoming if upcoming > done - self._output_period else done
+                self._next_output = upcoming if upcoming > done else done + self._output_period
             with self._stats_lock:
                 self.stats.published += 1
                 self.stats.processing.append(done - received)
                 now = time.time()
                 self.stats.lag.append(now - state.stamp)
-                if self._admitted_source is not None:
-                    self.stats.pipeline.append(now - self._admitted_source)
+                if self._admitted_source:
+                    self.stats.pipeline.append(now - self._admitted_source * 1e-9)
         except Exception as error:
             with self._stats_lock:
                 self.stats.internal_errors += 1
@@ -700,16 +820,12 @@ class MirrorBridge:
                 f"outputs not published: {error!r}", throttle_duration_sec=1.0
             )
 
-    def _batch_done(self, taken: int, received: float) -> None:
-        """After a wake-up's messages were taken: publish if an output is due."""
-        if taken:
-            with self._stats_lock:
-                self.stats.batches += 1
-                if taken > self.stats.max_batch:
-                    self.stats.max_batch = taken
-        due = self._output_due(time.perf_counter())
-        if due is not None and due <= 0.0:
-            self._output(received)
+    def _batch_done(self, taken: int) -> None:
+        """Bookkeeping after a wake-up's messages were taken."""
+        with self._stats_lock:
+            self.stats.batches += 1
+            if taken > self.stats.max_batch:
+                self.stats.max_batch = taken
 
     def _count_transport(self, info: Any) -> int | None:
         with self._stats_lock:
@@ -821,6 +937,7 @@ class MirrorBridge:
                 self._on_device,
                 self._batch_done,
                 self._output_due,
+                self._output,
                 self._output_period,
             )
             self._device_loop.start()
@@ -877,9 +994,29 @@ class _DeviceLoop:
     CPU); at a 1 kHz device rate that is a large share of a core. This loop keeps one wait
     set with the subscription, its QoS event handlers and a wake-up guard condition; after
     each wake it takes events and then messages until the queue is empty (one batch, worked
-    off at the mirror's own speed), then lets the bridge publish if an output is due. The
-    wait blocks until a message, an event, the wake-up or the next due output — never a
-    poll: a QoS event left untaken would keep the DDS wait set triggered (a busy loop).
+    off at the mirror's own speed). Every wait blocks — on a message, an event, the wake-up
+    or the next output deadline — never a poll: a QoS event left untaken would keep the DDS
+    wait set triggered (a busy loop).
+
+    Output schedule (``batch_period`` > 0, the output period): no timer. After a batch the
+    thread sleeps until the next output deadline (the messages arriving meanwhile queue up:
+    one wake-up per output instead of one per message), takes that backlog (validated, not
+    published), then waits for the next message: the input that crosses the deadline is
+    published right after it is taken, so an output's sample is never older than the
+    mirror's own processing (a timer would add up to one device period). When no message
+    follows within ``grace`` (a device slower than expected, or silent) the newest accepted
+    sample is published anyway. Two wake-ups per output.
+
+    Args:
+        context: rclpy context.
+        subscription: The device subscription (serialized messages are taken).
+        handler: ``handler(message, info)`` for each message taken.
+        batch_done: ``batch_done(taken)`` after each wake-up that took messages.
+        output_due: ``output_due(now)`` → (seconds to the next output deadline, negative
+            when overdue; whether an accepted sample awaits output).
+        output: ``output(received)`` evaluates and publishes the newest accepted sample
+            (``received``: ``perf_counter`` time its batch was taken).
+        batch_period: Output period [s] (0: the handler publishes every sample itself).
     """
 
     def __init__(
@@ -889,15 +1026,18 @@ class _DeviceLoop:
         handler: Any,
         batch_done: Any = None,
         output_due: Any = None,
+        output: Any = None,
         batch_period: float = 0.0,
     ):
-        self._batch_period = batch_period
+        self._batch_period = batch_period if output_due is not None and output else 0.0
+        self.grace = min(0.5 * batch_period, 0.005)
         self.raw = True  # serialized messages: the handler parses them (parse_joint_state)
         self._context = context
         self._subscription = subscription
         self._handler = handler
         self._batch_done = batch_done
         self._output_due = output_due
+        self._output = output
         self._events = list(getattr(subscription, "event_handlers", ()))
         self._wake = GuardCondition(None, None, context)
         self._stop = threading.Event()
@@ -918,10 +1058,14 @@ class _DeviceLoop:
             self._wake.destroy()
 
     def _timeout_ns(self) -> int:
-        due = self._output_due(time.perf_counter()) if self._output_due is not None else None
-        if due is None:
+        """How long the next wait may block [ns]: until a message, or ``grace`` past an
+        output deadline (then the newest accepted sample is published without a fresh one)."""
+        if not self._batch_period:
             return _WAIT_TIMEOUT_NS
-        return max(1, min(_WAIT_TIMEOUT_NS, int(due * 1e9)))
+        due, pending = self._output_due(time.perf_counter())
+        if not pending:
+            return _WAIT_TIMEOUT_NS
+        return max(1, min(_WAIT_TIMEOUT_NS, int((due + self.grace) * 1e9)))
 
     def _take_events(self, wait_set: Any) -> None:
         for event in self._events:
@@ -931,11 +1075,27 @@ class _DeviceLoop:
                     with contextlib.suppress(Exception):  # the callbacks log their own
                         event.callback(data)
 
+    def _take_all(self, handle: Any, msg_type: Any) -> int:
+        """Take and handle every queued message; return how many."""
+        taken = 0
+        take, handler, raw, stop = handle.take_message, self._handler, self.raw, self._stop
+        while not stop.is_set():
+            message = take(msg_type, raw)
+            if message is None:
+                break
+            handler(*message)
+            taken += 1
+        if taken and self._batch_done is not None:
+            self._batch_done(taken)
+        return taken
+
     def _run(self) -> None:
+        _name_os_thread("exotwin-device")
         context, handle = self._context, self._subscription.handle
         msg_type = self._subscription.msg_type
         wait_set = None
         events = self._events
+        period, output_due, clock = self._batch_period, self._output_due, time.perf_counter
         while not self._stop.is_set() and context.ok():
             try:
                 with contextlib.ExitStack() as stack:
@@ -955,23 +1115,22 @@ class _DeviceLoop:
                     self.wakeups += 1
                     if events:
                         self._take_events(wait_set)
-                    received = time.perf_counter()
-                    taken = 0
-                    while not self._stop.is_set():
-                        message = handle.take_message(msg_type, self.raw)
-                        if message is None:
-                            break
-                        self._handler(*message)
-                        taken += 1
-                    if self._batch_done is not None:
-                        self._batch_done(taken, received)
-                if taken and self._batch_period:
-                    # Outputs are decimated: let the next batch gather until the next output
-                    # is due (a blocking wait, woken at once by stop()) — one wake-up per
-                    # output instead of one per message; the newest sample, published right
-                    # after it is taken, is never older than one device period.
-                    due = self._output_due(time.perf_counter()) if self._output_due else None
-                    self._stop.wait(self._batch_period if due is None else due)
+                    received = clock()
+                    self._take_all(handle, msg_type)
+                    if not period:
+                        continue
+                    due, pending = output_due(clock())
+                    if pending and due <= 0.0:
+                        # the input that crossed the deadline (or none within the grace)
+                        self._output(received)
+                        due, pending = output_due(clock())
+                    if due > 0.0:
+                        # sleep until the next deadline (blocking; stop() wakes it), then
+                        # take the backlog that queued meanwhile: validated now; the next
+                        # arrival is the one published
+                        if self._stop.wait(due):
+                            return
+                        self._take_all(handle, msg_type)
             except InvalidHandle:
                 return  # node destroyed
             except Exception:
