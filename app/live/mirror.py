@@ -58,6 +58,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
+from twin import ClosureFailed, TwinError
+
 if TYPE_CHECKING:
     from twin import Mechanism, ReducedDynamics
 
@@ -498,6 +500,15 @@ class Mirror:
         for name in self.joint_names:
             joint = model.joints[model.getJointId(name)]
             self._joint_slots.append((joint.idx_q, joint.nq, joint.idx_v))
+        self._joint_index = (
+            (
+                np.array([iq for iq, _, _ in self._joint_slots], dtype=int),
+                np.array([iv for _, _, iv in self._joint_slots], dtype=int),
+            )
+            if all(nq == 1 for _, nq, _ in self._joint_slots)
+            else None
+        )
+        self._last_theta = math.nan
         self.speed_limit = self._speed_limit()
         cfg = self.config
         # the fast path's limits (admit_crank), precomputed once
@@ -1028,6 +1039,7 @@ class Mirror:
             return None
         with self._lock:
             self._last_q = state.q
+            self._last_theta = state.crank_angle
             self._latest = state
             subscribers = list(self._subscribers)
         for on_state, _ in subscribers:
@@ -1047,11 +1059,9 @@ class Mirror:
         gap: bool,
         started: float,
     ) -> MirrorState:
-        from twin import ClosureFailed, TwinError
-
         theta, theta_dot, tau = s.crank_angle, s.crank_velocity, s.motor_torque
         try:
-            if last_q is None or abs(theta - self.mech.crank_angle(last_q)) > _MAX_WARM_STEP:
+            if last_q is None or abs(theta - self._last_theta) > _MAX_WARM_STEP:
                 # No nearby pose (first sample, reset, or a jump after a gap): start from the
                 # assembly branch of the reference pose, so the mirror never switches branch.
                 last_q = np.asarray(self.mech.close(theta), dtype=float)
@@ -1081,11 +1091,15 @@ class Mirror:
             predicted = tau + inertia * (measured_acc - model_acc)
         else:
             measured_acc = predicted = math.nan
-        positions = np.empty(len(self.joint_names))
-        velocities = np.empty(len(self.joint_names))
-        for i, (iq, nq, iv) in enumerate(self._joint_slots):
-            positions[i] = q[iq] if nq == 1 else math.atan2(q[iq + 1], q[iq])
-            velocities[i] = B[iv] * theta_dot
+        if self._joint_index is not None:  # every joint has one coordinate: two gathers
+            positions = q[self._joint_index[0]]
+            velocities = B[self._joint_index[1]] * theta_dot
+        else:
+            positions = np.empty(len(self.joint_names))
+            velocities = np.empty(len(self.joint_names))
+            for i, (iq, nq, iv) in enumerate(self._joint_slots):
+                positions[i] = q[iq] if nq == 1 else math.atan2(q[iq + 1], q[iq])
+                velocities[i] = B[iv] * theta_dot
         pin.framesForwardKinematics(self._model, self._data, q)
         tip = np.asarray(st.fingertip_force, dtype=float).reshape(3)
         if self.fingertip_frame is not None:
@@ -1098,7 +1112,8 @@ class Mirror:
         for k, frame in enumerate(self.cuff_frames[: len(cuffs)]):
             rot = self._data.oMf[self._frame_ids[frame]].rotation
             cuffs_local[k] = rot.T @ cuffs[k]
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(tip)) and np.all(np.isfinite(cuffs))):
+        # one finiteness test for all of them (a NaN or ±inf anywhere makes the sum non-finite)
+        if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
             raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
         return MirrorState(
             stamp=s.stamp,

@@ -1098,6 +1098,8 @@ class _DeviceLoop:
         period, output_due, clock = self._batch_period, self._output_due, time.perf_counter
         while not self._stop.is_set() and context.ok():
             try:
+                # the handles stay in use for the whole run (a destroy meanwhile waits for the
+                # loop to leave), so a wake-up costs the wait set's refill only
                 with contextlib.ExitStack() as stack:
                     stack.enter_context(context.handle)
                     stack.enter_context(handle)
@@ -1106,31 +1108,32 @@ class _DeviceLoop:
                         stack.enter_context(event)
                     if wait_set is None:
                         wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(events), context.handle)
-                    wait_set.clear_entities()
-                    wait_set.add_subscription(handle)
-                    wait_set.add_guard_condition(self._wake.handle)
-                    for event in events:
-                        event.add_to_wait_set(wait_set)
-                    wait_set.wait(self._timeout_ns())
-                    self.wakeups += 1
-                    if events:
-                        self._take_events(wait_set)
-                    received = clock()
-                    self._take_all(handle, msg_type)
-                    if not period:
-                        continue
-                    due, pending = output_due(clock())
-                    if pending and due <= 0.0:
-                        # the input that crossed the deadline (or none within the grace)
-                        self._output(received)
-                        due, pending = output_due(clock())
-                    if due > 0.0:
-                        # sleep until the next deadline (blocking; stop() wakes it), then
-                        # take the backlog that queued meanwhile: validated now; the next
-                        # arrival is the one published
-                        if self._stop.wait(due):
-                            return
+                    while not self._stop.is_set() and context.ok():
+                        wait_set.clear_entities()
+                        wait_set.add_subscription(handle)
+                        wait_set.add_guard_condition(self._wake.handle)
+                        for event in events:
+                            event.add_to_wait_set(wait_set)
+                        wait_set.wait(self._timeout_ns())
+                        self.wakeups += 1
+                        if events:
+                            self._take_events(wait_set)
+                        received = clock()
                         self._take_all(handle, msg_type)
+                        if not period:
+                            continue
+                        due, pending = output_due(clock())
+                        if pending and due <= 0.0:
+                            # the input that crossed the deadline (or none within the grace)
+                            self._output(received)
+                            due, pending = output_due(clock())
+                        if due > 0.0:
+                            # sleep until the next deadline (blocking; stop() wakes it), then
+                            # take the backlog that queued meanwhile: validated now; the next
+                            # arrival is the one published
+                            if self._stop.wait(due):
+                                return
+                            self._take_all(handle, msg_type)
             except InvalidHandle:
                 return  # node destroyed
             except Exception:
