@@ -8,7 +8,11 @@ const live = {
   es: null, session: null, overlay: null, pending: [], patientId: null,
   windowPoints: 3000,            // measured points kept per trace (60 s at 50 Hz)
   received: 0, lastSeq: 0,
+  info: null,                    // the session's latest status (running, kind, source)
+  lastStateAt: null,             // performance.now() when the newest state was accepted
+  waiting: false,                // "waiting for device" shown instead of values
 };
+const LIVE_WAIT_MS = 1000;       // no state for this long while running: "waiting for device"
 const LIVE_CFG = { displaylogo: false, responsive: true, displayModeBar: false };
 const LIVE_MARGIN = { t: 36, l: 60, r: 10, b: 44 };
 const CUFF_COLORS = ["#9467bd", "#8c564b", "#e377c2", "#7f7f7f"];
@@ -73,14 +77,36 @@ function flushLive() {
     y: [batch.map((s) => s.fingertip_force_norm_n), ...cuffs.map((c) => batch.map((s) => s.cuff_force_n[c]))],
   }, [0, ...cuffs.map((_, i) => i + 1)], n);
   const s = batch[batch.length - 1];
+  live.waiting = false;
+  $("live-now").classList.remove("live-waiting");
   const js = joints.map((j) => `${j.toUpperCase()} ${s.joints_deg[j].toFixed(1)}°`).join(" · ");
   $("live-now").textContent = `t = ${s.t_s.toFixed(2)} s · crank ${s.crank_angle_deg.toFixed(1)}° · ${js} · ` +
     `fingertip ${s.fingertip_force_norm_n.toFixed(2)} N · motor ${s.motor_torque_nm.toFixed(3)} N·m · ` +
     `age ${s.age_ms.toFixed(0)} ms`;
 }
 
+// While a live session runs but no state arrives (nothing yet, or nothing for more than
+// LIVE_WAIT_MS), the values line says so instead of showing the previous values.
+function checkLiveWaiting() {
+  const info = live.info;
+  const el = $("live-now");
+  if (!info || !info.running) {
+    if (live.waiting) { el.textContent = ""; el.classList.remove("live-waiting"); live.waiting = false; }
+    return;
+  }
+  const silent = live.lastStateAt == null ? null : performance.now() - live.lastStateAt;
+  if (silent != null && silent <= LIVE_WAIT_MS) return;
+  const src = info.source || {};
+  const from = info.kind === "ros" ? ` on ${src.device_topic}` : "";
+  const since = silent == null ? "nothing received yet" : `nothing received for ${(silent / 1000).toFixed(0)} s`;
+  el.textContent = `waiting for device${from} (${since})`;
+  el.classList.add("live-waiting");
+  live.waiting = true;
+}
+
 // ---------------------------------------------------------------- feed
 function showLiveStatus(info) {
+  live.info = info || null;
   if (!info) { $("live-badge").textContent = "(idle)"; $("live-counters").textContent = ""; return; }
   const src = info.source || {};
   const what = info.kind === "replay" ? `replay ${src.fed}/${src.messages}${src.finished ? " (finished)" : ""}` : `device ${src.device_topic}`;
@@ -105,13 +131,19 @@ function connectLive() {
     live.session = d.session;
     live.overlay = d.overlay;
     live.pending = [];
+    live.lastStateAt = null;       // a new session: nothing of the previous one is shown
+    $("live-now").textContent = "";
+    live.waiting = false;
     resetLivePlots();
     showLiveStatus(d.session);
+    checkLiveWaiting();
   });
   es.addEventListener("state", (ev) => {
     const s = JSON.parse(ev.data);
     live.received += 1;
     live.lastSeq = s.seq;
+    live.lastStateAt = performance.now() - (s.age_ms || 0);  // accepted that long ago
+    if (performance.now() - live.lastStateAt > LIVE_WAIT_MS) return;  // an old sample
     live.pending.push(s);
     if (live.pending.length > live.windowPoints) live.pending.splice(0, live.pending.length - live.windowPoints);
   });
@@ -257,4 +289,5 @@ document.addEventListener("DOMContentLoaded", () => {
     refreshLiveSims().catch((e) => console.warn("live overlay list:", e.message));
   }, 500);
   setInterval(flushLive, 100);
+  setInterval(checkLiveWaiting, 250);
 });

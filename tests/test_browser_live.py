@@ -6,6 +6,9 @@ and open the offline ``/docs`` — without console errors or requests to other h
 from __future__ import annotations
 
 import math
+import os
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +30,9 @@ from playwright.sync_api import Page, expect, sync_playwright
 from app.live.replay import JointStateRecord, write_joint_states
 
 pytestmark = pytest.mark.browser
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 53) % 90))
 
 
 expect.set_options(timeout=30_000)
@@ -189,4 +195,68 @@ def test_replay_as_live_plots_advance_3d_follows_recorded_compare_docs(server, p
         u for u in requests if not u.removeprefix("blob:").startswith(local) and u[:5] != "data:"
     ]
     assert foreign == [], foreign
+    assert errors == [], errors
+
+
+@pytest.mark.ros
+def test_a_silent_device_shows_waiting_for_device_not_the_previous_values(server, page, tmp_path):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+
+    from app.live.ros_bridge import DevicePlayer
+
+    pg, errors, _ = page
+    headers = http_login(server.url)
+    patient = httpx.post(f"{server.url}{API}/patients/", json=PATIENT, headers=headers).json()
+    pg.goto(server.url)
+    pg.fill("#username", "alice")
+    pg.fill("#password", PASSWORD)
+    pg.click("#login-btn")
+    expect(pg.locator("#app-section")).to_be_visible()
+    pg.select_option("#patient-select", patient["id"])
+    expect(pg.locator("#live-status")).to_contain_text("feed connected")
+    now = pg.locator("#live-now")
+
+    # a replay leaves its values on the page ...
+    pg.set_input_files("#live-file", str(device_bag(tmp_path, seconds=2.0)))
+    pg.click("#live-replay-btn")
+    expect(now).to_contain_text("MCP")
+    pg.click("#live-stop-btn")
+    expect(pg.locator("#live-status")).to_contain_text("stopped")
+
+    # ... and a live device that sends nothing does not show them
+    topic = f"/browsertest_{os.getpid()}/joint_states"
+    pg.fill("#live-topic", topic)
+    pg.click("#live-ros-btn")
+    expect(pg.locator("#live-status")).to_contain_text(f"mirroring {topic}")
+    expect(now).to_contain_text("waiting for device")
+    expect(now).to_contain_text("nothing received yet")
+    expect(now).not_to_contain_text("MCP")
+
+    context = Context()
+    rclpy.init(context=context)
+    node = Node("browsertest_device", context=context)
+    try:
+        player = DevicePlayer(node, topic)
+        assert player.wait_for_subscribers(1, timeout=30.0)
+        start = time.time()
+        records = [
+            JointStateRecord.crank(start + k * 2e-3, 0.2 + 0.3 * k / 1500, 0.05, 0.02)
+            for k in range(1500)
+        ]
+        device = threading.Thread(target=player.play, args=(records,))
+        device.start()
+        expect(now).to_contain_text("MCP")  # the device's values, live
+        expect(now).not_to_contain_text("waiting")
+        device.join(30)
+        # the device went silent: within about a second the stale values are replaced
+        expect(now).to_contain_text("waiting for device", timeout=15_000)
+        expect(now).to_contain_text("nothing received for")
+        expect(now).not_to_contain_text("MCP")
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    pg.click("#live-stop-btn")
+    expect(now).not_to_contain_text("waiting")  # no session: nothing to wait for
     assert errors == [], errors
