@@ -11,6 +11,9 @@ stops the bridge with SIGINT and prints one row per case:
   max (the bridge's clock, same host); it contains the stand-in device's own lateness;
 - publish → out: the device's DDS write of that sample → its outputs published, p50 / p95
   / max — the lag the mirror adds (target p95 ≤ 5 ms);
+- CPU by thread (a second table): the device thread (``exotwin-device``: take, validate,
+  evaluate, publish), Fast DDS's receive (``dds.shm``, ``dds.udp``) and event threads, the
+  executor (``python``: status, parameters), from ``/proc`` while the ramp played;
 - drops: device messages the bridge never saw (sent − received) plus those it counted from
   the publisher's sequence numbers; rejected (should be 0: the ramp is clean);
 - device lateness p95: header stamp → the stand-in actually published (part of every lag).
@@ -277,7 +280,30 @@ def main(argv: list[str] | None = None) -> int:
     for result in results:
         cells = (_cell(fmt, result[key]) for key, _, fmt in _COLUMNS)
         print("| " + " | ".join(cells) + " |")
+    # where the CPU goes: per thread of the bridge process, while the ramp played
+    names: list[str] = []
+    for result in results:
+        for name in result["cpu_ms_per_message_by_thread"]:
+            group = _thread_group(name)
+            if group not in names:
+                names.append(group)
+    print()
+    print("| outputs | neighbour | " + " | ".join(f"{n} CPU/msg ms" for n in names) + " |")
+    print("|---|---|" + "|".join("---" for _ in names) + "|")
+    for result in results:
+        by_group: dict[str, float] = {}
+        for name, value in result["cpu_ms_per_message_by_thread"].items():
+            group = _thread_group(name)
+            by_group[group] = by_group.get(group, 0.0) + value
+        cells = (f"{by_group.get(n, 0.0):.3f}" for n in names)
+        print(f"| {result['outputs']} | {result['neighbour']} | " + " | ".join(cells) + " |")
     return 0
+
+
+def _thread_group(name: str) -> str:
+    """Thread name without its per-process number (``dds.shm.4711`` → ``dds.shm``)."""
+    head, _, tail = name.rpartition(".")
+    return head if head and tail.isdigit() else name
 
 
 if __name__ == "__main__":

@@ -154,6 +154,25 @@ def _name_os_thread(name: str) -> None:
         libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
 
 
+def _warning_sink(logger: Any) -> Any:
+    """A cheap WARN sink for ``logger`` (an rclpy node logger).
+
+    ``RcutilsLogger.warning`` looks its caller up through :mod:`inspect` and the file
+    system (``realpath`` of every frame): tens of ms on a loaded machine, inside the device
+    thread. The mirror's lines are rate-limited already and name their own cause, so this
+    hands them to rcutils directly (same output, same severity filter, no caller lookup).
+    """
+    from rclpy.logging import LoggingSeverity
+
+    name, severity = logger.name, LoggingSeverity.WARN
+
+    def sink(text: str) -> None:
+        if _rclpy.rclpy_logging_logger_is_enabled_for(name, severity):
+            _rclpy.rclpy_logging_rcutils_log(severity, name, text, "mirror", __file__, 0)
+
+    return sink
+
+
 def device_qos(reliability: str = "best_effort", depth: int = 1000) -> QoSProfile:
     """QoS of the device subscription.
 
@@ -625,7 +644,7 @@ class MirrorBridge:
         self._next_output = 0.0
         self._crank = str(crank)
         log = node.get_logger()
-        mirror.set_log(log.warning)
+        mirror.set_log(_warning_sink(log))
         self._tip_frame = prefix + (mirror.fingertip_frame or "")
         self._cuff_frames = [prefix + f for f in mirror.cuff_frames]
 
