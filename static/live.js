@@ -143,7 +143,6 @@ function connectLive() {
     live.received += 1;
     live.lastSeq = s.seq;
     live.lastStateAt = performance.now() - (s.age_ms || 0);  // accepted that long ago
-    if (performance.now() - live.lastStateAt > LIVE_WAIT_MS) return;  // an old sample
     live.pending.push(s);
     if (live.pending.length > live.windowPoints) live.pending.splice(0, live.pending.length - live.windowPoints);
   });
