@@ -160,11 +160,13 @@ async function refreshLiveSims() {
   const key = `${id}:${(state.sims || []).length}`;  // new patient, or a new simulation run
   if (key === live.patientId) return;
   live.patientId = key;
+  const token = (live.simsToken = (live.simsToken || 0) + 1);
   const sel = $("live-sim");
   const prev = sel.value;
-  sel.innerHTML = '<option value="">— none —</option>';
-  if (!id) return;
+  if (!id) { sel.innerHTML = '<option value="">— none —</option>'; return; }
   const res = await api("GET", `/simulations/?patient_id=${encodeURIComponent(id)}`);
+  if (token !== live.simsToken) return;  // a newer refresh started meanwhile: it fills the list
+  sel.innerHTML = '<option value="">— none —</option>';
   for (const s of res.data) {
     const plan = state.plans.find((p) => p.id === s.plan_id);
     const o = document.createElement("option");
