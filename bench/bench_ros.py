@@ -11,6 +11,9 @@ stops the bridge with SIGINT and prints one row per case:
   max (the bridge's clock, same host); it contains the stand-in device's own lateness;
 - publish → out: the device's DDS write of that sample → its outputs published, p50 / p95
   / max — the lag the mirror adds (target p95 ≤ 5 ms);
+- CPU by thread (a second table): the device thread (``exotwin-device``: take, validate,
+  evaluate, publish), Fast DDS's receive (``dds.shm``, ``dds.udp``) and event threads, the
+  executor (``python``: status, parameters), from ``/proc`` while the ramp played;
 - drops: device messages the bridge never saw (sent − received) plus those it counted from
   the publisher's sequence numbers; rejected (should be 0: the ramp is clean);
 - device lateness p95: header stamp → the stand-in actually published (part of every lag).
@@ -51,6 +54,38 @@ _OUTPUTS = {
         "torque_error",
     ),
 }
+
+
+def _thread_cpu(pid: int) -> dict[str, tuple[str, float]]:
+    """CPU time [s] of each thread of process ``pid`` (Linux ``/proc``): tid → (name, s)."""
+    out: dict[str, tuple[str, float]] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                text = f.read()
+        except OSError:
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text[text.rindex(")") + 2 :].split()
+        out[tid] = (name, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def _thread_cpu_delta(
+    before: dict[str, tuple[str, float]], after: dict[str, tuple[str, float]]
+) -> dict[str, float]:
+    """CPU time [s] per thread name between two :func:`_thread_cpu` snapshots."""
+    totals: dict[str, float] = {}
+    for tid, (name, cpu) in after.items():
+        spent = cpu - before.get(tid, (name, 0.0))[1]
+        if spent > 0:
+            totals[name] = totals.get(name, 0.0) + spent
+    return dict(sorted(totals.items(), key=lambda item: -item[1]))
 
 
 def _busy() -> subprocess.Popen:
@@ -144,7 +179,9 @@ def run(
                     (0.01,),
                 )
             )
+        before = _thread_cpu(bridge.pid)
         published_at = player.play(records)
+        threads = _thread_cpu_delta(before, _thread_cpu(bridge.pid))
         time.sleep(0.5)
     finally:
         if spinner is not None:
@@ -189,6 +226,7 @@ def run(
         "end_to_end_lag_ms_p95": float(np.percentile(lag, 95)) if lag.size else None,
         "device_late_ms_p95": float(np.percentile(late, 95)),
         "max_batch": final["bridge"]["max_batch"],
+        "cpu_ms_per_message_by_thread": {name: spent * 1e3 / n for name, spent in threads.items()},
         "load_average_1min": os.getloadavg()[0],
     }
 
@@ -242,7 +280,30 @@ def main(argv: list[str] | None = None) -> int:
     for result in results:
         cells = (_cell(fmt, result[key]) for key, _, fmt in _COLUMNS)
         print("| " + " | ".join(cells) + " |")
+    # where the CPU goes: per thread of the bridge process, while the ramp played
+    names: list[str] = []
+    for result in results:
+        for name in result["cpu_ms_per_message_by_thread"]:
+            group = _thread_group(name)
+            if group not in names:
+                names.append(group)
+    print()
+    print("| outputs | neighbour | " + " | ".join(f"{n} CPU/msg ms" for n in names) + " |")
+    print("|---|---|" + "|".join("---" for _ in names) + "|")
+    for result in results:
+        by_group: dict[str, float] = {}
+        for name, value in result["cpu_ms_per_message_by_thread"].items():
+            group = _thread_group(name)
+            by_group[group] = by_group.get(group, 0.0) + value
+        cells = (f"{by_group.get(n, 0.0):.3f}" for n in names)
+        print(f"| {result['outputs']} | {result['neighbour']} | " + " | ".join(cells) + " |")
     return 0
+
+
+def _thread_group(name: str) -> str:
+    """Thread name without its per-process number (``dds.shm.4711`` → ``dds.shm``)."""
+    head, _, tail = name.rpartition(".")
+    return head if head and tail.isdigit() else name
 
 
 if __name__ == "__main__":
