@@ -295,10 +295,10 @@ async function logout() {
 }
 
 // ---------------------------------------------------------------- patients
-const showArchived = () => $("patient-show-archived").checked;
+const showArchivedPatients = () => $("patient-show-archived").checked;
 
 async function loadPatients(selectId) {
-  const res = await api("GET", showArchived() ? "/patients/?archived=true" : "/patients/");
+  const res = await api("GET", showArchivedPatients() ? "/patients/?archived=true" : "/patients/");
   state.patients = res.data;
   const sel = $("patient-select");
   sel.innerHTML = '<option value="">— choose —</option>';
@@ -315,7 +315,7 @@ async function loadPatients(selectId) {
 function updateArchiveButton() {
   const btn = $("patient-archive-btn");
   btn.hidden = !$("patient-select").value;
-  btn.textContent = showArchived() ? "Restore patient" : "Archive patient";
+  btn.textContent = showArchivedPatients() ? "Restore patient" : "Archive patient";
 }
 
 // Archive (hide from the list; owner or admin) or restore the chosen patient.
@@ -323,7 +323,7 @@ async function archivePatient() {
   const id = $("patient-select").value;
   $("patient-archive-error").textContent = "";
   if (!id) return;
-  const restore = showArchived();
+  const restore = showArchivedPatients();
   try {
     await api("POST", `/patients/${encodeURIComponent(id)}/${restore ? "restore" : "archive"}`);
   } catch (e) {
