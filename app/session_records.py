@@ -52,6 +52,7 @@ __all__ = [
     "KINDS",
     "RECORDINGS_DIR",
     "ROM_NEAR_DEG",
+    "RecordingRejected",
     "RecordingTooLarge",
     "SessionRecord",
     "acceptance_note",
@@ -61,6 +62,7 @@ __all__ = [
     "identification_summary",
     "passive_fit",
     "purge_expired_recordings",
+    "record_session",
     "recording_path",
     "store_recording",
     "verify_recordings",
@@ -516,3 +518,204 @@ def acceptance_note(record: SessionRecord) -> str:
         f"f_c={friction.get('coulomb_nm', float('nan')):.3g} N·m (not part of the profile)"
     )
     return note[:500]
+
+
+# ---------------------------------------------------------------------------- recording a session
+class RecordingRejected(ValueError):
+    """The twin cannot make a session record of this recording or plan (→ 422 naming the field).
+
+    Attributes:
+        field: The request field at fault (``file``, ``plan_id``).
+        kind: Error type for the API (``value_error``, ``dataset_<reason>``, …).
+        ctx: Extra context (``column``, ``le``).
+    """
+
+    def __init__(self, field: str, message: str, kind: str = "value_error", **ctx: Any) -> None:
+        super().__init__(message)
+        self.field = field
+        self.kind = kind
+        self.ctx = ctx
+
+
+def record_session(
+    engine: Any,
+    settings: Any,
+    planner: Any,
+    user: Any,
+    patient_id: str,
+    raw: bytes,
+    filename: str,
+    kind: str,
+    plan_id: int | None = None,
+    patient_version: int | None = None,
+    started_at: datetime | None = None,
+    notes: str | None = None,
+    request: Any = None,
+    stored: tuple[str, str] | None = None,
+    recording_info: dict[str, Any] | None = None,
+) -> SessionRecord:
+    """Make a session record: derive the measures, identify, store the file, insert the row.
+
+    The one path of an uploaded recording (``POST /patients/{id}/sessions``) and of a live
+    session's own recording (:mod:`app.live.recorder`, on stop).
+
+    Args:
+        engine: The database engine.
+        settings: The service settings (data dir, recording cap and retention).
+        planner: The app's planner (fitted devices, tables).
+        user: Who ran the session (``id``, ``username``).
+        patient_id: The patient.
+        raw: The recording's bytes (CSV, ``.mcap`` or zipped rosbag2 directory).
+        filename: Its name (its suffix picks the reader).
+        kind: ``live``, ``replay`` or ``upload`` (:data:`KINDS`).
+        plan_id: The plan the session ran (``None``: none).
+        patient_version: The patient version it ran against (default: the current one).
+        started_at: Start (default: now − the recording's duration).
+        notes: Free text kept with the record.
+        request: The HTTP request for the audit entry (``None``: none).
+        stored: ``(path relative to the data dir, sha256)`` of a recording already written
+            under the recordings folder (a live recording): not stored again, kept if the
+            record fails.
+        recording_info: Facts about how the recording was made, kept in
+            ``measures["recording"]`` (a live recording's counts, drops and size cap).
+
+    Returns:
+        The stored row.
+
+    Raises:
+        RecordingRejected: Unreadable recording, unknown plan, crank outside the device's
+            range, a recording the twin cannot use, or one over the size cap.
+    """
+    from app.core import audit
+    from app.core.writes import begin_write
+    from app.models import Plan
+    from app.planning import profile_from_plan
+    from app.uploads import dataset_from_upload
+    from patients import store
+    from twin import TwinError, simulate
+    from twin.analysis.identify import DatasetError, identify
+
+    patient = store.get_patient(engine, patient_id, patient_version)
+    snapshot: dict[str, Any] | None = None
+    plan_version = None
+    if plan_id is not None:
+        with Session(engine) as session:
+            plan = session.get(Plan, plan_id)
+            if plan is None:
+                raise RecordingRejected("plan_id", f"plan {plan_id} does not exist")
+            snapshot = {
+                "name": plan.name,
+                "segments": plan.segments,
+                "repetitions": plan.repetitions,
+                "contact": plan.contact,
+            }
+            plan_version = plan.version
+    contact = (snapshot or {}).get("contact") or {"kind": "free"}
+    try:
+        dataset = dataset_from_upload(raw, filename)
+    except DatasetError as exc:
+        raise RecordingRejected(
+            "file", str(exc), "dataset_" + exc.reason, column=exc.column
+        ) from exc
+    fitted = planner.fitted(patient)
+    low, high = fitted.mechanism.reachable_range()
+    seen = (float(dataset.crank_angle.min()), float(dataset.crank_angle.max()))
+    if seen[0] < low - 0.05 or seen[1] > high + 0.05:
+        raise RecordingRejected(
+            "file",
+            f"crank_angle_rad spans {seen[0]:.4g} to {seen[1]:.4g} rad, outside the crank range "
+            f"[{low:.3f}, {high:.3f}] rad of patient {patient.code} v{patient.version}'s fitted "
+            "device: wrong patient or device, an encoder zero offset, or degrees",
+            "dataset_outside_range",
+        )
+    try:
+        with fitted.lock:  # building tables and simulating use the mechanism's data
+            table, _ = planner.tabulated(fitted, contact)
+            free, _ = planner.tabulated(fitted, {"kind": "free"})
+            planned, planned_error = None, None
+            if snapshot is not None:
+                profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
+                low, high = table.theta_range
+                theta0 = min(max(float(dataset.crank_angle[0]), low), high)
+                try:
+                    planned = simulate(table, profile, float(profile.duration), theta0=theta0)
+                except TwinError as exc:  # the measures stand without the comparison
+                    planned_error = (
+                        f"the plan could not be simulated from the measured start: {exc}"
+                    )
+        measures = derive_measures(
+            table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
+        )
+        if planned_error:
+            measures["planned_error_reason"] = planned_error[:500]
+    except TwinError as exc:
+        raise RecordingRejected("file", f"the twin cannot use this recording: {exc}") from exc
+    if recording_info is not None:
+        measures["recording"] = dict(recording_info)
+    identification, ident_error = None, None
+    try:
+        result = identify(free, dataset, passive=fitted.passive)
+        identification = identification_summary(result)
+    except DatasetError as exc:
+        ident_error = f"{exc.reason}: {exc}"[:500]
+    duration = timedelta(seconds=float(dataset.duration))
+    start = _aware(started_at) if started_at is not None else utcnow() - duration
+    data_dir = settings.data_dir
+    if stored is not None:
+        relative, digest = stored
+        if len(raw) > settings.recording_max_bytes:
+            raise RecordingRejected(
+                "file",
+                f"the recording is {len(raw)} bytes; EXOTWIN_RECORDING_MAX_BYTES allows ≤ "
+                f"{settings.recording_max_bytes}",
+                le=settings.recording_max_bytes,
+            )
+    else:
+        try:
+            relative, digest = store_recording(
+                data_dir, patient.id, filename, raw, settings.recording_max_bytes
+            )
+        except RecordingTooLarge as exc:
+            raise RecordingRejected("file", str(exc), le=settings.recording_max_bytes) from exc
+    row = SessionRecord(
+        patient_id=patient.id,
+        patient_version=patient.version,
+        plan_id=plan_id,
+        plan_version=plan_version,
+        plan_snapshot=snapshot,
+        kind=kind,
+        user_id=int(user.id or 0),
+        username=user.username,
+        started_at=start,
+        ended_at=start + duration,
+        recording_name=filename[:200],
+        recording_path=relative,
+        recording_sha256=digest,
+        recording_bytes=len(raw),
+        measures=measures,
+        identification=identification,
+        identification_error=ident_error,
+        notes=notes,
+    )
+    try:
+        with Session(engine, expire_on_commit=False) as session:
+            begin_write(session)
+            session.add(row)
+            session.flush()
+            audit.record(
+                session,
+                request,
+                user,
+                "session.record",
+                patient_id=patient.id,
+                detail=f"session {row.id} ({kind}) {filename} sha256:{digest[:16]} "
+                f"v{patient.version}" + (f" plan {plan_id}" if plan_id else ""),
+                commit=False,
+            )
+            session.commit()
+    except BaseException:
+        if stored is None:
+            delete_recording_file(data_dir, relative)
+        raise
+    purge_expired_recordings(engine, data_dir, settings.recording_retention_days)
+    return row

@@ -31,19 +31,15 @@ from app.api.deps import CurrentSuperuser, CurrentUser, CurrentWriter, SessionDe
 from app.core import audit
 from app.core.writes import begin_write
 from app.course import course_csv, course_view, fhir_bundle
-from app.models import Plan, User, utcnow
-from app.planning import profile_from_plan
+from app.models import User, utcnow
 from app.session_records import (
-    RecordingTooLarge,
+    RecordingRejected,
     SessionRecord,
     acceptance_note,
     delete_recording_file,
-    derive_measures,
-    identification_summary,
-    purge_expired_recordings,
     recording_path,
-    store_recording,
 )
+from app.session_records import record_session as make_record
 from patients import store
 from patients.model import PassiveStiffness, PatientUpdate
 
@@ -139,124 +135,25 @@ def _run_record(
     started_at: datetime | None,
     notes: str | None,
 ) -> SessionRecordPublic:
-    from app.uploads import dataset_from_upload
-    from twin import TwinError, simulate
-    from twin.analysis.identify import DatasetError, identify
-
-    settings = request.app.state.settings
-    engine = request.app.state.engine
-    patient = store.get_patient(engine, patient_id, patient_version)
-    snapshot: dict[str, Any] | None = None
-    plan_version = None
-    if plan_id is not None:
-        with Session(engine) as session:
-            plan = session.get(Plan, plan_id)
-            if plan is None:
-                raise _unprocessable(["body", "plan_id"], f"plan {plan_id} does not exist")
-            snapshot = {
-                "name": plan.name,
-                "segments": plan.segments,
-                "repetitions": plan.repetitions,
-                "contact": plan.contact,
-            }
-            plan_version = plan.version
-    contact = (snapshot or {}).get("contact") or {"kind": "free"}
+    state = request.app.state
     try:
-        dataset = dataset_from_upload(raw, filename)
-    except DatasetError as exc:
-        raise _unprocessable(
-            ["body", "file"], str(exc), "dataset_" + exc.reason, column=exc.column
-        ) from exc
-    planner = request.app.state.planner
-    fitted = planner.fitted(patient)
-    low, high = fitted.mechanism.reachable_range()
-    seen = (float(dataset.crank_angle.min()), float(dataset.crank_angle.max()))
-    if seen[0] < low - 0.05 or seen[1] > high + 0.05:
-        raise _unprocessable(
-            ["body", "file"],
-            f"crank_angle_rad spans {seen[0]:.4g} to {seen[1]:.4g} rad, outside the crank range "
-            f"[{low:.3f}, {high:.3f}] rad of patient {patient.code} v{patient.version}'s fitted "
-            "device: wrong patient or device, an encoder zero offset, or degrees",
-            "dataset_outside_range",
+        row = make_record(
+            state.engine,
+            state.settings,
+            state.planner,
+            user,
+            patient_id,
+            raw,
+            filename,
+            kind,
+            plan_id,
+            patient_version,
+            as_utc(started_at) if started_at is not None else None,
+            notes,
+            request=request,
         )
-    try:
-        with fitted.lock:  # building tables and simulating use the mechanism's data
-            table, _ = planner.tabulated(fitted, contact)
-            free, _ = planner.tabulated(fitted, {"kind": "free"})
-            planned, planned_error = None, None
-            if snapshot is not None:
-                profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
-                low, high = table.theta_range
-                theta0 = min(max(float(dataset.crank_angle[0]), low), high)
-                try:
-                    planned = simulate(table, profile, float(profile.duration), theta0=theta0)
-                except TwinError as exc:  # the measures stand without the comparison
-                    planned_error = (
-                        f"the plan could not be simulated from the measured start: {exc}"
-                    )
-        measures = derive_measures(
-            table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
-        )
-        if planned_error:
-            measures["planned_error_reason"] = planned_error[:500]
-    except TwinError as exc:
-        msg = f"the twin cannot use this recording: {exc}"
-        raise _unprocessable(["body", "file"], msg) from exc
-    identification, ident_error = None, None
-    try:
-        result = identify(free, dataset, passive=fitted.passive)
-        identification = identification_summary(result)
-    except DatasetError as exc:
-        ident_error = f"{exc.reason}: {exc}"[:500]
-    duration = timedelta(seconds=float(dataset.duration))
-    start = as_utc(started_at) if started_at is not None else utcnow() - duration
-    data_dir = settings.data_dir
-    try:
-        relative, digest = store_recording(
-            data_dir, patient.id, filename, raw, settings.recording_max_bytes
-        )
-    except RecordingTooLarge as exc:
-        raise _unprocessable(["body", "file"], str(exc), le=settings.recording_max_bytes) from exc
-    row = SessionRecord(
-        patient_id=patient.id,
-        patient_version=patient.version,
-        plan_id=plan_id,
-        plan_version=plan_version,
-        plan_snapshot=snapshot,
-        kind=kind,
-        user_id=int(user.id or 0),
-        username=user.username,
-        started_at=start,
-        ended_at=start + duration,
-        recording_name=filename[:200],
-        recording_path=relative,
-        recording_sha256=digest,
-        recording_bytes=len(raw),
-        measures=measures,
-        identification=identification,
-        identification_error=ident_error,
-        notes=notes,
-    )
-    try:
-        with Session(engine, expire_on_commit=False) as session:
-            begin_write(session)
-            session.add(row)
-            session.flush()
-            audit.record(
-                session,
-                request,
-                user,
-                "session.record",
-                patient_id=patient.id,
-                detail=f"session {row.id} ({kind}) {filename} sha256:{digest[:16]} "
-                f"v{patient.version}" + (f" plan {plan_id}" if plan_id else ""),
-                commit=False,
-            )
-            session.commit()
-    except BaseException:
-        delete_recording_file(data_dir, relative)
-        raise
-    purge_expired_recordings(engine, data_dir, settings.recording_retention_days)
+    except RecordingRejected as exc:
+        raise _unprocessable(["body", exc.field], str(exc), exc.kind, **exc.ctx) from exc
     return _public(row)
 
 
