@@ -60,6 +60,7 @@ __all__ = [
     "delete_recording_file",
     "derive_measures",
     "identification_summary",
+    "new_recording_path",
     "passive_fit",
     "purge_expired_recordings",
     "record_session",
@@ -140,6 +141,20 @@ def recording_path(data_dir: Path, relative: str) -> Path:
     return path
 
 
+def new_recording_path(data_dir: Path, patient_id: str, name: str) -> Path:
+    """A new, unique file path under ``<data_dir>/recordings/<patient_id>/`` (folder made).
+
+    Args:
+        data_dir: The service's data dir.
+        patient_id: The patient (a UUID: the folder name).
+        name: The file name to keep (sanitised, after a unique prefix).
+    """
+    folder = Path(data_dir) / RECORDINGS_DIR / _SAFE.sub("_", patient_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    safe = _SAFE.sub("_", Path(name).name)[-80:] or "recording"
+    return folder / f"{uuid.uuid4().hex[:12]}-{safe}"
+
+
 def store_recording(
     data_dir: Path, patient_id: str, name: str, raw: bytes, max_bytes: int
 ) -> tuple[str, str]:
@@ -162,10 +177,7 @@ def store_recording(
         raise RecordingTooLarge(
             f"the recording is {len(raw)} bytes; EXOTWIN_RECORDING_MAX_BYTES allows ≤ {max_bytes}"
         )
-    folder = Path(data_dir) / RECORDINGS_DIR / _SAFE.sub("_", patient_id)
-    folder.mkdir(parents=True, exist_ok=True)
-    safe = _SAFE.sub("_", Path(name).name)[-80:] or "recording"
-    target = folder / f"{uuid.uuid4().hex[:12]}-{safe}"
+    target = new_recording_path(data_dir, patient_id, name)
     tmp = target.with_name(target.name + ".part")
     with open(tmp, "wb") as handle:
         handle.write(raw)

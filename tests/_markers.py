@@ -28,6 +28,7 @@ SLOW_MODULES = frozenset(
         "test_browser_page",
         "test_identify",
         "test_inverse",
+        "test_live_recording",
         "test_markers",
         "test_mirror",
         "test_native",

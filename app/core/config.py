@@ -71,6 +71,9 @@ class Settings(BaseSettings):
     #: Days a session's recording file is kept after the session ended (0 = keep for ever);
     #: the measures derived from it stay. Checked at start-up and on every new record.
     recording_retention_days: int = 0
+    #: Whether a live (ROS) session writes its own recording (the accepted device messages,
+    #: raw, as an MCAP file under the recordings folder) and leaves a session record on stop.
+    live_recording: bool = True
 
     def forwarded_ips(self) -> list[str]:
         """The trusted proxy addresses (empty: none)."""

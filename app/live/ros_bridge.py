@@ -586,6 +586,8 @@ class MirrorBridge:
         )
         self._admitted_stamp: tuple[int, int] | None = None
         self._admitted_source: float | None = None
+        self.recorder: Any = None  # app.live.recorder.LiveRecorder, set before start()
+        self._recorded: list[Any] = []  # this batch's accepted raw messages, for the recorder
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
@@ -657,6 +659,8 @@ class MirrorBridge:
                 sequence,
             )
             if admitted:
+                if self.recorder is not None:
+                    self._recorded.append(msg)
                 self._admitted_stamp = (sec, nanosec)
                 source = info.get("source_timestamp") if isinstance(info, dict) else None
                 self._admitted_source = source * 1e-9 if source else None
@@ -705,6 +709,9 @@ class MirrorBridge:
 
     def _batch_done(self, taken: int, received: float) -> None:
         """After a wake-up's messages were taken: publish if an output is due."""
+        if self._recorded:  # one hand-over per batch; submit never blocks
+            self.recorder.submit(self._recorded)
+            self._recorded = []
         if taken:
             with self._stats_lock:
                 self.stats.batches += 1
@@ -798,7 +805,10 @@ class MirrorBridge:
         )
         bridge["output_rate_hz"] = self.config.output_rate
         bridge["device_reliability"] = self.config.device_reliability
-        return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+        out = {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+        if self.recorder is not None:
+            out["recording"] = self.recorder.status()
+        return out
 
     def _sample_cpu(self) -> None:
         """Note the process CPU time while messages flow (status timer; cheap there)."""

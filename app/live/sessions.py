@@ -250,6 +250,9 @@ class RosSource:
         reliability: ``"best_effort"`` or ``"reliable"`` device subscription.
         namespace: Namespace of the bridge's outputs (``joint_states``, wrenches, …).
         domain_id: ROS domain (default: ``ROS_DOMAIN_ID`` / 0).
+        recorder: A :class:`app.live.recorder.LiveRecorder` that receives the accepted
+            device messages (``None``: the session is not recorded); closed on :meth:`stop`,
+            its summary then in :attr:`recording` (an empty file is removed).
     """
 
     kind = "ros"
@@ -261,8 +264,12 @@ class RosSource:
         reliability: str = "best_effort",
         namespace: str = "/exotwin",
         domain_id: int | None = None,
+        recorder: Any = None,
     ) -> None:
         self.device_topic = device_topic
+        self.recorder = recorder
+        self.recording: Any = None  # the recorder's RecordingSummary once stopped
+        self.recording_error: str | None = None
         self.crank_joint = crank_joint
         self.reliability = reliability
         self.namespace = namespace
@@ -301,6 +308,7 @@ class RosSource:
                 ),
                 context=context,
             )
+            bridge.recorder = self.recorder
             bridge.start()
         except Exception:
             rclpy.shutdown(context=context)
@@ -317,6 +325,17 @@ class RosSource:
             import rclpy
 
             rclpy.shutdown(context=context)
+        self._info_cache = None
+        recorder, self.recorder = self.recorder, None
+        if recorder is not None:
+            try:
+                summary = recorder.close()
+            except OSError as error:  # the session stands; the stop answer says why
+                self.recording_error = str(error)
+            else:
+                if summary.messages == 0:
+                    summary.path.unlink(missing_ok=True)
+                self.recording = summary
 
     @property
     def running(self) -> bool:
@@ -344,8 +363,15 @@ class RosSource:
         }
         bridge = self._bridge
         if bridge is not None:
-            out["bridge"] = bridge.status()["bridge"]
+            status = bridge.status()
+            out["bridge"] = status["bridge"]
+            if "recording" in status:
+                out["recording"] = status["recording"]
             self._info_cache = (now, out)
+        elif self.recording is not None:
+            out["recording"] = self.recording.to_dict()
+        if self.recording_error:
+            out["recording_error"] = self.recording_error
         return out
 
 
@@ -365,6 +391,9 @@ class LiveSession:
         human_joints: The finger's joints (MCP, PIP, DIP names).
         started_at: Wall-clock start [s since the epoch].
         stopped: Whether :meth:`stop` ran.
+        on_stop: Called once with the session after its source stopped (e.g. to make the
+            session record of its recording); what it returns is kept in :attr:`record`.
+        record: What ``on_stop`` returned (or ``{"error": …}`` if it raised).
     """
 
     id: int
@@ -378,6 +407,8 @@ class LiveSession:
     human_joints: tuple[str, ...]
     started_at: float = field(default_factory=time.time)
     stopped: bool = False
+    on_stop: Callable[[LiveSession], dict[str, Any] | None] | None = None
+    record: dict[str, Any] | None = None
     _latest: tuple[MirrorState, float, float | None] | None = None
     _first_stamp: float | None = None
     _unsubscribe: Callable[[], None] | None = None
@@ -407,12 +438,18 @@ class LiveSession:
         return not self.stopped and self.source.running
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Stop the source and unsubscribe (idempotent)."""
+        """Stop the source and unsubscribe (idempotent); then :attr:`on_stop`, once."""
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
         self.source.stop(timeout)
+        first = not self.stopped
         self.stopped = True
+        if first and self.on_stop is not None:
+            try:
+                self.record = self.on_stop(self)
+            except Exception as error:  # the stop itself must succeed
+                self.record = {"error": f"{type(error).__name__}: {error}"[:500]}
 
     def info(self) -> dict[str, Any]:
         """Session description, mirror counters (rejections by reason) and source timing."""
@@ -431,6 +468,7 @@ class LiveSession:
             "cuff_labels": list(self.cuff_labels),
             "counters": self.mirror.counters().to_dict(),
             "source": self.source.info(),
+            "record": self.record,
         }
 
     def payload(self, state: MirrorState, accepted_at: float, due_at: float | None) -> dict:

@@ -22,6 +22,8 @@ deg/s, N, N·m, s (``closure_residual_m`` in m, latencies in ms).
 from __future__ import annotations
 
 import asyncio
+import functools
+import hashlib
 import json
 import math
 import shutil
@@ -30,6 +32,7 @@ import time
 from collections.abc import AsyncIterator
 from datetime import UTC, datetime
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Annotated, Any, Literal
 
 import anyio
@@ -259,6 +262,13 @@ def _build_session(
         passive=fitted.passive,
         contact=contact_from_api(contact, mech),
     )
+    settings = request.app.state.settings
+    if source.kind == "ros" and settings.live_recording:  # the session's own recording
+        from app.live.recorder import LiveRecorder
+        from app.session_records import new_recording_path
+
+        path = new_recording_path(settings.data_dir, patient.id, f"live-{session_id}.mcap")
+        source.recorder = LiveRecorder(path, source.device_topic, settings.recording_max_bytes)
     with Session(engine) as db:
         audit.record(
             db,
@@ -279,7 +289,67 @@ def _build_session(
         overlay=overlay,
         cuff_labels=list(fitted.cuff_labels),
         human_joints=tuple(mech.human_joints),
+        on_stop=functools.partial(
+            _record_live,
+            request.app.state,
+            SimpleNamespace(id=user.id, username=user.username),
+            overlay.plan_id if overlay is not None else None,
+        ),
     )
+
+
+def _record_live(
+    state: Any, user: Any, plan_id: int | None, session: LiveSession
+) -> dict[str, Any] | None:
+    """On stop: the session record of a live session's own recording (the upload's path).
+
+    Returns:
+        ``None`` (not recorded: a replay, or live recording off), else ``recorded`` (bool),
+        ``session_record_id`` or ``reason``, and the recording's counts (``recording``).
+    """
+    from app.session_records import RecordingRejected, record_session
+
+    source = session.source
+    summary = getattr(source, "recording", None)
+    if summary is None:
+        error = getattr(source, "recording_error", None)
+        return {"recorded": False, "reason": error} if error else None
+    info = summary.to_dict()
+    if summary.messages == 0:
+        return {"recorded": False, "reason": "no device message was accepted", "recording": info}
+    settings = state.settings
+    raw = summary.path.read_bytes()
+    relative = summary.path.relative_to(settings.data_dir).as_posix()
+    notes = f"live session {session.id} on {source.device_topic}: {summary.messages} messages"
+    if summary.dropped:
+        notes += f"; {summary.dropped} lost (the recorder's queue was full)"
+    if summary.capped:
+        seconds = (summary.last_stamp_s or 0.0) - (summary.first_stamp_s or 0.0)
+        notes += (
+            f"; the recording stopped at EXOTWIN_RECORDING_MAX_BYTES = {summary.max_bytes} "
+            f"bytes after {seconds:.1f} s, {summary.not_recorded} later messages not recorded"
+        )
+    started = datetime.fromtimestamp(summary.first_wall_s or session.started_at, UTC)
+    try:
+        row = record_session(
+            state.engine,
+            settings,
+            state.planner,
+            user,
+            session.patient_id,
+            raw,
+            summary.path.name,
+            "live",
+            plan_id,
+            session.patient_version,
+            started,
+            notes,
+            stored=(relative, hashlib.sha256(raw).hexdigest()),
+            recording_info=info,
+        )
+    except RecordingRejected as error:  # the file stays under recordings/ (named here)
+        return {"recorded": False, "reason": str(error), "file": relative, "recording": info}
+    return {"recorded": True, "session_record_id": row.id, "recording": info}
 
 
 async def _start(
