@@ -4,9 +4,10 @@ The ROS bridge (:class:`app.live.ros_bridge.MirrorBridge`) hands the *raw* seria
 ``sensor_msgs/JointState`` of every accepted device message (CDR exactly as received: stamp,
 joint names, positions, velocities and efforts — the commanded motor torque — when the
 device sends them) to :meth:`LiveRecorder.submit`, one call per batch the device thread took.
-``submit`` never blocks: it puts the batch (a list the bridge no longer uses) into a bounded
-queue and returns; when the queue is full the batch is dropped and counted (``dropped``).
-A writer thread packs the messages into MCAP chunks with preallocated ``struct`` headers (no
+``submit`` never blocks: it appends the batch (a list the bridge no longer uses) to a bounded
+queue (a ``deque``: no lock, no wake-up) and returns; when the queue is full the batch is
+dropped and counted (``dropped``). A writer thread takes the queued batches every
+``period`` (50 ms), packs the messages into MCAP chunks with preallocated ``struct`` headers (no
 per-message objects beyond the header tuple) and writes one chunk at a time.
 
 The file is a single-channel rosbag2 MCAP (profile ``ros2``, channel ``cdr``, schema
@@ -26,11 +27,11 @@ from __future__ import annotations
 
 import contextlib
 import os
-import queue
 import struct
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -145,6 +146,8 @@ class LiveRecorder:
         max_bytes: Largest file [bytes] (``EXOTWIN_RECORDING_MAX_BYTES``).
         queue_batches: Batches the queue holds before new ones are dropped.
         chunk_bytes: Chunk size before it is written [bytes].
+        period: How often the writer takes the queued batches [s] (it never wakes per
+            message: no lock or wake-up on the device thread's side).
         start: Start the writer thread now (else :meth:`start`).
     """
 
@@ -155,13 +158,17 @@ class LiveRecorder:
         max_bytes: int,
         queue_batches: int = 4096,
         chunk_bytes: int = 1 << 19,
+        period: float = 0.05,
         start: bool = True,
     ) -> None:
         self.path = Path(path)
         self.topic = topic
         self.max_bytes = int(max_bytes)
         self.chunk_bytes = int(chunk_bytes)
-        self._queue: queue.Queue[list[Any] | None] = queue.Queue(maxsize=queue_batches)
+        self.period = float(period)
+        self._max_batches = int(queue_batches)
+        self._pending: deque[list[Any]] = deque()  # append/popleft are atomic: no lock
+        self._stop = threading.Event()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._part = self.path.with_name(self.path.name + ".part")
         self._file = open(self._part, "xb")  # noqa: SIM115 (closed by the writer)
@@ -192,10 +199,10 @@ class LiveRecorder:
         objects); never blocks — a full queue drops the batch and counts it."""
         if self.first_wall is None:
             self.first_wall = time.time()
-        try:
-            self._queue.put_nowait(batch)
-        except queue.Full:
+        if len(self._pending) >= self._max_batches:
             self.dropped += len(batch)
+        else:
+            self._pending.append(batch)
 
     # ------------------------------------------------------------------ writer thread
     def start(self) -> None:
@@ -228,45 +235,48 @@ class LiveRecorder:
         room = self._room()
         pack, msg_size = _MSG.pack, _MSG.size
         try:
+            pending = self._pending
             while True:
-                batch = self._queue.get()
-                if batch is None:
+                stopping = self._stop.wait(self.period)
+                while pending:
+                    batch = pending.popleft()
+                    if self.capped:
+                        self.not_recorded += len(batch)
+                        continue
+                    for k, data in enumerate(batch):
+                        if type(data) is not bytes:
+                            data = (
+                                bytes(data)
+                                if isinstance(data, bytearray | memoryview)
+                                else (encode_joint_state(data))
+                            )
+                        stamp = _STAMP_LE if data[1] == 1 else _STAMP_BE
+                        sec, nanosec = stamp.unpack_from(data, 4)
+                        ns = sec * 1_000_000_000 + nanosec
+                        n = len(data)
+                        if len(chunk) + 16 * len(times) + n + msg_size + 16 > room:
+                            if times:
+                                self._flush(chunk, times, offsets)
+                                chunk, times, offsets = bytearray(), array("Q"), array("Q")
+                                room = self._room()
+                            if n + msg_size + 16 > room:
+                                self.capped = True
+                                self.not_recorded += len(batch) - k
+                                break
+                        times.append(ns)
+                        offsets.append(len(chunk))
+                        chunk += pack(0x05, 22 + n, _CHANNEL, 0, ns, ns)
+                        chunk += data
+                        if self._first_ns is None:
+                            self._first_ns = ns
+                        self._last_ns = ns
+                        self.messages += 1
+                    if len(chunk) >= self.chunk_bytes:
+                        self._flush(chunk, times, offsets)
+                        chunk, times, offsets = bytearray(), array("Q"), array("Q")
+                        room = self._room()
+                if stopping:
                     break
-                if self.capped:
-                    self.not_recorded += len(batch)
-                    continue
-                for k, data in enumerate(batch):
-                    if type(data) is not bytes:
-                        data = (
-                            bytes(data)
-                            if isinstance(data, bytearray | memoryview)
-                            else (encode_joint_state(data))
-                        )
-                    stamp = _STAMP_LE if data[1] == 1 else _STAMP_BE
-                    sec, nanosec = stamp.unpack_from(data, 4)
-                    ns = sec * 1_000_000_000 + nanosec
-                    n = len(data)
-                    if len(chunk) + 16 * len(times) + n + msg_size + 16 > room:
-                        if times:
-                            self._flush(chunk, times, offsets)
-                            chunk, times, offsets = bytearray(), array("Q"), array("Q")
-                            room = self._room()
-                        if n + msg_size + 16 > room:
-                            self.capped = True
-                            self.not_recorded += len(batch) - k
-                            break
-                    times.append(ns)
-                    offsets.append(len(chunk))
-                    chunk += pack(0x05, 22 + n, _CHANNEL, 0, ns, ns)
-                    chunk += data
-                    if self._first_ns is None:
-                        self._first_ns = ns
-                    self._last_ns = ns
-                    self.messages += 1
-                if len(chunk) >= self.chunk_bytes:
-                    self._flush(chunk, times, offsets)
-                    chunk, times, offsets = bytearray(), array("Q"), array("Q")
-                    room = self._room()
             if times:
                 self._flush(chunk, times, offsets)
             self._finish()
@@ -355,7 +365,7 @@ class LiveRecorder:
             "capped": self.capped,
             "not_recorded": self.not_recorded,
             "error": self.error,
-            "queued_batches": self._queue.qsize(),
+            "queued_batches": len(self._pending),
         }
 
     def close(self, timeout: float = 30.0) -> RecordingSummary:
@@ -369,7 +379,7 @@ class LiveRecorder:
         self._closed = True
         if not self._thread.is_alive() and self._thread.ident is None:
             self._thread.start()
-        self._queue.put(None, timeout=timeout)
+        self._stop.set()
         self._thread.join(timeout)
         if self.error is not None or self._thread.is_alive():
             with contextlib.suppress(OSError):
