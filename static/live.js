@@ -191,7 +191,11 @@ async function stopLive() {
   $("live-error").textContent = "";
   try {
     const r = await api("POST", "/mirror/live/stop");
-    $("live-status").textContent = r.stopped ? `session ${r.session.id} stopped` : "no live session";
+    const rec = r.stopped ? r.session.record : null; // the live session's own recording
+    let note = "";
+    if (rec && rec.recorded) note = ` · recorded: session record ${rec.session_record_id} in the patient's course`;
+    else if (rec && rec.reason) note = ` · no session record: ${rec.reason}`;
+    $("live-status").textContent = r.stopped ? `session ${r.session.id} stopped${note}` : "no live session";
   } catch (e) {
     $("live-error").textContent = e.message;
   }
