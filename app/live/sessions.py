@@ -393,7 +393,7 @@ class LiveSession:
         stopped: Whether :meth:`stop` ran.
         on_stop: Called once with the session after its source stopped (e.g. to make the
             session record of its recording); what it returns is kept in :attr:`record`.
-        record: What ``on_stop`` returned (or ``{"error": …}`` if it raised).
+        record: What ``on_stop`` returned (``{"recorded": False, "reason": …}`` if it raised).
     """
 
     id: int
@@ -449,7 +449,10 @@ class LiveSession:
             try:
                 self.record = self.on_stop(self)
             except Exception as error:  # the stop itself must succeed
-                self.record = {"error": f"{type(error).__name__}: {error}"[:500]}
+                self.record = {
+                    "recorded": False,
+                    "reason": f"{type(error).__name__}: {error}"[:500],
+                }
 
     def info(self) -> dict[str, Any]:
         """Session description, mirror counters (rejections by reason) and source timing."""
