@@ -24,17 +24,27 @@ pytestmark = pytest.mark.ros
 client, auth, settings = support.client, support.auth, support.settings
 
 
-def play_device(topic: str, seconds: float, rate: float = 1000.0) -> list[JointStateRecord]:
-    """A device emulator publishing a crank ramp with a commanded torque (blocking)."""
+def play_device(
+    topic: str, seconds: float, rate: float = 1000.0, wait_s: float = 4.0
+) -> tuple[list[JointStateRecord], dict[str, Any]]:
+    """A device emulator publishing a crank ramp with a commanded torque (blocking).
+
+    Returns:
+        The messages sent, and the ``recording`` of the bridge's last ``mirror_status``
+        (the ROS topic) that saw the recorder done with them (``{}``: none did).
+    """
     import rclpy
     from rclpy.context import Context
     from rclpy.node import Node
 
-    from app.live.ros_bridge import DevicePlayer
+    from app.live.ros_bridge import DevicePlayer, MirrorListener, Spinner
 
     context = Context()
     rclpy.init(context=context)
     node = Node(f"liverec_device_{os.getpid()}", context=context)
+    listener = MirrorListener(node)
+    spinner = Spinner(node)
+    status: dict[str, Any] = {}
     try:
         player = DevicePlayer(node, topic)
         assert player.wait_for_subscribers(1, timeout=15.0)
@@ -45,11 +55,20 @@ def play_device(topic: str, seconds: float, rate: float = 1000.0) -> list[JointS
             for k in range(n)
         ]
         player.play(records)
-        time.sleep(0.3)  # the last messages reach the bridge
+        deadline = time.monotonic() + wait_s  # mirror_status is published at 1 Hz
+        while time.monotonic() < deadline and not status:
+            for entry in reversed(listener.statuses):
+                rec = entry.get("recording") or {}
+                if rec.get("capped") or rec.get("messages", 0) + rec.get("dropped", 0) >= n - 50:
+                    status = rec
+                    break
+            time.sleep(0.05)
+        time.sleep(0.2)  # the last messages reach the bridge
     finally:
+        spinner.stop()
         node.destroy_node()
         rclpy.shutdown(context=context)
-    return records
+    return records, status
 
 
 def start(client: TestClient, auth: dict, patient: dict, sim: dict | None, topic: str) -> None:
@@ -64,7 +83,8 @@ def test_a_live_session_records_itself_like_an_upload(client, auth, settings):
     patient, sim = patient_plan_sim(client, auth)
     topic = f"/liverec_{os.getpid()}/joint_states"
     start(client, auth, patient, sim, topic)
-    played = play_device(topic, 2.5)
+    played, status = play_device(topic, 2.5)
+    assert status["capped"] is False and status["dropped"] == 0, status  # mirror_status
     live = client.get(f"{API}/mirror/live", headers=auth).json()["session"]
     accepted = live["counters"]["accepted"]
     assert accepted >= 0.95 * len(played), accepted
@@ -130,7 +150,8 @@ def test_the_size_cap_stops_the_recording_and_live_recording_can_be_off(tmp_path
         headers = support.login_headers(c)
         patient, _ = patient_plan_sim(c, headers)
         start(c, headers, patient, None, topic)
-        play_device(topic, 3.2)
+        _, status = play_device(topic, 3.2)
+        assert status["capped"] is True and status["max_bytes"] == cap, status  # mirror_status
         recording = c.get(f"{API}/mirror/live", headers=headers).json()["session"]["source"][
             "recording"
         ]
@@ -147,7 +168,8 @@ def test_the_size_cap_stops_the_recording_and_live_recording_can_be_off(tmp_path
         headers = support.login_headers(c)
         patient, _ = patient_plan_sim(c, headers)
         start(c, headers, patient, None, topic)
-        play_device(topic, 0.5)
+        _, status = play_device(topic, 0.5, wait_s=1.5)
+        assert status == {}  # no recording in mirror_status
         live = c.get(f"{API}/mirror/live", headers=headers).json()["session"]
         assert live["counters"]["accepted"] > 0 and "recording" not in live["source"]
         stopped = c.post(f"{API}/mirror/live/stop", headers=headers).json()["session"]
