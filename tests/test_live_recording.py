@@ -143,14 +143,16 @@ def test_a_live_session_records_itself_like_an_upload(client, auth, settings):
 
 def test_the_size_cap_stops_the_recording_and_live_recording_can_be_off(tmp_path):
     topic = f"/liverec_cap_{os.getpid()}/joint_states"
-    cap = 330_000  # about 2.5 s of this device at 1 kHz (≥ 2 s: a recording the twin can use)
+    # ≈ 2–3 s of this device at 1 kHz (zstd chunks, ≈ 30 bytes per message with its index):
+    # capped within the 4.5 s played, yet ≥ 2 s — a recording the twin can use
+    cap = 75_000
     app = create_app(support.make_settings(tmp_path, recording_max_bytes=cap))
     with TestClient(app) as c:
         support.add_users(app)
         headers = support.login_headers(c)
         patient, _ = patient_plan_sim(c, headers)
         start(c, headers, patient, None, topic)
-        _, status = play_device(topic, 3.2)
+        _, status = play_device(topic, 4.5)
         assert status["capped"] is True and status["max_bytes"] == cap, status  # mirror_status
         recording = c.get(f"{API}/mirror/live", headers=headers).json()["session"]["source"][
             "recording"

@@ -12,8 +12,8 @@ per-message objects beyond the header tuple) and writes one chunk at a time.
 
 The file is a single-channel rosbag2 MCAP (profile ``ros2``, channel ``cdr``, schema
 ``sensor_msgs/msg/JointState`` as ``ros2msg``) with chunk and message indexes and a summary,
-readable by :func:`app.live.replay.read_joint_states`, ``ros2 bag play`` and the course's
-upload path. Its log times are the messages' header stamps [ns].
+chunks zstd-compressed (level 1), readable by :func:`app.live.replay.read_joint_states`,
+``ros2 bag play`` and the course's upload path. Its log times are the messages' header stamps [ns].
 
 Size cap: the file (summary included) never exceeds ``max_bytes``
 (``EXOTWIN_RECORDING_MAX_BYTES``): the first message that would pass it stops the recording
@@ -36,6 +36,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+try:  # Python ≥ 3.14, else the backport rosbags itself reads chunks with
+    from compression import zstd as _zstd  # type: ignore[import-not-found]
+except ImportError:  # pragma: no cover - depends on the Python version
+    try:
+        from backports import zstd as _zstd  # type: ignore[no-redef]
+    except ImportError:
+        _zstd = None
+
 __all__ = ["JOINT_STATE_SCHEMA", "LiveRecorder", "RecordingSummary", "encode_joint_state"]
 
 #: ``ros2msg`` text of ``sensor_msgs/msg/JointState`` (with its ``std_msgs/Header``).
@@ -54,7 +62,8 @@ _STAMP_LE = struct.Struct("<iI")
 _STAMP_BE = struct.Struct(">iI")
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_CHUNK_OVERHEAD = _CHUNK_HEAD.size + 4 + 8 + 9 + 2 + 4  # chunk record + message index head
+#: A chunk record's head (compression "zstd") and its message index record's head.
+_CHUNK_OVERHEAD = _CHUNK_HEAD.size + 4 + 8 + 8 + 9 + 2 + 4
 _CHUNK_INDEX_BYTES = 96  # its chunk index record in the summary (an upper bound)
 _SUMMARY_FIXED = 1024  # data end, schema, channel, statistics, offsets, footer (bound)
 
@@ -148,6 +157,8 @@ class LiveRecorder:
         chunk_bytes: Chunk size before it is written [bytes].
         period: How often the writer takes the queued batches [s] (it never wakes per
             message: no lock or wake-up on the device thread's side).
+        compress: Compress each chunk with zstd (level 1, in the writer thread; ≈ 3× smaller,
+            so ≈ 3× longer sessions fit under the cap) when that makes it smaller.
         start: Start the writer thread now (else :meth:`start`).
     """
 
@@ -159,6 +170,7 @@ class LiveRecorder:
         queue_batches: int = 4096,
         chunk_bytes: int = 1 << 19,
         period: float = 0.05,
+        compress: bool = True,
         start: bool = True,
     ) -> None:
         self.path = Path(path)
@@ -166,6 +178,7 @@ class LiveRecorder:
         self.max_bytes = int(max_bytes)
         self.chunk_bytes = int(chunk_bytes)
         self.period = float(period)
+        self.compress = bool(compress)
         self._max_batches = int(queue_batches)
         self._pending: deque[list[Any]] = deque()  # append/popleft are atomic: no lock
         self._stop = threading.Event()
@@ -288,9 +301,15 @@ class LiveRecorder:
     def _flush(self, chunk: bytearray, times: array, offsets: array) -> None:
         start, end = min(times), max(times)
         chunk_start = self._written
-        body = _CHUNK_HEAD.pack(0x06, 8 * 3 + 4 + 4 + 8 + len(chunk), start, end, len(chunk), 0)
-        self._write(body + _string("") + _U64.pack(len(chunk)))
-        self._write(chunk)
+        data, compression = bytes(chunk), ""
+        if self.compress and _zstd is not None:
+            packed = _zstd.compress(data, 1)
+            if len(packed) < len(data):  # never larger than the room it was given
+                data, compression = packed, "zstd"
+        size = 8 * 3 + 4 + 4 + len(compression) + 8 + len(data)
+        body = _CHUNK_HEAD.pack(0x06, size, start, end, len(chunk), 0)
+        self._write(body + _string(compression) + _U64.pack(len(data)))
+        self._write(data)
         chunk_length = self._written - chunk_start
         index_start = self._written
         pairs = array("Q", bytes(16 * len(times)))
@@ -311,8 +330,8 @@ class LiveRecorder:
                 + _U16.pack(_CHANNEL)
                 + _U64.pack(index_start)
                 + _U64.pack(index_length)
-                + _string("")
-                + _U64.pack(len(chunk))
+                + _string(compression)
+                + _U64.pack(len(data))
                 + _U64.pack(len(chunk)),
             )
         )
