@@ -37,10 +37,10 @@ from pathlib import Path
 from typing import Any
 
 try:  # Python ≥ 3.14, else the backport rosbags itself reads chunks with
-    from compression import zstd as _zstd  # type: ignore[import-not-found]
+    from compression import zstd as _zstd
 except ImportError:  # pragma: no cover - depends on the Python version
     try:
-        from backports import zstd as _zstd  # type: ignore[no-redef]
+        from backports import zstd as _zstd
     except ImportError:
         _zstd = None
 
