@@ -33,6 +33,7 @@ SLOW_MODULES = frozenset(
         "test_browser_planning",
         "test_identify",
         "test_inverse",
+        "test_live_recording",
         "test_markers",
         "test_mirror",
         "test_native",

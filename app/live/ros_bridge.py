@@ -701,6 +701,8 @@ class MirrorBridge:
         self._admitted_stamp: tuple[int, int] | None = None
         self._admitted_source: int | None = None  # DDS source timestamp [ns]
         self._layout: _CrankLayout | None = None
+        self.recorder: Any = None  # app.live.recorder.LiveRecorder, set before start()
+        self._recorded: list[Any] = []  # this batch's accepted raw messages, for the recorder
         self._device_loop: _DeviceLoop | None = None
         self._status_timer = node.create_timer(cfg.status_period, self.publish_status)
         self._executor: SingleThreadedExecutor | None = None
@@ -764,6 +766,8 @@ class MirrorBridge:
                     if self.mirror.admit_crank(
                         sec + nanosec * 1e-9, angle, velocity, effort, sequence
                     ):
+                        if self.recorder is not None:
+                            self._recorded.append(msg)
                         self._admitted_stamp = (sec, nanosec)
                         self._admitted_source = info.get("source_timestamp")
                         if self._output_period == 0.0:
@@ -792,6 +796,8 @@ class MirrorBridge:
                 sequence,
             )
             if admitted:
+                if self.recorder is not None:
+                    self._recorded.append(msg)
                 self._admitted_stamp = (sec, nanosec)
                 self._admitted_source = (
                     info.get("source_timestamp") if isinstance(info, dict) else None
@@ -843,7 +849,10 @@ class MirrorBridge:
             )
 
     def _batch_done(self, taken: int) -> None:
-        """Bookkeeping after a wake-up's messages were taken."""
+        """Bookkeeping after a wake-up's messages were taken (and the recorder's hand-over)."""
+        if self._recorded:  # one hand-over per batch; submit never blocks
+            self.recorder.submit(self._recorded)
+            self._recorded = []
         with self._stats_lock:
             self.stats.batches += 1
             if taken > self.stats.max_batch:
@@ -933,7 +942,10 @@ class MirrorBridge:
         )
         bridge["output_rate_hz"] = self.config.output_rate
         bridge["device_reliability"] = self.config.device_reliability
-        return {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+        out = {"mirror": self.mirror.counters().to_dict(), "bridge": bridge}
+        if self.recorder is not None:
+            out["recording"] = self.recorder.status()
+        return out
 
     def _sample_cpu(self) -> None:
         """Note the process CPU time while messages flow (status timer; cheap there)."""
