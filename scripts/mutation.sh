@@ -7,7 +7,9 @@
 #
 # The tracked tree is copied to a scratch directory (the worktree is never mutated) and
 # [tool.mutmut] of pyproject.toml is narrowed to MODULE and its test files (the table below);
-# tests marked ``slow`` (whole-model oracles, minutes per run) are left to the suite.
+# tests marked ``slow`` (whole-model oracles, minutes per run) are left to the suite, except
+# for the modules whose own test files are slow-marked (scaling, store, deps: fitted
+# devices, a database, a served app), where those files are the point and run whole.
 # Prints "MODULE killed K/T (score %) survivors N" as the last line (a timeout counts as
 # killed, as in mutmut's own score); exit status 0, or 1 under --min-score.
 set -euo pipefail
@@ -16,7 +18,7 @@ set -euo pipefail
 main() {
 cd "$(dirname "$0")/.."
 module="${1:?usage: scripts/mutation.sh MODULE [--show]   (e.g. twin/passive.py)}"
-show="" min_score="" select=""
+show="" min_score="" select="" markers="not slow"
 shift
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -32,11 +34,14 @@ case "$module" in
     twin/contact.py) tests="tests/test_contact.py tests/test_load_laws.py" ;;
     patients/literature.py) tests="tests/test_constants.py tests/test_patients_model.py" ;;
     patients/scaling.py)
-        tests="tests/test_constants.py tests/test_patients_scaling.py tests/test_scaling_reach.py" ;;
+        tests="tests/test_constants.py tests/test_patients_scaling.py tests/test_scaling_reach.py"
+        markers="" ;;
     patients/store.py)  # the multi-process and SIGKILL tests take seconds each: left out
         tests="tests/test_patients_store.py"
-        select="not processes and not sigkill and not two_threads" ;;
-    app/api/deps.py) tests="tests/test_auth_deps.py tests/test_api_errors.py" ;;
+        select="not processes and not sigkill and not two_threads" markers="" ;;
+    app/api/deps.py)
+        tests="tests/test_auth_deps.py tests/test_api_errors.py tests/security/test_lifecycle.py"
+        tests="$tests tests/security/test_roles_audit.py" markers="" ;;
     *) echo "mutation.sh: no test selection for $module; known: twin/passive.py twin/friction.py" \
             "twin/contact.py patients/literature.py patients/scaling.py patients/store.py" \
             "app/api/deps.py" >&2; exit 2 ;;
@@ -51,12 +56,12 @@ trap 'rm -rf "$scratch"' EXIT
 git ls-files -co --exclude-standard | grep -v '^\.venv' | tar -cf - -T - | tar -xf - -C "$scratch"
 ln -s "$venv" "$scratch/.venv"
 cd "$scratch"
-"$venv/bin/python" - "$module" "$select" $tests <<'PY'
+"$venv/bin/python" - "$module" "$select" "$markers" $tests <<'PY'
 import re
 import sys
 from pathlib import Path
 
-module, select, tests = sys.argv[1], sys.argv[2], sys.argv[3:]
+module, select, markers, tests = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4:]
 if select:
     tests += ["-k", select]
 path = Path("pyproject.toml")
@@ -69,7 +74,7 @@ section = (
     f"only_mutate = [{module!r}]\n"
     f"also_copy = {others!r}\n"
     f"pytest_add_cli_args_test_selection = {tests!r}\n"
-    'pytest_add_cli_args = ["-x", "-q", "-p", "no:cacheprovider", "-m", "not slow"]\n'
+    f"pytest_add_cli_args = {['-x', '-q', '-p', 'no:cacheprovider', *(['-m', markers] if markers else [])]!r}\n"
 ).replace("'", '"')
 if "[tool.mutmut]" in text:
     text = re.sub(r"\[tool\.mutmut\]\n(?:[^\[].*\n|\n)*", section + "\n", text)

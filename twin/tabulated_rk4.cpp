@@ -513,4 +513,25 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
   return finish(kDone);
 }
 
+// Test entry point (tests/test_compiled_laws.py checks the compiled laws against
+// tests/_oracles.py through it; the loop never calls it). At (θ [rad], θ̇ [rad/s], τ_m [N·m])
+// in `regime` (−1 decide from the state, 0 contact off, 1 contact on) and time t [s]:
+// out = {θ̈ [rad/s²], power θ̇ (τ_m − loads) [W], gap [m] (−1 without contact), τ_m(t) [N·m]}.
+// Returns 0, or 1 when θ is outside the table (out untouched).
+int exo_tab_probe(void* handle, double theta, double v, double tau, int regime, double t,
+                  double* out) {
+  Tabulated& T = *static_cast<Tabulated*>(handle);
+  try {
+    const Eval e = stage(T, theta, v, tau, regime);
+    out[0] = e.a;
+    out[1] = e.p;
+  } catch (const OutOfTable&) {
+    return 1;
+  }
+  out[2] = gap(T, theta, v);
+  out[3] = profile(T, t);
+  return 0;
+}
+
 }  // extern "C"
+
