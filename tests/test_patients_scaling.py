@@ -173,6 +173,7 @@ def test_cache_is_per_stored_patient_version(tmp_path: Path) -> None:
         v1 = create_patient(engine, _profile(185.0), changed_by="t")
         first = fit_patient(v1)
         assert fit_patient(v1) is first and first.key == (v1.id, 1)
+        assert fit_patient(v1, cache=False).key == (v1.id, 1)  # a private copy, keyed
         assert cache_info()["hits"] == 1 and cache_info()["misses"] == 1
         v2 = update_patient(
             engine, v1.id, PatientUpdate(hand_length_mm=200.0), expected_version=1, changed_by="t"

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from patients import scaling
 from patients.errors import DeviceFitError, RomUnreachable
 from patients.literature import FUNCTIONAL_ROM_DEG
 from patients.model import PatientCreate
@@ -16,9 +17,12 @@ from patients.scaling import (
     MIN_USABLE_CRANK_DEG,
     cache_info,
     clear_cache,
+    device_geometry,
     fit_patient,
     passive_torques,
 )
+from patients.stiffness import resolve_passive
+from twin import ClosureFailed, DoubleExponentialPassive, ExponentialPassive, Mechanism
 
 SLACK = 0.5  # deg, the ROM tolerance of the sweep (documented in patients/scaling.py)
 
@@ -29,9 +33,13 @@ def _profile(**changes: object) -> PatientCreate:
     )
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def limited():
-    """A patient whose measured PIP ROM (10–60°) cuts the usable crank interval."""
+    """A patient whose measured PIP ROM (10–60°) cuts the usable crank interval.
+
+    Function-scoped (one fit, 0.4 s, per test): mutation testing attributes code to the tests
+    that run it, and a module-scoped fit would be charged to the first test only.
+    """
     return fit_patient(_profile(rom={"pip": {"min_deg": 10.0, "max_deg": 60.0}}), cache=False)
 
 
@@ -163,3 +171,150 @@ def test_cache_counts_hits_and_misses_and_keys_unsaved_profiles_by_content():
     assert private is not first and cache_info()["size"] == 2
     clear_cache()
     assert cache_info() == {"hits": 0, "misses": 0, "size": 0}
+
+
+# ---------------------------------------------------------------- the sweep and its grid
+def test_usable_interval_ends_are_samples_of_the_half_degree_sweep(limited):
+    # the sweep samples the reachable range at n = ⌊span / 0.5°⌋ + 1 equally spaced angles;
+    # the usable interval runs from one sample to another
+    report = limited.reach
+    lo, hi = report.crank_range_deg
+    n = int((hi - lo) / 0.5) + 1
+    grid = np.linspace(lo, hi, n)
+    for end in report.usable_crank_range_deg:
+        assert np.min(np.abs(grid - end)) < 1e-9, end
+    mech = limited.mechanism
+    at_lo = mech.joint_angles(mech.close(math.radians(lo)))
+    for joint in ("mcp", "pip", "dip"):
+        assert report.joint_angles_at_ends_deg[0][joint] == pytest.approx(
+            math.degrees(at_lo[joint]), abs=1e-4
+        )
+
+
+def test_longest_run_of_inside_samples():
+    run = scaling._longest_run
+    assert run(np.array([], dtype=bool)) is None
+    assert run(np.array([False, False])) is None
+    assert run(np.array([True])) == (0, 0)
+    assert run(np.array([True, True, False, True, True, True, False])) == (3, 5)
+    assert run(np.array([True, True, True, False, True])) == (0, 2)
+    assert run(np.array([True, False, True, True])) == (2, 3)  # longer by one sample
+    assert run(np.array([False, True, True, False, True, True])) == (1, 2)  # a tie: the first
+    assert run(np.array([True, False, False, True, True, True, True, False, True])) == (3, 6)
+    assert run(np.array([False, False, False, True, False, True, True])) == (5, 6)
+
+
+def test_sweep_skips_angles_that_do_not_close_and_needs_two_that_do(limited):
+    mech = limited.mechanism
+    kept, configurations = scaling._sweep(mech, np.array([0.1, 5.0, 0.2, 0.3]))
+    assert kept.tolist() == [0.1, 0.2, 0.3]  # 5 rad is beyond the reachable range
+    for theta, q in zip(kept, configurations, strict=True):
+        assert mech.closure_residual(q) <= 1e-10
+        np.testing.assert_allclose(q, mech.close(float(theta)), atol=1e-8)
+    kept, _ = scaling._sweep(mech, np.array([0.1, 0.2]))
+    assert kept.tolist() == [0.1, 0.2]  # two closed samples are enough
+    with pytest.raises(ClosureFailed) as info:
+        scaling._sweep(mech, np.array([5.0, 6.0]))
+    assert info.value.theta == 5.0
+    assert math.isnan(info.value.residual)
+    assert "(no closed configuration found)" in str(info.value)
+
+
+# ---------------------------------------------------------------- refusals and coverage
+def test_a_usable_run_shorter_than_the_minimum_is_refused():
+    # MCP ≥ 84°: the device reaches 86° at the top of its crank range, so a few degrees of
+    # crank keep every joint inside the ROM, fewer than the 10° needed
+    with pytest.raises(RomUnreachable) as info:
+        fit_patient(_profile(rom={"mcp": {"min_deg": 84.0, "max_deg": 120.0}}), cache=False)
+    assert info.value.joint_ranges_deg["mcp"][1] > 84.0 - SLACK  # some samples are inside
+
+
+def test_locked_linkage_names_its_crank_ends():
+    odd = _profile(phalanx_lengths={"proximal_mm": 20.0, "middle_mm": 50.0, "distal_mm": 8.0})
+    mech = Mechanism.from_device(device_geometry(odd))
+    lo, hi = (round(math.degrees(x)) + 0 for x in mech.reachable_range())
+    assert lo != hi
+    with pytest.raises(DeviceFitError) as info:
+        fit_patient(odd, cache=False)
+    assert f"the motor can only turn from {lo}° to {hi}°, moving MCP " in str(info.value)
+
+
+def test_coverage_of_every_joint_when_some_have_none():
+    # MCP ROM 0–15°: Bain MCP 19–71° ∩ 0–15° = ∅ → 0; the other joints are still computed
+    fitted = fit_patient(_profile(rom={"mcp": {"min_deg": 0.0, "max_deg": 15.0}}), cache=False)
+    coverage = fitted.reach.functional_coverage
+    assert set(coverage) == {"mcp", "pip", "dip"}
+    assert coverage["mcp"] == 0.0
+    for joint in ("pip", "dip"):
+        f_lo, f_hi = FUNCTIONAL_ROM_DEG[joint]
+        u_lo, u_hi = fitted.reach.usable_joint_ranges_deg[joint]
+        expected = max(0.0, min(u_hi, f_hi) - max(u_lo, f_lo)) / (f_hi - f_lo)
+        assert coverage[joint] == pytest.approx(expected, abs=1e-12)
+    assert 0.0 < coverage["dip"] < 1.0
+    # a ROM that touches the functional range in one point (DIP 64–90° vs Bain 10–64°)
+    touching = fit_patient(_profile(rom={"dip": {"min_deg": 64.0, "max_deg": 90.0}}), cache=False)
+    assert touching.reach.functional_coverage["dip"] == 0.0
+
+
+def test_invalid_device_geometry_is_refused_with_the_lengths():
+    # past validation (model_copy does not validate): a 5 m hand gives a 1.3 m proximal link
+    huge = _profile().model_copy(update={"hand_length_mm": 5000.0})
+    with pytest.raises(DeviceFitError) as info:
+        device_geometry(huge)
+    assert str(info.value) == (
+        "The exoskeleton cannot be fitted to this finger (proximal 1325.0 mm, middle 715.0 mm, "
+        f"distal 485.0 mm): the device geometry is invalid ({info.value.__cause__})."
+    )
+    assert "proximal_length must be in (0, 0.5) m" in str(info.value.__cause__)
+
+
+# ---------------------------------------------------------------- passive models
+def test_passive_models_carry_joint_names_and_damping():
+    measured = {
+        "mcp": {
+            "form": "exponential",
+            "stiffness_nmm": 2.0,
+            "alpha_per_deg": 0.03,
+            "damping_nms_per_rad": 0.004,
+        }
+    }
+    exponential, pip, dip = passive_torques(_profile(passive=measured))
+    assert isinstance(exponential, ExponentialPassive) and exponential.joint == "mcp"
+    assert isinstance(pip, DoubleExponentialPassive) and (pip.joint, dip.joint) == ("pip", "dip")
+    resolved = resolve_passive(_profile())
+    q = math.radians(40.0)
+    for model in (pip, dip):  # the prior's damping d: τ(q, 1) − τ(q, 0) = d [N·m·s/rad]
+        damping = resolved[model.joint].fit.damping_nms_per_rad
+        assert damping > 0.0
+        assert float(model.torque(q, 1.0) - model.torque(q, 0.0)) == pytest.approx(damping)
+
+
+def test_fitted_finger_carries_the_passive_models_and_their_sources():
+    profile = _profile(ashworth="1")
+    fitted = fit_patient(profile, cache=False)
+    assert fitted.passive_sources == {j: r.source for j, r in resolve_passive(profile).items()}
+    assert all(len(text) > 10 for text in fitted.passive_sources.values())
+    expected = passive_torques(profile)
+    assert [m.joint for m in fitted.passive] == ["mcp", "pip", "dip"]
+    for got, want in zip(fitted.passive, expected, strict=True):
+        for angle in (-0.2, 0.4, 1.1):
+            assert float(got.torque(angle, 0.3)) == pytest.approx(float(want.torque(angle, 0.3)))
+
+
+# ---------------------------------------------------------------- the cache
+def test_cache_counts_every_hit_and_evicts_the_least_recently_used(monkeypatch):
+    monkeypatch.setattr(scaling, "CACHE_SIZE", 2)
+    clear_cache()
+    try:
+        a = fit_patient(_profile(hand_length_mm=180.0))
+        b = fit_patient(_profile(hand_length_mm=181.0))
+        assert fit_patient(_profile(hand_length_mm=180.0)) is a  # a is now the most recent
+        assert fit_patient(_profile(hand_length_mm=180.0)) is a
+        assert cache_info() == {"hits": 2, "misses": 2, "size": 2}
+        c = fit_patient(_profile(hand_length_mm=182.0))  # evicts b, the least recent
+        assert cache_info() == {"hits": 2, "misses": 3, "size": 2}
+        assert fit_patient(_profile(hand_length_mm=180.0)) is a
+        assert fit_patient(_profile(hand_length_mm=182.0)) is c
+        assert fit_patient(_profile(hand_length_mm=181.0)) is not b  # rebuilt
+    finally:
+        clear_cache()
