@@ -689,3 +689,115 @@ def test_broken_import_refused_and_nothing_changes(engine: Engine) -> None:
     # and the good one goes in
     assert import_patient(engine, json.dumps(good), changed_by="x").code == "P-NEW"
     assert _counts(engine) == (2, 3)
+
+
+# ---------------------------------------------------------------------------- exact answers
+def test_change_notes_are_stored_and_bounded(engine: Engine) -> None:
+    p = create_patient(engine, _profile(), changed_by="a", change_note="first visit")
+    assert get_patient(engine, p.id).change_note == "first visit"
+    longest = "n" * 500  # at most 500 characters: 500 is allowed
+    p2 = update_patient(
+        engine, p.id, PatientUpdate(), expected_version=1, changed_by="a", change_note=longest
+    )
+    assert get_patient(engine, p.id, version=2).change_note == longest and p2.version == 2
+    before = _snapshot(engine)
+    message = "change_note must be text of at most 500 characters"
+    for bad in ("n" * 501, 42):
+        with pytest.raises(ValueError) as info:
+            update_patient(
+                engine, p.id, PatientUpdate(), expected_version=2, changed_by="a", change_note=bad
+            )
+        assert str(info.value) == message
+    with pytest.raises(ValueError) as info:
+        update_patient(engine, p.id, PatientUpdate(), expected_version="2", changed_by="a")
+    assert str(info.value) == "expected_version must be an integer version number"
+    assert _snapshot(engine) == before
+
+
+def test_errors_name_what_was_asked_for(engine: Engine) -> None:
+    p = create_patient(engine, _profile("C-1"), changed_by="a")
+    create_patient(engine, _profile("C-2"), changed_by="a")
+    missing = str(uuid.uuid4())
+    for call, key, version in (
+        (lambda: resolve_patient_id(engine, "NOPE"), "NOPE", None),
+        (lambda: get_patient(engine, missing), missing, None),
+        (lambda: get_patient(engine, p.id, version=5), p.id, 5),
+        (lambda: patient_history(engine, missing), missing, None),
+        (
+            lambda: update_patient(
+                engine, missing, PatientUpdate(), expected_version=1, changed_by="a"
+            ),
+            missing,
+            None,
+        ),
+    ):
+        with pytest.raises(PatientNotFound) as info:
+            call()
+        assert (info.value.key, info.value.version) == (key, version)
+    update_patient(engine, p.id, PatientUpdate(notes="x"), expected_version=1, changed_by="b")
+    with pytest.raises(VersionConflict) as conflict:
+        update_patient(engine, p.id, PatientUpdate(notes="y"), expected_version=1, changed_by="c")
+    assert (conflict.value.patient_id, conflict.value.expected_version) == (p.id, 1)
+    assert conflict.value.current_version == 2
+    with pytest.raises(DuplicatePatientCode) as duplicate:
+        update_patient(engine, p.id, PatientUpdate(code="C-2"), expected_version=2, changed_by="c")
+    assert duplicate.value.code == "C-2"
+    with pytest.raises(DuplicatePatientCode) as duplicate:
+        create_patient(engine, _profile("C-2"), changed_by="c")
+    assert duplicate.value.code == "C-2"
+
+
+def test_the_list_shows_each_patient_once_at_its_latest_version(engine: Engine) -> None:
+    p = create_patient(engine, _profile("L-1"), changed_by="a")
+    create_patient(engine, _profile("L-2"), changed_by="a")
+    create_patient(engine, _profile("L-3"), changed_by="a")
+    v2 = update_patient(
+        engine, p.id, PatientUpdate(hand_length_mm=190.0), expected_version=1, changed_by="b"
+    )
+    listed = list_patients(engine)
+    assert [(s.code, s.version) for s in listed] == [("L-1", 2), ("L-2", 1), ("L-3", 1)]
+    first = listed[0]
+    assert first.hand_length_mm == 190.0 and first.changed_by == "b"  # from version 2
+    assert first.updated_at == v2.created_at  # the update moved the patient's updated_at
+    assert [s.code for s in list_patients(engine, limit=1)] == ["L-1"]
+    assert [s.code for s in list_patients(engine, offset=1, limit=1)] == ["L-2"]
+    assert [s.code for s in list_patients(engine, offset=2)] == ["L-3"]
+
+
+def test_export_text_is_indented_utf8_json(engine: Engine) -> None:
+    p = create_patient(engine, _profile(notes="Überprüfung, 20° ROM"), changed_by="dr.müller")
+    text = export_patient_json(engine, p.id)
+    assert text.endswith("}\n") and not text.endswith("\n\n")
+    assert '"changed_by": "dr.müller"' in text and "Überprüfung, 20° ROM" in text  # not \u00fc
+    lines = text.splitlines()
+    assert lines[0] == "{" and lines[1].startswith('  "format": ')  # two-space indent
+    assert any(line.startswith('      "version": 1') for line in lines)  # three levels deep
+    assert json.loads(text)["versions"][0]["data"]["notes"] == "Überprüfung, 20° ROM"
+
+
+def test_import_from_a_parsed_document_and_its_refusals_in_words(
+    engine: Engine, other_url: str
+) -> None:
+    p = create_patient(engine, _profile("I-1"), changed_by="a")
+    document = export_patient(engine, p.id)
+    target = make_engine(other_url)
+    try:
+        imported = import_patient(target, document, changed_by="importer")  # a Mapping
+        assert imported.id == p.id and imported.version == 2 and imported.code == "I-1"
+        with pytest.raises(InvalidDocument) as info:
+            import_patient(target, document, changed_by="importer")
+        assert str(info.value) == (
+            f"patient {p.id} is already stored; nothing was imported "
+            "(export it from here, or import into another database)"
+        )
+        with pytest.raises(InvalidDocument) as info:
+            import_patient(target, {**document, "format": "other"}, changed_by="importer")
+        assert str(info.value).startswith(
+            "the file is not a valid exotwin patient document; nothing was imported:\n"
+        )
+        clash = {**document, "patient_id": str(uuid.uuid4())}
+        with pytest.raises(DuplicatePatientCode) as duplicate:
+            import_patient(target, clash, changed_by="importer")
+        assert duplicate.value.code == "I-1"
+    finally:
+        target.dispose()
