@@ -19,6 +19,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from datetime import timedelta
 from pathlib import Path
 
 import psycopg
@@ -441,6 +442,9 @@ def test_overlapping_writer_waits_then_gets_conflict(engine: Engine) -> None:
     assert order[0] == "A COMMIT" and len(order) >= 2, order
     assert results["A"] == 2
     assert isinstance(results["B"], VersionConflict)
+    conflict = results["B"]  # lost at the conditional UPDATE: it names what it saw
+    assert (conflict.patient_id, conflict.expected_version) == (p.id, 1)
+    assert conflict.current_version == 2
     assert [v.changed_by for v in patient_history(engine, p.id)] == ["a", "A"]
 
 
@@ -801,3 +805,36 @@ def test_import_from_a_parsed_document_and_its_refusals_in_words(
         assert duplicate.value.code == "I-1"
     finally:
         target.dispose()
+
+
+def test_authors_up_to_200_characters_and_the_refusal_text(engine: Engine) -> None:
+    p = create_patient(engine, _profile(), changed_by="a" * 200)
+    assert p.changed_by == "a" * 200
+    with pytest.raises(ValueError) as info:
+        create_patient(engine, _profile("Q"), changed_by="a" * 201)
+    assert str(info.value) == "changed_by must name who makes the change (1 to 200 characters)"
+
+
+def test_stored_versions_carry_their_plausibility_warnings(engine: Engine) -> None:
+    p = create_patient(engine, _profile(hand_length_mm=250.0), changed_by="a")
+    stored = get_patient(engine, p.id)
+    assert stored.warnings == p.warnings
+    assert len(stored.warnings) == 1 and "hand length 250 mm" in stored.warnings[0]
+
+
+def test_times_come_back_in_utc_whatever_the_local_zone(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # SQLite hands back naive UTC, PostgreSQL an aware time: both are the same instant, in
+    # UTC, even when the server's local zone is not UTC
+    monkeypatch.setenv("TZ", "America/New_York")
+    time.tzset()
+    try:
+        p = create_patient(engine, _profile(), changed_by="a")
+        stored = get_patient(engine, p.id)
+        assert stored.created_at == p.created_at
+        assert stored.created_at.utcoffset() == timedelta(0)
+        assert list_patients(engine)[0].updated_at.utcoffset() == timedelta(0)
+    finally:
+        monkeypatch.undo()
+        time.tzset()
