@@ -8,11 +8,20 @@ from __future__ import annotations
 from datetime import UTC, datetime, timedelta, timezone
 
 import _service_support as support
+import pytest
 from _service_support import PASSWORD, PLAN, login_headers
+from fastapi import HTTPException
 from sqlmodel import Session, select
+from starlette.requests import Request
 
-from app.api.deps import as_utc
-from app.models import AuthSession
+from app.api.deps import (
+    as_utc,
+    client_ip,
+    get_current_superuser,
+    get_current_writer,
+    is_admin,
+)
+from app.models import AuthSession, User
 
 client, settings = support.client, support.settings
 
@@ -87,3 +96,34 @@ def test_superuser_only_is_403_with_its_reason(client):
     assert r.status_code == 403
     assert r.json()["detail"] == "admins only (you are 'bob', role 'therapist')"
     assert client.get(f"{API}/users/", headers=login_headers(client, "alice")).status_code == 200
+
+
+def _user(role: str, is_superuser: bool = False) -> User:
+    return User(username="carol", role=role, is_superuser=is_superuser, hashed_password="-")
+
+
+def test_roles_admin_writer_and_the_legacy_superuser_flag():
+    admin, therapist, reader = _user("admin"), _user("therapist"), _user("read-only")
+    legacy = _user("read-only", is_superuser=True)  # a legacy superuser row counts as admin
+    assert [is_admin(u) for u in (admin, therapist, reader, legacy)] == [True, False, False, True]
+    for user in (admin, legacy):
+        assert get_current_superuser(user) is user
+    with pytest.raises(HTTPException) as info:
+        get_current_superuser(therapist)
+    assert info.value.status_code == 403
+    assert info.value.detail == "admins only (you are 'carol', role 'therapist')"
+    for user in (admin, therapist, legacy):
+        assert get_current_writer(user) is user
+    with pytest.raises(HTTPException) as info:
+        get_current_writer(reader)
+    assert info.value.status_code == 403
+    assert info.value.detail == (
+        "role 'read-only' is read-only: it may read patients, plans and simulations but not "
+        "change them (ask an admin for the therapist role)"
+    )
+
+
+def test_client_ip_is_the_peer_or_unknown():
+    scope = {"type": "http", "method": "GET", "path": "/", "headers": [], "query_string": b""}
+    assert client_ip(Request({**scope, "client": ("203.0.113.7", 5151)})) == "203.0.113.7"
+    assert client_ip(Request({**scope, "client": None})) == "unknown"
