@@ -743,6 +743,10 @@ def test_errors_name_what_was_asked_for(engine: Engine) -> None:
         update_patient(engine, p.id, PatientUpdate(notes="y"), expected_version=1, changed_by="c")
     assert (conflict.value.patient_id, conflict.value.expected_version) == (p.id, 1)
     assert conflict.value.current_version == 2
+    with pytest.raises(VersionConflict) as conflict:  # a version that was never stored
+        update_patient(engine, p.id, PatientUpdate(notes="y"), expected_version=7, changed_by="c")
+    assert (conflict.value.patient_id, conflict.value.expected_version) == (p.id, 7)
+    assert conflict.value.current_version == 2
     with pytest.raises(DuplicatePatientCode) as duplicate:
         update_patient(engine, p.id, PatientUpdate(code="C-2"), expected_version=2, changed_by="c")
     assert duplicate.value.code == "C-2"
