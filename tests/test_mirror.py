@@ -23,6 +23,9 @@ from app.live.mirror import (
     sample_from_joint_state,
 )
 from twin import Mechanism, ReducedDynamics
+from twin.contact import ElasticObject
+from twin.friction import CrankFriction
+from twin.passive import healthy_index_passive
 
 URDF = Path(__file__).resolve().parents[1] / "urdf" / "exo_finger.urdf"
 
@@ -492,3 +495,97 @@ def test_the_fast_admission_path_decides_exactly_like_the_general_one():
     assert [line.split(":")[0] for line in general_lines] == [
         line.split(":")[0] for line in fast_lines
     ]
+
+
+def loaded_twin() -> tuple[Mechanism, ReducedDynamics]:
+    """The nominal device with every load the per-output fast path handles: crank friction,
+    passive MCP/PIP, and an elastic object the fingertip presses into on part of the range."""
+    mech = Mechanism.from_urdf(URDF)
+    dyn = ReducedDynamics(
+        mech,
+        friction=CrankFriction(viscous=2e-3, coulomb=5e-3),
+        passive=healthy_index_passive(),
+        contact=ElasticObject(),
+    )
+    return mech, dyn
+
+
+def test_the_per_output_fast_path_equals_the_full_evaluation():
+    """The mirror's per-output evaluation (one continued compiled closure, the outputs from
+    the θ-terms) equals Mechanism.close + ReducedDynamics.evaluate on an independent twin,
+    and ReducedDynamics.outputs_from_terms equals state_from_terms at random states."""
+    mech, dyn = loaded_twin()
+    mirror = Mirror(mech, dyn)
+    assert mirror._outputs is not None  # the fast path is the one under test
+    oracle_mech, oracle_dyn = loaded_twin()
+    rng = np.random.default_rng(13)
+    lo, hi = mirror.reachable
+    # a smooth random crank motion at 1 kHz, evaluated at 100 Hz as the bridge does
+    t = 1e-3 * np.arange(3000)
+    phase = rng.uniform(0, 2 * math.pi, 3)
+    mid, half = 0.5 * (lo + hi), 0.45 * (hi - lo)
+    angle = mid + half * (
+        0.6 * np.sin(1.1 * t + phase[0])
+        + 0.3 * np.sin(2.3 * t + phase[1])
+        + 0.1 * np.sin(5.0 * t + phase[2])
+    )
+    velocity = half * (
+        0.66 * np.cos(1.1 * t + phase[0])
+        + 0.69 * np.cos(2.3 * t + phase[1])
+        + 0.5 * np.cos(5.0 * t + phase[2])
+    )
+    torque = rng.uniform(-0.05, 0.05, len(t))
+    contact_seen = 0
+    compared = 0
+    for k in range(len(t)):
+        assert mirror.admit_crank(50.0 + t[k], angle[k], velocity[k], torque[k])
+        if k % 10 != 9:
+            continue
+        state = mirror.evaluate_latest()
+        assert state is not None
+        # the pose is the closure's (both solves end below the closure tolerance, 1e-10 m)
+        q = oracle_mech.close(angle[k])
+        np.testing.assert_allclose(state.q, q, rtol=0, atol=1e-10)
+        # every output is the full evaluation at that pose (the contact force, k·δ with
+        # k = 2000 N/m, would otherwise carry the two solves' 1e-12 m difference)
+        q = state.q.copy()
+        terms = oracle_dyn.theta_terms(angle[k], q_guess=q)
+        full = oracle_dyn.state_from_terms(terms, velocity[k], torque[k])
+        np.testing.assert_allclose(terms.q, q, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(state.joint_positions, q, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(
+            state.joint_velocities, full.joint_velocities, rtol=1e-10, atol=1e-10
+        )
+        np.testing.assert_allclose(state.cuff_forces, full.cuff_forces, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            state.fingertip_force, full.fingertip_force, rtol=1e-10, atol=1e-10
+        )
+        for j, loop in enumerate(oracle_mech.spec.loops):
+            np.testing.assert_allclose(
+                state.cuff_forces_local[j],
+                local_force(oracle_mech, q, loop.frame_b, full.cuff_forces[j]),
+                rtol=1e-10,
+                atol=1e-10,
+            )
+        np.testing.assert_allclose(
+            state.fingertip_force_local,
+            local_force(oracle_mech, q, "fingertip", full.fingertip_force),
+            rtol=1e-10,
+            atol=1e-10,
+        )
+        assert state.model_acceleration == pytest.approx(full.crank_acceleration, rel=1e-10)
+        assert state.effective_inertia == pytest.approx(full.effective_inertia, rel=1e-10)
+        assert state.closure_residual <= 1e-10
+        contact_seen += bool(np.any(full.fingertip_force))
+        compared += 1
+    assert compared == 300 and mirror.counters().rejected_total == 0
+    assert 0 < contact_seen < compared  # both contact regimes were compared
+    # the outputs alone, at random states on random θ-terms of the same twin
+    for theta in rng.uniform(lo + 0.02, hi - 0.02, 50):
+        terms = oracle_dyn.theta_terms(theta, q_guess=oracle_mech.close(theta))
+        theta_dot, tau = rng.uniform(-5, 5), rng.uniform(-0.1, 0.1)
+        full = oracle_dyn.state_from_terms(terms, theta_dot, tau)
+        acc, tip, cuffs = oracle_dyn.outputs_from_terms(terms, theta_dot, tau)
+        assert acc == pytest.approx(full.crank_acceleration, rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(tip, full.fingertip_force, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(cuffs, full.cuff_forces, rtol=1e-10, atol=1e-10)

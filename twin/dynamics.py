@@ -277,6 +277,37 @@ class ReducedDynamics:
         self._last = terms
         return terms
 
+    def theta_terms_continued(self, theta: float, q_guess: np.ndarray) -> ThetaTerms:
+        """:meth:`theta_terms` at θ [rad] for a caller that follows one pose to the next.
+
+        When ``q_guess`` is the pose of this instance's previous evaluation (the same array,
+        ``terms.q`` of the last :meth:`theta_terms` result) and θ is within the predictor's
+        reach of it, the compiled closure starts from the second-order predictor
+        q + B Δθ + ½ (dB/dθ) Δθ² of that solution (one or two Gauss-Newton steps instead of
+        several from ``q_guess``); every other case, and a predictor the compiled stage
+        rejects (too long a step, a branch jump, a limit, no convergence), is exactly
+        ``theta_terms(θ, q_guess=q_guess)``. Both solve the same closure to the same
+        tolerance with the same limit checks.
+
+        Args:
+            theta: Crank angle [rad].
+            q_guess: The previous pose (nq,), the fallback start.
+        """
+        theta = float(theta)
+        last, native = self._last, self._native
+        if (
+            native is not None
+            and last is not None
+            and last.q is q_guess
+            and abs(theta - last.theta) <= _PREDICTOR_REACH
+        ):
+            code, out = native.terms(theta, None, CLOSURE_TOLERANCE)
+            if code == native_stage.OK:
+                terms = self._unpack(theta, out)
+                self._last = terms
+                return terms
+        return self.theta_terms(theta, q_guess=q_guess)
+
     def _native_terms(self, theta: float, q_guess: np.ndarray | None) -> ThetaTerms:
         native, mech = self._native, self.mechanism
         assert native is not None
@@ -555,6 +586,51 @@ class ReducedDynamics:
             kkt_residual=kkt_residual,
             joint_dissipation_torques=joint_dissipation,
         )
+
+    def outputs_from_terms(
+        self, terms: ThetaTerms, theta_dot: float, motor_torque: float
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """θ̈, fingertip force and cuff forces from precomputed θ-only terms, without a State.
+
+        The same quantities as :meth:`state_from_terms` (equal to rounding), for callers that
+        need only these at a high rate (the live mirror): the inverse dynamics is formed from
+        the stored terms, rnea(q, B θ̇, B θ̈ + (dB/dθ) θ̇²) = M B θ̈ + (velocity bias) θ̇² + g
+        (no RNEA, no second Jacobian, no KKT residual, no :class:`State`).
+
+        Args:
+            terms: θ-only terms (from :meth:`theta_terms`).
+            theta_dot: θ̇ [rad/s].
+            motor_torque: τ_m [N·m].
+
+        Returns:
+            (θ̈ [rad/s²], fingertip force (3,) [N], cuff forces (n_loops, 3) [N]), the forces
+            as :attr:`State.fingertip_force` and :attr:`State.cuff_forces`.
+        """
+        theta_dot = float(theta_dot)
+        friction, passive, joint_torques, external, fingertip_force = self._load_torques(
+            terms, theta_dot
+        )
+        projection = terms.velocity_coefficient * theta_dot * theta_dot + terms.gravity_torque
+        theta_ddot = (
+            motor_torque - friction - external - passive - projection
+        ) / terms.effective_inertia
+        B = terms.motion_direction
+        # M B θ̈ + (velocity bias) θ̇² + g − generalized forces
+        rhs = terms.mass_matrix @ (B * theta_ddot)
+        rhs += terms.velocity_bias * (theta_dot * theta_dot)
+        rhs += terms.gravity_vector
+        if self.has_joint_dissipation:
+            joint_dissipation = self.joint_dissipation(B, theta_dot)
+            rhs[self._theta_v] -= motor_torque - friction + float(B @ joint_dissipation)
+            rhs += joint_dissipation
+        else:
+            rhs[self._theta_v] -= motor_torque - friction
+        if len(self._human_v):
+            rhs[self._human_v] += joint_torques
+        if self._has_contact:
+            rhs += terms.fingertip_jacobian.T @ fingertip_force
+        multipliers = self.mechanism.loop_multipliers(terms.constraint_jacobian, rhs)
+        return float(theta_ddot), fingertip_force, -multipliers.reshape(-1, 3)
 
     def human_joint_torques(self, angles, directions, theta_dot) -> np.ndarray:
         """Resisting passive torque at each human joint (…, n_h) [N·m], vectorised.

@@ -508,6 +508,18 @@ class Mirror:
             if all(nq == 1 for _, nq, _ in self._joint_slots)
             else None
         )
+        self._tip_id = (
+            None if self.fingertip_frame is None else self._frame_ids[self.fingertip_frame]
+        )
+        self._cuff_ids = [self._frame_ids[frame] for frame in self.cuff_frames]
+        # the per-output fast path (_evaluate_fast): a twin.ReducedDynamics with single-
+        # coordinate joints; any other dynamics object goes through theta_terms/evaluate
+        outputs = getattr(dyn, "outputs_from_terms", None)
+        self._outputs = (
+            outputs
+            if outputs is not None and hasattr(dyn, "theta_terms") and self._joint_index is not None
+            else None
+        )
         self._last_theta = math.nan
         self.speed_limit = self._speed_limit()
         cfg = self.config
@@ -1050,6 +1062,82 @@ class Mirror:
                     self._counters.callback_errors += 1
         return state
 
+    def _evaluate_fast(
+        self,
+        s: DeviceSample,
+        last_q: np.ndarray | None,
+        last_stamp: float | None,
+        last_velocity: float | None,
+        gap: bool,
+        started: float,
+        outputs: Callable[..., tuple[float, np.ndarray, np.ndarray]],
+    ) -> MirrorState:
+        """:meth:`_evaluate` for a :class:`twin.ReducedDynamics`: the same outputs from one
+        warm-started compiled θ-terms call and :meth:`~twin.ReducedDynamics.outputs_from_terms`
+        (no :class:`twin.State`, no RNEA), the frame rotations from one forward pass."""
+        theta, theta_dot, tau = s.crank_angle, s.crank_velocity, s.motor_torque
+        try:
+            if last_q is None or abs(theta - self._last_theta) > _MAX_WARM_STEP:
+                last_q = np.asarray(self.mech.close(theta), dtype=float)
+            # the closure continues from the previous output's pose: the compiled predictor
+            # of that solution, else a solve from it (same tolerance and limit checks as
+            # ``mech.close(θ, q_guess=last_q)``)
+            terms = self.dyn.theta_terms_continued(theta, last_q)
+            model_acc, tip, cuffs = outputs(terms, theta_dot, tau)
+        except ClosureFailed as error:
+            raise SampleError(RejectReason.CLOSURE_FAILED, str(error)) from error
+        except (TwinError, ValueError, FloatingPointError, np.linalg.LinAlgError) as error:
+            raise SampleError(RejectReason.TWIN_ERROR, str(error)) from error
+        q, B = terms.q, terms.motion_direction
+        inertia = terms.effective_inertia
+        if last_stamp is not None and last_velocity is not None and not gap:
+            measured_acc = (theta_dot - last_velocity) / (s.stamp - last_stamp)
+            predicted = tau + inertia * (measured_acc - model_acc)
+        else:
+            measured_acc = predicted = math.nan
+        index = self._joint_index
+        assert index is not None  # the fast path is chosen only then (see __init__)
+        positions = q[index[0]]
+        velocities = B[index[1]] * theta_dot
+        oMf = self._data.oMf
+        pin.framesForwardKinematics(self._model, self._data, q)
+        tip_id = self._tip_id
+        tip_local = tip.copy() if tip_id is None else oMf[tip_id].rotation.T @ tip
+        cuffs_local = np.empty_like(cuffs)
+        for k, frame_id in enumerate(self._cuff_ids[: len(cuffs)]):
+            cuffs_local[k] = oMf[frame_id].rotation.T @ cuffs[k]
+        if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
+            raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
+        # the frozen dataclass filled in one step (its __init__ sets 23 fields one by one);
+        # same fields, same values as _evaluate's
+        state = object.__new__(MirrorState)
+        state.__dict__.update(
+            stamp=s.stamp,
+            crank_angle=theta,
+            crank_velocity=theta_dot,
+            motor_torque=tau,
+            crank_acceleration=measured_acc,
+            model_acceleration=model_acc,
+            predicted_torque=predicted,
+            torque_error=predicted - tau,
+            effective_inertia=inertia,
+            joint_names=self.joint_names,
+            joint_positions=positions,
+            joint_velocities=velocities,
+            q=q,
+            fingertip_frame=self.fingertip_frame,
+            fingertip_force=tip,
+            fingertip_force_local=tip_local,
+            loop_names=self.loop_names,
+            cuff_frames=self.cuff_frames,
+            cuff_forces=cuffs,
+            cuff_forces_local=cuffs_local,
+            closure_residual=terms.closure_residual,
+            gap_before=gap,
+            compute_time=time.perf_counter() - started,
+        )
+        return state
+
     def _evaluate(
         self,
         s: DeviceSample,
@@ -1059,6 +1147,10 @@ class Mirror:
         gap: bool,
         started: float,
     ) -> MirrorState:
+        if self._outputs is not None:
+            return self._evaluate_fast(
+                s, last_q, last_stamp, last_velocity, gap, started, self._outputs
+            )
         theta, theta_dot, tau = s.crank_angle, s.crank_velocity, s.motor_torque
         try:
             if last_q is None or abs(theta - self._last_theta) > _MAX_WARM_STEP:
