@@ -517,6 +517,15 @@ def test_the_per_output_fast_path_equals_the_full_evaluation():
     mech, dyn = loaded_twin()
     mirror = Mirror(mech, dyn)
     assert mirror._outputs is not None  # the fast path is the one under test
+    compiled = [0]
+    continued = dyn.outputs_continued
+
+    def counting(*args):
+        result = continued(*args)
+        compiled[0] += result[3] is not None  # multipliers and rotations from the stage
+        return result
+
+    mirror._outputs = counting
     oracle_mech, oracle_dyn = loaded_twin()
     rng = np.random.default_rng(13)
     lo, hi = mirror.reachable
@@ -579,6 +588,7 @@ def test_the_per_output_fast_path_equals_the_full_evaluation():
         contact_seen += bool(np.any(full.fingertip_force))
         compared += 1
     assert compared == 300 and mirror.counters().rejected_total == 0
+    assert compiled[0] >= compared - 1  # all but the first output (closed from scratch)
     assert 0 < contact_seen < compared  # both contact regimes were compared
     # the outputs alone, at random states on random θ-terms of the same twin
     for theta in rng.uniform(lo + 0.02, hi - 0.02, 50):

@@ -454,3 +454,36 @@ double exo_chain_potential(void* handle, const double* q) {
 }
 
 }  // extern "C"
+
+extern "C" {
+
+// After an exo_chain_terms call that returned kOk (its pose q, A_dep and the factor of
+// N = A_depᵀ A_dep, data.oMi at q): the loop multipliers λ = A_dep N⁻¹ f_dep of a
+// generalized force f (nv) [N·m] — the minimum-norm solution of Aᵀ λ = f for f in the range
+// of Aᵀ, as Mechanism.loop_multipliers — and the world rotations of the points b0, b1, …
+// and of the contact point (if any), for the live mirror's per-output evaluation
+// (twin/dynamics.py, ReducedDynamics.outputs_continued).
+// out: λ (3·n_loops) | R of each point b_i (9·n_loops, row-major 3×3) | R of the contact
+//   point (9, when there is one).
+void exo_chain_multipliers(void* handle, const double* f, double* out) {
+  Chain& c = *static_cast<Chain*>(handle);
+  const int rows = 3 * c.n_loops;
+  const int n_dep = static_cast<int>(c.dependent.size());
+  VectorXd f_dep(n_dep);
+  for (int j = 0; j < n_dep; ++j) f_dep[j] = f[c.dependent[j]];
+  Eigen::Map<VectorXd>(out, rows) = c.A_dep * c.llt.solve(f_dep);
+  using Rotation = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+  double* o = out + rows;
+  for (int i = 0; i < c.n_loops; ++i, o += 9) {
+    const int k = 2 * i + 1;
+    Eigen::Map<Rotation>{o} =
+        c.data.oMi[c.point_joint[k]].rotation() * c.point_placement[k].rotation();
+  }
+  if (c.has_contact) {
+    const int k = 2 * c.n_loops;
+    Eigen::Map<Rotation>{o} =
+        c.data.oMi[c.point_joint[k]].rotation() * c.point_placement[k].rotation();
+  }
+}
+
+}  // extern "C"

@@ -234,6 +234,8 @@ class ReducedDynamics:
         self._theta_v = mechanism.independent_index
         self._lower = np.tril_indices(self.model.nv, -1)
         self._last: ThetaTerms | None = None
+        # the terms of the compiled stage's current pose (theta_terms_continued)
+        self._native_fresh: ThetaTerms | None = None
         self._native: native_stage.NativeChain | None = None
         self.native_status = "not requested (native=False)"
         if native is not False:
@@ -304,8 +306,9 @@ class ReducedDynamics:
             code, out = native.terms(theta, None, CLOSURE_TOLERANCE)
             if code == native_stage.OK:
                 terms = self._unpack(theta, out)
-                self._last = terms
+                self._last = self._native_fresh = terms
                 return terms
+        self._native_fresh = None  # (outputs_continued then takes the general path)
         return self.theta_terms(theta, q_guess=q_guess)
 
     def _native_terms(self, theta: float, q_guess: np.ndarray | None) -> ThetaTerms:
@@ -606,6 +609,43 @@ class ReducedDynamics:
             (θ̈ [rad/s²], fingertip force (3,) [N], cuff forces (n_loops, 3) [N]), the forces
             as :attr:`State.fingertip_force` and :attr:`State.cuff_forces`.
         """
+        theta_ddot, fingertip_force, rhs = self._outputs_rhs(terms, theta_dot, motor_torque)
+        multipliers = self.mechanism.loop_multipliers(terms.constraint_jacobian, rhs)
+        return theta_ddot, fingertip_force, -multipliers.reshape(-1, 3)
+
+    def outputs_continued(
+        self, terms: ThetaTerms, theta_dot: float, motor_torque: float
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`outputs_from_terms` plus the world rotations of the loop and contact frames.
+
+        When ``terms`` is the compiled result of the last :meth:`theta_terms_continued` call
+        (nothing evaluated since), the multipliers and rotations come from one compiled call
+        on that evaluation's pose and factored normal matrix (``exo_chain_multipliers``);
+        otherwise the multipliers are :meth:`outputs_from_terms`'s and the rotations
+        ``None`` (the caller takes them from its own forward kinematics).
+
+        Args:
+            terms: θ-only terms.
+            theta_dot: θ̇ [rad/s].
+            motor_torque: τ_m [N·m].
+
+        Returns:
+            (θ̈ [rad/s²], fingertip force (3,) [N], cuff forces (n_loops, 3) [N], rotations
+            (n_loops [+ 1], 3, 3) of each loop's ``frame_b`` and then of the contact frame,
+            or ``None``).
+        """
+        theta_ddot, fingertip_force, rhs = self._outputs_rhs(terms, theta_dot, motor_torque)
+        native = self._native
+        if native is not None and terms is self._last and terms is self._native_fresh:
+            multipliers, rotations = native.multipliers(rhs)
+            return theta_ddot, fingertip_force, -multipliers.reshape(-1, 3), rotations
+        multipliers = self.mechanism.loop_multipliers(terms.constraint_jacobian, rhs)
+        return theta_ddot, fingertip_force, -multipliers.reshape(-1, 3), None
+
+    def _outputs_rhs(
+        self, terms: ThetaTerms, theta_dot: float, motor_torque: float
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """(θ̈, fingertip force, KKT right-hand side M q̈ + h − τ) for the outputs."""
         theta_dot = float(theta_dot)
         friction, passive, joint_torques, external, fingertip_force = self._load_torques(
             terms, theta_dot
@@ -629,8 +669,7 @@ class ReducedDynamics:
             rhs[self._human_v] += joint_torques
         if self._has_contact:
             rhs += terms.fingertip_jacobian.T @ fingertip_force
-        multipliers = self.mechanism.loop_multipliers(terms.constraint_jacobian, rhs)
-        return float(theta_ddot), fingertip_force, -multipliers.reshape(-1, 3)
+        return float(theta_ddot), fingertip_force, rhs
 
     def human_joint_torques(self, angles, directions, theta_dot) -> np.ndarray:
         """Resisting passive torque at each human joint (…, n_h) [N·m], vectorised.

@@ -224,6 +224,8 @@ def load(build_if_missing: bool = False) -> ctypes.CDLL | None:
     library.exo_chain_destroy.argtypes = [ctypes.c_void_p]
     library.exo_chain_forget.argtypes = [ctypes.c_void_p]
     library.exo_chain_profile.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+    library.exo_chain_multipliers.restype = None
+    library.exo_chain_multipliers.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
     library.exo_chain_terms.restype = ctypes.c_int
     library.exo_chain_terms.argtypes = [
         ctypes.c_void_p,
@@ -379,6 +381,9 @@ class NativeChain:
         self._buffer = np.zeros(self.layout.size)
         self._buffer_address = self._buffer.ctypes.data
         self._terms = library.exo_chain_terms
+        self._multipliers = library.exo_chain_multipliers
+        n_rotations = mechanism.n_loops + int(contact is not None)
+        self._multipliers_out = np.zeros(3 * mechanism.n_loops + 9 * n_rotations)
 
     def __del__(self):
         handle = getattr(self, "_handle", None)
@@ -401,6 +406,23 @@ class NativeChain:
             self._handle, theta, address, tolerance, max_iterations, self._buffer_address
         )
         return code, self._buffer.copy()
+
+    def multipliers(self, generalized_force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Loop multipliers and point rotations at the pose of the last successful
+        :meth:`terms` call (``exo_chain_multipliers``; only valid right after one).
+
+        Args:
+            generalized_force: f (nv,) [N·m], in the range of Aᵀ.
+
+        Returns:
+            (λ (3·n_loops,) [N], world rotations (n_loops [+ 1], 3, 3) of each loop's
+            ``frame_b`` and then of the contact frame), fresh arrays.
+        """
+        force = np.ascontiguousarray(generalized_force, dtype=float)
+        out = self._multipliers_out
+        self._multipliers(self._handle, force.ctypes.data, out.ctypes.data)
+        rows = self.layout.rows
+        return out[:rows].copy(), out[rows:].reshape(-1, 3, 3).copy()
 
     def forget(self) -> None:
         """Drop the predictor's last solution."""

@@ -8,11 +8,14 @@ motor torque τ [N·m]. For every such sample the mirror
    rejects bad ones with a counted :class:`RejectReason` — a rejected sample never reaches
    the twin — and a rate-limited log line;
 2. closes the chain warm-started on the previous accepted pose (``mech.close(θ,
-   q_guess=last_q)``; with :class:`twin.ReducedDynamics` the same solve runs once inside
-   ``dyn.theta_terms(θ, q_guess=last_q)``);
-3. evaluates the reduced dynamics at (θ, θ̇, τ) (``dyn.evaluate``): fingertip force, one
-   force per loop closure (the cuff forces, from the loop multipliers λ) and the closure
-   residual;
+   q_guess=last_q)``; with :class:`twin.ReducedDynamics` the same solve runs once, compiled,
+   inside ``dyn.theta_terms_continued(θ, last_q)``: the second-order predictor from the
+   previous output's solution, else ``dyn.theta_terms(θ, q_guess=last_q)``);
+3. evaluates the reduced dynamics at (θ, θ̇, τ) (``dyn.evaluate``; with
+   :class:`twin.ReducedDynamics` ``dyn.outputs_continued``: the same numbers from those
+   θ-terms without a ``State``, the multipliers and frame rotations from one compiled
+   call): fingertip force, one force per loop closure (the cuff forces, from the loop
+   multipliers λ) and the closure residual;
 4. estimates θ̈ from consecutive velocities (backward difference) and compares the torque the
    twin needs for that measured acceleration with the commanded motor torque.
 
@@ -514,7 +517,7 @@ class Mirror:
         self._cuff_ids = [self._frame_ids[frame] for frame in self.cuff_frames]
         # the per-output fast path (_evaluate_fast): a twin.ReducedDynamics with single-
         # coordinate joints; any other dynamics object goes through theta_terms/evaluate
-        outputs = getattr(dyn, "outputs_from_terms", None)
+        outputs = getattr(dyn, "outputs_continued", None)
         self._outputs = (
             outputs
             if outputs is not None and hasattr(dyn, "theta_terms") and self._joint_index is not None
@@ -1070,10 +1073,10 @@ class Mirror:
         last_velocity: float | None,
         gap: bool,
         started: float,
-        outputs: Callable[..., tuple[float, np.ndarray, np.ndarray]],
+        outputs: Callable[..., tuple[float, np.ndarray, np.ndarray, np.ndarray | None]],
     ) -> MirrorState:
         """:meth:`_evaluate` for a :class:`twin.ReducedDynamics`: the same outputs from one
-        warm-started compiled θ-terms call and :meth:`~twin.ReducedDynamics.outputs_from_terms`
+        warm-started compiled θ-terms call and :meth:`~twin.ReducedDynamics.outputs_continued`
         (no :class:`twin.State`, no RNEA), the frame rotations from one forward pass."""
         theta, theta_dot, tau = s.crank_angle, s.crank_velocity, s.motor_torque
         try:
@@ -1083,7 +1086,7 @@ class Mirror:
             # of that solution, else a solve from it (same tolerance and limit checks as
             # ``mech.close(θ, q_guess=last_q)``)
             terms = self.dyn.theta_terms_continued(theta, last_q)
-            model_acc, tip, cuffs = outputs(terms, theta_dot, tau)
+            model_acc, tip, cuffs, rotations = outputs(terms, theta_dot, tau)
         except ClosureFailed as error:
             raise SampleError(RejectReason.CLOSURE_FAILED, str(error)) from error
         except (TwinError, ValueError, FloatingPointError, np.linalg.LinAlgError) as error:
@@ -1099,13 +1102,18 @@ class Mirror:
         assert index is not None  # the fast path is chosen only then (see __init__)
         positions = q[index[0]]
         velocities = B[index[1]] * theta_dot
-        oMf = self._data.oMf
-        pin.framesForwardKinematics(self._model, self._data, q)
-        tip_id = self._tip_id
-        tip_local = tip.copy() if tip_id is None else oMf[tip_id].rotation.T @ tip
-        cuffs_local = np.empty_like(cuffs)
-        for k, frame_id in enumerate(self._cuff_ids[: len(cuffs)]):
-            cuffs_local[k] = oMf[frame_id].rotation.T @ cuffs[k]
+        n_loops = len(cuffs)
+        if rotations is not None:  # from the compiled stage: Rᵀ f for every frame at once
+            cuffs_local = np.matmul(cuffs[:, None, :], rotations[:n_loops])[:, 0, :]
+            tip_local = tip.copy() if self._tip_id is None else tip @ rotations[n_loops]
+        else:
+            oMf = self._data.oMf
+            pin.framesForwardKinematics(self._model, self._data, q)
+            tip_id = self._tip_id
+            tip_local = tip.copy() if tip_id is None else oMf[tip_id].rotation.T @ tip
+            cuffs_local = np.empty_like(cuffs)
+            for k, frame_id in enumerate(self._cuff_ids[:n_loops]):
+                cuffs_local[k] = oMf[frame_id].rotation.T @ cuffs[k]
         if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
             raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
         # the frozen dataclass filled in one step (its __init__ sets 23 fields one by one);
