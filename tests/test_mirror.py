@@ -599,3 +599,35 @@ def test_the_per_output_fast_path_equals_the_full_evaluation():
         assert acc == pytest.approx(full.crank_acceleration, rel=1e-12, abs=1e-12)
         np.testing.assert_allclose(tip, full.fingertip_force, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(cuffs, full.cuff_forces, rtol=1e-10, atol=1e-10)
+
+
+def test_the_compiled_multipliers_and_rotations_are_the_python_ones():
+    """exo_chain_multipliers (NativeChain.multipliers) right after a compiled θ-terms
+    evaluation: λ as Mechanism.loop_multipliers, rotations as Pinocchio's frame placements."""
+    mech, dyn = loaded_twin()
+    if dyn._native is None:
+        pytest.fail(f"the compiled stage is required here: {dyn.native_status}")
+    data = mech.model.createData()
+    frames = [mech.model.frames[b].name for _, b in mech.loop_frame_ids] + [mech.contact_frame]
+    rng = np.random.default_rng(7)
+    lo, hi = mech.reachable_range()
+    for theta in rng.uniform(lo + 0.02, hi - 0.02, 20):
+        terms = dyn.theta_terms_continued(theta, mech.close(theta))
+        force = rng.normal(size=mech.model.nv)
+        force -= (
+            terms.motion_direction
+            * (terms.motion_direction @ force)
+            / (terms.motion_direction @ terms.motion_direction)
+        )  # in the range of Aᵀ (Bᵀ f = 0)
+        assert abs(float(terms.motion_direction @ force)) < 1e-12
+        multipliers, rotations = dyn._native.multipliers(force)
+        np.testing.assert_allclose(
+            multipliers,
+            mech.loop_multipliers(terms.constraint_jacobian, force),
+            rtol=1e-10,
+            atol=1e-12,
+        )
+        pin.framesForwardKinematics(mech.model, data, terms.q)
+        for rotation, frame in zip(rotations, frames, strict=True):
+            expected = data.oMf[mech.model.getFrameId(frame)].rotation
+            np.testing.assert_allclose(rotation, expected, rtol=0, atol=1e-13)
