@@ -54,7 +54,7 @@ async function recordSession(ev) {
   }
 }
 
-function fmt(x, digits) { return x === null || x === undefined ? "—" : Number(x).toFixed(digits); }
+function courseFmt(x, digits) { return x === null || x === undefined ? "—" : Number(x).toFixed(digits); }
 
 async function showCourse() {
   $("course-error").textContent = "";
@@ -73,19 +73,19 @@ async function showCourse() {
   if (!v.sessions.length) { $("course-table").innerHTML = "<p class=\"muted\">No recorded sessions yet.</p>"; return; }
   const rows = v.sessions.map((s) => {
     const stiff = s.stiffness.pip_dip || Object.values(s.stiffness)[0];
-    const stiffText = stiff ? `×${fmt(stiff.value, 2)} [${fmt(stiff.low, 2)}, ${fmt(stiff.high, 2)}]` : "not identified";
-    const pip = s.rom.pip ? `${fmt(s.rom.pip.min_deg, 0)}→${fmt(s.rom.pip.max_deg, 0)}°` : "—";
+    const stiffText = stiff ? `×${courseFmt(stiff.value, 2)} [${courseFmt(stiff.low, 2)}, ${courseFmt(stiff.high, 2)}]` : "not identified";
+    const pip = s.rom.pip ? `${courseFmt(s.rom.pip.min_deg, 0)}→${courseFmt(s.rom.pip.max_deg, 0)}°` : "—";
     const canAccept = stiff && s.accepted_version === null && s.patient_version === p.version;
     const accept = s.accepted_version !== null ? `accepted → v${s.accepted_version}`
       : canAccept ? `<button type="button" class="course-accept" data-session="${s.id}">Accept stiffness</button>` : "";
     return `<tr><td>${s.id}</td><td>${esc(s.started_at.slice(0, 10))}</td><td>${esc(s.plan.name || "—")}</td>` +
       `<td>v${s.patient_version}</td><td>${pip}</td><td>${stiffText}</td>` +
-      `<td>${fmt(s.peaks.fingertip_force_n, 1)}</td><td>${fmt(s.peaks.cuff_force_max_n, 1)}</td>` +
+      `<td>${courseFmt(s.peaks.fingertip_force_n, 1)}</td><td>${courseFmt(s.peaks.cuff_force_max_n, 1)}</td>` +
       `<td>${s.limit_events}</td><td>${accept}</td></tr>` +
       `<tr class="course-line"><td></td><td colspan="9">${esc(s.narrative)}</td></tr>`;
   });
   const trends = Object.entries(v.trends).filter(([, t]) => t).map(([g, t]) =>
-    `${esc(g.toUpperCase().replace("_", "+"))}: ${t.slope_per_week >= 0 ? "+" : ""}${fmt(t.slope_per_week, 3)} ± ${fmt(t.slope_per_week_se, 3)} per week (${t.sessions} sessions)`);
+    `${esc(g.toUpperCase().replace("_", "+"))}: ${t.slope_per_week >= 0 ? "+" : ""}${courseFmt(t.slope_per_week, 3)} ± ${courseFmt(t.slope_per_week_se, 3)} per week (${t.sessions} sessions)`);
   $("course-table").innerHTML =
     "<table><thead><tr><th>#</th><th>date</th><th>plan</th><th>profile</th><th>PIP range</th>" +
     "<th>stiffness PIP+DIP (95 %)</th><th>peak fingertip (N)</th><th>peak cuff (N)</th><th>limit events</th><th></th></tr></thead>" +

@@ -38,6 +38,7 @@ SLOW_MODULES = frozenset(
         "test_mirror",
         "test_native",
         "test_patients_cli",
+        "test_patient_delete",
         "test_patients_scaling",
         "test_patients_store",
         "test_replay",

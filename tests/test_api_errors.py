@@ -20,6 +20,10 @@ PUBLIC = {
     f"{API}/utils/health-check",
     f"{API}/utils/limits",
     f"{API}/login/status",
+    # the first-run page (no user yet): public by design, inert once a user exists
+    # (test_first_run_routes_are_inert_once_a_user_exists)
+    f"{API}/setup/status",
+    f"{API}/setup/admin",
 }
 
 
@@ -29,6 +33,15 @@ def _locs(response) -> list[list]:
 
 def _msg(response) -> str:
     return " ".join(e["msg"] for e in response.json()["detail"])
+
+
+def test_first_run_routes_are_inert_once_a_user_exists(client):
+    """The two public first-run routes tell nothing and create nothing on a server with users."""
+    assert client.get(f"{API}/setup/status").json() == {"needs_admin": False}
+    body = {"username": "intruder", "password": "correct horse battery staple 42"}
+    r = client.post(f"{API}/setup/admin", json=body)
+    assert r.status_code == 409, r.text
+    assert "already has users" in r.json()["detail"]
 
 
 def test_every_protected_endpoint_needs_sign_in(client):

@@ -158,7 +158,9 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
     pg.click("#cmp-btn")
     expect(pg.locator("#cmp-table")).to_contain_text("peak fingertip force")
     names = pg.evaluate("document.getElementById('plot-cmp-force').data.map(t => t.name)")
-    assert names == ["A #2", "B #1"]
+    runs = [n for n in names if n.startswith(("A ", "B "))]
+    assert [n.split()[:2] for n in runs] == [["A", "#2"], ["B", "#1"]], names
+    assert any("limit" in n and "N" in n for n in names), names  # the patient's force limit
 
     # downloads: CSV of the shown run, the one-page PNG report
     with pg.expect_download() as dl:

@@ -19,6 +19,7 @@ from sqlmodel import Session, col
 
 from app.api.deps import (
     BearerCredentials,
+    CurrentSuperuser,
     CurrentUser,
     CurrentWriter,
     SessionCookie,
@@ -28,6 +29,7 @@ from app.api.deps import (
 )
 from app.core import audit
 from app.models import User
+from app.patient_deletion import PatientDeleteRefused, delete_patient
 from patients import store
 from patients.errors import PatientNotFound
 from patients.model import PatientCreate, PatientPublic, PatientSummary, PatientUpdate
@@ -318,3 +320,36 @@ def restore_patient(
 ) -> store.PatientArchiveState:
     """Restore an archived patient to the list (owner or admin; audited)."""
     return _set_archived(request, user, session, patient_id, False)
+
+
+@router.delete(
+    "/{patient_id}",
+    responses={
+        **_RESP,
+        403: {"description": "Admins only"},
+        409: {"description": "Not archived (archive it first), or a live session runs for it"},
+    },
+)
+def delete_patient_route(
+    request: Request, user: CurrentSuperuser, session: SessionDep, patient_id: str = PatientId
+) -> dict[str, Any]:
+    """Delete an archived patient for good (admins; audited in the same transaction): its
+    versions, session records, simulations and recording files. Plans stay (they name no
+    patient). Not archived, or a live session running for it: 409, nothing deleted."""
+    try:
+        done = delete_patient(
+            session, request.app.state.settings.data_dir, patient_id, user, request
+        )
+    except PatientDeleteRefused as exc:
+        raise HTTPException(status_code=status.HTTP_409_CONFLICT, detail=str(exc)) from exc
+    with _JSON_CACHE_LOCK:
+        for key in [k for k in _JSON_CACHE if k[0] == patient_id]:
+            del _JSON_CACHE[key]
+    return {
+        "deleted": patient_id,
+        "code": done.code,
+        "versions": done.versions,
+        "sessions": done.sessions,
+        "simulations": done.simulations,
+        "recordings_removed": done.recordings,
+    }
