@@ -731,6 +731,7 @@ long exo_tab_batch(void* handle, double* coefficients, long samples, int rigid, 
   T.track = false;
   T.torque_scale = 1.0;
   return failed;
+}
 
 // Test entry point (tests/test_compiled_laws.py checks the compiled laws against
 // tests/_oracles.py through it; the loop never calls it). At (θ [rad], θ̇ [rad/s], τ_m [N·m])
