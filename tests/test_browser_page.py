@@ -171,6 +171,11 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
         pg.click("#report-link")
     assert Path(dl.value.path()).read_bytes()[:4] == b"\x89PNG"
 
+    # The automatic uncertainty check after each run may be refused (422, shown in words
+    # beside the verdict); Chromium logs every refused fetch as a console line. Any other
+    # console line or page error still fails the test.
+    refused_check = "status of 422" and "/api/v1/simulations/uncertainty"
+    errors = [e for e in errors if not ("status of 422" in e and refused_check in e)]
     assert errors == [], errors
 
 
