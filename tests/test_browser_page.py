@@ -174,8 +174,8 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
     # The automatic uncertainty check after each run may be refused (422, shown in words
     # beside the verdict); Chromium logs every refused fetch as a console line. Any other
     # console line or page error still fails the test.
-    refused_check = "status of 422" and "/api/v1/simulations/uncertainty"
-    errors = [e for e in errors if not ("status of 422" in e and refused_check in e)]
+    refused_check = ("status of 422", "/api/v1/simulations/uncertainty")
+    errors = [e for e in errors if not all(part in e for part in refused_check)]
     assert errors == [], errors
 
 

@@ -31,32 +31,7 @@ INERTIA, GAMMA, GRAVITY, ELASTIC, DAMPING, DEPTH, SLOPE = range(7)
 def library() -> ctypes.CDLL:
     # the compiled library itself (built if missing; never a skip)
     lib = ctypes.CDLL(str(native_stage.build()))
-    double_p = ctypes.POINTER(ctypes.c_double)
-    lib.exo_tab_create.restype = ctypes.c_void_p
-    lib.exo_tab_create.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_long,
-        ctypes.c_int,
-        *[ctypes.c_double] * 8,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_long,
-        ctypes.c_void_p,
-        ctypes.c_long,
-        ctypes.c_void_p,
-        ctypes.c_long,
-    ]
-    lib.exo_tab_destroy.argtypes = [ctypes.c_void_p]
-    lib.exo_tab_probe.restype = ctypes.c_int
-    lib.exo_tab_probe.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_double,
-        ctypes.c_double,
-        ctypes.c_double,
-        ctypes.c_int,
-        ctypes.c_double,
-        double_p,
-    ]
+    native_stage.declare_signatures(lib)
     return lib
 
 

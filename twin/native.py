@@ -45,6 +45,7 @@ __all__ = [
     "NativeChain",
     "NativeUnavailable",
     "build",
+    "declare_signatures",
     "library_path",
     "load",
     "status",
@@ -197,6 +198,15 @@ def load(build_if_missing: bool = False) -> ctypes.CDLL | None:
     except (NativeUnavailable, OSError) as error:
         _reason = str(error)
         return None
+    declare_signatures(library)
+    _library = library
+    _reason = f"loaded {path}"
+    return library
+
+
+def declare_signatures(library: ctypes.CDLL) -> None:
+    """Set the ctypes argument and result types of every exported function of the compiled
+    library (``exo_tab_probe``, the tests' entry point, included)."""
     double_p, int_p = ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int)
     library.exo_chain_create.restype = ctypes.c_void_p
     library.exo_chain_create.argtypes = [
@@ -262,9 +272,14 @@ def load(build_if_missing: bool = False) -> ctypes.CDLL | None:
         long_p,
         double_p,
     ]
-    _library = library
-    _reason = f"loaded {path}"
-    return library
+    library.exo_tab_probe.restype = ctypes.c_int
+    library.exo_tab_probe.argtypes = [
+        ctypes.c_void_p,
+        *[ctypes.c_double] * 3,
+        ctypes.c_int,
+        ctypes.c_double,
+        double_p,
+    ]
 
 
 def status() -> str:

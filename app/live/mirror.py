@@ -1116,10 +1116,7 @@ class Mirror:
                 cuffs_local[k] = oMf[frame_id].rotation.T @ cuffs[k]
         if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
             raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
-        # the frozen dataclass filled in one step (its __init__ sets 23 fields one by one);
-        # same fields, same values as _evaluate's
-        state = object.__new__(MirrorState)
-        state.__dict__.update(
+        return MirrorState(
             stamp=s.stamp,
             crank_angle=theta,
             crank_velocity=theta_dot,
@@ -1144,7 +1141,6 @@ class Mirror:
             gap_before=gap,
             compute_time=time.perf_counter() - started,
         )
-        return state
 
     def _evaluate(
         self,
