@@ -75,6 +75,9 @@ LIMITS: dict[str, float] = {
     "stiffness_n_per_mm_max": 50.0,
     "crank_angle_deg_min": -30.0,
     "crank_angle_deg_max": 110.0,
+    # samples × 1 ms steps of one uncertainty run (θ and θ̇ of every sample and step ≈ 100 MB):
+    # a 20 s plan is checked over at most 300 samples
+    "uncertainty_sample_steps_max": 6_000_000.0,
 }
 
 

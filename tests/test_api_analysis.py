@@ -256,6 +256,22 @@ def test_uncertainty_bands_and_exceedance(client, auth):
     assert r.status_code == 422 and "not both" in r.json()["detail"][0]["msg"]
 
 
+def test_uncertainty_sample_step_limit_is_published_and_exact(client, auth):
+    # the page caps its automatic check at the published limit: a 20 s plan (2 × 10 s) is
+    # checked over 6e6 / 20 000 = 300 samples; 301 are refused naming samples and 300
+    limit = client.get(f"{API}/utils/limits").json()["uncertainty_sample_steps_max"]
+    assert limit == 6_000_000
+    patient = _patient(client, auth)
+    segment = {"peak_torque_nm": 0.08, "ramp_up_s": 2.0, "hold_s": 3.0, "ramp_down_s": 2.0}
+    body = {"patient_id": patient["id"], "segments": [{**segment, "rest_s": 3.0}]}
+    body.update(repetitions=2, samples=301)
+    r = client.post(f"{API}/simulations/uncertainty", json=body, headers=auth)
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"][0]
+    assert detail["loc"][-1] == "samples" and detail["ctx"]["le"] == 300
+    assert "allowed samples are 20–300" in detail["msg"]
+
+
 @pytest.mark.browser
 def test_page_section_identify_inverse_uncertainty(tmp_path):
     """Section 5 of the page in Debian's chromium: fit, plan backwards, bands, odds."""

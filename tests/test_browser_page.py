@@ -171,11 +171,11 @@ def test_sign_in_patient_plan_run_plots_3d_compare_download(server, page):
         pg.click("#report-link")
     assert Path(dl.value.path()).read_bytes()[:4] == b"\x89PNG"
 
-    # The automatic uncertainty check after each run may be refused (422, shown in words
-    # beside the verdict); Chromium logs every refused fetch as a console line. Any other
-    # console line or page error still fails the test.
-    refused_check = ("status of 422", "/api/v1/simulations/uncertainty")
-    errors = [e for e in errors if not all(part in e for part in refused_check)]
+    # the automatic uncertainty check of the 20 s plan (2 × 10 s) finishes: 500 samples ×
+    # 20 000 steps exceed the server's sample-step limit, so the page asks for the 300 it
+    # accepts (it used to ask for 500 and get a 422 whenever the test outlived the check)
+    expect(pg.locator("#unc-progress-text")).to_contain_text("Checked over 300 samples")
+    expect(pg.locator("#verdict-text")).not_to_contain_text("failed")
     assert errors == [], errors
 
 

@@ -53,7 +53,7 @@ router = APIRouter(tags=["analysis"])
 #: Largest upload accepted by the identification endpoint, bytes.
 MAX_UPLOAD_BYTES = 20_000_000
 #: Largest samples × steps of one uncertainty request.
-MAX_SAMPLE_STEPS = 6_000_000  # θ and θ̇ of every sample and step: ≈ 100 MB
+MAX_SAMPLE_STEPS = int(LIMITS["uncertainty_sample_steps_max"])  # θ, θ̇ per sample and step
 _IDENTIFIED_CACHE = 32
 _identified_lock = threading.Lock()
 
