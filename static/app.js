@@ -985,8 +985,33 @@ function verdictText(sim, unc) {
   return { level, top, text: `${nominal.charAt(0).toUpperCase() + nominal.slice(1)}; ${rest}.` };
 }
 
-/** Delay before the uncertainty check of a run starts (ms): another run within it cancels it. */
+/** Delay before the uncertainty check of a run starts (ms). None: the check starts with the
+ * plots, and a run (or check) that supersedes it aborts its request, which stops the server's
+ * batch within one chunk of samples (app/planning.py Planner.run_background), so a therapist
+ * clicking through plans costs at most a fraction of a check per click. */
 const CHECK_GRACE_MS = 1000;
+
+/** The simulated duration of the plan a run ran (s). */
+function plannedDuration(sim) { return sim.summary.planned_duration_s ?? sim.duration_s; }
+
+/** Longest plan (s) the server checks at its smallest sample count (20). */
+function maxCheckSeconds() {
+  const steps = (state.limits && state.limits.uncertainty_sample_steps_max) || 6e6;
+  return steps / 20 / 1000;
+}
+
+/** Samples of the automatic check: the field's (20–2000, default 500), capped at what the
+ * server accepts for this plan's length (samples × 1 ms steps ≤ its published limit; a 20 s
+ * plan gets 300), so the check is never refused for its size; null when even 20 do not fit. */
+function checkSamples(sim) {
+  const asked = Math.min(2000, Math.max(20, num("unc-samples") || 500));
+  const limit = state.limits && state.limits.uncertainty_sample_steps_max;
+  if (!limit) return asked;
+  const steps = plannedDuration(sim) / 1e-3;  // the server's own count (1 ms steps)
+  let samples = Math.min(asked, Math.floor(limit / steps));
+  while (samples >= 20 && samples * steps > limit) samples -= 1;
+  return samples >= 20 ? samples : null;
+}
 
 /** Runs the shown plan over the patient's uncertainty, with progress, then states one verdict. */
 async function reconcile(sim) {
@@ -995,15 +1020,20 @@ async function reconcile(sim) {
   const abort = state.uncAbort = new AbortController();
   const box = $("verdict-text"), bar = $("unc-progress");
   box.className = "verdict"; box.textContent = ""; bar.hidden = false;
-  const samples = Math.min(2000, Math.max(20, num("unc-samples") || 500));
+  const samples = checkSamples(sim);
+  if (samples === null) {
+    box.className = "verdict caution"; bar.hidden = true;
+    box.textContent = `The nominal run is shown; this ${fmt(plannedDuration(sim), 0)} s plan is too long to check over the patient's uncertainty here (at most ${fmt(maxCheckSeconds(), 0)} s at 20 samples): check a shorter part of it.`;
+    return;
+  }
   const t0 = performance.now();
   const tick = () => { if (token === state.uncToken) $("unc-progress-text").textContent = `Checking the plan over ${samples} samples of the patient's uncertainty… ${fmt((performance.now() - t0) / 1000, 1)} s`; };
   tick();
   const timer = setInterval(tick, 100);
   try {
-    // a short grace before the expensive check: a therapist still clicking through plans
-    // (another run within it) starts no check that would compete with the next run
-    await new Promise((resolve) => setTimeout(resolve, CHECK_GRACE_MS));
+    // no grace by default (CHECK_GRACE_MS): a superseded check is aborted here and stopped
+    // on the server, so starting at once costs a click-through little
+    if (CHECK_GRACE_MS > 0) await new Promise((resolve) => setTimeout(resolve, CHECK_GRACE_MS));
     if (token !== state.uncToken) return;
     const body = { patient_id: sim.patient_id, plan_id: sim.plan_id, samples, source: $("unc-source").value,
       stiffness_sd_pct: num("unc-stiff"), rest_shift_sd_deg: num("unc-shift") };
@@ -1014,7 +1044,8 @@ async function reconcile(sim) {
     box.textContent = v.text;
     box.dataset.ms = String(Math.round(performance.now() - t0));
     state.unc = { simId: sim.id, unc, verdict: v };
-    const checked = `Checked over ${unc.samples} samples in ${fmt((performance.now() - t0) / 1000, 1)} s.`;
+    const capped = unc.samples < Math.min(2000, Math.max(20, num("unc-samples") || 500)) ? ` (the most the server checks for a ${fmt(plannedDuration(sim), 0)} s plan)` : "";
+    const checked = `Checked over ${unc.samples} samples${capped} in ${fmt((performance.now() - t0) / 1000, 1)} s.`;
     if (!v.top || !jointGoals(sim, v.top.slice(4))) { $("unc-progress-text").textContent = checked; return; }
     clearInterval(timer);
     const t1 = performance.now();
