@@ -401,6 +401,9 @@ def _f(x: float) -> float | None:
 #: request threads, so a burst of simulations never starves cheap requests of the CPU.
 SIMULATION_NICE = 10
 
+#: How often a running cancellable background job asks whether its client has gone [s].
+CANCEL_POLL_S = 0.05
+
 
 def _lower_thread_priority() -> None:
     """Run the calling thread at ``nice + SIMULATION_NICE`` (Linux schedules threads one by
@@ -436,6 +439,8 @@ class Planner:
         self._lock = threading.Lock()
         self._key_locks: dict[tuple[Any, ...], threading.Lock] = {}
         self.tabulations_built = 0
+        #: Background jobs stopped because their client left (see :meth:`run_background`).
+        self.cancelled_jobs = 0
 
     def close(self) -> None:
         """Stop the thread pool (waits for running simulations)."""
@@ -497,7 +502,11 @@ class Planner:
         return await loop.run_in_executor(self._executor, lambda: fn(*args))
 
     async def run_background(
-        self, fn: Callable[..., Any], *args: Any, gone: Callable[[], Any] | None = None
+        self,
+        fn: Callable[..., Any],
+        *args: Any,
+        gone: Callable[[], Any] | None = None,
+        cancellable: bool = False,
     ) -> Any:
         """Run a long analysis ``fn(*args)`` on the one-thread background pool (queued behind
         the other analyses, never in front of an interactive run).
@@ -508,8 +517,16 @@ class Planner:
             gone: An async callable answering whether the client has gone (e.g.
                 ``request.is_disconnected``): a job whose client left while it was queued
                 is skipped (``None`` is returned) instead of computed for nobody.
+            cancellable: ``fn`` takes a last argument ``cancelled`` (a callable, true once
+                the client has gone: asked every :data:`CANCEL_POLL_S` while it runs) and
+                raises :class:`twin.exceptions.Cancelled` when it stops on it; ``None`` is
+                returned then too. The page aborts a superseded check, so the server stops
+                its batch within one block of samples instead of computing it to the end.
         """
+        from twin.exceptions import Cancelled
+
         loop = asyncio.get_running_loop()
+        stop = threading.Event()
 
         def job() -> Any:
             if gone is not None:
@@ -518,9 +535,34 @@ class Planner:
                         return None
                 except Exception:  # cannot tell: compute it
                     pass
-            return fn(*args)
+            if not cancellable:
+                return fn(*args)
+            try:
+                return fn(*args, stop.is_set)
+            except Cancelled:
+                self.cancelled_jobs += 1
+                return None
 
-        return await loop.run_in_executor(self._background, job)
+        future = loop.run_in_executor(self._background, job)
+        watcher = None
+        if cancellable and gone is not None:
+
+            async def watch() -> None:
+                while not future.done():
+                    await asyncio.sleep(CANCEL_POLL_S)
+                    try:
+                        if await gone():
+                            stop.set()
+                            return
+                    except Exception:  # cannot tell: let it run
+                        return
+
+            watcher = asyncio.create_task(watch())
+        try:
+            return await future
+        finally:
+            if watcher is not None:
+                watcher.cancel()
 
     def simulate(
         self,

@@ -989,7 +989,7 @@ function verdictText(sim, unc) {
  * plots, and a run (or check) that supersedes it aborts its request, which stops the server's
  * batch within one chunk of samples (app/planning.py Planner.run_background), so a therapist
  * clicking through plans costs at most a fraction of a check per click. */
-const CHECK_GRACE_MS = 1000;
+const CHECK_GRACE_MS = 0;
 
 /** The simulated duration of the plan a run ran (s). */
 function plannedDuration(sim) { return sim.summary.planned_duration_s ?? sim.duration_s; }

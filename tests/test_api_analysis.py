@@ -16,6 +16,7 @@ from twin.analysis.identify import _scaled, synthetic_dataset
 from twin.analysis.inverse import rest_crank_angle
 
 client, auth, settings = support.client, support.auth, support.settings
+live_server = support.live_server
 
 API = "/api/v1"
 EXCITATION = ProfileSequence(
@@ -270,6 +271,24 @@ def test_uncertainty_sample_step_limit_is_published_and_exact(client, auth):
     detail = r.json()["detail"][0]
     assert detail["loc"][-1] == "samples" and detail["ctx"]["le"] == 300
     assert "allowed samples are 20–300" in detail["msg"]
+
+
+def test_a_check_whose_client_leaves_is_stopped_and_frees_the_pool(live_server):
+    # the page aborts a superseded check; the server stops its batch between sample blocks
+    # (Planner.run_background, cancellable) instead of computing it for nobody
+    import httpx
+
+    url, headers = f"{live_server.url}{API}", support.http_login(live_server.url)
+    patient = httpx.post(f"{url}/patients/", json=PATIENT, headers=headers, timeout=60).json()
+    planner = live_server.app.state.planner
+    segment = {"peak_torque_nm": 0.05, "ramp_up_s": 1.0, "hold_s": 1.0, "ramp_down_s": 1.0}
+    body = {"patient_id": patient["id"], "segments": [segment], "samples": 2000}
+    with pytest.raises(httpx.ReadTimeout):  # the client leaves while the check runs
+        httpx.post(f"{url}/simulations/uncertainty", json=body, headers=headers, timeout=0.5)
+    small = {**body, "samples": 20}
+    r = httpx.post(f"{url}/simulations/uncertainty", json=small, headers=headers, timeout=120)
+    assert r.status_code == 200 and r.json()["samples"] == 20  # queued behind the stopped one
+    assert planner.cancelled_jobs == 1
 
 
 @pytest.mark.browser

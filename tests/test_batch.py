@@ -332,3 +332,50 @@ def test_urdf_joint_damping_and_friction_in_the_batch_equal_the_serial_run():
     ).tabulate(points=1025)
     free = simulate_batch(bare, profile, 0.8, BatchParameters.nominal(bare, 1), theta_dot0=20.0)
     assert np.abs(free.crank_angle[:, 0] - run.crank_angle[:, 0]).max() > 1e-2
+
+
+def test_a_cancellable_batch_runs_in_blocks_equal_to_one_call_and_stops_when_asked(
+    contact_table,
+):
+    from twin.analysis.batch import CANCEL_BLOCK
+    from twin.exceptions import Cancelled
+
+    samples = CANCEL_BLOCK + 7  # two blocks, the second partial
+    rng = np.random.default_rng(5)
+    params = BatchParameters.nominal(contact_table, samples).replace(
+        stiffness_scale=rng.uniform(0.6, 1.6, (samples, 3)),
+        viscous=rng.uniform(5e-4, 2e-3, samples),
+        contact_stiffness=rng.uniform(1500.0, 3500.0, samples),
+    )
+    batch = BatchDynamics(contact_table)
+    theta0 = batch.contact_start(batch.rest_angles(params))
+    one = simulate_batch(contact_table, PROFILE, 1.2, params, theta0=theta0, dynamics=batch)
+    asked = []
+    blocks = simulate_batch(
+        contact_table,
+        PROFILE,
+        1.2,
+        params,
+        theta0=theta0,
+        dynamics=batch,
+        cancelled=lambda: asked.append(1) and False,
+    )
+    assert len(asked) == 2 and blocks.compiled and one.compiled
+    for name in ("crank_angle", "crank_velocity", "peak_speed", "peak_fingertip_force"):
+        np.testing.assert_array_equal(getattr(blocks, name), getattr(one, name))
+    np.testing.assert_array_equal(blocks.end_stop_time, one.end_stop_time)
+    np.testing.assert_array_equal(blocks.evaluations, one.evaluations)
+    # asked true before the second block: stops there, saying how far it got
+    answers = iter([False, True])
+    with pytest.raises(Cancelled) as stopped:
+        simulate_batch(
+            contact_table,
+            PROFILE,
+            1.2,
+            params,
+            theta0=theta0,
+            dynamics=batch,
+            cancelled=lambda: next(answers),
+        )
+    assert (stopped.value.done, stopped.value.total) == (CANCEL_BLOCK, samples)
+    assert f"after {CANCEL_BLOCK} of {samples} samples" in str(stopped.value)

@@ -6,6 +6,7 @@ from collections.abc import Iterable
 
 __all__ = [
     "AssemblyFailed",
+    "Cancelled",
     "ClosureFailed",
     "FrameNotFound",
     "JointNotFound",
@@ -166,3 +167,17 @@ class StartsInContact(SpecError):
                 f"(move theta0 or the {what}) so the finger reaches it during the run"
             )
         super().__init__(message)
+
+
+class Cancelled(TwinError):
+    """A long run was stopped by its caller's ``cancelled()`` check (nobody wants its result).
+
+    Attributes:
+        done: Work units finished when it stopped (e.g. samples of a batch).
+        total: Work units of the whole run.
+    """
+
+    def __init__(self, done: int, total: int):
+        self.done = int(done)
+        self.total = int(total)
+        super().__init__(f"cancelled by the caller after {self.done} of {self.total} samples")

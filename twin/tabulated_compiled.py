@@ -342,6 +342,7 @@ class TabulatedRK4:
         tolerance: float = DEFAULT_TOLERANCE,
         max_substeps: int = MAX_SUBSTEPS,
         max_evaluations: int = MAX_EVALUATIONS,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The loop for many parameter samples of this table (``exo_tab_batch``).
 
@@ -355,6 +356,9 @@ class TabulatedRK4:
             params: (S, 7): crank viscous b [N·m·s/rad], Coulomb f_c [N·m], contact k [N/m],
                 contact c [N·s/m], motor-torque scale, θ0 [rad], θ̇0 [rad/s].
             tolerance, max_substeps, max_evaluations: As :meth:`integrate`.
+            out: Arrays to write θ (S, steps + 1), θ̇ (S, steps + 1) and the summary
+                (S, 12) into (C-contiguous float64, e.g. row blocks of a larger batch's
+                arrays); new arrays by default.
 
         Returns:
             θ (S, steps + 1) [rad], θ̇ (S, steps + 1) [rad/s] and the summary (S, 12):
@@ -377,9 +381,22 @@ class TabulatedRK4:
             pointers = [values.ctypes.data, slopes.ctypes.data, dx.ctypes.data]
         self._batch_keep = coefficients  # the handle points at it from now on
         rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
-        theta = np.empty((samples, steps + 1))
-        velocity = np.empty((samples, steps + 1))
-        summary = np.zeros((samples, 12))
+        if out is None:
+            theta = np.empty((samples, steps + 1))
+            velocity = np.empty((samples, steps + 1))
+            summary = np.zeros((samples, 12))
+        else:
+            theta, velocity, summary = out
+            shapes = ((samples, steps + 1), (samples, steps + 1), (samples, 12))
+            for array, shape in zip(out, shapes, strict=True):
+                if (
+                    array.shape != shape
+                    or array.dtype != np.float64
+                    or not array.flags.c_contiguous
+                    or not array.flags.writeable
+                ):
+                    raise ValueError(f"out arrays must be writeable C-contiguous float64 {shapes}")
+            summary[:] = 0.0
         self._library.exo_tab_batch(
             self._handle,
             coefficients.ctypes.data,

@@ -42,7 +42,13 @@ import numpy as np
 from scipy.linalg import solve_banded
 
 from ..contact import ContactModel
-from ..exceptions import SimulationDiverged, SpecError, StartsInContact, ToleranceNotMet
+from ..exceptions import (
+    Cancelled,
+    SimulationDiverged,
+    SpecError,
+    StartsInContact,
+    ToleranceNotMet,
+)
 from ..friction import CrankFriction
 from ..integrator import (
     DEFAULT_TOLERANCE,
@@ -63,6 +69,10 @@ _CUSTOM = (
     "the batch integrator evaluates only the built-in {what} law, not {name}'s own: "
     "run each sample with simulate(...) on the direct or tabulated model instead"
 )
+
+#: Samples run between two ``cancelled()`` checks of :func:`simulate_batch` (≈ 0.1–0.2 s of
+#: CPU for a 5 s plan: how long a stopped check keeps its core).
+CANCEL_BLOCK = 64
 
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
@@ -845,6 +855,7 @@ def simulate_batch(
     tolerance: float = DEFAULT_TOLERANCE,
     max_substeps: int = MAX_SUBSTEPS,
     max_evaluations: int = MAX_EVALUATIONS,
+    cancelled: Callable[[], bool] | None = None,
 ) -> BatchTrajectory:
     """Integrate every sample of ``params`` under one motor-torque profile.
 
@@ -866,6 +877,10 @@ def simulate_batch(
         tolerance: Local error per unit step [rad/s], as :func:`twin.simulate`.
         max_substeps: Work limit per output step, as :func:`twin.simulate`.
         max_evaluations: Work limit per sample, as :func:`twin.simulate`.
+        cancelled: Asked before every block of :data:`CANCEL_BLOCK` samples; when it
+            answers true the run stops with :class:`~twin.exceptions.Cancelled` (a service
+            stops a check nobody waits for). The samples are independent, so the blocks
+            give the same result as one call.
 
     Returns:
         The batch trajectory.
@@ -876,6 +891,7 @@ def simulate_batch(
         ToleranceNotMet: A sample cannot meet the tolerance within the work limit (the
             message names the sample).
         SimulationDiverged: A sample's state became non-finite.
+        Cancelled: ``cancelled()`` answered true.
     """
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
         raise SpecError(f"duration must be a finite number > 0 s, got {duration!r}")
@@ -926,12 +942,31 @@ def simulate_batch(
     breakpoints = list(profile.breakpoints()) if hasattr(profile, "breakpoints") else []
     compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     limits = (float(tolerance), int(max_substeps), int(max_evaluations))
-    if compiled is not None:
+    block = S if cancelled is None else CANCEL_BLOCK
+    if compiled is not None and block >= S:
         angles, velocities, summary = compiled.batch(dt, steps, passive_channels, rows, *limits)
+    elif compiled is not None:  # blocks of samples, written in place, asked between blocks
+        angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))
+        summary = np.zeros((S, 12))
+        values, slopes = passive_channels
+        for first in range(0, S, block):
+            if cancelled is not None and cancelled():
+                raise Cancelled(first, S)
+            part = slice(first, min(S, first + block))
+            compiled.batch(
+                dt,
+                steps,
+                (values[2 * part.start : 2 * part.stop], slopes[2 * part.start : 2 * part.stop]),
+                rows[part],
+                *limits,
+                out=(angles[part], velocities[part], summary[part]),
+            )
     else:
         angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))
         summary = np.zeros((S, 12))
         for k in range(S):
+            if cancelled is not None and k % CANCEL_BLOCK == 0 and cancelled():
+                raise Cancelled(k, S)
             try:
                 grid_theta, grid_v, summary[k] = _python_sample(
                     _sample_stage(table, passive_channels, k, rows[k]),

@@ -215,6 +215,7 @@ def run_uncertainty(
     bins: int = 40,
     passive: Sequence | None = None,
     dynamics: BatchDynamics | None = None,
+    cancelled: Callable[[], bool] | None = None,
 ) -> UncertaintyResult:
     """Run ``profile`` for every sample of ``params`` and summarise.
 
@@ -234,9 +235,12 @@ def run_uncertainty(
         bins: Crank-angle bins of the force–angle map.
         passive: Base passive models (default: the table's).
         dynamics: A prebuilt batch model.
+        cancelled: Asked between blocks of samples (:func:`~twin.analysis.batch.simulate_batch`);
+            true stops the run with :class:`~twin.exceptions.Cancelled`.
 
     Raises:
         SpecError: Bad arguments.
+        Cancelled: ``cancelled()`` answered true.
     """
     started = time.perf_counter()
     if duration is None:
@@ -254,7 +258,9 @@ def run_uncertainty(
         at_contact = int(np.count_nonzero(start != rest))
     else:
         start = float(theta0)
-    run = simulate_batch(table, profile, duration, params, dt, start, dynamics=dynamics)
+    run = simulate_batch(
+        table, profile, duration, params, dt, start, dynamics=dynamics, cancelled=cancelled
+    )
     integrated = time.perf_counter() - started
     steps = len(run.time)
     index = np.unique(np.linspace(0, steps - 1, min(output_points, steps)).round().astype(int))

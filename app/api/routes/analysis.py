@@ -19,6 +19,7 @@ import base64
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, Path, Request, UploadFile, status
@@ -462,7 +463,12 @@ class UncertaintyRequest(BaseModel):
         return self
 
 
-def _run_uncertainty(request: Request, body: UncertaintyRequest, user: User) -> dict[str, Any]:
+def _run_uncertainty(
+    request: Request,
+    body: UncertaintyRequest,
+    user: User,
+    cancelled: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
     from twin import TwinError
     from twin.analysis.uncertainty import (
         PriorSpread,
@@ -470,6 +476,7 @@ def _run_uncertainty(request: Request, body: UncertaintyRequest, user: User) -> 
         prior_samples,
         run_uncertainty,
     )
+    from twin.exceptions import Cancelled
 
     engine = request.app.state.engine
     patient = store.get_patient(engine, body.patient_id)
@@ -547,7 +554,10 @@ def _run_uncertainty(request: Request, body: UncertaintyRequest, user: User) -> 
             theta0,
             output_points=body.output_points,
             passive=passive,
+            cancelled=cancelled,
         )
+    except Cancelled:
+        raise  # the client left: nobody is told (Planner.run_background answers None)
     except TwinError as exc:
         raise _unprocessable(["body", "plan_id"], f"the twin cannot run this plan: {exc}") from exc
     with Session(engine) as session:
@@ -587,8 +597,8 @@ async def uncertainty(
     """Bands (5/50/95 %) and limit-exceedance probabilities of a plan over the uncertainty."""
     # on the background pool: the page runs it after every run, it must not delay the next
     out = await request.app.state.planner.run_background(
-        _run_uncertainty, request, body, user, gone=request.is_disconnected
+        _run_uncertainty, request, body, user, gone=request.is_disconnected, cancellable=True
     )
-    if out is None:  # the client left while the job was queued (the page ran another plan)
+    if out is None:  # the client left (the page ran another plan): skipped or stopped
         raise HTTPException(status_code=499, detail="the client closed the request")
     return out
