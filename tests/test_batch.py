@@ -379,3 +379,27 @@ def test_a_cancellable_batch_runs_in_blocks_equal_to_one_call_and_stops_when_ask
         )
     assert (stopped.value.done, stopped.value.total) == (CANCEL_BLOCK, samples)
     assert f"after {CANCEL_BLOCK} of {samples} samples" in str(stopped.value)
+
+
+def test_the_rhs_of_many_rows_equals_each_row_bit_for_bit(contact_table):
+    # outputs() and rest_angles() evaluate every row × sample at once
+    samples = 9
+    rng = np.random.default_rng(11)
+    params = BatchParameters.nominal(contact_table, samples).replace(
+        stiffness_scale=rng.uniform(0.5, 2.0, (samples, 3)),
+        rest_shift=rng.normal(0.0, 0.1, (samples, 3)),
+        coulomb=rng.uniform(1e-3, 5e-3, samples),
+    )
+    rhs = BatchDynamics(contact_table).make_rhs(params)
+    low, high = contact_table.theta_range
+    theta = rng.uniform(low, high, (6, samples))
+    theta_dot = rng.normal(0.0, 2.0, (6, samples))
+    torque = rng.normal(0.0, 0.05, (6, 1))
+    acc, force, q = rhs(theta, theta_dot, torque)
+    assert acc.shape == force.shape == (6, samples) and q.shape == (6, samples, 3)
+    assert np.any(force > 0.0)  # some rows inside the object
+    for row in range(6):
+        one = rhs(theta[row], theta_dot[row], float(torque[row, 0]))
+        np.testing.assert_array_equal(acc[row], one[0])
+        np.testing.assert_array_equal(force[row], one[1])
+        np.testing.assert_array_equal(q[row], one[2])

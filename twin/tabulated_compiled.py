@@ -132,6 +132,47 @@ def cuff_forces(table, theta, theta_dot, theta_ddot, motor_torque, fingertip_for
     return -out.reshape(len(theta), -1, 3)
 
 
+def multiplier_products(table, theta, weights) -> np.ndarray:
+    """Loop multipliers Σ_k Λ_k(θ) w_k (n, m) at crank angles (n,) [rad] for loads (n, k).
+
+    The table's interpolated load-to-multiplier operators (:meth:`TabulatedDynamics.
+    multiplier_operators <twin.tabulated.TabulatedDynamics.multiplier_operators>`, the
+    passive torques not folded in: the batch's per-sample laws) evaluated and applied in one
+    compiled pass per state (``exo_tab_products``, as :func:`cuff_forces` for the folded
+    operators); numpy (the same interpolant, to round-off) without the compiled library.
+    """
+    theta = np.ascontiguousarray(theta, dtype=float)
+    weights = np.ascontiguousarray(weights, dtype=float)
+    library = load()
+    if library is None or theta.ndim != 1:
+        return np.einsum("...mk,...k->...m", table.multiplier_operators(theta), weights)
+    _declare(library)
+    cached = getattr(table, "_compiled_multiplier_operators", None)
+    if cached is None:
+        spline = table._operators
+        c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
+        ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
+        cached = (ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3])
+        table._compiled_multiplier_operators = cached
+    coefficients, breakpoints, rows, cols = cached
+    if weights.shape != (len(theta), cols):
+        raise ValueError(f"weights must be ({len(theta)}, {cols})")
+    wrapped = np.ascontiguousarray(table._wrap(theta), dtype=float)
+    out = np.empty((len(theta), rows))
+    library.exo_tab_products(
+        coefficients.ctypes.data,
+        breakpoints.ctypes.data,
+        len(breakpoints) - 1,
+        rows,
+        cols,
+        len(theta),
+        wrapped.ctypes.data,
+        weights.ctypes.data,
+        out.ctypes.data,
+    )
+    return out
+
+
 class TabulatedRK4:
     """The compiled loop of :func:`twin.integrator.integrate` for a tabulated model.
 

@@ -59,7 +59,7 @@ from ..integrator import (
 )
 from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_law
 from ..tabulated import OutOfTable, TabulatedDynamics
-from ..tabulated_compiled import TabulatedRK4
+from ..tabulated_compiled import TabulatedRK4, multiplier_products
 
 __all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
 
@@ -366,13 +366,25 @@ class BatchDynamics:
 
         The returned function takes (S,) arrays θ [rad], θ̇ [rad/s] and a scalar or (S,)
         motor torque [N·m] (before ``torque_scale``) and returns (θ̈ [rad/s²], contact
-        force magnitude [N] or None, human joint angles (S, n_h) [rad]).
+        force magnitude [N] or None, human joint angles (S, n_h) [rad]). It also takes
+        (r, S) arrays (r states of every sample, e.g. output rows; the torque a scalar,
+        (S,) or (r, 1)) and returns (r, S) and (r, S, n_h): the same element-wise
+        operations, so each row equals the (S,) call of that row bit for bit.
         """
         t = self.template(params)
         # joint-major layout (n_h, S): every row operation is on a contiguous sample vector
         a, c, kappa = (np.ascontiguousarray(x.T) for x in (t.a, t.c, t.kappa))
         neg_beta, gamma = -t.beta[:, None], t.gamma[:, None]
         damping = np.ascontiguousarray(params.joint_damping.T)
+        # the same constants for (r, S) states: joint-major (n_h, 1, S)
+        rows_of = {
+            "a": a[:, None],
+            "c": c[:, None],
+            "kappa": kappa[:, None],
+            "neg_beta": neg_beta[:, None],
+            "gamma": gamma[:, None],
+            "damping": damping[:, None],
+        }
         viscous, coulomb = params.viscous, params.coulomb
         inverse_epsilon = 1.0 / self.epsilon
         stiffness, contact_damping = params.contact_stiffness, params.contact_damping
@@ -392,8 +404,14 @@ class BatchDynamics:
             )
         ]
         period, wrap, winding = self.period, self.wrap, self._winding[:, None]
+        flat = {"a": a, "c": c, "kappa": kappa, "neg_beta": neg_beta, "gamma": gamma}
+        flat["damping"], flat["winding"] = damping, winding
+        rows_of["winding"] = winding[:, None]
 
         def rhs(theta, theta_dot, torque):
+            k = rows_of if np.ndim(theta) == 2 else flat
+            a, c, kappa, damping = k["a"], k["c"], k["kappa"], k["damping"]
+            neg_beta, gamma, winding = k["neg_beta"], k["gamma"], k["winding"]
             turns = None
             if period:
                 theta, turns = wrap(theta)
@@ -433,7 +451,7 @@ class BatchDynamics:
             load /= v[0]
             if turns is not None:
                 q = q + turns * winding
-            return -load, force, q.T
+            return -load, force, np.moveaxis(q, 0, -1)
 
         return rhs
 
@@ -448,7 +466,7 @@ class BatchDynamics:
         S = params.samples
         grid = np.linspace(self.low, self.high, points)
         zero = np.zeros(S)
-        acc = np.array([rhs(np.full(S, theta), zero, 0.0)[0] for theta in grid])  # (points, S)
+        acc = rhs(np.repeat(grid[:, None], S, axis=1), np.zeros((points, S)), 0.0)[0]  # (p, S)
         crossing = (acc[:-1] > 0.0) & (acc[1:] <= 0.0)
         distance = np.where(crossing, np.abs(grid[:-1])[:, None], np.inf)
         k = np.argmin(distance, axis=0)
@@ -572,52 +590,52 @@ class BatchTrajectory:
         joints = np.empty((n, S, n_h))
         tip = np.zeros((n, S))
         accel = np.empty((n, S))
-        theta_all = self.crank_angle[steps]
-        velocity_all = self.crank_velocity[steps]
-        loads_all = []
-        zero = np.zeros(S)
-        for row, step in enumerate(steps):  # per-sample laws, vectorised over the samples
-            theta, theta_dot = theta_all[row], velocity_all[row]
-            acc, force, q = rhs(theta, theta_dot, self.motor_torque[step])
-            channels = dyn.channels(theta)
+        cuffs = np.empty((n, S, n_loops))
+        b_slice, slope_row = dyn._slices["B"], dyn._slices["slope"]
+        # blocks of output rows, every row and sample at once (element-wise: each row equals
+        # the per-row evaluation); blocks bound the temporaries to ~50 000 states
+        chunk = max(1, 50000 // max(S, 1))
+        for first in range(0, n, chunk):
+            part = slice(first, min(n, first + chunk))
+            theta = self.crank_angle[steps[part]]  # (r, S)
+            theta_dot = self.crank_velocity[steps[part]]
+            r = theta.shape[0]
+            flat = theta.ravel()
+            torque = self.motor_torque[steps[part]][:, None]  # (r, 1)
+            acc, force, q = rhs(theta, theta_dot, torque)
+            channels = dyn.channels(flat).reshape(r, S, -1)
             if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
                 hold_angle = float(cast(Any, contact).crank_angle)
                 held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
                 if held.any():
-                    free = rhs(theta, zero, self.motor_torque[step])[0]
-                    inertia = channels[:, 0]
-                    slope = channels[:, dyn._slices["slope"]]
+                    free = rhs(theta, np.zeros((r, S)), torque)[0]
+                    inertia = channels[..., 0]
+                    slope = channels[..., slope_row]
                     statics = np.where(held, inertia * free / slope, 0.0)
                     force = np.where(held, statics, 0.0 if force is None else force)
                     acc = np.where(held, 0.0, acc)
-            accel[row], joints[row] = acc, q
-            B = channels[:, dyn._slices["B"]]
-            taus = dyn.joint_torques(q, B * theta_dot[:, None], params, template)
+            accel[part], joints[part] = acc, q
+            B = channels[..., b_slice]
+            taus = dyn.joint_torques(q, B * theta_dot[..., None], params, template)
             friction = params.viscous * theta_dot + params.coulomb * np.tanh(
                 theta_dot / dyn.epsilon
             )
-            motor = params.torque_scale * self.motor_torque[step]
-            loads = [acc, theta_dot**2, np.ones(S), -(motor - friction)]
-            loads += [taus[:, i] for i in range(n_h)]
+            motor = params.torque_scale * torque
+            loads = [acc, theta_dot**2, np.ones((r, S)), -(motor - friction)]
+            loads += [taus[..., i] for i in range(n_h)]
             if dissipative:
                 dissipation = table.dynamics.joint_dissipation(
-                    table.motion_direction(theta), theta_dot
-                )
-                loads += [dissipation[:, j] for j in dissipative]
+                    table.motion_direction(flat), theta_dot.ravel()
+                ).reshape(r, S, -1)
+                loads += [dissipation[..., j] for j in dissipative]
             if contact is not None:
-                force = np.zeros(S) if force is None else force
-                tip[row] = force
-                _, gradient = contact.penetration(table.fingertip_position(theta))
-                loads += list((force[:, None] * gradient).T)
-            loads_all.append(np.stack(loads, axis=-1))
-        weights = np.stack(loads_all) if loads_all else np.zeros((0, S, 0))  # (n, S, k)
-        cuffs = np.empty((n, S, n_loops))
-        chunk = max(1, 20000 // max(S, 1))
-        for start in range(0, n, chunk):  # the interpolated operators, many rows per call
-            part = slice(start, min(n, start + chunk))
-            operators = table.multiplier_operators(theta_all[part])  # (r, S, m, k)
-            multipliers = np.einsum("rsmk,rsk->rsm", operators, weights[part])
-            cuffs[part] = np.linalg.norm(multipliers.reshape(-1, S, n_loops, 3), axis=-1)
+                force = np.zeros((r, S)) if force is None else force
+                tip[part] = force
+                _, gradient = contact.penetration(table.fingertip_position(flat))
+                loads += list(np.moveaxis(force[..., None] * gradient.reshape(r, S, 3), -1, 0))
+            weights = np.stack(loads, axis=-1).reshape(r * S, -1)  # (r·S, k)
+            multipliers = multiplier_products(table, flat, weights)  # (r·S, m)
+            cuffs[part] = np.linalg.norm(multipliers.reshape(r, S, n_loops, 3), axis=-1)
         return {
             "joint_angles": joints,
             "fingertip_force": tip,
@@ -706,7 +724,10 @@ def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
     weights[:, 1, 3 * n_h : 4 * n_h] = params.joint_damping
     weights[:, 1, 4 * n_h] = 1.0
     rows = weights.reshape(2 * S, -1)
-    return rows @ basis_values.T, rows @ basis_slopes.T
+    # C-contiguous right operands: with the transposed views the product's median CPU time
+    # was 10× its minimum on the shared 2-core machine (BLAS threads), 1.2 ms this way
+    values_t, slopes_t = (np.ascontiguousarray(b.T) for b in (basis_values, basis_slopes))
+    return rows @ values_t, rows @ slopes_t
 
 
 def _hermite(y: np.ndarray, m: np.ndarray, dx: np.ndarray) -> np.ndarray:
