@@ -104,10 +104,11 @@ def main() -> None:
 
     print("## Uncertainty batch: 500 samples × 5 s plan at 1 kHz (5001 steps, DP5(4) per sample)\n")
     print(
-        "| scenario | integration (batch) | whole run (bands, map, exceedance) | whole run, CPU | "
+        "| scenario | integration (batch) | whole run (bands, map, exceedance) | "
+        "integration, CPU | whole run, CPU | outside the integration, CPU | "
         "500 × serial `simulate` (est.) | speed-up | sample 0 vs serial run |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name, table in (("free motion", free), ("elastic object", touching)):
         params = prior_samples(table, 500, seed=1)
         batch = BatchDynamics(table)
@@ -123,6 +124,11 @@ def main() -> None:
         cpu, _ = timed_cpu(
             lambda t=table, p=params, b=batch: run_uncertainty(t, PLAN, p, LIMITS, dynamics=b)
         )
+        cpu_integrate, _ = timed_cpu(
+            lambda t=table, p=params, b=batch, s=theta0: simulate_batch(
+                t, PLAN, PLAN.duration, p, theta0=s, dynamics=b
+            )
+        )
         serial, reference = timed(
             lambda t=table: simulate(t, PLAN, PLAN.duration, theta0=rest_crank_angle(t)), 10
         )
@@ -136,7 +142,8 @@ def main() -> None:
         )
         gap = float(np.abs(one.crank_angle[:, 0] - reference.crank_angle).max())
         print(
-            f"| {name} | {integrate:.2f} s | {whole:.2f} s | {cpu:.2f} s | {500 * serial:.1f} s | "
+            f"| {name} | {integrate:.2f} s | {whole:.2f} s | {cpu_integrate:.2f} s | {cpu:.2f} s | "
+            f"{cpu - cpu_integrate:.3f} s | {500 * serial:.1f} s | "
             f"{500 * serial / whole:.0f}× | {gap:.1e} rad |"
         )
     print(f"\n(target ≤ 0.5 s; load average now {os.getloadavg()[0]:.1f})\n")

@@ -74,6 +74,11 @@ _CUSTOM = (
 #: CPU for a 5 s plan: how long a stopped check keeps its core).
 CANCEL_BLOCK = 64
 
+#: States (rows × samples) evaluated per block by the vectorised rest angles and outputs:
+#: small enough for the temporaries to stay in cache (16 rows of 500 samples measured
+#: fastest: 11 ms for the rest angles against 18 ms row by row and 24 ms all at once).
+_BLOCK_STATES = 8192
+
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
 
@@ -466,7 +471,12 @@ class BatchDynamics:
         S = params.samples
         grid = np.linspace(self.low, self.high, points)
         zero = np.zeros(S)
-        acc = rhs(np.repeat(grid[:, None], S, axis=1), np.zeros((points, S)), 0.0)[0]  # (p, S)
+        acc = np.empty((points, S))
+        block = max(1, _BLOCK_STATES // S)
+        for first in range(0, points, block):  # blocks of grid angles × every sample
+            last = min(points, first + block)
+            states = np.repeat(grid[first:last, None], S, axis=1)
+            acc[first:last] = rhs(states, np.zeros((last - first, S)), 0.0)[0]
         crossing = (acc[:-1] > 0.0) & (acc[1:] <= 0.0)
         distance = np.where(crossing, np.abs(grid[:-1])[:, None], np.inf)
         k = np.argmin(distance, axis=0)
@@ -592,9 +602,9 @@ class BatchTrajectory:
         accel = np.empty((n, S))
         cuffs = np.empty((n, S, n_loops))
         b_slice, slope_row = dyn._slices["B"], dyn._slices["slope"]
-        # blocks of output rows, every row and sample at once (element-wise: each row equals
-        # the per-row evaluation); blocks bound the temporaries to ~50 000 states
-        chunk = max(1, 50000 // max(S, 1))
+        # blocks of output rows × every sample (element-wise: each row equals the per-row
+        # evaluation), _BLOCK_STATES states at a time
+        chunk = max(1, _BLOCK_STATES // max(S, 1))
         for first in range(0, n, chunk):
             part = slice(first, min(n, first + chunk))
             theta = self.crank_angle[steps[part]]  # (r, S)
