@@ -57,6 +57,8 @@ SOURCES = (
     Path(__file__).with_name("tabulated_rk4.cpp"),
     Path(__file__).with_name("direct_dp5.cpp"),
 )
+#: Headers the sources include (part of the build key, so editing one rebuilds).
+HEADERS = (Path(__file__).with_name("fast_tanh.hpp"),)
 
 #: Pinocchio joint short names the compiled stage rebuilds, with their type codes
 #: (the same table as ``exo_chain_create`` in closed_chain.cpp).
@@ -109,7 +111,7 @@ def _compiler() -> list[str]:
 
 
 def _key() -> str:
-    digest = hashlib.sha256(b"".join(source.read_bytes() for source in SOURCES))
+    digest = hashlib.sha256(b"".join(source.read_bytes() for source in (*SOURCES, *HEADERS)))
     digest.update(pin.__version__.encode())
     digest.update(" ".join([*_compiler(), *_FLAGS, *_DEFINES]).encode())
     return digest.hexdigest()[:16]
