@@ -1,0 +1,59 @@
+"""twin/fast_tanh.hpp (exo_tanh, for the compiled loops' friction laws) equals tanh to
+libm's accuracy on every branch: compiled here into a small program with the project's
+compiler and flags, its values compared with numpy's tanh and exact values."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from twin import native
+
+PROGRAM = r"""
+#include "fast_tanh.hpp"
+#include <cstdio>
+int main() {
+  double x;
+  while (std::scanf("%lf", &x) == 1) std::printf("%.17g\n", exo_tanh(x));
+}
+"""
+
+
+def test_exo_tanh_equals_tanh_on_every_branch(tmp_path: Path):
+    source = tmp_path / "probe.cpp"
+    source.write_text(PROGRAM)
+    binary = tmp_path / "probe"
+    header_dir = native.HEADERS[0].parent
+    subprocess.run(
+        [
+            *native._compiler(),
+            "-O2",
+            "-std=c++17",
+            f"-I{header_dir}",
+            str(source),
+            "-o",
+            str(binary),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    rng = np.random.default_rng(7)
+    x = np.concatenate(
+        [
+            rng.uniform(-0.625, 0.625, 2000),  # libm branch
+            rng.uniform(0.625, 19.5, 4000) * rng.choice([-1.0, 1.0], 4000),  # exp branch
+            [0.0, -0.0, 0.625, -0.625, 19.5, -19.5, 19.06, 40.0, -1e3, 1e300, 5e-324],
+        ]
+    )
+    text = "\n".join(repr(float(v)) for v in x)
+    run = subprocess.run([str(binary)], input=text, capture_output=True, text=True, check=True)
+    got = np.array([float(line) for line in run.stdout.split()])
+    expected = np.tanh(x)
+    assert len(got) == len(x)
+    # ≤ 2 ulp of the result (libm's and numpy's own tanh are within ~1 ulp)
+    np.testing.assert_allclose(got, expected, rtol=4.5e-16, atol=0.0)
+    assert np.all(np.abs(got) <= 1.0) and np.all(np.sign(got) == np.sign(expected))
+    assert got[-4] == 1.0 and got[-3] == -1.0 and got[-2] == 1.0  # saturated exactly
+    assert np.signbit(got[len(x) - 10])  # tanh(−0) = −0
