@@ -132,6 +132,47 @@ def cuff_forces(table, theta, theta_dot, theta_ddot, motor_torque, fingertip_for
     return -out.reshape(len(theta), -1, 3)
 
 
+def multiplier_products(table, theta, weights) -> np.ndarray:
+    """Loop multipliers Σ_k Λ_k(θ) w_k (n, m) at crank angles (n,) [rad] for loads (n, k).
+
+    The table's interpolated load-to-multiplier operators (:meth:`TabulatedDynamics.
+    multiplier_operators <twin.tabulated.TabulatedDynamics.multiplier_operators>`, the
+    passive torques not folded in: the batch's per-sample laws) evaluated and applied in one
+    compiled pass per state (``exo_tab_products``, as :func:`cuff_forces` for the folded
+    operators); numpy (the same interpolant, to round-off) without the compiled library.
+    """
+    theta = np.ascontiguousarray(theta, dtype=float)
+    weights = np.ascontiguousarray(weights, dtype=float)
+    library = load()
+    if library is None or theta.ndim != 1:
+        return np.einsum("...mk,...k->...m", table.multiplier_operators(theta), weights)
+    _declare(library)
+    cached = getattr(table, "_compiled_multiplier_operators", None)
+    if cached is None:
+        spline = table._operators
+        c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
+        ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
+        cached = (ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3])
+        table._compiled_multiplier_operators = cached
+    coefficients, breakpoints, rows, cols = cached
+    if weights.shape != (len(theta), cols):
+        raise ValueError(f"weights must be ({len(theta)}, {cols})")
+    wrapped = np.ascontiguousarray(table._wrap(theta), dtype=float)
+    out = np.empty((len(theta), rows))
+    library.exo_tab_products(
+        coefficients.ctypes.data,
+        breakpoints.ctypes.data,
+        len(breakpoints) - 1,
+        rows,
+        cols,
+        len(theta),
+        wrapped.ctypes.data,
+        weights.ctypes.data,
+        out.ctypes.data,
+    )
+    return out
+
+
 class TabulatedRK4:
     """The compiled loop of :func:`twin.integrator.integrate` for a tabulated model.
 
@@ -342,6 +383,7 @@ class TabulatedRK4:
         tolerance: float = DEFAULT_TOLERANCE,
         max_substeps: int = MAX_SUBSTEPS,
         max_evaluations: int = MAX_EVALUATIONS,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The loop for many parameter samples of this table (``exo_tab_batch``).
 
@@ -355,6 +397,9 @@ class TabulatedRK4:
             params: (S, 7): crank viscous b [N·m·s/rad], Coulomb f_c [N·m], contact k [N/m],
                 contact c [N·s/m], motor-torque scale, θ0 [rad], θ̇0 [rad/s].
             tolerance, max_substeps, max_evaluations: As :meth:`integrate`.
+            out: Arrays to write θ (S, steps + 1), θ̇ (S, steps + 1) and the summary
+                (S, 12) into (C-contiguous float64, e.g. row blocks of a larger batch's
+                arrays); new arrays by default.
 
         Returns:
             θ (S, steps + 1) [rad], θ̇ (S, steps + 1) [rad/s] and the summary (S, 12):
@@ -377,9 +422,22 @@ class TabulatedRK4:
             pointers = [values.ctypes.data, slopes.ctypes.data, dx.ctypes.data]
         self._batch_keep = coefficients  # the handle points at it from now on
         rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
-        theta = np.empty((samples, steps + 1))
-        velocity = np.empty((samples, steps + 1))
-        summary = np.zeros((samples, 12))
+        if out is None:
+            theta = np.empty((samples, steps + 1))
+            velocity = np.empty((samples, steps + 1))
+            summary = np.zeros((samples, 12))
+        else:
+            theta, velocity, summary = out
+            shapes = ((samples, steps + 1), (samples, steps + 1), (samples, 12))
+            for array, shape in zip(out, shapes, strict=True):
+                if (
+                    array.shape != shape
+                    or array.dtype != np.float64
+                    or not array.flags.c_contiguous
+                    or not array.flags.writeable
+                ):
+                    raise ValueError(f"out arrays must be writeable C-contiguous float64 {shapes}")
+            summary[:] = 0.0
         self._library.exo_tab_batch(
             self._handle,
             coefficients.ctypes.data,
