@@ -72,10 +72,17 @@ struct Chain {
   // from the spatial velocities and accelerations at q̇ = B, q̈ = dB/dθ (no CRBA / RNEA), and
   // only q, B, dB/dθ, the scalars, fingertip position and lever written
   bool light = false;
-  // work buffers
+  // the tree, for the world-frame velocity pass (every joint has one velocity coordinate)
+  std::vector<JointIndex> parent;  // per joint (0: the universe)
+  std::vector<int> joint_v;        // per joint: its velocity index
+  std::vector<std::vector<int>> point_support;  // per point: velocity indices of its support
+  // work buffers (sized at load: an evaluation allocates nothing)
   Data::Matrix6x J6;
   MatrixXd A, A_dep, normal;
-  VectorXd phi, q, q_try, step, B, dB, drift, zero_v;
+  VectorXd phi, q, q_try, start, step, B, dB, drift, rhs_dep;
+  std::vector<Eigen::Vector3d> point_position;  // world positions of the loop points at q
+  // world-frame spatial velocities v_i at q̇ = B, accelerations c_i at q̈ = 0, a_i at q̈ = dB/dθ
+  std::vector<pinocchio::Motion> world_v, world_c, world_a;
   Eigen::LLT<MatrixXd> llt;
 
   Chain(const Model& m) : model(m), data(m) {}
@@ -90,29 +97,61 @@ void with_theta(const Chain& c, VectorXd& q, double theta) {
   }
 }
 
-// Φ(q), A(q) and the largest loop gap; leaves data.oMi and data.J at q.
+// World position of point k at the kinematics in c.data.
+Eigen::Vector3d point_world(const Chain& c, int k) {
+  const SE3& oMi = c.data.oMi[c.point_joint[k]];
+  return oMi.translation() + oMi.rotation() * c.point_placement[k].translation();
+}
+
+// Φ(q), A(q) and the largest loop gap; leaves data.oMi, data.J and the loop points' world
+// positions at q. A's columns are the points' velocities per joint rate, v_j + ω_j × p from
+// the world-frame joint Jacobian columns (what getFrameJacobian(LOCAL_WORLD_ALIGNED) returns).
 double evaluate(Chain& c, const VectorXd& q) {
   pinocchio::computeJointJacobians(c.model, c.data, q);
   double residual = 0.0;
+  c.A.setZero();
   for (int i = 0; i < c.n_loops; ++i) {
     Eigen::Vector3d gap = Eigen::Vector3d::Zero();
     for (int side = 0; side < 2; ++side) {
       const int k = 2 * i + side;
       const double sign = side == 0 ? 1.0 : -1.0;
-      const SE3 oMp = c.data.oMi[c.point_joint[k]] * c.point_placement[k];
-      gap += sign * oMp.translation();
-      c.J6.setZero();
-      pinocchio::getFrameJacobian(c.model, c.data, c.point_joint[k], c.point_placement[k],
-                                  pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
-      if (side == 0)
-        c.A.middleRows<3>(3 * i) = c.J6.topRows<3>();
-      else
-        c.A.middleRows<3>(3 * i) -= c.J6.topRows<3>();
+      const Eigen::Vector3d p = point_world(c, k);
+      c.point_position[k] = p;
+      gap += sign * p;
+      for (const int j : c.point_support[k]) {
+        const auto column = c.data.J.col(j);
+        c.A.block<3, 1>(3 * i, j) +=
+            sign * (column.head<3>() + column.tail<3>().cross(p));
+      }
     }
     c.phi.segment<3>(3 * i) = gap;
     residual = std::max(residual, gap.norm());
   }
   return residual;
+}
+
+// The world-frame spatial velocities v_i at q̇ = B and accelerations c_i at q̈ = 0 of every
+// body, from the joint Jacobian columns S_j of data.J at q (no second kinematics pass):
+// v_i = v_λ(i) + S_i B_i, c_i = c_λ(i) + v_i × S_i B_i (Ṡ_i = v_i × S_i in world axes).
+void velocity_pass(Chain& c) {
+  c.world_v[0].setZero();
+  c.world_c[0].setZero();
+  for (std::size_t i = 1; i < c.parent.size(); ++i) {
+    const int j = c.joint_v[i];
+    const pinocchio::Motion s(Eigen::Matrix<double, 6, 1>(c.data.J.col(j) * c.B[j]));
+    c.world_v[i] = c.world_v[c.parent[i]] + s;
+    c.world_c[i] = c.world_c[c.parent[i]] + c.world_v[i].cross(s);
+  }
+}
+
+// Classical acceleration [m/s²] of point k at q̈ = 0 (as getFrameClassicalAcceleration in
+// LOCAL_WORLD_ALIGNED): the spatial acceleration at p plus ω × ṗ.
+Eigen::Vector3d point_drift(const Chain& c, int k) {
+  const Eigen::Vector3d& p = c.point_position[k];
+  const pinocchio::Motion& v = c.world_v[c.point_joint[k]];
+  const pinocchio::Motion& a = c.world_c[c.point_joint[k]];
+  const Eigen::Vector3d velocity = v.linear() + v.angular().cross(p);
+  return a.linear() + a.angular().cross(p) + v.angular().cross(velocity);
 }
 
 void gather_dependent(Chain& c) {
@@ -121,15 +160,18 @@ void gather_dependent(Chain& c) {
 
 bool factor(Chain& c) {
   gather_dependent(c);
-  c.normal.noalias() = c.A_dep.transpose() * c.A_dep;
+  // coefficient-wise product: the matrices are small (GEMM's blocking costs more)
+  c.normal.noalias() = c.A_dep.transpose().lazyProduct(c.A_dep);
   c.llt.compute(c.normal);
   return c.llt.info() == Eigen::Success;
 }
 
 // x_dep = argmin ‖A_dep x − rhs‖ (normal equations), scattered into a velocity vector.
-void solve_dependent(Chain& c, const VectorXd& rhs, VectorXd& out) {
-  const VectorXd x = c.llt.solve(c.A_dep.transpose() * rhs);
-  for (std::size_t j = 0; j < c.dependent.size(); ++j) out[c.dependent[j]] = x[j];
+template <typename Rhs>
+void solve_dependent(Chain& c, const Eigen::MatrixBase<Rhs>& rhs, VectorXd& out) {
+  c.rhs_dep.noalias() = c.A_dep.transpose().lazyProduct(rhs);
+  c.llt.solveInPlace(c.rhs_dep);
+  for (std::size_t j = 0; j < c.dependent.size(); ++j) out[c.dependent[j]] = c.rhs_dep[j];
 }
 
 }  // namespace
@@ -216,7 +258,36 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
     c->step = VectorXd::Zero(nv);
     c->B = VectorXd::Zero(nv);
     c->dB = VectorXd::Zero(nv);
-    c->zero_v = VectorXd::Zero(nv);
+    c->q = VectorXd::Zero(c->model.nq);
+    c->q_try = VectorXd::Zero(c->model.nq);
+    c->start = VectorXd::Zero(c->model.nq);
+    c->last_q = VectorXd::Zero(c->model.nq);
+    c->last_B = VectorXd::Zero(nv);
+    c->last_dB = VectorXd::Zero(nv);
+    c->rhs_dep = VectorXd::Zero(nv - 1);
+    c->normal = MatrixXd::Zero(nv - 1, nv - 1);
+    c->llt = Eigen::LLT<MatrixXd>(nv - 1);
+    const int njoints = c->model.njoints;
+    c->parent.assign(njoints, 0);
+    c->joint_v.assign(njoints, 0);
+    for (int i = 1; i < njoints; ++i) {
+      if (c->model.joints[i].nv() != 1) {
+        delete c;
+        return nullptr;
+      }
+      c->parent[i] = c->model.parents[i];
+      c->joint_v[i] = c->model.joints[i].idx_v();
+    }
+    for (int k = 0; k < n_points; ++k) {
+      std::vector<int> support;
+      for (const JointIndex j : c->model.supports[c->point_joint[k]])
+        if (j != 0) support.push_back(c->model.joints[j].idx_v());
+      c->point_support.push_back(support);
+    }
+    c->point_position.assign(n_points, Eigen::Vector3d::Zero());
+    c->world_v.assign(njoints, pinocchio::Motion::Zero());
+    c->world_c.assign(njoints, pinocchio::Motion::Zero());
+    c->world_a.assign(njoints, pinocchio::Motion::Zero());
     return c;
   } catch (...) {
     return nullptr;
@@ -274,14 +345,14 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
     c.section_ns[section] += std::chrono::duration<double, std::nano>(now - mark_time).count();
     mark_time = now;
   };
-  VectorXd start;
+  VectorXd& start = c.start;
   if (predicted) {
     if (!c.has_last) return kPredictorRejected;
     const double dtheta = theta - c.last_theta;
     if (std::abs(dtheta) > c.predictor_reach) return kPredictorRejected;
     c.step = dtheta * (c.last_B + 0.5 * dtheta * c.last_dB);
     if (c.step.cwiseAbs().maxCoeff() > c.predictor_reach) return kPredictorRejected;
-    start = pinocchio::integrate(model, c.last_q, c.step);
+    pinocchio::integrate(model, c.last_q, c.step, start);
   } else {
     start = Eigen::Map<const VectorXd>(guess, nq);
   }
@@ -297,7 +368,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
     double scale = 1.0, residual_try;
     // backtracking, as in Mechanism._newton
     while (true) {
-      c.q_try = pinocchio::integrate(model, c.q, scale * c.step);
+      pinocchio::integrate(model, c.q, scale * c.step, c.q_try);
       residual_try = evaluate(c, c.q_try);
       if (residual_try < residual || scale < 1e-3) break;
       scale *= 0.5;
@@ -339,45 +410,39 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   c.B[c.theta_v] = 1.0;
   solve_dependent(c, -c.A.col(c.theta_v), c.B);
   mark(1);
-  // fingertip, from the Jacobians still at q
+  // the bodies' world-frame velocities at q̇ = B and accelerations at q̈ = 0, from data.J
+  velocity_pass(c);
+  // fingertip, from the kinematics still at q; lever J_ce B = its velocity at q̇ = B
   Eigen::Vector3d tip = Eigen::Vector3d::Zero(), lever = Eigen::Vector3d::Zero();
-  c.J6.setZero();
   if (c.has_contact) {
     const int k = 2 * c.n_loops;
-    tip = (data.oMi[c.point_joint[k]] * c.point_placement[k]).translation();
-    c.J6.setZero();
-    pinocchio::getFrameJacobian(model, data, c.point_joint[k], c.point_placement[k],
-                                pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
-    lever = c.J6.topRows<3>() * c.B;
+    tip = point_world(c, k);
+    const pinocchio::Motion& v = c.world_v[c.point_joint[k]];
+    lever = v.linear() + v.angular().cross(tip);
   }
   mark(2);
   // dB/dθ: A dB = −Ȧ(q, B) B, the loop frames' classical accelerations at q̈ = 0
-  pinocchio::forwardKinematics(model, data, c.q, c.B, c.zero_v);
-  for (int i = 0; i < c.n_loops; ++i) {
-    c.drift.segment<3>(3 * i) =
-        pinocchio::getFrameClassicalAcceleration(model, data, c.point_joint[2 * i],
-                                                 c.point_placement[2 * i],
-                                                 pinocchio::LOCAL_WORLD_ALIGNED)
-            .linear() -
-        pinocchio::getFrameClassicalAcceleration(model, data, c.point_joint[2 * i + 1],
-                                                 c.point_placement[2 * i + 1],
-                                                 pinocchio::LOCAL_WORLD_ALIGNED)
-            .linear();
-  }
+  for (int i = 0; i < c.n_loops; ++i)
+    c.drift.segment<3>(3 * i) = point_drift(c, 2 * i) - point_drift(c, 2 * i + 1);
   c.dB.setZero();
   solve_dependent(c, -c.drift, c.dB);
   mark(3);
   if (c.light) {
     // q̇ = B, q̈ = dB/dθ: I_eff = Σ vᵢᵀ Iᵢ vᵢ (+ armature), Γ = Bᵀ(M dB/dθ + C(q, B) B)
     // = Σ vᵢᵀ Iᵢ aᵢ (+ armature) since vᵢ · (vᵢ ×* Iᵢ vᵢ) = 0, G = Bᵀ g(q) = −Σ mᵢ g · ṗ_com,i
-    pinocchio::forwardKinematics(model, data, c.q, c.B, c.dB);
+    // (world-frame v_i, a_i = c_i + Σ_support S_j dB_j moved into each body's frame)
     const Eigen::Vector3d g = model.gravity.linear();
     double inertia = 0.0, velocity_coefficient = 0.0, gravity_torque = 0.0;
+    c.world_a[0].setZero();
     for (JointIndex i = 1; i < static_cast<JointIndex>(model.njoints); ++i) {
+      const int j = c.joint_v[i];
+      c.world_a[i] = c.world_a[c.parent[i]] +
+                     pinocchio::Motion(Eigen::Matrix<double, 6, 1>(data.J.col(j) * c.dB[j]));
       const pinocchio::Inertia& body = model.inertias[i];
-      const pinocchio::Motion& v = data.v[i];
+      const pinocchio::Motion v = data.oMi[i].actInv(c.world_v[i]);
+      const pinocchio::Motion a = data.oMi[i].actInv(c.world_a[i] + c.world_c[i]);
       inertia += body.vtiv(v);
-      velocity_coefficient += v.toVector().dot((body * data.a[i]).toVector());
+      velocity_coefficient += v.toVector().dot((body * a).toVector());
       const Eigen::Vector3d com_velocity =
           data.oMi[i].rotation() * (v.linear() + v.angular().cross(body.lever()));
       gravity_torque -= body.mass() * g.dot(com_velocity);
@@ -402,6 +467,13 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
     c.last_B = c.B;
     c.last_dB = c.dB;
     return kOk;
+  }
+  // fingertip Jacobian J_ce (the whole buffer's last block), from data.J still at q
+  c.J6.setZero();
+  if (c.has_contact) {
+    const int k = 2 * c.n_loops;
+    pinocchio::getFrameJacobian(model, data, c.point_joint[k], c.point_placement[k],
+                                pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
   }
   // rigid-body terms
   pinocchio::crba(model, data, c.q);
