@@ -74,7 +74,12 @@ def _plan_name(record: Any) -> str | None:
 
 
 def measure_rows(record: Any) -> list[dict[str, Any]]:
-    """The measures of one session as flat rows (measure, joint, value, low, high, unit)."""
+    """The measures of one session as flat rows (measure, joint, value, low, high, unit).
+
+    A record whose measures are not ready (pending, refused, failed) has none.
+    """
+    if not _ready(record):
+        return []
     m = record.measures
     rows: list[dict[str, Any]] = []
 
@@ -128,7 +133,39 @@ def _stiffness(record: Any) -> dict[str, dict[str, float]]:
     return out
 
 
+def _accepted(record: Any) -> set[str]:
+    from app.session_records import accepted_parts
+
+    return accepted_parts(record)
+
+
+def _friction(record: Any) -> dict[str, Any] | None:
+    """The identified crank friction with its intervals (N·m·s/rad, N·m), or ``None``."""
+    ident = record.identification or {}
+    params = {p["name"]: p for p in ident.get("parameters", [])}
+    if "viscous" not in params or "coulomb" not in params:
+        return None
+    return {
+        key: {k: params[name][k] for k in ("value", "low", "high")}
+        for key, name in (("viscous_nms_per_rad", "viscous"), ("coulomb_nm", "coulomb"))
+    }
+
+
+def _ready(record: Any) -> bool:
+    return getattr(record, "measures_state", "ready") == "ready" and "rom" in record.measures
+
+
+def _not_ready_line(record: Any) -> str:
+    state = getattr(record, "measures_state", "pending")
+    if state == "pending":
+        return "measures pending (the twin is deriving them)"
+    error = getattr(record, "measures_error", None) or "no reason recorded"
+    return f"measures {state}: {error}"
+
+
 def _narrative(record: Any, previous: Any | None, joint: str) -> str:
+    if not _ready(record):
+        return _not_ready_line(record)
     m = record.measures
     parts = []
     r = m["rom"].get(joint)
@@ -222,19 +259,24 @@ def course_view(patient: Any, records: list[Any], joint: str = "pip") -> dict[st
                     "version": record.plan_version,
                     "name": _plan_name(record),
                 },
-                "rom": m["rom"],
+                "measures_state": getattr(record, "measures_state", "ready"),
+                "measures_error": getattr(record, "measures_error", None),
+                "rom": m.get("rom", {}),
                 "stiffness": _stiffness(record),
                 "identification_error": record.identification_error,
-                "peaks": m["peaks"],
+                "peaks": m.get("peaks", {}),
                 "limit_events": len(m.get("limit_events", [])),
                 "limits_exceeded": m.get("limits_exceeded", []),
                 "planned_error": m.get("planned_error"),
                 "accepted_version": record.accepted_version,
+                "accepted_parts": sorted(_accepted(record)),
+                "crank_friction": _friction(record),
                 "recording_kept": record.recording_path is not None,
                 "narrative": _narrative(record, previous, joint),
             }
         )
-        previous = record
+        if _ready(record):
+            previous = record
     groups = sorted({g for s in sessions for g in s["stiffness"]})
     return {
         "patient_id": str(patient.id),

@@ -253,6 +253,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.data_dir,
             settings.recording_retention_days,
         )
+        from app.session_records import RecordJobs
+
+        # the measures of replayed and live sessions are derived off the request path; a
+        # record still pending when the server last stopped is finished now
+        app.state.record_jobs = RecordJobs(app.state.engine, settings, app.state.planner)
+        recovered = await anyio.to_thread.run_sync(app.state.record_jobs.recover)
+        if recovered:
+            log.info("finishing the measures of pending session records %s", recovered)
         app.state.viewer = None
         if settings.viewer_enabled:
             viewer = Viewer(settings.viewer_host, settings.viewer_port)
@@ -278,6 +286,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await anyio.to_thread.run_sync(app.state.live_bus.close)
             if app.state.viewer is not None:
                 await anyio.to_thread.run_sync(app.state.viewer.stop)
+            await anyio.to_thread.run_sync(app.state.record_jobs.close)
             await anyio.to_thread.run_sync(app.state.planner.close)
             app.state.hash_pool.close()
             await anyio.to_thread.run_sync(app.state.read_audit.close)

@@ -34,6 +34,7 @@ import math
 import os
 import re
 import shutil
+import socket
 import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -43,29 +44,43 @@ from typing import Any, ClassVar
 import numpy as np
 import sqlalchemy as sa
 from sqlalchemy import JSON, Column, Text
-from sqlmodel import Field, Session, SQLModel, select
+from sqlmodel import Field, Session, SQLModel, col, select
 
 from app.models import utcnow
 
 __all__ = [
+    "ACCEPT_PARTS",
     "BAND_NEAR_SHARE",
+    "JOB_LEASE_S",
     "KINDS",
+    "MEASURES_STATES",
     "RECORDINGS_DIR",
     "ROM_NEAR_DEG",
+    "RecordJobs",
     "RecordingRejected",
     "RecordingTooLarge",
     "SessionRecord",
     "acceptance_note",
+    "accepted_parts",
     "delete_patient_recordings",
     "delete_recording_file",
     "derive_measures",
+    "derive_session",
+    "finish_record",
+    "friction_source",
     "identification_summary",
+    "measured_friction",
     "new_recording_path",
     "passive_fit",
+    "plan_snapshot",
     "purge_expired_recordings",
+    "record_pending",
     "record_session",
     "recording_path",
+    "state_message",
+    "store_get",
     "store_recording",
+    "too_short_reason",
     "verify_recordings",
 ]
 
@@ -121,7 +136,23 @@ class SessionRecord(SQLModel, table=True):
     accepted_version: int | None = None
     accepted_at: datetime | None = Field(default=None, sa_type=_TZ)
     accepted_by: str | None = Field(default=None, max_length=64)
+    #: ``stiffness``, ``crank_friction`` or both (comma-separated); ``None`` with an
+    #: :attr:`accepted_version` (records before revision 0006) means the stiffness.
+    accepted_parts: str | None = Field(default=None, max_length=64)
     notes: str | None = Field(default=None, sa_column=Column(Text, nullable=True))
+    #: ``ready``, ``pending`` (the background job derives the measures), ``refused`` (the
+    #: twin cannot measure this recording; why in :attr:`measures_error`) or ``failed``.
+    measures_state: str = Field(
+        default="ready",
+        sa_column=Column(
+            sa.String(16), nullable=False, server_default="ready", index=True, default="ready"
+        ),
+    )
+    measures_error: str | None = Field(default=None, max_length=500)
+    #: The server process that took the job (``host:pid:token``) and when.
+    measures_owner: str | None = Field(default=None, max_length=200)
+    measures_claimed_at: datetime | None = Field(default=None, sa_type=_TZ)
+    measures_ready_at: datetime | None = Field(default=None, sa_type=_TZ)
 
 
 class RecordingTooLarge(ValueError):
@@ -512,22 +543,83 @@ def identification_summary(result: Any) -> dict[str, Any]:
     }
 
 
-def acceptance_note(record: SessionRecord) -> str:
-    """The change note of a profile version made from a session's identification."""
+#: What a therapist may accept from a session into a new profile version.
+ACCEPT_PARTS: tuple[str, ...] = ("stiffness", "crank_friction")
+
+
+def accepted_parts(record: SessionRecord) -> set[str]:
+    """The parts of a session already accepted into a profile version."""
+    if record.accepted_parts:
+        return set(record.accepted_parts.split(","))
+    return {"stiffness"} if record.accepted_version is not None else set()
+
+
+def _interval(ident: dict[str, Any], name: str) -> str:
+    for p in ident.get("parameters", []):
+        if p["name"] == name:
+            return f" [{p['low']:.3g}, {p['high']:.3g}]"
+    return ""
+
+
+def friction_source(record: SessionRecord) -> str:
+    """The provenance of a crank friction accepted from a session (≤ 300 chars)."""
+    ident = record.identification or {}
+    friction = ident.get("friction", {})
+    day = _aware(record.started_at).date().isoformat()
+    text = (
+        f"measured on {day} from session {record.id} ({record.recording_name}): "
+        f"b={friction.get('viscous_nms_per_rad', float('nan')):.3g}"
+        f"{_interval(ident, 'viscous')} N·m·s/rad, "
+        f"f_c={friction.get('coulomb_nm', float('nan')):.3g}{_interval(ident, 'coulomb')} N·m "
+        f"({ident.get('confidence', 0.95):.0%} intervals)"
+    )
+    return text[:300]
+
+
+def measured_friction(record: SessionRecord) -> dict[str, Any]:
+    """The profile's ``crank_friction`` block of a session's identified friction."""
+    friction = (record.identification or {}).get("friction", {})
+    return {
+        "viscous_nms_per_rad": float(friction.get("viscous_nms_per_rad", float("nan"))),
+        "coulomb_nm": float(friction.get("coulomb_nm", float("nan"))),
+        "source": friction_source(record),
+        "session_record_id": int(record.id or 0) or None,
+    }
+
+
+def acceptance_note(record: SessionRecord, parts: Any = ("stiffness",)) -> str:
+    """The change note of a profile version made from a session's identification.
+
+    Args:
+        record: The session record.
+        parts: What is accepted (:data:`ACCEPT_PARTS`).
+    """
     ident = record.identification or {}
     day = _aware(record.started_at).date().isoformat()
     params = {p["name"]: p for p in ident.get("parameters", [])}
-    parts = []
-    for name, p in params.items():
-        if name.startswith("scale_"):
-            parts.append(f"{name[6:]} x{p['value']:.3g} [{p['low']:.3g}, {p['high']:.3g}]")
+    parts = set(parts)
+    pieces = []
+    if "stiffness" in parts:
+        scales = []
+        for name, p in params.items():
+            if name.startswith("scale_"):
+                scales.append(f"{name[6:]} x{p['value']:.3g} [{p['low']:.3g}, {p['high']:.3g}]")
+        pieces.append(
+            f"stiffness {'; '.join(scales)} ({ident.get('confidence', 0.95):.0%} intervals) "
+            f"relative to v{record.patient_version}"
+        )
     friction = ident.get("friction", {})
+    text = (
+        f"crank friction b={friction.get('viscous_nms_per_rad', float('nan')):.3g} N·m·s/rad, "
+        f"f_c={friction.get('coulomb_nm', float('nan')):.3g} N·m"
+    )
+    if "crank_friction" in parts:
+        pieces.append(text + " (replaces the device's nominal in simulations)")
+    else:
+        pieces.append(text + " (not accepted)")
     note = (
         f"measured on {day} from session {record.id} ({record.recording_name}, "
-        f"sha256:{record.recording_sha256[:12]}): stiffness {'; '.join(parts)} "
-        f"({ident.get('confidence', 0.95):.0%} intervals) relative to v{record.patient_version}; "
-        f"crank friction b={friction.get('viscous_nms_per_rad', float('nan')):.3g} N·m·s/rad, "
-        f"f_c={friction.get('coulomb_nm', float('nan')):.3g} N·m (not part of the profile)"
+        f"sha256:{record.recording_sha256[:12]}): " + "; ".join(pieces)
     )
     return note[:500]
 
@@ -547,6 +639,102 @@ class RecordingRejected(ValueError):
         self.field = field
         self.kind = kind
         self.ctx = ctx
+
+
+def store_get(engine: Any, patient_id: str, version: int | None = None) -> Any:
+    """The patient version (:func:`patients.store.get_patient`)."""
+    from patients import store
+
+    return store.get_patient(engine, patient_id, version)
+
+
+def plan_snapshot(engine: Any, plan_id: int | None) -> tuple[dict[str, Any] | None, int | None]:
+    """``(snapshot, version)`` of a plan as it runs now (``(None, None)`` for no plan).
+
+    Raises:
+        RecordingRejected: No such plan (field ``plan_id``).
+    """
+    from app.models import Plan
+
+    if plan_id is None:
+        return None, None
+    with Session(engine) as session:
+        plan = session.get(Plan, plan_id)
+        if plan is None:
+            raise RecordingRejected("plan_id", f"plan {plan_id} does not exist")
+        snapshot = {
+            "name": plan.name,
+            "segments": plan.segments,
+            "repetitions": plan.repetitions,
+            "contact": plan.contact,
+        }
+        return snapshot, plan.version
+
+
+def derive_session(
+    planner: Any, patient: Any, snapshot: dict[str, Any] | None, raw: bytes, filename: str
+) -> tuple[Any, dict[str, Any], dict[str, Any] | None, str | None]:
+    """Read a recording and derive its measures and identification (the twin's work).
+
+    Returns:
+        ``(dataset, measures, identification or None, identification error or None)``.
+
+    Raises:
+        RecordingRejected: Unreadable or too short a recording, crank outside the device's
+            range, a recording the twin cannot use.
+    """
+    from app.planning import profile_from_plan
+    from app.uploads import dataset_from_upload
+    from twin import TwinError, simulate
+    from twin.analysis.identify import DatasetError, identify
+
+    contact = (snapshot or {}).get("contact") or {"kind": "free"}
+    try:
+        dataset = dataset_from_upload(raw, filename)
+    except DatasetError as exc:
+        raise RecordingRejected(
+            "file", str(exc), "dataset_" + exc.reason, column=exc.column
+        ) from exc
+    fitted = planner.fitted(patient)
+    low, high = fitted.mechanism.reachable_range()
+    seen = (float(dataset.crank_angle.min()), float(dataset.crank_angle.max()))
+    if seen[0] < low - 0.05 or seen[1] > high + 0.05:
+        raise RecordingRejected(
+            "file",
+            f"crank_angle_rad spans {seen[0]:.4g} to {seen[1]:.4g} rad, outside the crank range "
+            f"[{low:.3f}, {high:.3f}] rad of patient {patient.code} v{patient.version}'s fitted "
+            "device: wrong patient or device, an encoder zero offset, or degrees",
+            "dataset_outside_range",
+        )
+    try:
+        with fitted.lock:  # building tables and simulating use the mechanism's data
+            table, _ = planner.tabulated(fitted, contact)
+            free, _ = planner.tabulated(fitted, {"kind": "free"})
+            planned, planned_error = None, None
+            if snapshot is not None:
+                profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
+                low, high = table.theta_range
+                theta0 = min(max(float(dataset.crank_angle[0]), low), high)
+                try:
+                    planned = simulate(table, profile, float(profile.duration), theta0=theta0)
+                except TwinError as exc:  # the measures stand without the comparison
+                    planned_error = (
+                        f"the plan could not be simulated from the measured start: {exc}"
+                    )
+        measures = derive_measures(
+            table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
+        )
+        if planned_error:
+            measures["planned_error_reason"] = planned_error[:500]
+    except TwinError as exc:
+        raise RecordingRejected("file", f"the twin cannot use this recording: {exc}") from exc
+    identification, ident_error = None, None
+    try:
+        result = identify(free, dataset, passive=fitted.passive)
+        identification = identification_summary(result)
+    except DatasetError as exc:
+        ident_error = f"{exc.reason}: {exc}"[:500]
+    return dataset, measures, identification, ident_error
 
 
 def record_session(
@@ -598,78 +786,13 @@ def record_session(
         RecordingRejected: Unreadable recording, unknown plan, crank outside the device's
             range, a recording the twin cannot use, or one over the size cap.
     """
-    from app.core import audit
-    from app.core.writes import begin_write
-    from app.models import Plan
-    from app.planning import profile_from_plan
-    from app.uploads import dataset_from_upload
-    from patients import store
-    from twin import TwinError, simulate
-    from twin.analysis.identify import DatasetError, identify
-
-    patient = store.get_patient(engine, patient_id, patient_version)
-    snapshot: dict[str, Any] | None = None
-    plan_version = None
-    if plan_id is not None:
-        with Session(engine) as session:
-            plan = session.get(Plan, plan_id)
-            if plan is None:
-                raise RecordingRejected("plan_id", f"plan {plan_id} does not exist")
-            snapshot = {
-                "name": plan.name,
-                "segments": plan.segments,
-                "repetitions": plan.repetitions,
-                "contact": plan.contact,
-            }
-            plan_version = plan.version
-    contact = (snapshot or {}).get("contact") or {"kind": "free"}
-    try:
-        dataset = dataset_from_upload(raw, filename)
-    except DatasetError as exc:
-        raise RecordingRejected(
-            "file", str(exc), "dataset_" + exc.reason, column=exc.column
-        ) from exc
-    fitted = planner.fitted(patient)
-    low, high = fitted.mechanism.reachable_range()
-    seen = (float(dataset.crank_angle.min()), float(dataset.crank_angle.max()))
-    if seen[0] < low - 0.05 or seen[1] > high + 0.05:
-        raise RecordingRejected(
-            "file",
-            f"crank_angle_rad spans {seen[0]:.4g} to {seen[1]:.4g} rad, outside the crank range "
-            f"[{low:.3f}, {high:.3f}] rad of patient {patient.code} v{patient.version}'s fitted "
-            "device: wrong patient or device, an encoder zero offset, or degrees",
-            "dataset_outside_range",
-        )
-    try:
-        with fitted.lock:  # building tables and simulating use the mechanism's data
-            table, _ = planner.tabulated(fitted, contact)
-            free, _ = planner.tabulated(fitted, {"kind": "free"})
-            planned, planned_error = None, None
-            if snapshot is not None:
-                profile = profile_from_plan(snapshot["segments"], snapshot["repetitions"])
-                low, high = table.theta_range
-                theta0 = min(max(float(dataset.crank_angle[0]), low), high)
-                try:
-                    planned = simulate(table, profile, float(profile.duration), theta0=theta0)
-                except TwinError as exc:  # the measures stand without the comparison
-                    planned_error = (
-                        f"the plan could not be simulated from the measured start: {exc}"
-                    )
-        measures = derive_measures(
-            table, dataset, fitted.rom_deg, fitted.limits, fitted.cuff_labels, planned
-        )
-        if planned_error:
-            measures["planned_error_reason"] = planned_error[:500]
-    except TwinError as exc:
-        raise RecordingRejected("file", f"the twin cannot use this recording: {exc}") from exc
+    patient = store_get(engine, patient_id, patient_version)
+    snapshot, plan_version = plan_snapshot(engine, plan_id)
+    dataset, measures, identification, ident_error = derive_session(
+        planner, patient, snapshot, raw, filename
+    )
     if recording_info is not None:
         measures["recording"] = dict(recording_info)
-    identification, ident_error = None, None
-    try:
-        result = identify(free, dataset, passive=fitted.passive)
-        identification = identification_summary(result)
-    except DatasetError as exc:
-        ident_error = f"{exc.reason}: {exc}"[:500]
     duration = timedelta(seconds=float(dataset.duration))
     start = _aware(started_at) if started_at is not None else utcnow() - duration
     data_dir = settings.data_dir
@@ -710,24 +833,330 @@ def record_session(
         notes=notes,
     )
     try:
-        with Session(engine, expire_on_commit=False) as session:
-            begin_write(session)
-            session.add(row)
-            session.flush()
-            audit.record(
-                session,
-                request,
-                user,
-                "session.record",
-                patient_id=patient.id,
-                detail=f"session {row.id} ({kind}) {filename} sha256:{digest[:16]} "
-                f"v{patient.version}" + (f" plan {plan_id}" if plan_id else ""),
-                commit=False,
-            )
-            session.commit()
+        _insert(engine, row, request, user)
     except BaseException:
         if stored is None:
             delete_recording_file(data_dir, relative)
         raise
     purge_expired_recordings(engine, data_dir, settings.recording_retention_days)
     return row
+
+
+def _insert(engine: Any, row: SessionRecord, request: Any, user: Any) -> None:
+    """Insert a record with its ``session.record`` audit entry (one transaction)."""
+    from app.core import audit
+    from app.core.writes import begin_write
+
+    with Session(engine, expire_on_commit=False) as session:
+        begin_write(session)
+        session.add(row)
+        session.flush()
+        plan = f" plan {row.plan_id}" if row.plan_id else ""
+        audit.record(
+            session,
+            request,
+            user,
+            "session.record",
+            patient_id=row.patient_id,
+            detail=f"session {row.id} ({row.kind}) {row.recording_name} "
+            f"sha256:{row.recording_sha256[:16]} v{row.patient_version}{plan}"
+            + ("" if row.measures_state == "ready" else f" measures {row.measures_state}"),
+            commit=False,
+        )
+        session.commit()
+
+
+# ---------------------------------------------------------------------------- off the request path
+#: Measures states of a record (:attr:`SessionRecord.measures_state`).
+MEASURES_STATES: tuple[str, ...] = ("pending", "ready", "refused", "failed")
+#: A job claimed longer ago than this [s] by a process that may be gone is taken again.
+JOB_LEASE_S = 600.0
+
+
+def too_short_reason(duration_s: float) -> str:
+    """The measures refused in words for a session shorter than the twin can measure."""
+    from twin.analysis.measured import MIN_DURATION_S
+
+    return (
+        f"{duration_s:.1f} s recorded: the twin needs at least {MIN_DURATION_S:g} s to "
+        "measure a range"
+    )
+
+
+def state_message(row: SessionRecord) -> str:
+    """``record #N: measures pending`` / ``… ready`` / ``… refused: <why>`` (for answers)."""
+    text = f"record #{row.id}: measures {row.measures_state}"
+    if row.measures_state in ("refused", "failed") and row.measures_error:
+        text += f": {row.measures_error}"
+    return text
+
+
+def record_pending(
+    engine: Any,
+    user: Any,
+    patient: Any,
+    kind: str,
+    relative: str,
+    digest: str,
+    size: int,
+    filename: str,
+    started_at: datetime,
+    ended_at: datetime,
+    plan_id: int | None = None,
+    notes: str | None = None,
+    recording_info: dict[str, Any] | None = None,
+    request: Any = None,
+    owner: str | None = None,
+    duration_s: float | None = None,
+) -> SessionRecord:
+    """Store a session record now, its measures to follow (:func:`finish_record`).
+
+    The fast part of a replay or a live stop: no twin work, one insert. The recording is
+    already under the recordings folder (``relative``, ``digest``, ``size``). A session
+    shorter than :data:`twin.analysis.measured.MIN_DURATION_S` is stored ``refused`` at once
+    (its file and times kept, the reason in words); any other is ``pending``, claimed by
+    ``owner`` (the :class:`RecordJobs` that will finish it).
+
+    Args:
+        engine: The database engine.
+        user: Who ran the session (``id``, ``username``).
+        patient: The patient version it ran against (:class:`patients.model.PatientPublic`).
+        kind: ``live`` or ``replay`` (:data:`KINDS`).
+        relative: The recording's path relative to the data dir.
+        digest: Its sha256.
+        size: Its size [bytes].
+        filename: The name to show.
+        started_at: Start (UTC).
+        ended_at: End (UTC).
+        plan_id: The plan the session ran (``None``: none).
+        notes: Free text kept with the record.
+        recording_info: Facts about the recording (``measures["recording"]``).
+        request: The HTTP request for the audit entry.
+        owner: The job owner's token.
+        duration_s: The recording's span [s] (default: end − start; a replay played faster
+            than real time gives it).
+
+    Raises:
+        RecordingRejected: No such plan.
+    """
+    snapshot, plan_version = plan_snapshot(engine, plan_id)
+    duration = (
+        float(duration_s)
+        if duration_s is not None
+        else (_aware(ended_at) - _aware(started_at)).total_seconds()
+    )
+    from twin.analysis.measured import MIN_DURATION_S
+
+    short = duration < MIN_DURATION_S
+    measures: dict[str, Any] = {"duration_s": round(duration, 4)}
+    if recording_info is not None:
+        measures["recording"] = dict(recording_info)
+    now = utcnow()
+    row = SessionRecord(
+        patient_id=patient.id,
+        patient_version=patient.version,
+        plan_id=plan_id,
+        plan_version=plan_version,
+        plan_snapshot=snapshot,
+        kind=kind,
+        user_id=int(user.id or 0),
+        username=user.username,
+        started_at=_aware(started_at),
+        ended_at=_aware(ended_at),
+        recording_name=filename[:200],
+        recording_path=relative,
+        recording_sha256=digest,
+        recording_bytes=int(size),
+        measures=measures,
+        identification=None,
+        identification_error=too_short_reason(duration) if short else None,
+        notes=notes,
+        measures_state="refused" if short else "pending",
+        measures_error=too_short_reason(duration) if short else None,
+        measures_owner=None if short else owner,
+        measures_claimed_at=None if short else now,
+        measures_ready_at=now if short else None,
+    )
+    _insert(engine, row, request, user)
+    return row
+
+
+def finish_record(engine: Any, settings: Any, planner: Any, record_id: int, owner: str) -> str:
+    """Derive the measures and the identification of a pending record and store them.
+
+    Runs on :class:`RecordJobs`'s thread (or anywhere: it only touches a row ``owner`` has
+    claimed). A recording the twin refuses leaves the record ``refused`` with the reason in
+    words; an unexpected error (a missing file …) leaves it ``failed``, in words.
+
+    Returns:
+        The new state (``ready``, ``refused``, ``failed``; ``skipped`` if the row is gone or
+        no longer pending/claimed by ``owner``).
+    """
+    from twin.analysis.measured import MIN_DURATION_S
+
+    with Session(engine, expire_on_commit=False) as session:
+        row = session.get(SessionRecord, record_id)
+    if row is None or row.measures_state != "pending" or row.measures_owner != owner:
+        return "skipped"
+    base = dict(row.measures or {})
+    values: dict[str, Any] = {}
+    try:
+        if row.recording_path is None:
+            raise FileNotFoundError("the recording file was removed before it was measured")
+        path = recording_path(settings.data_dir, row.recording_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"the recording file {row.recording_name} is missing")
+        raw = path.read_bytes()
+        patient = store_get(engine, row.patient_id, row.patient_version)
+        _, measures, identification, ident_error = derive_session(
+            planner, patient, row.plan_snapshot, raw, path.name
+        )
+        if "recording" in base:
+            measures["recording"] = base["recording"]
+        values = {
+            "measures": measures,
+            "identification": identification,
+            "identification_error": ident_error,
+            "measures_state": "ready",
+            "measures_error": None,
+        }
+    except RecordingRejected as exc:
+        duration = float(base.get("duration_s", 0.0))
+        reason = str(exc)
+        if exc.kind == "dataset_too_short" and duration < MIN_DURATION_S + 0.5:
+            reason = f"{too_short_reason(duration)} ({exc})"
+        values = {
+            "measures_state": "refused",
+            "measures_error": reason[:500],
+            "identification_error": reason[:500],
+        }
+    except Exception as exc:  # the record stays, with the reason
+        reason = f"the measures could not be derived: {type(exc).__name__}: {exc}"
+        values = {"measures_state": "failed", "measures_error": reason[:500]}
+    values["measures_ready_at"] = utcnow()
+    from app.core.writes import begin_write
+
+    with Session(engine) as session:
+        begin_write(session)
+        done: Any = session.execute(
+            sa.update(SessionRecord)
+            .where(
+                col(SessionRecord.id) == record_id,
+                col(SessionRecord.measures_state) == "pending",
+                col(SessionRecord.measures_owner) == owner,
+            )
+            .values(**values)
+        )
+        session.commit()
+    return str(values["measures_state"]) if done.rowcount else "skipped"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _owner_gone(owner: str | None, claimed_at: datetime | None, mine: str, now: datetime) -> bool:
+    """Whether a pending record's job owner is gone (so another process may take it)."""
+    if owner is None or claimed_at is None:
+        return True
+    if owner == mine:
+        return False
+    if (now - _aware(claimed_at)).total_seconds() > JOB_LEASE_S:
+        return True
+    host, _, rest = owner.partition(":")
+    pid_text = rest.partition(":")[0]
+    if host == socket.gethostname() and pid_text.isdigit():
+        return int(pid_text) == os.getpid() or not _pid_alive(int(pid_text))
+    return False
+
+
+class RecordJobs:
+    """The background job that derives the measures of pending session records.
+
+    One thread at a lower CPU priority (:data:`app.planning.SIMULATION_NICE`), so that a
+    replay or a live stop answers at once and the measures follow (a few seconds). The job's
+    state lives in the database (:attr:`SessionRecord.measures_state`), so a record pending
+    when the server stopped is finished at the next start (:meth:`recover`).
+
+    Args:
+        engine: The database engine.
+        settings: The service settings.
+        planner: The app's planner (fitted devices, tables).
+    """
+
+    def __init__(self, engine: Any, settings: Any, planner: Any) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        from app.planning import _lower_thread_priority
+
+        self.engine = engine
+        self.settings = settings
+        self.planner = planner
+        self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self._executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="exotwin-record", initializer=_lower_thread_priority
+        )
+        self._futures: dict[int, Any] = {}
+
+    def submit(self, record_id: int) -> None:
+        """Finish a pending record claimed by this owner, in the background."""
+        self._futures[record_id] = self._executor.submit(
+            finish_record, self.engine, self.settings, self.planner, record_id, self.owner
+        )
+
+    def wait(self, record_id: int, timeout: float = 60.0) -> str | None:
+        """Wait for a submitted job (tests, the CLI); its state, or ``None`` if not here."""
+        future = self._futures.get(record_id)
+        return None if future is None else str(future.result(timeout))
+
+    def recover(self, now: datetime | None = None) -> list[int]:
+        """Claim the pending records whose owner is gone and finish them (at start).
+
+        Returns:
+            The ids claimed (their jobs are queued).
+        """
+        from app.core.writes import begin_write
+
+        now = now or utcnow()
+        with Session(self.engine) as session:
+            rows = session.exec(
+                select(SessionRecord).where(col(SessionRecord.measures_state) == "pending")
+            ).all()
+            candidates = [
+                (int(r.id or 0), r.measures_owner)
+                for r in rows
+                if _owner_gone(r.measures_owner, r.measures_claimed_at, self.owner, now)
+            ]
+        claimed: list[int] = []
+        for record_id, previous in candidates:
+            with Session(self.engine) as session:
+                begin_write(session)
+                was = (
+                    col(SessionRecord.measures_owner).is_(None)
+                    if previous is None
+                    else col(SessionRecord.measures_owner) == previous
+                )
+                done: Any = session.execute(
+                    sa.update(SessionRecord)
+                    .where(
+                        col(SessionRecord.id) == record_id,
+                        col(SessionRecord.measures_state) == "pending",
+                        was,
+                    )
+                    .values(measures_owner=self.owner, measures_claimed_at=now)
+                )
+                session.commit()
+            if done.rowcount:
+                claimed.append(record_id)
+                self.submit(record_id)
+        return claimed
+
+    def close(self) -> None:
+        """Finish the running job; queued ones stay pending for the next start."""
+        self._executor.shutdown(wait=True, cancel_futures=True)

@@ -7,8 +7,9 @@
   and crank friction (:mod:`app.session_records`). 201 with the stored record.
 * ``GET /patients/{id}/sessions``, ``GET /sessions/{sid}``, ``GET /sessions/{sid}/recording``
   — read (every role).
-* ``POST /sessions/{sid}/accept`` — put the identified stiffness into a new profile
-  version ("measured on <date> from session N"; therapists, admins; 409 if stale).
+* ``POST /sessions/{sid}/accept`` — put the identified stiffness and/or crank friction
+  (``parts``) into a new profile version ("measured on <date> from session N"; therapists,
+  admins; 409 if stale or accepted already, 422 while the measures are pending).
 * ``DELETE /sessions/{sid}`` — admins: the record and its recording file.
 * ``GET /patients/{id}/course`` — measures over sessions, trend, narrative per session;
   ``…/course/fhir`` (a FHIR R4 Bundle of Observations) and ``…/course.csv``.
@@ -36,12 +37,15 @@ from app.session_records import (
     RecordingRejected,
     SessionRecord,
     acceptance_note,
+    accepted_parts,
     delete_recording_file,
+    measured_friction,
     recording_path,
+    state_message,
 )
 from app.session_records import record_session as make_record
 from patients import store
-from patients.model import PassiveStiffness, PatientUpdate
+from patients.model import CrankFrictionMeasured, PassiveStiffness, PatientUpdate
 
 __all__ = ["AcceptRequest", "SessionRecordPublic", "SessionRecordSummary", "router"]
 
@@ -75,6 +79,16 @@ class SessionRecordSummary(BaseModel):
     recording_kept: bool = Field(description="False once the retention removed the file")
     identification_error: str | None
     accepted_version: int | None
+    accepted_parts: list[str] = Field(
+        default_factory=list, description="what was accepted: stiffness, crank_friction"
+    )
+    measures_state: Literal["pending", "ready", "refused", "failed"] = Field(
+        description="ready; pending (derived in the background, seconds); refused (the twin "
+        "cannot measure this recording, see measures_error); failed (in words)"
+    )
+    measures_error: str | None = Field(description="why the measures are refused or failed")
+    measures_ready_at: datetime | None
+    status: str = Field(description="'record #N: measures pending' / ready / refused: why")
 
 
 class SessionRecordPublic(SessionRecordSummary):
@@ -90,19 +104,28 @@ class SessionRecordPublic(SessionRecordSummary):
 
 
 class AcceptRequest(BaseModel):
-    """Accept a session's identified stiffness into a new version of the patient."""
+    """Accept a session's identified stiffness and/or crank friction into a new version."""
 
     model_config = ConfigDict(extra="forbid")
 
     expected_version: int = Field(
         ge=1, le=2**31, description="the patient version the therapist reviewed against"
     )
+    parts: list[Literal["stiffness", "crank_friction"]] = Field(
+        default=["stiffness"],
+        min_length=1,
+        max_length=2,
+        description="what to accept: the stiffness (relative to the version the session ran "
+        "against: that version must be current), the crank friction (absolute), or both",
+    )
 
 
 def _public(row: SessionRecord, cls: type[SessionRecordSummary] = SessionRecordPublic) -> Any:
     data = row.model_dump()
     data["recording_kept"] = row.recording_path is not None
-    for key in ("started_at", "ended_at", "created_at", "accepted_at"):
+    data["accepted_parts"] = sorted(accepted_parts(row))
+    data["status"] = state_message(row)
+    for key in ("started_at", "ended_at", "created_at", "accepted_at", "measures_ready_at"):
         if data.get(key) is not None:
             data[key] = as_utc(data[key])
     return cls.model_validate(data)
@@ -285,48 +308,70 @@ def accept_identification(
     session: SessionDep,
     session_id: int = SessionId,
 ) -> dict[str, Any]:
-    """Store the session's identified stiffness as a new patient version with provenance."""
+    """Store the session's identified stiffness and/or crank friction as a new patient
+    version with provenance ("measured on <date> from session N")."""
     row = _record(session, session_id)
+    parts = set(body.parts)
+    if row.measures_state != "ready":
+        raise _unprocessable(
+            ["path", "session_id"],
+            f"{state_message(row)}: nothing to accept"
+            + (" yet (try again in a few seconds)" if row.measures_state == "pending" else ""),
+            "measures_" + row.measures_state,
+        )
     if row.identification is None:
         raise _unprocessable(
             ["path", "session_id"],
             f"session {session_id} has no identification: {row.identification_error}",
         )
-    if row.accepted_version is not None:
+    done = accepted_parts(row)
+    if parts & done:
         raise HTTPException(
             status_code=status.HTTP_409_CONFLICT,
-            detail=f"session {session_id} was accepted already (version {row.accepted_version})",
+            detail=f"session {session_id} was accepted already ({', '.join(sorted(done))} "
+            f"in version {row.accepted_version})",
         )
-    # the scales are relative to the version the session ran against: only that one
     current = store.get_patient(request.app.state.engine, row.patient_id)
-    if current.version != row.patient_version:
+    # the scales are relative to the version the session ran against: only that one
+    if "stiffness" in parts and current.version != row.patient_version:
         raise HTTPException(
             status_code=status.HTTP_409_CONFLICT,
             detail={
                 "message": f"session {session_id} ran against version {row.patient_version}; "
                 f"the patient is at version {current.version}: the identified stiffness is "
-                "relative to the older version; record a new session to update it",
+                "relative to the older version; record a new session to update it (its "
+                "crank friction, absolute, may still be accepted alone)",
                 "session_version": row.patient_version,
                 "current_version": current.version,
             },
         )
+    changes: dict[str, Any] = {}
     try:
-        passive = PassiveStiffness(**row.identification["passive_fits"])
+        if "stiffness" in parts:
+            changes["passive"] = PassiveStiffness(**row.identification["passive_fits"])
+        if "crank_friction" in parts:
+            changes["crank_friction"] = CrankFrictionMeasured(**measured_friction(row))
     except ValidationError as exc:
         raise _unprocessable(
             ["path", "session_id"],
             "the identified value is outside the patient model's range: " + str(exc),
             "identified_out_of_range",
         ) from exc
-    note = acceptance_note(row)
+    note = acceptance_note(row, parts)
     new_version = body.expected_version + 1
+    all_parts = ",".join(p for p in ("stiffness", "crank_friction") if p in parts | done)
     session.commit()
 
     def _mark(sess: Session) -> None:
         sess.execute(
             update(SessionRecord)
             .where(SessionRecord.id == session_id)  # type: ignore[arg-type]
-            .values(accepted_version=new_version, accepted_at=utcnow(), accepted_by=user.username)
+            .values(
+                accepted_version=new_version,
+                accepted_at=utcnow(),
+                accepted_by=user.username,
+                accepted_parts=all_parts,
+            )
         )
 
     event.listen(session, "before_commit", _mark, once=True)
@@ -336,12 +381,12 @@ def accept_identification(
         user,
         "session.accept",
         patient_id=row.patient_id,
-        detail=f"session {session_id} -> v{new_version}",
+        detail=f"session {session_id} -> v{new_version} ({', '.join(sorted(parts))})",
     )
     stored = store.update_patient(
         session,
         row.patient_id,
-        PatientUpdate(passive=passive),
+        PatientUpdate(**changes),
         expected_version=body.expected_version,
         changed_by=user.username,
         change_note=note,
