@@ -138,6 +138,13 @@ def _print_profile(p: PatientPublic) -> None:
         f"{p.limits.max_cuff_force_n:g} N, crank {p.limits.max_crank_speed_deg_s:g} deg/s",
         f"  device: cuff offset {p.device.cuff_offset_mm:g} mm, crank offset "
         f"{p.device.crank_reference_offset_deg:g} deg",
+        "  crank friction: "
+        + (
+            "the device's nominal (none)"
+            if p.crank_friction is None
+            else f"b {p.crank_friction.viscous_nms_per_rad:.3g} N·m·s/rad, f_c "
+            f"{p.crank_friction.coulomb_nm:.3g} N·m — {p.crank_friction.source}"
+        ),
     ]
     if p.notes:
         lines.append(f"  notes: {p.notes}")

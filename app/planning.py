@@ -40,6 +40,7 @@ __all__ = [
     "TwinInputError",
     "compute_warnings",
     "contact_from_api",
+    "crank_friction",
     "profile_from_plan",
     "rest_angle",
 ]
@@ -68,7 +69,8 @@ class FittedPatient:
             ``max_crank_speed_deg_s`` (deg/s).
         cuff_labels: label per loop (the phalanx the cuff presses on).
         usable_crank_range_deg: crank interval keeping every joint in the ROM, deg.
-        friction: crank friction model (``None`` = frictionless).
+        friction: crank friction model: the patient's measured one, or ``None`` (the
+            device's nominal: no crank friction term; see :func:`crank_friction`).
         dynamics: tabulations by contact key.
         rest: rest-pose crank angle by contact key, rad.
         lock: guards the mechanism's Pinocchio work data (one thread at a time).
@@ -772,4 +774,18 @@ def fit_patient(patient: PatientPublic) -> FittedPatient:
         limits=limits,
         cuff_labels=_cuff_labels(finger.mechanism),
         usable_crank_range_deg=finger.reach.usable_crank_range_deg,
+        friction=crank_friction(patient),
     )
+
+
+def crank_friction(patient: PatientPublic) -> Any:
+    """The crank friction of a patient version's simulations: the measured one
+    (``crank_friction`` of the profile, N·m·s/rad and N·m) or ``None`` — the device's
+    nominal, which has no crank friction term (its URDF joint damping stays in either case).
+    """
+    from twin import CrankFriction
+
+    measured = getattr(patient, "crank_friction", None)
+    if measured is None:
+        return None
+    return CrankFriction(float(measured.viscous_nms_per_rad), float(measured.coulomb_nm))

@@ -49,6 +49,7 @@ from patients.literature import (
 )
 
 __all__ = [
+    "CrankFrictionMeasured",
     "DeviceSettings",
     "DoubleExponentialFit",
     "ExponentialFit",
@@ -121,6 +122,8 @@ if TYPE_CHECKING:  # the type checker sees the float behind each bounded alias
     CrankSpeedDegS: TypeAlias = float
     CuffOffsetMM: TypeAlias = float
     CrankOffsetDeg: TypeAlias = float
+    CrankViscousNmsPerRad: TypeAlias = float
+    CrankCoulombNm: TypeAlias = float
 else:  # pydantic sees the bounds (value and range named in the error)
     HandLengthMM = _bounded(*HAND_LENGTH_PLAUSIBLE_MM, "mm")
     ProximalMM = _bounded(15.0, 80.0, "mm")
@@ -138,6 +141,9 @@ else:  # pydantic sees the bounds (value and range named in the error)
     CrankSpeedDegS = _bounded(5.0, 360.0, "deg/s")
     CuffOffsetMM = _bounded(-10.0, 10.0, "mm")
     CrankOffsetDeg = _bounded(-20.0, 20.0, "deg")
+    # the identification's own bounds (twin.analysis.identify): every identified value fits
+    CrankViscousNmsPerRad = _bounded(0.0, 0.5, "N·m·s/rad")
+    CrankCoulombNm = _bounded(0.0, 0.5, "N·m")
 
 
 class _Strict(BaseModel):
@@ -281,6 +287,28 @@ class DeviceSettings(_Strict):
     )
 
 
+class CrankFrictionMeasured(_Strict):
+    """Crank friction measured on this patient's device fit (twin paper eq. 19).
+
+    ``τ_fric = b·θ̇ + f_c·tanh(θ̇/ε)`` at the crank (ε = 0.05 rad/s). Given, it replaces the
+    device's nominal crank friction (none: the device spec has no crank friction term, only
+    the URDF joint damping) in every simulation and mirror of this patient version.
+    """
+
+    viscous_nms_per_rad: CrankViscousNmsPerRad = Field(
+        description="b, viscous crank friction, N·m·s/rad (0–0.5)"
+    )
+    coulomb_nm: CrankCoulombNm = Field(description="f_c, Coulomb crank friction, N·m (0–0.5)")
+    source: str = Field(
+        min_length=1,
+        max_length=300,
+        description="provenance, e.g. 'measured on 2026-12-08 from session 5 (week-5.csv)'",
+    )
+    session_record_id: int | None = Field(
+        None, ge=1, description="the session record it was identified in, if any"
+    )
+
+
 class PatientData(_Strict):
     """One finger of one patient, as entered (the content of one stored version)."""
 
@@ -308,6 +336,10 @@ class PatientData(_Strict):
     limits: SafetyLimits = Field(default_factory=SafetyLimits, description="safety limits")
     device: DeviceSettings = Field(
         default_factory=DeviceSettings, description="device adjustment settings"
+    )
+    crank_friction: CrankFrictionMeasured | None = Field(
+        None,
+        description="measured crank friction (replaces the device's nominal, none), or null",
     )
 
     def plausibility_warnings(self) -> list[str]:
@@ -375,6 +407,7 @@ class PatientUpdate(_Strict):
     rom: RangeOfMotion | None = None
     limits: SafetyLimits | None = None
     device: DeviceSettings | None = None
+    crank_friction: CrankFrictionMeasured | None = None
 
     @field_validator(*_NOT_NULL, mode="after")
     @classmethod
