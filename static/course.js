@@ -1,10 +1,10 @@
 // exotwin page, section 7: the patient's course — record a session, the course view,
-// accept a measured stiffness, FHIR / CSV exports (issue 15).
+// accept a measured stiffness and/or crank friction, FHIR / CSV exports (issue 15).
 // Uses app.js's globals (state, api, $, API, ApiError, loadPatients, selectPatient) and
 // analysis.js's esc(). Units shown: degrees, N, s; the API speaks the same.
 "use strict";
 
-const course = { view: null };
+const course = { view: null, timer: null };
 
 function coursePatient() {
   if (!state.patient) { $("course-error").textContent = "Choose or create a patient first."; return null; }
@@ -75,9 +75,15 @@ async function showCourse() {
     const stiff = s.stiffness.pip_dip || Object.values(s.stiffness)[0];
     const stiffText = stiff ? `×${courseFmt(stiff.value, 2)} [${courseFmt(stiff.low, 2)}, ${courseFmt(stiff.high, 2)}]` : "not identified";
     const pip = s.rom.pip ? `${courseFmt(s.rom.pip.min_deg, 0)}→${courseFmt(s.rom.pip.max_deg, 0)}°` : "—";
-    const canAccept = stiff && s.accepted_version === null && s.patient_version === p.version;
-    const accept = s.accepted_version !== null ? `accepted → v${s.accepted_version}`
-      : canAccept ? `<button type="button" class="course-accept" data-session="${s.id}">Accept stiffness</button>` : "";
+    const done = s.accepted_parts || [];
+    const canStiff = stiff && !done.includes("stiffness") && s.patient_version === p.version;
+    const canFric = s.crank_friction && !done.includes("crank_friction");
+    const button = (parts, text) => `<button type="button" class="course-accept" data-session="${s.id}" data-parts="${parts}">${text}</button>`;
+    let accept = done.length ? `accepted → v${s.accepted_version} (${esc(done.join(" + ").replace("_", " "))}) ` : "";
+    if (canStiff && canFric) accept += button("stiffness,crank_friction", "Accept stiffness + friction");
+    if (canStiff) accept += button("stiffness", "Accept stiffness");
+    if (canFric) accept += button("crank_friction", "Accept friction");
+    if (s.measures_state === "pending") accept = "measures pending…";
     return `<tr><td>${s.id}</td><td>${esc(s.started_at.slice(0, 10))}</td><td>${esc(s.plan.name || "—")}</td>` +
       `<td>v${s.patient_version}</td><td>${pip}</td><td>${stiffText}</td>` +
       `<td>${courseFmt(s.peaks.fingertip_force_n, 1)}</td><td>${courseFmt(s.peaks.cuff_force_max_n, 1)}</td>` +
@@ -94,6 +100,9 @@ async function showCourse() {
     `<p class="muted">${esc(v.note)}</p>`;
   for (const b of document.querySelectorAll(".course-accept")) b.addEventListener("click", acceptStiffness);
   drawCourse(v);
+  // a replayed or live session's measures follow in seconds: look again until none is pending
+  clearTimeout(course.timer);
+  if (v.sessions.some((s) => s.measures_state === "pending")) course.timer = setTimeout(showCourse, 2000);
 }
 
 function drawCourse(v) {
@@ -123,7 +132,8 @@ async function acceptStiffness(ev) {
   const id = ev.target.dataset.session;
   $("course-error").textContent = "";
   try {
-    const res = await api("POST", `/sessions/${id}/accept`, { expected_version: p.version });
+    const parts = (ev.target.dataset.parts || "stiffness").split(",");
+    const res = await api("POST", `/sessions/${id}/accept`, { expected_version: p.version, parts });
     $("course-status").textContent = "stored: " + res.change_note;
     await loadPatients(p.id).then(() => selectPatient());
     await showCourse();

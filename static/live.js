@@ -197,6 +197,7 @@ async function startReplay(ev) {
   form.append("file", file);
   form.append("speed", $("live-speed").value || "1");
   if ($("live-sim").value) form.append("simulation_id", $("live-sim").value);
+  if (liveMayRecord() && $("live-record").checked) form.append("record", "true");
   $("live-status").textContent = "fitting the device, starting the replay…";
   try {
     const info = await liveUpload("/mirror/live/replay", form);
@@ -220,15 +221,39 @@ async function startRos() {
   }
 }
 
+/** Whether the signed-in user may keep session records (therapists, admins). */
+function liveMayRecord() {
+  return !!state.user && (state.user.role === "admin" || state.user.role === "therapist" || state.user.is_superuser);
+}
+
+/** "record #N: measures pending" → ready / refused (in words), polled until it settles. */
+async function followRecord(id, el, prefix) {
+  for (let k = 0; k < 90; k++) {
+    let row;
+    try { row = await api("GET", `/sessions/${id}`); } catch (e) { el.textContent = `${prefix} · record #${id}: ${e.message}`; return; }
+    el.textContent = `${prefix} · ${row.status}`;
+    if (row.measures_state !== "pending") {
+      if (typeof course !== "undefined" && course.view) showCourse();
+      return;
+    }
+    await new Promise((ok) => setTimeout(ok, 1500));
+  }
+}
+
+function recordNote(rec) {
+  if (!rec) return "";
+  if (rec.recorded) return ` · ${rec.message}`;
+  return rec.reason ? ` · no new session record: ${rec.reason}` : "";
+}
+
 async function stopLive() {
   $("live-error").textContent = "";
   try {
     const r = await api("POST", "/mirror/live/stop");
     const rec = r.stopped ? r.session.record : null; // the live session's own recording
-    let note = "";
-    if (rec && rec.recorded) note = ` · recorded: session record ${rec.session_record_id} in the patient's course`;
-    else if (rec && rec.reason) note = ` · no session record: ${rec.reason}`;
-    $("live-status").textContent = r.stopped ? `session ${r.session.id} stopped${note}` : "no live session";
+    const head = r.stopped ? `session ${r.session.id} stopped` : "no live session";
+    $("live-status").textContent = head + recordNote(rec);
+    if (rec && rec.recorded && rec.measures_state === "pending") followRecord(rec.session_record_id, $("live-status"), head);
   } catch (e) {
     $("live-error").textContent = e.message;
   }
@@ -243,6 +268,7 @@ async function compareRecorded(ev) {
   const form = new FormData();
   form.append("patient_id", state.patient.id);
   form.append("file", file);
+  if (liveMayRecord() && $("rec-record").checked) form.append("record", "true");
   $("rec-status").textContent = "replaying through the mirror, simulating the twin…";
   try {
     const d = await liveUpload("/mirror/replay", form);
@@ -273,7 +299,9 @@ async function compareRecorded(ev) {
       { x: d.measured.time, y: d.measured.crank_angle_deg, name: "measured", mode: "lines", line: { color: "#2858c8" } },
     ], { title: { text: "Recorded session: crank angle" }, margin: LIVE_MARGIN, legend: { orientation: "h", y: -0.25 },
       xaxis: { title: { text: "time (s)" } }, yaxis: { title: { text: "crank angle (deg)" } } }, LIVE_CFG);
-    $("rec-status").textContent = `compared ${r.compared} samples`;
+    const head = `compared ${r.compared} samples`;
+    $("rec-status").textContent = head + recordNote(d.record);
+    if (d.record && d.record.recorded && d.record.measures_state === "pending") followRecord(d.record.session_record_id, $("rec-status"), head);
   } catch (e) {
     $("rec-error").textContent = e.message;
     $("rec-status").textContent = "";

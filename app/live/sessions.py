@@ -160,6 +160,10 @@ class ReplaySource:
         self.records = list(records)
         self.topic = topic
         self.speed = float(speed)
+        #: ``(bag path, name)`` to keep as a session record (``record=true``), and what
+        #: was kept (set when the session is built; see ``app.api.routes.mirror``).
+        self.record_bag: tuple[Path, str] | None = None
+        self.kept: dict[str, Any] | None = None
         self.crank_joint = crank_joint
         self.cleanup = cleanup
         ns = np.array([r.stamp_sec * 1_000_000_000 + r.stamp_nanosec for r in self.records])

@@ -31,7 +31,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import AsyncIterator
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Annotated, Any, Literal
@@ -42,7 +42,7 @@ from fastapi import status as http
 from fastapi.responses import StreamingResponse
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field
-from sqlmodel import Session
+from sqlmodel import Session, select
 
 from app.api.deps import AuthContext, CurrentUser, as_utc, get_current_auth
 from app.core import audit
@@ -118,6 +118,24 @@ class RosStart(BaseModel):
         description="Crank name in the device's message (default: the spec's).",
     )
     reliability: Literal["best_effort", "reliable"] = "best_effort"
+
+
+def _require_writer(user: User) -> None:
+    """403 unless the user may change data (``record=true`` stores a session record)."""
+    from app.api.deps import get_current_writer
+
+    try:
+        get_current_writer(user)
+    except HTTPException as error:
+        raise HTTPException(
+            http.HTTP_403_FORBIDDEN,
+            detail=f"{error.detail}; replay with record=false to only watch or compare",
+        ) from error
+
+
+def _bag_name(file: UploadFile) -> str:
+    name = Path(file.filename or "replay.mcap").name
+    return name if name.lower().endswith(".mcap") else name + ".mcap"
 
 
 def _field(field: str, msg: str, **ctx: Any) -> HTTPException:
@@ -278,6 +296,9 @@ def _build_session(
 
         path = new_recording_path(settings.data_dir, patient.id, f"live-{session_id}.mcap")
         source.recorder = LiveRecorder(path, source.device_topic, settings.recording_max_bytes)
+    bag = getattr(source, "record_bag", None)
+    if source.kind == "replay" and bag is not None:  # record=true: keep the bag itself
+        source.kept = _keep_bag(request.app.state, patient, *bag)
     with Session(engine) as db:
         audit.record(
             db,
@@ -307,18 +328,147 @@ def _build_session(
     )
 
 
+def _keep_bag(state: Any, patient: Any, path: Path, name: str) -> dict[str, Any]:
+    """Keep an uploaded bag under the recordings folder for a replay's session record.
+
+    Returns:
+        ``relative``, ``sha256``, ``bytes``, ``name``, and ``existing`` (the id of a replay
+        record of this patient with the same bag: the bag is not kept twice) or ``None``.
+    """
+    from app.session_records import RecordingTooLarge, SessionRecord, store_recording
+
+    raw = path.read_bytes()
+    digest = hashlib.sha256(raw).hexdigest()
+    with Session(state.engine) as db:
+        existing = db.exec(
+            select(SessionRecord.id).where(
+                SessionRecord.patient_id == patient.id,
+                SessionRecord.kind == "replay",
+                SessionRecord.recording_sha256 == digest,
+            )
+        ).first()
+    info: dict[str, Any] = {"sha256": digest, "bytes": len(raw), "name": name, "existing": None}
+    if existing is not None:
+        info["existing"] = int(existing)
+        return info
+    try:
+        relative, _ = store_recording(
+            state.settings.data_dir, patient.id, name, raw, state.settings.recording_max_bytes
+        )
+    except RecordingTooLarge as error:  # the replay goes on; the answer says why
+        info["refused"] = str(error)
+        return info
+    info["relative"] = relative
+    return info
+
+
+def _record_outcome(row: Any, recording: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What a stop or a replay answers about the session record it made."""
+    from app.session_records import state_message
+
+    out: dict[str, Any] = {
+        "recorded": True,
+        "session_record_id": row.id,
+        "measures_state": row.measures_state,
+        "message": state_message(row),
+    }
+    if recording is not None:
+        out["recording"] = recording
+    return out
+
+
+def _record_replay(
+    state: Any,
+    user: Any,
+    patient: Any,
+    kept: dict[str, Any],
+    plan_id: int | None,
+    started: datetime,
+    ended: datetime,
+    duration_s: float,
+    notes: str,
+    request: Any = None,
+) -> dict[str, Any]:
+    """The pending session record (kind ``replay``) of a kept bag; its job queued."""
+    from app.session_records import RecordingRejected, delete_recording_file, record_pending
+
+    if kept.get("existing") is not None:
+        return {
+            "recorded": False,
+            "session_record_id": kept["existing"],
+            "reason": f"this bag is already recorded for this patient as record "
+            f"#{kept['existing']} (a replay of the same bag is not recorded twice)",
+        }
+    if kept.get("refused"):
+        return {"recorded": False, "reason": kept["refused"]}
+    jobs = state.record_jobs
+    try:
+        row = record_pending(
+            state.engine,
+            user,
+            patient,
+            "replay",
+            kept["relative"],
+            kept["sha256"],
+            kept["bytes"],
+            kept["name"],
+            started,
+            ended,
+            plan_id=plan_id,
+            notes=notes,
+            request=request,
+            owner=jobs.owner,
+            duration_s=duration_s,
+        )
+    except RecordingRejected as error:
+        delete_recording_file(state.settings.data_dir, kept["relative"])
+        return {"recorded": False, "reason": str(error)}
+    except BaseException:
+        delete_recording_file(state.settings.data_dir, kept["relative"])
+        raise
+    if row.measures_state == "pending":
+        jobs.submit(int(row.id or 0))
+    return _record_outcome(row)
+
+
 def _record_live(
     state: Any, user: Any, plan_id: int | None, session: LiveSession
 ) -> dict[str, Any] | None:
-    """On stop: the session record of a live session's own recording (the upload's path).
+    """On stop: the session record of a live session's recording (or a replay's bag).
+
+    Fast: the record is stored at once, ``measures_state`` ``pending`` (``refused`` for a
+    session shorter than the twin can measure); the measures and the identification follow
+    on :class:`app.session_records.RecordJobs`.
 
     Returns:
-        ``None`` (not recorded: a replay, or live recording off), else ``recorded`` (bool),
-        ``session_record_id`` or ``reason``, and the recording's counts (``recording``).
+        ``None`` (not recorded: a replay without ``record``, or live recording off), else
+        ``recorded`` (bool), ``session_record_id``, ``measures_state`` and ``message``
+        ("record #N: measures pending") or ``reason``, and the recording's counts.
     """
-    from app.session_records import RecordingRejected, record_session
+    from app.session_records import record_pending, store_get
 
     source = session.source
+    kept = getattr(source, "kept", None)
+    if kept is not None:  # a replay as live with record=true: the bag itself
+        now = time.time()
+        played = min(now - session.started_at, source.duration_s / max(source.speed, 1e-9))
+        started = datetime.fromtimestamp(session.started_at, UTC)
+        patient = store_get(state.engine, session.patient_id, session.patient_version)
+        notes = (
+            f"replayed as live (session {session.id}) at ×{source.speed:g}: "
+            f"{source.fed} of {len(source.records)} messages fed; the measures are the bag's"
+        )
+        return _record_replay(
+            state,
+            user,
+            patient,
+            kept,
+            plan_id,
+            started,
+            datetime.fromtimestamp(session.started_at + max(played, 0.0), UTC),
+            source.duration_s,
+            notes,
+        )
     summary = getattr(source, "recording", None)
     if summary is None:
         error = getattr(source, "recording_error", None)
@@ -327,38 +477,47 @@ def _record_live(
     if summary.messages == 0:
         return {"recorded": False, "reason": "no device message was accepted", "recording": info}
     settings = state.settings
-    raw = summary.path.read_bytes()
     relative = summary.path.relative_to(settings.data_dir).as_posix()
+    digest = hashlib.sha256()
+    with summary.path.open("rb") as handle:
+        while block := handle.read(_CHUNK):
+            digest.update(block)
     notes = f"live session {session.id} on {source.device_topic}: {summary.messages} messages"
     if summary.dropped:
         notes += f"; {summary.dropped} lost (the recorder's queue was full)"
+    span = (summary.last_stamp_s or 0.0) - (summary.first_stamp_s or 0.0)
     if summary.capped:
-        seconds = (summary.last_stamp_s or 0.0) - (summary.first_stamp_s or 0.0)
         notes += (
             f"; the recording stopped at EXOTWIN_RECORDING_MAX_BYTES = {summary.max_bytes} "
-            f"bytes after {seconds:.1f} s, {summary.not_recorded} later messages not recorded"
+            f"bytes after {span:.1f} s, {summary.not_recorded} later messages not recorded"
         )
-    started = datetime.fromtimestamp(summary.first_wall_s or session.started_at, UTC)
+    first = summary.first_wall_s or session.started_at
+    patient = store_get(state.engine, session.patient_id, session.patient_version)
+    jobs = state.record_jobs
+    from app.session_records import RecordingRejected
+
     try:
-        row = record_session(
+        row = record_pending(
             state.engine,
-            settings,
-            state.planner,
             user,
-            session.patient_id,
-            raw,
-            summary.path.name,
+            patient,
             "live",
-            plan_id,
-            session.patient_version,
-            started,
-            notes,
-            stored=(relative, hashlib.sha256(raw).hexdigest()),
+            relative,
+            digest.hexdigest(),
+            summary.bytes,
+            summary.path.name,
+            datetime.fromtimestamp(first, UTC),
+            datetime.fromtimestamp(first + span, UTC),
+            plan_id=plan_id,
+            notes=notes,
             recording_info=info,
+            owner=jobs.owner,
         )
     except RecordingRejected as error:  # the file stays under recordings/ (named here)
         return {"recorded": False, "reason": str(error), "file": relative, "recording": info}
-    return {"recorded": True, "session_record_id": row.id, "recording": info}
+    if row.measures_state == "pending":
+        jobs.submit(int(row.id or 0))
+    return _record_outcome(row, info)
 
 
 async def _start(
@@ -393,6 +552,11 @@ async def _start(
     except BaseException:
         manager.release()
         source.stop()
+        kept = getattr(source, "kept", None)
+        if kept is not None and kept.get("relative"):  # the session never ran
+            from app.session_records import delete_recording_file
+
+            delete_recording_file(request.app.state.settings.data_dir, kept["relative"])
         raise
     return session.info()
 
@@ -433,8 +597,17 @@ async def start_replay(
     speed: Annotated[float, Form(ge=0.1, le=10.0, description="× real time")] = 1.0,
     topic: Annotated[FormText | None, Form(min_length=1, max_length=200)] = None,
     crank_joint: Annotated[FormText | None, Form(min_length=1, max_length=100)] = None,
+    record: Annotated[
+        bool,
+        Form(
+            description="keep a session record (kind replay) of the bag when the replay "
+            "stops; its measures follow in the background (therapists, admins)"
+        ),
+    ] = False,
 ) -> dict[str, Any]:
     """Replay an uploaded recording as live (real time × ``speed``) for a patient."""
+    if record:
+        _require_writer(user)
     current = _manager(request).current()
     if current is not None and current.running:  # fail fast, before reading the upload
         raise HTTPException(
@@ -452,6 +625,8 @@ async def start_replay(
                 le=MAX_LIVE_DURATION_S,
             )
         source = ReplaySource(records, found, speed, crank_joint, cleanup=folder)
+        if record:
+            source.record_bag = (path, _bag_name(file))
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
@@ -599,16 +774,35 @@ async def live_stream(
 
 
 def _compare(
-    request: Request, path: Path, patient_id: str, topic: str | None, user: User, points: int
+    request: Request,
+    path: Path,
+    patient_id: str,
+    topic: str | None,
+    user: User,
+    points: int,
+    record: str | None = None,
+    plan_id: int | None = None,
 ) -> dict[str, Any]:
-    """Blocking part of ``POST /mirror/replay`` (on the planner pool)."""
+    """Blocking part of ``POST /mirror/replay`` (on the planner pool).
+
+    With ``record`` (the bag's name), a session record (kind ``replay``) of the bag is
+    stored once the comparison succeeded; its measures are derived in the background.
+    """
     from app.live.mirror import Mirror
     from app.live.replay import BagError, replay_bag
     from app.planning import fit_patient
     from twin import ReducedDynamics, TwinError
 
     engine = request.app.state.engine
+    begun = datetime.now(UTC)
     patient = store.get_patient(engine, patient_id)
+    if record is not None and plan_id is not None:
+        from app.session_records import RecordingRejected, plan_snapshot
+
+        try:
+            plan_snapshot(engine, plan_id)
+        except RecordingRejected as error:
+            raise _field("plan_id", str(error)) from error
     found, records = _read_records(path, topic)
     duration = _duration(records)
     if duration > MAX_RECORDED_DURATION_S:
@@ -640,6 +834,21 @@ def _compare(
             db, request, user, "mirror.compare", patient_id=patient.id,
             detail=f"recorded session, {report['messages']} messages",
         )  # fmt: skip
+    if record is not None:
+        kept = _keep_bag(request.app.state, patient, path, record)
+        out["record"] = _record_replay(
+            request.app.state,
+            SimpleNamespace(id=user.id, username=user.username),
+            patient,
+            kept,
+            plan_id,
+            begun,
+            begun + timedelta(seconds=duration),
+            duration,
+            f"replayed offline (POST /mirror/replay) by {user.username}: "
+            f"{report['messages']} messages compared with the twin",
+            request,
+        )
     return out
 
 
@@ -651,14 +860,35 @@ async def compare_recorded(
     file: Annotated[UploadFile, File(description="rosbag2 .mcap of a device session")],
     topic: Annotated[FormText | None, Form(min_length=1, max_length=200)] = None,
     points: Annotated[int, Form(ge=10, le=4000)] = 2000,
+    record: Annotated[
+        bool,
+        Form(
+            description="also keep a session record (kind replay) of the bag; the answer's "
+            "`record` names it ('record #N: measures pending'), its measures follow in the "
+            "background (therapists, admins)"
+        ),
+    ] = False,
+    plan_id: Annotated[
+        int | None, Form(ge=1, le=2**62, description="the plan the session ran (with record)")
+    ] = None,
 ) -> dict[str, Any]:
     """``exotwin replay`` for an uploaded bag: the mirror's path, then measured vs the twin
     simulated from the first sample under the recorded torques (RMSE [deg], time shift [s],
     rate, rejections, peak forces) and the decimated series (s, deg, N)."""
+    if record:
+        _require_writer(user)
     folder, path = await _save_upload(file)
     try:
         return await request.app.state.planner.run(
-            _compare, request, path, patient_id, topic, user, points
+            _compare,
+            request,
+            path,
+            patient_id,
+            topic,
+            user,
+            points,
+            _bag_name(file) if record else None,
+            plan_id,
         )
     finally:
         shutil.rmtree(folder, ignore_errors=True)
