@@ -1,6 +1,8 @@
 """The course section of the page in Debian's chromium: record two sessions from their
 recordings, show the course (table, narrative, plotted stiffness with intervals), accept the
-measured stiffness into a new profile version, and the exports — without console errors."""
+measured stiffness and then the crank friction into new profile versions, the exports, and a
+replay as live recorded from the page whose measures follow (pending → ready) — without
+console errors."""
 
 from __future__ import annotations
 
@@ -86,10 +88,62 @@ def test_record_show_accept_and_export_the_course(server, tmp_path):
         assert bundle["resourceType"] == "Bundle" and len(bundle["entry"]) > 10
 
         # accept the latest session's stiffness: a new version, its provenance shown
-        pg.locator(".course-accept").last.click()
+        pg.locator(".course-accept[data-parts='stiffness']").last.click()
         expect(pg.locator("#course-status")).to_contain_text("measured on 2026-11-17 from session")
         expect(pg.locator("#patient-select option:checked")).to_contain_text("v2")
-        expect(pg.locator("#course-table")).to_contain_text("accepted → v2")
+        expect(pg.locator("#course-table")).to_contain_text("accepted → v2 (stiffness)")
+        # its crank friction (absolute) may still be accepted alone: v3, provenance shown
+        friction = pg.locator(".course-accept[data-parts='crank_friction']")
+        expect(friction).to_have_count(2)
+        friction.last.click()
+        expect(pg.locator("#course-status")).to_contain_text("replaces the device's nominal")
+        expect(pg.locator("#patient-select option:checked")).to_contain_text("v3")
+        expect(pg.locator("#course-table")).to_contain_text(
+            "accepted → v3 (crank friction + stiffness)"
+        )
         context.close()
         browser.close()
+    assert errors == []
+
+
+def test_a_replay_as_live_is_recorded_and_its_measures_follow_on_the_page(server, tmp_path):
+    from test_api_mirror import mcap_bytes, ramp
+
+    bag = tmp_path / "week-1.mcap"
+    bag.write_bytes(mcap_bytes(tmp_path, ramp(2.5)))
+    headers = http_login(server.url)
+    patient = httpx.post(f"{server.url}/api/v1/patients/", json=PATIENT, headers=headers).json()
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = launch_chromium(pw)
+        context = browser.new_context(viewport={"width": 1400, "height": 1800})
+        pg = context.new_page()
+        pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(server.url)
+        pg.fill("#username", "alice")
+        pg.fill("#password", PASSWORD)
+        pg.click("#login-btn")
+        expect(pg.locator("#app-section")).to_be_visible()
+        pg.select_option("#patient-select", patient["id"])
+        expect(pg.locator("#patient-info")).to_contain_text("Phalanges used")
+        expect(pg.locator("#live-record")).to_be_checked()  # the page records by default
+        pg.set_input_files("#live-file", str(bag))
+        pg.fill("#live-speed", "10")
+        pg.click("#live-replay-btn")
+        expect(pg.locator("#live-status")).to_contain_text("as live")
+        pg.wait_for_timeout(1000)  # 2.5 s at ×10
+        pg.click("#live-stop-btn")
+        # the stop answers with the record; the panel follows it to ready
+        expect(pg.locator("#live-status")).to_contain_text("measures ready")
+        expect(pg.locator("#live-status")).to_contain_text("stopped · record #")
+        pg.click("#course-show")
+        expect(pg.locator("#course-table tbody tr.course-line")).to_have_count(1)
+        expect(pg.locator("#course-table tr.course-line")).to_contain_text("PIP active range")
+        context.close()
+        browser.close()
+    rows = httpx.get(
+        f"{server.url}/api/v1/patients/{patient['id']}/sessions", headers=headers
+    ).json()
+    assert [(r["kind"], r["measures_state"]) for r in rows] == [("replay", "ready")]
     assert errors == []

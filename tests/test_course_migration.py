@@ -1,6 +1,7 @@
-"""Alembic 0004 (session records) on a database at 0003 with data in it, on SQLite and the
-local PostgreSQL: the table matches the model, existing rows stay, a session record follows
-its patient on delete (cascade) and outlives its plan (set null), and 0004 downgrades."""
+"""Alembic 0004 (session records) and 0006 (measures off the request path) on a database with
+data in it, on SQLite and the local PostgreSQL: the table matches the model, existing rows
+stay (0006: they read ``ready``), a session record follows its patient on delete (cascade)
+and outlives its plan (set null), and both downgrade."""
 
 from __future__ import annotations
 
@@ -135,6 +136,69 @@ def test_0004_upgrade_with_data_on_postgresql(tmp_path):
         conn.execute(f'CREATE DATABASE "{name}"')
     try:
         _upgrade_with_data(f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}", tmp_path)
+    finally:
+        with psycopg.connect(ADMIN_DSN, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _upgrade_0006(url: str) -> None:
+    """0005 -> 0006 with a session record in it: it reads ``ready`` (its measures were derived
+    when it was stored), its acceptance means the stiffness; 0006 downgrades, the row stays."""
+    command.upgrade(_config(url), "0005")
+    engine = make_engine(url)
+    try:
+        patient = store.create_patient(engine, PatientCreate(**PATIENT), changed_by="ther")
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO app_user (id, username, is_active, is_superuser, role, "
+                    "hashed_password, created_at) VALUES (1, 'ther', true, false, 'therapist', "
+                    "'h', :t)"
+                ),
+                {"t": NOW},
+            )
+            conn.execute(
+                text(
+                    "INSERT INTO session_record (id, patient_id, patient_version, kind, user_id, "
+                    "username, started_at, ended_at, created_at, recording_name, "
+                    "recording_sha256, recording_bytes, measures, accepted_version) VALUES "
+                    "(5, :p, 1, 'upload', 1, 'ther', :t, :t, :t, 's.csv', 'ab', 7, "
+                    "'{\"rom\": {}}', 2)"
+                ),
+                {"p": patient.id, "t": NOW},
+            )
+        run_migrations(url)
+        with engine.connect() as conn:
+            ctx = MigrationContext.configure(
+                conn, opts={"compare_type": True, "include_object": _only_session_record}
+            )
+            assert compare_metadata(ctx, SQLModel.metadata) == []
+        with Session(engine) as session:
+            row = session.get(SessionRecord, 5)
+            assert row is not None and row.measures_state == "ready"
+            assert row.measures_error is None and row.accepted_parts is None
+            from app.session_records import accepted_parts
+
+            assert accepted_parts(row) == {"stiffness"}
+        command.downgrade(_config(url), "0005")
+        with engine.connect() as conn:
+            columns = {c["name"] for c in inspect(conn).get_columns("session_record")}
+            assert "measures_state" not in columns and "accepted_parts" not in columns
+            assert conn.execute(text("SELECT count(*) FROM session_record")).scalar() == 1
+    finally:
+        engine.dispose()
+
+
+def test_0006_upgrade_with_data_on_sqlite(tmp_path):
+    _upgrade_0006(f"sqlite:///{tmp_path / 'old6.db'}")
+
+
+def test_0006_upgrade_with_data_on_postgresql():
+    name = f"exotwin_mig6_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(ADMIN_DSN, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        _upgrade_0006(f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}")
     finally:
         with psycopg.connect(ADMIN_DSN, autocommit=True) as conn:
             conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')

@@ -1,5 +1,6 @@
 """A live (ROS) session leaves its own record (issue 15 follow-up): real rclpy, a device
-emulator at 1 kHz, the service's bridge recording the accepted messages, the record on stop.
+emulator at 1 kHz, the service's bridge recording the accepted messages, the record on stop
+(stored at once, its measures derived in the background).
 """
 
 from __future__ import annotations
@@ -95,8 +96,11 @@ def test_a_live_session_records_itself_like_an_upload(client, auth, settings):
     outcome = r.json()["session"]["record"]
     assert outcome["recorded"] is True, outcome
     assert outcome["recording"]["messages"] == accepted
-
+    # the stop answers at once; the measures follow in the background
     sid = outcome["session_record_id"]
+    assert outcome["measures_state"] == "pending"
+    assert outcome["message"] == f"record #{sid}: measures pending"
+    assert client.app.state.record_jobs.wait(sid, timeout=120) == "ready"
     row = client.get(f"{API}/sessions/{sid}", headers=auth).json()
     assert row["kind"] == "live" and row["username"] == support.ADMIN
     assert row["patient_version"] == patient["version"] and row["plan_id"] == sim["plan_id"]
@@ -160,6 +164,7 @@ def test_the_size_cap_stops_the_recording_and_live_recording_can_be_off(tmp_path
         assert recording["capped"] is True and recording["not_recorded"] > 0
         outcome = c.post(f"{API}/mirror/live/stop", headers=headers).json()["session"]["record"]
         assert outcome["recorded"] is True, outcome
+        assert app.state.record_jobs.wait(outcome["session_record_id"], timeout=120) == "ready"
         row = c.get(f"{API}/sessions/{outcome['session_record_id']}", headers=headers).json()
         assert row["plan_id"] is None and row["recording_bytes"] <= cap
         assert row["measures"]["recording"]["capped"] is True
