@@ -3,16 +3,22 @@
 * ``POST /mirror/live/replay`` (multipart: ``patient_id``, ``file`` = a rosbag2 ``.mcap``,
   optional ``simulation_id``, ``speed``, ``topic``, ``crank_joint``): replay a recorded
   session *as live* — played at real time through the mirror, as the ROS bridge would feed
-  it, so a clinic can rehearse without the device.
+  it, so a clinic can rehearse without the device. ``record=true`` (therapists, admins) keeps
+  the bag as a session record (kind ``replay``) when the session stops.
 * ``POST /mirror/live/ros`` (JSON): the ROS 2 bridge on the device's topic; 503 with the
   reason when the ``ros`` extra cannot be imported.
-* ``POST /mirror/live/stop``, ``GET /mirror/live`` (status, counters, ROS availability).
+* ``POST /mirror/live/stop``, ``GET /mirror/live`` (status, counters, ROS availability). The
+  stop stores the session record of a live recording (or a recorded replay) at once —
+  ``measures_state: pending`` — and :class:`app.session_records.RecordJobs` derives its
+  measures in the background.
 * ``GET /mirror/live/stream``: server-sent events at display rate (``rate_hz``, default
   50 Hz): ``session`` (once per session, with the planned overlay), ``state`` (the newest
   mirrored state when a new one exists — device-rate states are decimated, never queued),
   ``status`` (2 Hz: counters, source timing).
 * ``POST /mirror/replay`` (multipart): the ``exotwin replay`` comparison of an uploaded bag
-  (RMSE, time shift, timing, forces) with decimated measured/predicted series.
+  (RMSE, time shift, timing, forces) with decimated measured/predicted series; with
+  ``record=true`` (and ``plan_id``) also a session record of the bag (``record`` in the
+  answer: "record #N: measures pending").
 
 One live session per server (409 while one runs); every mirror gets its own fitted
 ``Mechanism`` / ``ReducedDynamics`` built off the event loop. Units at this API: deg,
