@@ -37,8 +37,10 @@ PATIENT = {"code": "BENCH-STOP", "side": "right", "finger": "index", "hand_lengt
 def _recording(path: Path, seconds: float, rate: float = 1000.0):
     from app.live.recorder import LiveRecorder
 
-    recorder = LiveRecorder(path, "/device/joint_states", 50_000_000)
+    # one batch per message, as the bridge submits them; a queue that holds the whole
+    # session (nothing dropped: the twin needs uniformly sampled data)
     n = round(seconds * rate)
+    recorder = LiveRecorder(path, "/device/joint_states", 50_000_000, queue_batches=n + 1)
     now = time.time()
     for k in range(n):
         stamp = now + k / rate
