@@ -24,12 +24,13 @@ import pytest
 from _service_support import PATIENT, login_headers
 from fastapi.testclient import TestClient
 from sqlmodel import Session
-from test_api_mirror import API, mcap_bytes, patient_plan_sim, ramp
+from test_api_mirror import API, START_NS, mcap_bytes, patient_plan_sim, ramp
 from test_course import SEGMENTS, recording, simulate_course
 
 from app.api.routes.mirror import _record_live
 from app.core.accounts import create_user
 from app.live.recorder import LiveRecorder
+from app.live.replay import JointStateRecord
 from app.main import create_app
 from app.models import UserCreate
 from app.planning import fit_patient
@@ -62,6 +63,13 @@ def _post_compare(c: TestClient, headers: dict, patient_id: str, raw: bytes, **f
     return r.json()
 
 
+def hold(seconds: float, angle: float = 0.4, rate: float = 1000.0) -> list[JointStateRecord]:
+    """A device holding the crank at ``angle`` [rad] without torque: cheap for the
+    comparison's full-twin prediction (a ramp of the same length costs ≈ 30× the CPU)."""
+    n = round(seconds * rate)
+    return [JointStateRecord.crank(START_NS * 1e-9 + k / rate, angle, 0.0, 0.0) for k in range(n)]
+
+
 # ---------------------------------------------------------------------------- 1. replays
 def test_a_replayed_session_leaves_a_record_whose_measures_follow(client, auth, tmp_path):
     """(Without ``record`` nothing is stored: see the replay-as-live test; one comparison
@@ -70,7 +78,7 @@ def test_a_replayed_session_leaves_a_record_whose_measures_follow(client, auth, 
     patient = client.post(f"{API}/patients/", json=PATIENT, headers=auth).json()
     plan = client.post(f"{API}/plans/", json=support.PLAN, headers=auth).json()
     sim = {"plan_id": plan["id"]}
-    raw = mcap_bytes(tmp_path, ramp(2.05))
+    raw = mcap_bytes(tmp_path, hold(2.05))
     out = _post_compare(client, auth, patient["id"], raw, record="true", plan_id=sim["plan_id"])
     rec = out["record"]
     sid = rec["session_record_id"]
