@@ -317,6 +317,10 @@ document.addEventListener("DOMContentLoaded", () => {
   let statusChecked = false;
   setInterval(() => {
     if (!state.user) return;                       // app.js signs in; start the feed after it
+    for (const id of ["live-record", "rec-record"]) {  // read-only accounts replay, never record
+      const box = $(id);
+      if (box && box.disabled === liveMayRecord()) { box.disabled = !liveMayRecord(); if (box.disabled) box.checked = false; }
+    }
     connectLive();
     if (!statusChecked) { statusChecked = true; liveStatus().catch((e) => console.warn("live status:", e.message)); }
     refreshLiveSims().catch((e) => console.warn("live overlay list:", e.message));
