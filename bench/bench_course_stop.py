@@ -8,7 +8,8 @@ ramp of ``--seconds``), then calls ``_record_live`` on each as a Stop does, in a
 started in-process (``TestClient``: migrations, planner, jobs), and reports per call the
 **wall time** and the **CPU time of the calling thread** (``time.thread_time``: the
 background job's CPU is not counted — it is what the stop no longer waits for), and the
-time until the measures are ready (the job, wall).
+time until the measures are ready (the job, wall). A second table times what ``record=true`` adds to a
+replay's request path (``_keep_bag`` + ``_record_replay`` on the same files as bags).
 
 It runs unchanged on a tree without the background job (``PYTHONPATH=/work/main``), so
 the two can be measured side by side, alternating, in the same minutes::
@@ -80,6 +81,7 @@ def main() -> None:
     app = create_app(Settings(data_dir=root, viewer_enabled=False))
     background = True
     rows = []
+    replay_rows: list[tuple[float, float]] = []
     with TestClient(app) as client:
         from app.core.accounts import create_user
         from app.models import UserCreate
@@ -119,6 +121,22 @@ def main() -> None:
                 ok = getattr(row, "measures_state", "ready") == "ready" and "rom" in row.measures
             if k:
                 rows.append((wall, cpu, ready, ok))
+            if background and k:  # the same file as a recorded replay's bag (record=true)
+                from datetime import UTC, datetime, timedelta
+
+                from app.api.routes.mirror import _keep_bag, _record_replay
+                from app.session_records import store_get
+
+                who = store_get(state.engine, patient["id"])
+                begun = datetime.now(UTC)
+                w0, c0 = time.perf_counter(), time.thread_time()
+                kept = _keep_bag(state, who, summary.path, f"bag-{k}.mcap")
+                out = _record_replay(
+                    state, user, who, kept, None, begun,
+                    begun + timedelta(seconds=args.seconds), args.seconds, "bench",
+                )  # fmt: skip
+                replay_rows.append((time.perf_counter() - w0, time.thread_time() - c0))
+                state.record_jobs.wait(out["session_record_id"], timeout=300)
     load = os.getloadavg()
     tree = "background job" if background else "synchronous (no background job)"
     print(f"\n### Live Stop, {args.seconds:g} s recording at 1 kHz — {tree}\n")
@@ -135,6 +153,18 @@ def main() -> None:
             f"| {label} | {statistics.median(values):.1f} | {min(values):.1f} | {max(values):.1f} |"
         )
     print(f"\nmeasures ready in every record: {all(r[3] for r in rows)}")
+    if replay_rows:
+        print(
+            f"\n### `record=true` on a replay: added to the request path ({args.seconds:g} s bag)\n"
+        )
+        print("| | median | min | max |")
+        print("|---|---|---|---|")
+        for label, idx in (("wall [ms]", 0), ("thread CPU [ms]", 1)):
+            values = [r[idx] * 1e3 for r in replay_rows]
+            print(
+                f"| keep the bag + store the pending record, {label} | "
+                f"{statistics.median(values):.1f} | {min(values):.1f} | {max(values):.1f} |"
+            )
 
 
 if __name__ == "__main__":
