@@ -56,22 +56,76 @@ def _pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))] if ordered else 0.0
 
 
+class _OneGet(asyncio.Protocol):
+    """One ``GET`` on a fresh connection, HTTP/1.1, answered with ``Content-Length`` (every
+    route this benchmark reads): the cheapest client asyncio offers, so that the burst
+    measures the server and not the client (httpx costs ~5 ms of CPU per request, twice the
+    server's, on the same two cores)."""
+
+    def __init__(self, request: bytes, done: asyncio.Future[int]) -> None:
+        self.request = request
+        self.done = done
+        self.buf = bytearray()
+        self.need = -1
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport
+        transport.write(self.request)  # type: ignore[attr-defined]
+
+    def data_received(self, data: bytes) -> None:
+        self.buf += data
+        if self.need < 0:
+            end = self.buf.find(b"\r\n\r\n")
+            if end < 0:
+                return
+            head = bytes(self.buf[:end]).lower()
+            at = head.find(b"\r\ncontent-length:")
+            length = int(head[at + 17 : head.find(b"\r\n", at + 2)]) if at >= 0 else 0
+            self.need = end + 4 + length
+        if len(self.buf) >= self.need and not self.done.done():
+            self.done.set_result(int(self.buf[9:12]))
+            self.transport.close()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.done.done():
+            self.done.set_exception(exc or ConnectionError("closed before the whole answer"))
+
+
+async def raw_get_burst(
+    url: str, path: str, headers: dict[str, str], n: int
+) -> tuple[list[int], list[float], float]:
+    """``n`` concurrent ``GET path``, each on its own new connection (as ``n`` browsers would
+    open them): ``(status codes, latencies s from connect to the last byte, wall s)``."""
+    host, port = url.removeprefix("http://").split(":")
+    lines = [
+        f"GET {path} HTTP/1.1",
+        f"Host: {host}:{port}",
+        *(f"{k}: {v}" for k, v in headers.items()),
+    ]
+    request = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+    loop = asyncio.get_running_loop()
+
+    async def one() -> tuple[int, float]:
+        t0 = time.perf_counter()
+        done: asyncio.Future[int] = loop.create_future()
+        await loop.create_connection(lambda: _OneGet(request, done), host, int(port))
+        code = await asyncio.wait_for(done, 120)
+        return code, time.perf_counter() - t0
+
+    start = time.perf_counter()
+    results = await asyncio.gather(*(one() for _ in range(n)))
+    wall = time.perf_counter() - start
+    return [c for c, _ in results], [t for _, t in results], wall
+
+
 async def _reads(
     url: str, headers: dict[str, str], pid: str, n: int
 ) -> tuple[int, list[float], float]:
-    async with httpx.AsyncClient(
-        base_url=url, timeout=120, limits=httpx.Limits(max_connections=n)
-    ) as c:
-
-        async def one() -> tuple[int, float]:
-            t0 = time.perf_counter()
-            r = await c.get(f"{API}/patients/{pid}", headers=headers)
-            return r.status_code, time.perf_counter() - t0
-
-        start = time.perf_counter()
-        results = await asyncio.gather(*(one() for _ in range(n)))
-        wall = time.perf_counter() - start
-    return sum(code >= 500 for code, _ in results), [t for _, t in results], wall
+    codes, times, wall = await raw_get_burst(url, f"{API}/patients/{pid}", headers, n)
+    bad = [c for c in codes if c != 200]
+    if any(c < 500 for c in bad):
+        raise RuntimeError(f"unexpected answers to the reads: {sorted(set(bad))}")
+    return sum(c >= 500 for c in codes), times, wall
 
 
 async def _sims(url: str, headers: dict[str, str], pid: str, plan_id: int, n: int):

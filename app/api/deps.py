@@ -8,10 +8,12 @@ Use the ``Annotated`` aliases in route signatures::
 from __future__ import annotations
 
 from collections.abc import AsyncGenerator
+from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 import anyio
+import sqlalchemy as sa
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 from sqlmodel import Session, select
@@ -27,6 +29,7 @@ from app.core.writes import begin_write
 from app.models import AuthSession, User
 
 __all__ = [
+    "READER_COLUMNS",
     "AuthContext",
     "BearerCredentials",
     "CurrentAuth",
@@ -34,10 +37,12 @@ __all__ = [
     "CurrentUser",
     "CurrentWriter",
     "OptionalAuth",
+    "Reader",
     "SessionCookie",
     "SessionDep",
     "SettingsDep",
     "as_utc",
+    "authenticate_read_row",
     "authenticate_reader",
     "client_ip",
     "get_current_auth",
@@ -48,6 +53,7 @@ __all__ = [
     "get_optional_auth",
     "get_settings_dep",
     "is_admin",
+    "reader_statement",
 ]
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
@@ -150,6 +156,77 @@ def authenticate_reader(
     (issue 11's pool deadlock).
     """
     return _authenticate(request, session, bearer, cookie, keep_transaction=True).user
+
+
+@dataclass(frozen=True, slots=True)
+class Reader:
+    """Who a read signed in as: the columns a read and its audit entry need (no ORM object;
+    see :func:`authenticate_read_row`)."""
+
+    id: int
+    username: str
+    role: str
+    is_superuser: bool
+
+
+#: Columns of :func:`reader_statement` before the caller's own (their index in the row).
+READER_COLUMNS = 6
+
+
+def reader_statement(*extra: Any) -> sa.Select[Any]:
+    """One SQL statement that authenticates a read and fetches ``extra`` (e.g. a scalar
+    subquery with its own bind parameter) in the same round trip. Bind ``token_hash``.
+
+    Build it once at import: SQLAlchemy caches its compiled form.
+    """
+    auth: sa.Table = AuthSession.__table__  # type: ignore[attr-defined]
+    user: sa.Table = User.__table__  # type: ignore[attr-defined]
+    return (
+        sa.select(
+            auth.c.expires_at,
+            user.c.id,
+            user.c.username,
+            user.c.role,
+            user.c.is_superuser,
+            user.c.is_active,
+            *extra,
+        )
+        .select_from(auth.join(user, user.c.id == auth.c.user_id))
+        .where(auth.c.token_hash == sa.bindparam("token_hash"))
+    )
+
+
+def authenticate_read_row(
+    request: Request,
+    conn: sa.Connection,
+    statement: sa.Select[Any],
+    params: dict[str, Any],
+    bearer: HTTPAuthorizationCredentials | None,
+    cookie: str | None,
+) -> tuple[Reader, sa.Row[Any]] | None:
+    """The sign-in check of a ``GET`` in one Core query (:func:`reader_statement`), no ORM.
+
+    Returns:
+        ``(reader, row)`` (the caller's columns from ``row[READER_COLUMNS:]``), or ``None``
+        when the session has expired or its user is inactive: then the caller runs the full
+        check (:func:`authenticate_reader`), which deletes the expired session and says why.
+
+    Raises:
+        HTTPException: 401 without a token or with an unknown one.
+    """
+    if request.method not in _SAFE_METHODS:  # pragma: no cover - a programming error
+        raise RuntimeError("authenticate_read_row is for GET/HEAD only (no CSRF check)")
+    token = bearer.credentials if bearer is not None else cookie
+    if not token or len(token) > 256:
+        raise _unauthorized()
+    row = conn.execute(statement, {"token_hash": hash_token(token), **params}).first()
+    if row is None:
+        raise _unauthorized("Session not found or signed out")
+    if as_utc(row[0]) <= datetime.now(UTC) or not row[5]:
+        return None
+    reader = Reader(id=row[1], username=row[2], role=row[3], is_superuser=bool(row[4]))
+    request.state.user = reader  # for the audit entry of a later refusal (403/404/429)
+    return reader, row
 
 
 def _authenticate(

@@ -10,10 +10,12 @@ JSON at ``GET /api/v1/utils/audit/export``.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import hashlib
 import queue
 import threading
-from typing import Any
+from typing import Any, Protocol
 
 from fastapi import Request
 from sqlmodel import Session
@@ -23,6 +25,7 @@ from app.core.writes import begin_write
 from app.models import AuditLog, User, utcnow
 
 __all__ = [
+    "Actor",
     "ReadAuditBatcher",
     "at_commit",
     "entry_values",
@@ -31,6 +34,16 @@ __all__ = [
     "safe_text",
     "unknown_username",
 ]
+
+
+class Actor(Protocol):
+    """Who acted: a :class:`app.models.User` or the lighter ``app.api.deps.Reader``."""
+
+    @property
+    def id(self) -> int | None: ...
+
+    @property
+    def username(self) -> str: ...
 
 
 def safe_text(value: str | None, limit: int) -> str | None:
@@ -132,7 +145,7 @@ def at_commit(
 
 def entry_values(
     request: Request | None,
-    user: User | None,
+    user: Actor | None,
     action: str,
     *,
     patient_id: str | None = None,
@@ -166,10 +179,19 @@ class ReadAuditBatcher:
     def __init__(self, engine: Any, max_batch: int = 500) -> None:
         self.engine = engine
         self.max_batch = max_batch
-        self._queue: queue.Queue[list[Any] | None] = queue.Queue()
+        self._queue: queue.Queue[tuple[dict[str, Any], concurrent.futures.Future[None]] | None] = (
+            queue.Queue()
+        )
         self._thread = threading.Thread(target=self._run, name="exotwin-audit", daemon=True)
         self._thread.start()
         self.batches = 0
+
+    def submit(self, values: dict[str, Any]) -> concurrent.futures.Future[None]:
+        """Queue one entry (:func:`entry_values`); the future is done once it is committed
+        (its exception is the database's error, if the batch failed)."""
+        done: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self._queue.put((values, done))
+        return done
 
     def record(self, values: dict[str, Any], timeout_s: float = 60.0) -> None:
         """Append one entry (:func:`entry_values`); wait until it is committed.
@@ -178,12 +200,18 @@ class ReadAuditBatcher:
             RuntimeError: the entry was not committed within ``timeout_s``.
             Exception: the database's error, if the batch failed.
         """
-        item: list[Any] = [values, threading.Event(), None]
-        self._queue.put(item)
-        if not item[1].wait(timeout_s):
-            raise RuntimeError(f"the audit entry was not written within {timeout_s:g} s")
-        if item[2] is not None:
-            raise item[2]
+        try:
+            self.submit(values).result(timeout_s)
+        except concurrent.futures.TimeoutError:
+            raise RuntimeError(f"the audit entry was not written within {timeout_s:g} s") from None
+
+    async def record_async(self, values: dict[str, Any], timeout_s: float = 60.0) -> None:
+        """:meth:`record` for the event loop: waits without holding a worker thread (so a
+        burst of reads does not keep the request threads waiting for the shared commit)."""
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(self.submit(values)), timeout_s)
+        except TimeoutError:
+            raise RuntimeError(f"the audit entry was not written within {timeout_s:g} s") from None
 
     def close(self) -> None:
         """Write what is queued and stop the thread."""
@@ -218,8 +246,11 @@ class ReadAuditBatcher:
                 self.batches += 1
             except BaseException as exc:  # every waiting read gets the error (500)
                 error = exc
-            for item in batch:
-                item[2] = error
-                item[1].set()
+            for _, done in batch:
+                if done.set_running_or_notify_cancel():  # False: its waiter gave up
+                    if error is None:
+                        done.set_result(None)
+                    else:
+                        done.set_exception(error)
             if stop:
                 return

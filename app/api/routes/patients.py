@@ -18,14 +18,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session, col
 
 from app.api.deps import (
+    READER_COLUMNS,
     BearerCredentials,
     CurrentSuperuser,
     CurrentUser,
     CurrentWriter,
     SessionCookie,
     SessionDep,
+    authenticate_read_row,
     authenticate_reader,
     is_admin,
+    reader_statement,
 )
 from app.core import audit
 from app.models import User
@@ -130,6 +133,32 @@ _JSON_CACHE_SIZE = 2048
 _JSON_CACHE_LOCK = threading.Lock()
 
 
+def _cached_json(patient_id: str, version: int) -> bytes | None:
+    key = (patient_id, version)
+    with _JSON_CACHE_LOCK:
+        cached = _JSON_CACHE.get(key)
+        if cached is not None:
+            _JSON_CACHE.move_to_end(key)
+        return cached
+
+
+def _version_json(session: Session, patient_id: str, version: int) -> bytes:
+    """The JSON bytes of one stored patient version, from the cache when it is there.
+
+    Raises:
+        PatientNotFound: no such patient or version.
+    """
+    cached = _cached_json(patient_id, version)
+    if cached is not None:
+        return cached
+    body = store.get_patient(session, patient_id, version).model_dump_json().encode()
+    with _JSON_CACHE_LOCK:
+        _JSON_CACHE[(patient_id, version)] = body
+        while len(_JSON_CACHE) > _JSON_CACHE_SIZE:
+            _JSON_CACHE.popitem(last=False)
+    return body
+
+
 def _patient_json(session: Session, patient_id: str, version: int | None) -> tuple[int, bytes]:
     """``(version, JSON bytes)`` of one patient version, from the cache when it is there."""
     if version is None:
@@ -139,18 +168,15 @@ def _patient_json(session: Session, patient_id: str, version: int | None) -> tup
         if current is None:
             raise PatientNotFound(patient_id)
         version = int(current)
-    key = (patient_id, version)
-    with _JSON_CACHE_LOCK:
-        cached = _JSON_CACHE.get(key)
-        if cached is not None:
-            _JSON_CACHE.move_to_end(key)
-            return version, cached
-    body = store.get_patient(session, patient_id, version).model_dump_json().encode()
-    with _JSON_CACHE_LOCK:
-        _JSON_CACHE[key] = body
-        while len(_JSON_CACHE) > _JSON_CACHE_SIZE:
-            _JSON_CACHE.popitem(last=False)
-    return version, body
+    return version, _version_json(session, patient_id, version)
+
+
+#: The read's sign-in check and the patient's latest version number in one query.
+_READ_STATEMENT = reader_statement(
+    sa.select(col(PatientRow.current_version))
+    .where(col(PatientRow.id) == sa.bindparam("patient_id"))
+    .scalar_subquery()
+)
 
 
 @router.get(
@@ -168,24 +194,17 @@ async def read_patient(
     """One patient (latest version, or ``version``).
 
     The answer carries ``ETag: "<id>.v<version>"``; a request with that ``If-None-Match``
-    gets 304 without a body (still audited). Sign-in check and read run in one worker-thread
-    call and one transaction; the audit entry is committed (group commit with concurrent
-    reads, :class:`app.core.audit.ReadAuditBatcher`) before the answer is sent.
+    gets 304 without a body (still audited). The sign-in check and the version pointer are
+    one query on one pooled connection (no transaction on PostgreSQL), the stored version's
+    JSON is cached per process (versions are immutable); the audit entry is committed (group
+    commit with concurrent reads, :class:`app.core.audit.ReadAuditBatcher`) before the
+    answer is sent, waited for on the event loop, not on a request thread.
     """
-    return await anyio.to_thread.run_sync(
+    user, found, body = await anyio.to_thread.run_sync(
         _read_patient, request, bearer, cookie, patient_id, version
     )
-
-
-def _read_patient(
-    request: Request, bearer: Any, cookie: str | None, patient_id: str, version: int | None
-) -> Response:
-    with Session(request.app.state.engine, expire_on_commit=False) as session:
-        user = authenticate_reader(request, session, bearer, cookie)
-        found, body = _patient_json(session, patient_id, version)
-        session.commit()
     # answered only once its audit entry is committed (shared with concurrent reads)
-    request.app.state.read_audit.record(
+    await request.app.state.read_audit.record_async(
         audit.entry_values(request, user, "patient.read", patient_id=patient_id, detail=f"v{found}")
     )
     etag = f'"{patient_id}.v{found}"'
@@ -193,6 +212,37 @@ def _read_patient(
     if etag in request.headers.get("if-none-match", ""):
         return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
     return Response(content=body, media_type="application/json", headers=headers)
+
+
+def _read_patient(
+    request: Request, bearer: Any, cookie: str | None, patient_id: str, version: int | None
+) -> tuple[Any, int, bytes]:
+    engine = request.app.state.engine
+    with engine.connect() as conn:
+        if engine.dialect.name == "postgresql":
+            # a read needs no transaction: no BEGIN/COMMIT round trips (READ COMMITTED
+            # statements see the latest commits either way)
+            conn.execution_options(isolation_level="AUTOCOMMIT")
+        signed_in = authenticate_read_row(
+            request, conn, _READ_STATEMENT, {"patient_id": patient_id}, bearer, cookie
+        )
+        if signed_in is not None:
+            reader, row = signed_in
+            current = row[READER_COLUMNS]
+            if current is None:
+                raise PatientNotFound(patient_id)
+            found = int(current) if version is None else version
+            body = _cached_json(patient_id, found)
+            if body is None:
+                with Session(bind=conn, expire_on_commit=False) as session:
+                    body = _version_json(session, patient_id, found)
+            return reader, found, body
+    # an expired session or an inactive user: the full check deletes it and says why (401)
+    with Session(engine, expire_on_commit=False) as session:
+        user = authenticate_reader(request, session, bearer, cookie)
+        found, body = _patient_json(session, patient_id, version)
+        session.commit()
+    return user, found, body
 
 
 @router.get("/{patient_id}/history", responses=_RESP)
