@@ -162,7 +162,8 @@ def run(workers: int) -> dict[str, float]:
     threads = min(32, 90 // workers - 10)
     env = {
         **os.environ,
-        "PYTHONPATH": str(REPO),
+        # this checkout first; the caller's PYTHONPATH after it (e.g. a folder with uvloop)
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
         "EXOTWIN_DATA_DIR": data,
         "EXOTWIN_LOGIN_MAX_ATTEMPTS": "5",
         "EXOTWIN_REQUEST_THREADS": str(threads),
@@ -266,6 +267,14 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4])
     args = parser.parse_args()
     rows = [run(w) for w in args.workers]
+    import importlib.util
+
+    fast = [m for m in ("uvloop", "httptools") if importlib.util.find_spec(m) is not None]
+    print(
+        f"server: uvicorn, loop {'uvloop' if 'uvloop' in fast else 'asyncio'}, HTTP "
+        f"{'httptools' if 'httptools' in fast else 'h11'}; reads: a raw asyncio HTTP/1.1 "
+        f"client, one new connection per read; load average {os.getloadavg()[0]:.1f}\n"
+    )
     print(
         "| workers | 200 reads: 5xx | p50 ms | p95 ms | reads/s | 100 sims: 5xx | cheap GET p95 ms (n) | 429 at attempt |"
     )

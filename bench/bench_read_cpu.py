@@ -57,6 +57,12 @@ def main() -> None:
     parser.add_argument("--before", required=True, help="checkout A (e.g. /work/main)")
     parser.add_argument("--after", default=".", help="checkout B (default: this one)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument(
+        "--after-path",
+        default="",
+        help="extra PYTHONPATH entries for the after server only (e.g. a --target folder "
+        "with uvloop and httptools, to measure them before installing them)",
+    )
     args = parser.parse_args()
     procs, dbs, servers = [], [], {}
     try:
@@ -67,7 +73,8 @@ def main() -> None:
             with psycopg.connect(b.ADMIN_DSN, autocommit=True) as conn:
                 conn.execute(f'CREATE DATABASE "{db}"')
             url_db = f"postgresql+psycopg://postgres@127.0.0.1:5432/{db}"
-            env = {**os.environ, "PYTHONPATH": repo, "EXOTWIN_DATA_DIR": tempfile.mkdtemp()}
+            path = repo + (f":{args.after_path}" if name == "after" and args.after_path else "")
+            env = {**os.environ, "PYTHONPATH": path, "EXOTWIN_DATA_DIR": tempfile.mkdtemp()}
             exe = [sys.executable, "-m", "app.cli"]
             subprocess.run(
                 [*exe, "users", "add", "loaduser", "--superuser", "--password-stdin",

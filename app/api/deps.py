@@ -30,6 +30,7 @@ from app.models import AuthSession, User
 
 __all__ = [
     "READER_COLUMNS",
+    "READ_SECURITY",
     "AuthContext",
     "BearerCredentials",
     "CurrentAuth",
@@ -53,6 +54,7 @@ __all__ = [
     "get_optional_auth",
     "get_settings_dep",
     "is_admin",
+    "read_credentials",
     "reader_statement",
 ]
 
@@ -196,15 +198,35 @@ def reader_statement(*extra: Any) -> sa.Select[Any]:
     )
 
 
+def read_credentials(
+    request: Request,
+) -> tuple[HTTPAuthorizationCredentials | None, str | None]:
+    """``(bearer, cookie)`` of the request exactly as the :data:`BearerCredentials` and
+    :data:`SessionCookie` dependencies find them, read directly (a hot read route declares
+    its security in ``openapi_extra`` instead: :data:`READ_SECURITY`)."""
+    authorization = request.headers.get("authorization")
+    bearer = None
+    if authorization:
+        scheme, _, param = authorization.partition(" ")
+        credentials = param.strip()
+        if scheme and credentials and scheme.lower() == "bearer":
+            bearer = HTTPAuthorizationCredentials(scheme=scheme, credentials=credentials)
+    return bearer, request.cookies.get(SESSION_COOKIE)
+
+
+#: The OpenAPI security of a route that reads its credentials with :func:`read_credentials`
+#: (the same two schemes as the dependencies declare).
+READ_SECURITY: dict[str, Any] = {"security": [{"HTTPBearer": []}, {"APIKeyCookie": []}]}
+
+
 def authenticate_read_row(
     request: Request,
     conn: sa.Connection,
     statement: sa.Select[Any],
     params: dict[str, Any],
-    bearer: HTTPAuthorizationCredentials | None,
-    cookie: str | None,
 ) -> tuple[Reader, sa.Row[Any]] | None:
-    """The sign-in check of a ``GET`` in one Core query (:func:`reader_statement`), no ORM.
+    """The sign-in check of a ``GET`` in one Core query (:func:`reader_statement`), no ORM,
+    with the credentials of :func:`read_credentials`.
 
     Returns:
         ``(reader, row)`` (the caller's columns from ``row[READER_COLUMNS:]``), or ``None``
@@ -216,6 +238,7 @@ def authenticate_read_row(
     """
     if request.method not in _SAFE_METHODS:  # pragma: no cover - a programming error
         raise RuntimeError("authenticate_read_row is for GET/HEAD only (no CSRF check)")
+    bearer, cookie = read_credentials(request)
     token = bearer.credentials if bearer is not None else cookie
     if not token or len(token) > 256:
         raise _unauthorized()

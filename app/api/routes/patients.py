@@ -18,16 +18,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlmodel import Session, col
 
 from app.api.deps import (
+    READ_SECURITY,
     READER_COLUMNS,
-    BearerCredentials,
     CurrentSuperuser,
     CurrentUser,
     CurrentWriter,
-    SessionCookie,
     SessionDep,
     authenticate_read_row,
     authenticate_reader,
     is_admin,
+    read_credentials,
     reader_statement,
 )
 from app.core import audit
@@ -183,11 +183,10 @@ _READ_STATEMENT = reader_statement(
     "/{patient_id}",
     response_model=PatientPublic,
     responses={**_RESP, 304: {"description": "Not modified (If-None-Match)"}},
+    openapi_extra=READ_SECURITY,
 )
 async def read_patient(
     request: Request,
-    bearer: BearerCredentials,
-    cookie: SessionCookie,
     patient_id: str = PatientId,
     version: int | None = Query(default=None, ge=1, le=2**31),
 ) -> Response:
@@ -200,9 +199,7 @@ async def read_patient(
     commit with concurrent reads, :class:`app.core.audit.ReadAuditBatcher`) before the
     answer is sent, waited for on the event loop, not on a request thread.
     """
-    user, found, body = await anyio.to_thread.run_sync(
-        _read_patient, request, bearer, cookie, patient_id, version
-    )
+    user, found, body = await anyio.to_thread.run_sync(_read_patient, request, patient_id, version)
     # answered only once its audit entry is committed (shared with concurrent reads)
     await request.app.state.read_audit.record_async(
         audit.entry_values(request, user, "patient.read", patient_id=patient_id, detail=f"v{found}")
@@ -214,9 +211,7 @@ async def read_patient(
     return Response(content=body, media_type="application/json", headers=headers)
 
 
-def _read_patient(
-    request: Request, bearer: Any, cookie: str | None, patient_id: str, version: int | None
-) -> tuple[Any, int, bytes]:
+def _read_patient(request: Request, patient_id: str, version: int | None) -> tuple[Any, int, bytes]:
     engine = request.app.state.engine
     with engine.connect() as conn:
         if engine.dialect.name == "postgresql":
@@ -224,7 +219,7 @@ def _read_patient(
             # statements see the latest commits either way)
             conn.execution_options(isolation_level="AUTOCOMMIT")
         signed_in = authenticate_read_row(
-            request, conn, _READ_STATEMENT, {"patient_id": patient_id}, bearer, cookie
+            request, conn, _READ_STATEMENT, {"patient_id": patient_id}
         )
         if signed_in is not None:
             reader, row = signed_in
@@ -239,7 +234,7 @@ def _read_patient(
             return reader, found, body
     # an expired session or an inactive user: the full check deletes it and says why (401)
     with Session(engine, expire_on_commit=False) as session:
-        user = authenticate_reader(request, session, bearer, cookie)
+        user = authenticate_reader(request, session, *read_credentials(request))
         found, body = _patient_json(session, patient_id, version)
         session.commit()
     return user, found, body
