@@ -295,6 +295,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,  # served offline by app.docs (no CDN)
         redoc_url=None,
         lifespan=lifespan,
+        telemetry=(
+            None if settings.telemetry else {"tracing": False, "metrics": False, "logs": False}
+        ),
     )
     install_offline_docs(app, f"{API_PREFIX}/openapi.json")
     app.state.settings = settings

@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     #: simulation_workers + 4`` connections, so a handler thread never waits for a
     #: connection that only another (queued) request could give back.
     request_threads: int = 32
+    #: FastAPI's native OpenTelemetry (traces, metrics, logs through the globally
+    #: configured providers). Off by default: the service ships no OpenTelemetry setup, and
+    #: the per-request probe of the global providers was ~8% of a patient read's CPU.
+    telemetry: bool = False
     #: Sign-in password hashes (argon2id, 64 MiB each) computed at once per process; further
     #: sign-ins wait in their own queue without holding a request slot.
     login_hash_concurrency: int = 2
