@@ -152,7 +152,9 @@ async def _sims(url: str, headers: dict[str, str], pid: str, plan_id: int, n: in
     return sum(r.status_code >= 500 for r in codes), cheap
 
 
-def run(workers: int) -> dict[str, float]:
+def run(workers: int, repo: Path = REPO, bursts: int = 3, sims: bool = True) -> dict[str, float]:
+    """Serve checkout ``repo`` with ``workers`` processes and measure (see the module doc);
+    the read figures are the median over ``bursts`` bursts of 200 (each burst's p50/p95)."""
     name = f"exotwin_load_{uuid.uuid4().hex[:10]}"
     with psycopg.connect(ADMIN_DSN, autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
@@ -163,7 +165,7 @@ def run(workers: int) -> dict[str, float]:
     env = {
         **os.environ,
         # this checkout first; the caller's PYTHONPATH after it (e.g. a folder with uvloop)
-        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+        "PYTHONPATH": os.pathsep.join(p for p in (str(repo), os.environ.get("PYTHONPATH")) if p),
         "EXOTWIN_DATA_DIR": data,
         "EXOTWIN_LOGIN_MAX_ATTEMPTS": "5",
         "EXOTWIN_REQUEST_THREADS": str(threads),
@@ -231,8 +233,15 @@ def run(workers: int) -> dict[str, float]:
             headers=h,
             timeout=300,
         )  # warm the fit/tabulation of one worker
-        read_5xx, read_t, wall = asyncio.run(_reads(url, h, pid, 200))
-        sim_5xx, cheap = asyncio.run(_sims(url, h, pid, plan_id, 100))
+        asyncio.run(_reads(url, h, pid, 20))  # every worker's connections and caches warm
+        p50s, p95s, rates, read_5xx = [], [], [], 0
+        for _ in range(bursts):
+            bad, read_t, wall = asyncio.run(_reads(url, h, pid, 200))
+            read_5xx += bad
+            p50s.append(statistics.median(read_t))
+            p95s.append(_pct(read_t, 0.95))
+            rates.append(200 / wall)
+        sim_5xx, cheap = asyncio.run(_sims(url, h, pid, plan_id, 100)) if sims else (0, [])
         refused_at = 0
         for attempt in range(1, 7):
             r = httpx.post(f"{url}{API}/login", json={"username": "loaduser", "password": "wrong"})
@@ -243,9 +252,9 @@ def run(workers: int) -> dict[str, float]:
             "workers": workers,
             "threads": threads,
             "read_5xx": read_5xx,
-            "read_p50_ms": 1000 * statistics.median(read_t),
-            "read_p95_ms": 1000 * _pct(read_t, 0.95),
-            "reads_per_s": 200 / wall,
+            "read_p50_ms": 1000 * statistics.median(p50s),
+            "read_p95_ms": 1000 * statistics.median(p95s),
+            "reads_per_s": statistics.median(rates),
             "sim_5xx": sim_5xx,
             "cheap_p95_ms": 1000 * _pct(cheap, 0.95),
             "cheap_samples": len(cheap),
@@ -265,13 +274,16 @@ def run(workers: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4])
+    parser.add_argument("--repo", type=Path, default=REPO, help="checkout to serve (default: this)")
+    parser.add_argument("--bursts", type=int, default=3, help="bursts of 200 reads (median)")
+    parser.add_argument("--no-sims", action="store_true", help="reads and sign-in limit only")
     args = parser.parse_args()
-    rows = [run(w) for w in args.workers]
+    rows = [run(w, args.repo.resolve(), args.bursts, not args.no_sims) for w in args.workers]
     import importlib.util
 
     fast = [m for m in ("uvloop", "httptools") if importlib.util.find_spec(m) is not None]
     print(
-        f"server: uvicorn, loop {'uvloop' if 'uvloop' in fast else 'asyncio'}, HTTP "
+        f"server: {args.repo.resolve()} under uvicorn, loop {'uvloop' if 'uvloop' in fast else 'asyncio'}, HTTP "
         f"{'httptools' if 'httptools' in fast else 'h11'}; reads: a raw asyncio HTTP/1.1 "
         f"client, one new connection per read; load average {os.getloadavg()[0]:.1f}\n"
     )

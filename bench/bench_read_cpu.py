@@ -14,6 +14,7 @@ import argparse
 import asyncio
 import contextlib
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -113,6 +114,7 @@ def main() -> None:
             asyncio.run(b._reads(url, h, ctx[name][2], 50))  # warm
         print("| round (load) | checkout | server CPU per read ms | per `GET /users/me` ms |")
         print("|---|---|---:|---:|")
+        got: dict[str, list[tuple[float, float]]] = {"before": [], "after": []}
         for r in range(args.rounds):
             for name in ("before", "after"):
                 url, h, pid, spid = ctx[name]
@@ -122,7 +124,12 @@ def main() -> None:
                 c1 = _cpu_s(spid)
                 asyncio.run(_cheap(url, h, 200))
                 c2 = _cpu_s(spid)
-                print(f"| {r} ({load}) | {name} | {(c1 - c0) * 5:.1f} | {(c2 - c1) * 5:.1f} |")
+                got[name].append(((c1 - c0) * 5, (c2 - c1) * 5))
+                print(f"| {r} ({load}) | {name} | {(c1 - c0) * 5:.2f} | {(c2 - c1) * 5:.2f} |")
+        for name, values in got.items():
+            read = statistics.median(v[0] for v in values)
+            cheap = statistics.median(v[1] for v in values)
+            print(f"| median | {name} | {read:.2f} | {cheap:.2f} |")
     finally:
         for proc in procs:
             proc.terminate()
