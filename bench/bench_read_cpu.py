@@ -1,7 +1,9 @@
 """Side-by-side server CPU per request (load-independent) of two checkouts of exotwin, e.g.
-the previous ``main`` and this branch: both served at once (one worker each, a throw-away
-PostgreSQL database each), bursts of 200 concurrent ``GET /patients/{id}`` and 200
-``GET /users/me`` alternated A/B; CPU = utime + stime of the server process tree.
+the previous ``main`` and this branch: both served at once (``--workers`` each, 1 by
+default; a throw-away PostgreSQL database each), bursts of 200 concurrent
+``GET /patients/{id}`` and 200 ``GET /users/me`` alternated A/B (the raw client of
+bench_load); CPU = utime + stime of the server process tree; the p50/p95 of each read burst
+too (same minute, same load).
 
 Usage::
 
@@ -58,6 +60,7 @@ def main() -> None:
     parser.add_argument("--before", required=True, help="checkout A (e.g. /work/main)")
     parser.add_argument("--after", default=".", help="checkout B (default: this one)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1, help="worker processes per server")
     parser.add_argument(
         "--after-path",
         default="",
@@ -86,7 +89,7 @@ def main() -> None:
             port = b._port()
             proc = subprocess.Popen(
                 [*exe, "serve", "--port", str(port), "--no-viewer", "--database-url", url_db,
-                 "--log-level", "warning"],
+                 "--log-level", "warning", "--workers", str(args.workers)],
                 env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=repo,
             )  # fmt: skip
             procs.append(proc)
@@ -111,25 +114,37 @@ def main() -> None:
             h = {"Authorization": f"Bearer {tok['access_token']}"}
             pid = httpx.post(f"{url}{b.API}/patients/", json=b.PATIENT, headers=h, timeout=60)
             ctx[name] = (url, h, pid.json()["id"], spid)
+            time.sleep(2.0 if args.workers > 1 else 0.0)  # every worker started
             asyncio.run(b._reads(url, h, ctx[name][2], 50))  # warm
-        print("| round (load) | checkout | server CPU per read ms | per `GET /users/me` ms |")
-        print("|---|---|---:|---:|")
-        got: dict[str, list[tuple[float, float]]] = {"before": [], "after": []}
+        print(
+            f"| round (load) | checkout ({args.workers} worker) | server CPU per read ms | "
+            "per `GET /users/me` ms | 200 reads p50 ms | p95 ms |"
+        )
+        print("|---|---|---:|---:|---:|---:|")
+        got: dict[str, list[tuple[float, ...]]] = {"before": [], "after": []}
         for r in range(args.rounds):
             for name in ("before", "after"):
                 url, h, pid, spid = ctx[name]
                 load = Path("/proc/loadavg").read_text().split()[0]
                 c0 = _cpu_s(spid)
-                asyncio.run(b._reads(url, h, pid, 200))
+                _, times, _ = asyncio.run(b._reads(url, h, pid, 200))
                 c1 = _cpu_s(spid)
                 asyncio.run(_cheap(url, h, 200))
                 c2 = _cpu_s(spid)
-                got[name].append(((c1 - c0) * 5, (c2 - c1) * 5))
-                print(f"| {r} ({load}) | {name} | {(c1 - c0) * 5:.2f} | {(c2 - c1) * 5:.2f} |")
+                row = (
+                    (c1 - c0) * 5,
+                    (c2 - c1) * 5,
+                    1000 * statistics.median(times),
+                    1000 * b._pct(times, 0.95),
+                )
+                got[name].append(row)
+                print(f"| {r} ({load}) | {name} | {row[0]:.2f} | {row[1]:.2f} | "
+                      f"{row[2]:.0f} | {row[3]:.0f} |")  # fmt: skip
         for name, values in got.items():
-            read = statistics.median(v[0] for v in values)
-            cheap = statistics.median(v[1] for v in values)
-            print(f"| median | {name} | {read:.2f} | {cheap:.2f} |")
+            med = [statistics.median(v[i] for v in values) for i in range(4)]
+            print(
+                f"| median | {name} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.0f} | {med[3]:.0f} |"
+            )
     finally:
         for proc in procs:
             proc.terminate()
