@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from _service_support import (
+    ADMIN,
     PASSWORD,
     PATIENT,
     USER,
@@ -24,6 +25,7 @@ from fastapi.testclient import TestClient
 from sqlmodel import Session, select
 
 from app.api.routes import patients as patient_routes
+from app.core.security import hash_token
 from app.main import create_app
 from app.models import AuditLog, AuthSession, User
 
@@ -52,9 +54,8 @@ def _entries(c: TestClient, action: str) -> list[AuditLog]:
 
 
 def _answers_the_stored_version_audited_with_the_reader(
-    c: TestClient, admin: dict[str, str]
+    c: TestClient, admin: dict[str, str], bob: dict[str, str]
 ) -> None:
-    bob = login_headers(c, USER)
     patient = c.post(f"{API}/patients/", json=PATIENT, headers=admin).json()
     url = f"{API}/patients/{patient['id']}"
     r = c.get(url, headers=bob)
@@ -75,8 +76,7 @@ def _answers_the_stored_version_audited_with_the_reader(
     assert {e.user_id for e in _entries(c, "patient.read")} == {bob_id}
 
 
-def _an_unknown_patient_is_404_audited_with_the_reader(c: TestClient) -> None:
-    bob = login_headers(c, USER)
+def _an_unknown_patient_is_404_audited_with_the_reader(c: TestClient, bob: dict[str, str]) -> None:
     r = c.get(f"{API}/patients/no-such-patient", headers=bob)
     assert r.status_code == 404 and "no-such-patient" in r.text
     (entry,) = _entries(c, "denied.404")
@@ -84,7 +84,9 @@ def _an_unknown_patient_is_404_audited_with_the_reader(c: TestClient) -> None:
     assert _entries(c, "patient.read") == []
 
 
-def _unknown_expired_and_deactivated_sessions_are_refused(c: TestClient, patient: dict) -> None:
+def _unknown_expired_and_deactivated_sessions_are_refused(
+    c: TestClient, patient: dict, admin: dict[str, str], bob: dict[str, str]
+) -> None:
     reads_before = len(_entries(c, "patient.read"))
     url = f"{API}/patients/{patient['id']}"
     for headers, detail in (
@@ -95,13 +97,11 @@ def _unknown_expired_and_deactivated_sessions_are_refused(c: TestClient, patient
         r = c.get(url, headers=headers)
         assert r.status_code == 401 and r.json()["detail"] == detail
     engine = c.app.state.engine
-    bob = login_headers(c, USER)
+    token = bob["Authorization"].removeprefix("Bearer ")
     with Session(engine) as session:
-        bob_id = session.exec(select(User.id).where(User.username == USER)).one()
         row = session.exec(
-            select(AuthSession).where(AuthSession.user_id == bob_id).order_by(AuthSession.id.desc())  # type: ignore[union-attr]
-        ).first()
-        assert row is not None
+            select(AuthSession).where(AuthSession.token_hash == hash_token(token))
+        ).one()
         row.expires_at = datetime.now(UTC) - timedelta(seconds=1)
         session.add(row)
         session.commit()
@@ -110,13 +110,12 @@ def _unknown_expired_and_deactivated_sessions_are_refused(c: TestClient, patient
     assert r.status_code == 401 and r.json()["detail"] == "Session expired; sign in again"
     with Session(engine) as session:
         assert session.get(AuthSession, stale_id) is None  # the stale row is deleted
-    bob = login_headers(c, USER)
-    with Session(engine) as session:
-        user = session.exec(select(User).where(User.username == USER)).one()
+    with Session(engine) as session:  # the admin's session is live, the admin deactivated
+        user = session.exec(select(User).where(User.username == ADMIN)).one()
         user.is_active = False
         session.add(user)
         session.commit()
-    r = c.get(url, headers=bob)
+    r = c.get(url, headers=admin)
     assert r.status_code == 401 and r.json()["detail"] == "User inactive"
     assert len(_entries(c, "patient.read")) == reads_before  # no refused read is audited a read
 
@@ -132,8 +131,9 @@ def _a_cookie_session_reads_without_a_csrf_header(c: TestClient, patient: dict) 
 def test_the_one_query_read_keeps_the_promises_of_the_full_check(client):
     c = client
     admin = login_headers(c)
-    _an_unknown_patient_is_404_audited_with_the_reader(c)
-    _answers_the_stored_version_audited_with_the_reader(c, admin)
+    bob = login_headers(c, USER)
+    _an_unknown_patient_is_404_audited_with_the_reader(c, bob)
+    _answers_the_stored_version_audited_with_the_reader(c, admin, bob)
     patient = c.get(f"{API}/patients/", headers=admin).json()["data"][0]
     _a_cookie_session_reads_without_a_csrf_header(c, patient)
-    _unknown_expired_and_deactivated_sessions_are_refused(c, patient)
+    _unknown_expired_and_deactivated_sessions_are_refused(c, patient, admin, bob)
