@@ -56,22 +56,76 @@ def _pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))] if ordered else 0.0
 
 
+class _OneGet(asyncio.Protocol):
+    """One ``GET`` on a fresh connection, HTTP/1.1, answered with ``Content-Length`` (every
+    route this benchmark reads): the cheapest client asyncio offers, so that the burst
+    measures the server and not the client (httpx costs ~5 ms of CPU per request, twice the
+    server's, on the same two cores)."""
+
+    def __init__(self, request: bytes, done: asyncio.Future[int]) -> None:
+        self.request = request
+        self.done = done
+        self.buf = bytearray()
+        self.need = -1
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport
+        transport.write(self.request)  # type: ignore[attr-defined]
+
+    def data_received(self, data: bytes) -> None:
+        self.buf += data
+        if self.need < 0:
+            end = self.buf.find(b"\r\n\r\n")
+            if end < 0:
+                return
+            head = bytes(self.buf[:end]).lower()
+            at = head.find(b"\r\ncontent-length:")
+            length = int(head[at + 17 : head.find(b"\r\n", at + 2)]) if at >= 0 else 0
+            self.need = end + 4 + length
+        if len(self.buf) >= self.need and not self.done.done():
+            self.done.set_result(int(self.buf[9:12]))
+            self.transport.close()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.done.done():
+            self.done.set_exception(exc or ConnectionError("closed before the whole answer"))
+
+
+async def raw_get_burst(
+    url: str, path: str, headers: dict[str, str], n: int
+) -> tuple[list[int], list[float], float]:
+    """``n`` concurrent ``GET path``, each on its own new connection (as ``n`` browsers would
+    open them): ``(status codes, latencies s from connect to the last byte, wall s)``."""
+    host, port = url.removeprefix("http://").split(":")
+    lines = [
+        f"GET {path} HTTP/1.1",
+        f"Host: {host}:{port}",
+        *(f"{k}: {v}" for k, v in headers.items()),
+    ]
+    request = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+    loop = asyncio.get_running_loop()
+
+    async def one() -> tuple[int, float]:
+        t0 = time.perf_counter()
+        done: asyncio.Future[int] = loop.create_future()
+        await loop.create_connection(lambda: _OneGet(request, done), host, int(port))
+        code = await asyncio.wait_for(done, 120)
+        return code, time.perf_counter() - t0
+
+    start = time.perf_counter()
+    results = await asyncio.gather(*(one() for _ in range(n)))
+    wall = time.perf_counter() - start
+    return [c for c, _ in results], [t for _, t in results], wall
+
+
 async def _reads(
     url: str, headers: dict[str, str], pid: str, n: int
 ) -> tuple[int, list[float], float]:
-    async with httpx.AsyncClient(
-        base_url=url, timeout=120, limits=httpx.Limits(max_connections=n)
-    ) as c:
-
-        async def one() -> tuple[int, float]:
-            t0 = time.perf_counter()
-            r = await c.get(f"{API}/patients/{pid}", headers=headers)
-            return r.status_code, time.perf_counter() - t0
-
-        start = time.perf_counter()
-        results = await asyncio.gather(*(one() for _ in range(n)))
-        wall = time.perf_counter() - start
-    return sum(code >= 500 for code, _ in results), [t for _, t in results], wall
+    codes, times, wall = await raw_get_burst(url, f"{API}/patients/{pid}", headers, n)
+    bad = [c for c in codes if c != 200]
+    if any(c < 500 for c in bad):
+        raise RuntimeError(f"unexpected answers to the reads: {sorted(set(bad))}")
+    return sum(c >= 500 for c in codes), times, wall
 
 
 async def _sims(url: str, headers: dict[str, str], pid: str, plan_id: int, n: int):
@@ -98,7 +152,9 @@ async def _sims(url: str, headers: dict[str, str], pid: str, plan_id: int, n: in
     return sum(r.status_code >= 500 for r in codes), cheap
 
 
-def run(workers: int) -> dict[str, float]:
+def run(workers: int, repo: Path = REPO, bursts: int = 3, sims: bool = True) -> dict[str, float]:
+    """Serve checkout ``repo`` with ``workers`` processes and measure (see the module doc);
+    the read figures are the median over ``bursts`` bursts of 200 (each burst's p50/p95)."""
     name = f"exotwin_load_{uuid.uuid4().hex[:10]}"
     with psycopg.connect(ADMIN_DSN, autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
@@ -108,7 +164,8 @@ def run(workers: int) -> dict[str, float]:
     threads = min(32, 90 // workers - 10)
     env = {
         **os.environ,
-        "PYTHONPATH": str(REPO),
+        # this checkout first; the caller's PYTHONPATH after it (e.g. a folder with uvloop)
+        "PYTHONPATH": os.pathsep.join(p for p in (str(repo), os.environ.get("PYTHONPATH")) if p),
         "EXOTWIN_DATA_DIR": data,
         "EXOTWIN_LOGIN_MAX_ATTEMPTS": "5",
         "EXOTWIN_REQUEST_THREADS": str(threads),
@@ -176,8 +233,15 @@ def run(workers: int) -> dict[str, float]:
             headers=h,
             timeout=300,
         )  # warm the fit/tabulation of one worker
-        read_5xx, read_t, wall = asyncio.run(_reads(url, h, pid, 200))
-        sim_5xx, cheap = asyncio.run(_sims(url, h, pid, plan_id, 100))
+        asyncio.run(_reads(url, h, pid, 20))  # every worker's connections and caches warm
+        p50s, p95s, rates, read_5xx = [], [], [], 0
+        for _ in range(bursts):
+            bad, read_t, wall = asyncio.run(_reads(url, h, pid, 200))
+            read_5xx += bad
+            p50s.append(statistics.median(read_t))
+            p95s.append(_pct(read_t, 0.95))
+            rates.append(200 / wall)
+        sim_5xx, cheap = asyncio.run(_sims(url, h, pid, plan_id, 100)) if sims else (0, [])
         refused_at = 0
         for attempt in range(1, 7):
             r = httpx.post(f"{url}{API}/login", json={"username": "loaduser", "password": "wrong"})
@@ -188,9 +252,9 @@ def run(workers: int) -> dict[str, float]:
             "workers": workers,
             "threads": threads,
             "read_5xx": read_5xx,
-            "read_p50_ms": 1000 * statistics.median(read_t),
-            "read_p95_ms": 1000 * _pct(read_t, 0.95),
-            "reads_per_s": 200 / wall,
+            "read_p50_ms": 1000 * statistics.median(p50s),
+            "read_p95_ms": 1000 * statistics.median(p95s),
+            "reads_per_s": statistics.median(rates),
             "sim_5xx": sim_5xx,
             "cheap_p95_ms": 1000 * _pct(cheap, 0.95),
             "cheap_samples": len(cheap),
@@ -210,8 +274,19 @@ def run(workers: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4])
+    parser.add_argument("--repo", type=Path, default=REPO, help="checkout to serve (default: this)")
+    parser.add_argument("--bursts", type=int, default=3, help="bursts of 200 reads (median)")
+    parser.add_argument("--no-sims", action="store_true", help="reads and sign-in limit only")
     args = parser.parse_args()
-    rows = [run(w) for w in args.workers]
+    rows = [run(w, args.repo.resolve(), args.bursts, not args.no_sims) for w in args.workers]
+    import importlib.util
+
+    fast = [m for m in ("uvloop", "httptools") if importlib.util.find_spec(m) is not None]
+    print(
+        f"server: {args.repo.resolve()} under uvicorn, loop {'uvloop' if 'uvloop' in fast else 'asyncio'}, HTTP "
+        f"{'httptools' if 'httptools' in fast else 'h11'}; reads: a raw asyncio HTTP/1.1 "
+        f"client, one new connection per read; load average {os.getloadavg()[0]:.1f}\n"
+    )
     print(
         "| workers | 200 reads: 5xx | p50 ms | p95 ms | reads/s | 100 sims: 5xx | cheap GET p95 ms (n) | 429 at attempt |"
     )
