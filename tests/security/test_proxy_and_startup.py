@@ -128,8 +128,12 @@ def test_unreachable_database_is_one_line(tmp_path):
     assert "127.0.0.1" in line and "secret" not in line and "EXOTWIN_DATABASE_URL" in line
 
 
-def test_health_check_reports_an_unwritable_database(tmp_path):
+def test_health_check_reports_an_unwritable_database(tmp_path, monkeypatch):
     from fastapi.testclient import TestClient
+
+    # the engine makes the parent folder of the SQLite path; for a ``file:`` URI that is a
+    # relative folder named ``file:…``, so it is made under tmp_path, not in the checkout
+    monkeypatch.chdir(tmp_path)
 
     from app.main import create_app
 
