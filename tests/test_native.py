@@ -294,10 +294,12 @@ def test_compiled_tabulated_loop_matches_python_through_contact_events(object_ta
     assert fast.events == slow.events >= 2
     assert len(fast.crank_angle) == len(slow.crank_angle)
     # the same adaptive step sequence (a step-size decision that sits on the acceptance
-    # threshold may fall either way at round-off: a few sub-steps in thousands), the same
-    # states to round-off
+    # threshold may fall either way at round-off: a few sub-steps in thousands, and each
+    # event's Illinois search a probe of 6 evaluations more or fewer), the same states to
+    # round-off
     assert abs(fast.substeps - slow.substeps) <= max(2, slow.substeps // 1000)
-    assert abs(fast.evaluations - slow.evaluations) <= 6 * max(2, slow.substeps // 1000)
+    slack = max(2, slow.substeps // 1000) + fast.events
+    assert abs(fast.evaluations - slow.evaluations) <= 6 * slack
     np.testing.assert_allclose(fast.crank_angle, slow.crank_angle, rtol=0, atol=1e-11)
     np.testing.assert_allclose(fast.crank_velocity, slow.crank_velocity, rtol=0, atol=1e-8)
     np.testing.assert_allclose(fast.work, slow.work, rtol=0, atol=1e-12)

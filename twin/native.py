@@ -52,6 +52,8 @@ __all__ = [
 ]
 
 SOURCE = Path(__file__).with_name("closed_chain.cpp")
+#: Headers the sources include (part of the build key).
+HEADERS = (Path(__file__).with_name("dp5_core.hpp"),)
 SOURCES = (
     SOURCE,
     Path(__file__).with_name("tabulated_rk4.cpp"),
@@ -109,7 +111,7 @@ def _compiler() -> list[str]:
 
 
 def _key() -> str:
-    digest = hashlib.sha256(b"".join(source.read_bytes() for source in SOURCES))
+    digest = hashlib.sha256(b"".join(path.read_bytes() for path in (*SOURCES, *HEADERS)))
     digest.update(pin.__version__.encode())
     digest.update(" ".join([*_compiler(), *_FLAGS, *_DEFINES]).encode())
     return digest.hexdigest()[:16]

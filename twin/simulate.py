@@ -373,9 +373,13 @@ def _reporter(progress: Progress | None, total: int):
     if progress is None:
         return None
     every = max(1, total // 100)
+    reported = [0]  # the last 1 % bucket reported
 
     def report(done: int) -> None:
-        if done % every == 0 or done == total:
+        # the compiled loops report after chunks whose last sub-step may run past the chunk
+        # (dense output): report whenever a new bucket is reached, not only on multiples
+        if done // every > reported[0] or done == total:
+            reported[0] = done // every
             progress(done, total)
 
     return report

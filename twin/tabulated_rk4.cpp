@@ -26,6 +26,8 @@
 #include <functional>
 #include <vector>
 
+#include "dp5_core.hpp"
+
 namespace {
 
 enum Status : int {
@@ -41,21 +43,7 @@ struct OutOfTable {
   double theta;
 };
 
-constexpr double kC2 = 1.0 / 5, kC3 = 3.0 / 10, kC4 = 4.0 / 5, kC5 = 8.0 / 9;
-constexpr double kA21 = 1.0 / 5;
-constexpr double kA31 = 3.0 / 40, kA32 = 9.0 / 40;
-constexpr double kA41 = 44.0 / 45, kA42 = -56.0 / 15, kA43 = 32.0 / 9;
-constexpr double kA51 = 19372.0 / 6561, kA52 = -25360.0 / 2187, kA53 = 64448.0 / 6561,
-                 kA54 = -212.0 / 729;
-constexpr double kA61 = 9017.0 / 3168, kA62 = -355.0 / 33, kA63 = 46732.0 / 5247,
-                 kA64 = 49.0 / 176, kA65 = -5103.0 / 18656;
-constexpr double kB1 = 35.0 / 384, kB3 = 500.0 / 1113, kB4 = 125.0 / 192, kB5 = -2187.0 / 6784,
-                 kB6 = 11.0 / 84;
-constexpr double kE1 = 71.0 / 57600, kE3 = -71.0 / 16695, kE4 = 71.0 / 1920,
-                 kE5 = -17253.0 / 339200, kE6 = 22.0 / 525, kE7 = -1.0 / 40;
-constexpr double kHMin = 1e-10;      // shortest sub-step relative to dt
-constexpr double kStopReach = 1e-9;  // "on" a range boundary [rad]
-constexpr double kStopZone = 1e-5;   // a stage failure this close to a boundary is the stop
+using namespace exo_dp5;  // the tableau, its continuous extension, the step limits
 
 struct Run {
   bool started = false;
@@ -67,6 +55,7 @@ struct Run {
   double impact_total = 0.0;
   std::size_t bp_index = 0;
   long events = 0, substeps = 0, rejected = 0, evaluations = 0, samples = 0;
+  long attempts = 0;  // sub-steps tried since the last grid row (max_substeps)
   double max_error = 0.0;
   // tracked for exo_tab_batch (Tabulated::track): over grid points and sub-step ends
   double peak_speed = 0.0, peak_force = 0.0, theta_min = 0.0, theta_max = 0.0;
@@ -208,6 +197,7 @@ double profile(Tabulated& T, double t) {
 
 struct Step {
   double theta, v, work, a, p, e_theta, e_v;
+  Stages k_theta, k_v, k_work;  // for the continuous extension (dp5_core.hpp)
 };
 
 Step dp5(Tabulated& T, double t, double theta, double v, double work, double h, double a1,
@@ -235,6 +225,9 @@ Step dp5(Tabulated& T, double t, double theta, double v, double work, double h, 
   out.p = k7.p;
   out.e_theta = h * (kE1 * v + kE3 * v3 + kE4 * v4 + kE5 * v5 + kE6 * v6 + kE7 * out.v);
   out.e_v = h * (kE1 * a1 + kE3 * k3.a + kE4 * k4.a + kE5 * k5.a + kE6 * k6.a + kE7 * k7.a);
+  out.k_theta = {v, v3, v4, v5, v6, out.v};
+  out.k_v = {a1, k3.a, k4.a, k5.a, k6.a, k7.a};
+  out.k_work = {p1, k3.p, k4.p, k5.p, k6.p, k7.p};
   return out;
 }
 
@@ -335,36 +328,38 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
   // a periodic table has no end stops (θ wraps): the run's range is unbounded
   const double low = T.period > 0.0 ? -INFINITY : T.low;
   const double high = T.period > 0.0 ? INFINITY : T.high;
-  const double h_min = kHMin * dt;
+  const double h_min = kHMin * dt, h_max = kHMax * dt, near = 1e-12 * dt;
+  const double t_end = static_cast<double>(steps) * dt;
   int status = kDone;
   // peaks of exo_tab_batch at a state on the path (grid point or sub-step end)
-  auto track = [&]() {
-    R.peak_speed = std::max(R.peak_speed, std::fabs(R.v));
-    R.theta_min = std::min(R.theta_min, R.theta);
-    R.theta_max = std::max(R.theta_max, R.theta);
+  auto track = [&](double t, double theta, double v) {
+    R.peak_speed = std::max(R.peak_speed, std::fabs(v));
+    R.theta_min = std::min(R.theta_min, theta);
+    R.theta_max = std::max(R.theta_max, theta);
     if (!T.with_contact) return;
     double force = 0.0;
     if (R.locked) {  // statics of the rigid hold: F = I_eff θ̈_free / (dδ/dθ)
       const long evaluations = R.evaluations;
-      force = inertia_at(T, R.theta) * stage(T, R.theta, 0.0, profile(T, R.t), 0).a /
-              slope_at(T, R.theta);
+      force = inertia_at(T, theta) * stage(T, theta, 0.0, profile(T, t), 0).a /
+              slope_at(T, theta);
       R.evaluations = evaluations;
     } else if (!T.rigid) {  // ContactModel.force_magnitude on the tabulated δ, dδ/dθ
       double s;
-      const double* c = cell(T, R.theta, &s);
+      const double* c = cell(T, theta, &s);
       const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
       if (depth > 0.0) {
-        const double rate = (c[24] + s * (c[25] + s * (c[26] + s * c[27]))) * R.v;
+        const double rate = (c[24] + s * (c[25] + s * (c[26] + s * c[27]))) * v;
         force = std::max(T.stiffness * depth + T.damping * rate, 0.0);
       }
     }
     R.peak_force = std::max(R.peak_force, force);
   };
-  auto record = [&]() {
-    if (T.track) track();
-    out_theta[R.n] = R.theta;
-    out_v[R.n] = R.v;
-    out_work[R.n] = R.work;
+  // grid row R.n at (θ, θ̇, W)
+  auto record = [&](double theta, double v, double work) {
+    if (T.track) track(static_cast<double>(R.n) * dt, theta, v);
+    out_theta[R.n] = theta;
+    out_v[R.n] = v;
+    out_work[R.n] = work;
     out_impact[R.n] = R.impact_total;
     out_locked[R.n] = R.locked ? 1.0 : 0.0;
     *completed = R.n;
@@ -414,179 +409,218 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
       R.n = 0;
       R.t = 0.0;
       R.theta_min = R.theta_max = R.theta;
-      record();
+      record(R.theta, R.v, R.work);
     }
     const std::vector<double>& bp = T.breakpoints;
-    std::vector<double> ends;
-    for (; R.n < n_end && R.n < steps; ) {
+    while (true) {
+      // the grid rows the state has reached (rows inside a sub-step were written from its
+      // continuous extension when it was accepted)
+      while (R.n < steps && static_cast<double>(R.n + 1) * dt <= R.t + near) {
+        R.n += 1;
+        R.attempts = 0;
+        record(R.theta, R.v, R.work);
+      }
+      if (R.n >= n_end || R.n >= steps) break;
       const double t_next = static_cast<double>(R.n + 1) * dt;
-      while (R.bp_index < bp.size() && bp[R.bp_index] <= R.t + 1e-12 * dt) ++R.bp_index;
-      ends.clear();
-      for (std::size_t scan = R.bp_index; scan < bp.size() && bp[scan] < t_next - 1e-12 * dt;
-           ++scan)
-        ends.push_back(bp[scan]);
-      ends.push_back(t_next);
-      long attempts = 0;
-      bool stopped = false;
-      for (const double seg_end : ends) {
-        while (seg_end - R.t > 1e-12 * dt) {
-          if (R.locked) {
-            if (push(T, R.theta, seg_end) >= 0.0) {
-              R.t = seg_end;
-              continue;
-            }
-            const double p_start = push(T, R.theta, R.t);
-            const double theta = R.theta;
-            R.t = illinois([&](double s) { return push(T, theta, s); }, R.t, seg_end,
-                           p_start != 0.0 ? p_start : 1e-300, push(T, R.theta, seg_end),
-                           1e-13 * dt);
-            R.locked = false;
-            R.v = 0.0;
-            R.g_prev = 0.0;
-            R.events += 1;
-            const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
-            R.a = k.a;
-            R.p = k.p;
-            continue;
-          }
-          attempts += 1;
-          if (attempts > T.max_substeps) return fail(kSubsteps, NAN);
-          if (R.evaluations > T.max_evaluations) return fail(kEvaluations, NAN);
-          const double remaining = seg_end - R.t;
-          bool clipped = R.h >= remaining;
-          double h = clipped ? remaining : R.h;
-          Step next;
-          try {
-            next = dp5(T, R.t, R.theta, R.v, R.work, h, R.a, R.p, R.regime);
-          } catch (const OutOfTable& error) {
-            const double bad = error.theta;
-            const bool at_end = bad >= high - kStopZone || bad <= low + kStopZone;
-            if (at_end && (std::min(high - R.theta, R.theta - low) <= kStopReach || h <= h_min)) {
-              info[4] = R.t;
-              info[5] = R.theta;
-              stopped = true;
-              status = kEndStop;
-              break;
-            }
-            if (h <= h_min) return fail(kModelFailed, bad);
-            R.h = 0.25 * h;
-            R.rejected += 1;
-            continue;
-          }
-          const double scale = T.tolerance * h;
-          const double err =
-              std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) /
-              scale;
-          if (!std::isfinite(err) || !(std::isfinite(next.theta) && std::isfinite(next.v))) {
-            if (h <= h_min) {
-              info[6] = R.t;
-              return finish(kNonFinite);
-            }
-            R.h = 0.25 * h;
-            R.rejected += 1;
-            continue;
-          }
-          if (err > 1.0) {
-            if (h > h_min) {
-              R.h = h * std::max(0.1, 0.9 * std::pow(err, -0.25));
-              R.rejected += 1;
-              continue;
-            }
-            // a vanishing sub-step over a jump of τ_m(t): passed within one output step's
-            // tolerance (the knot profiles declare their kinks, so this is rare here)
-            if (std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) >
-                T.tolerance * dt)
-              return fail(kShortStep, NAN);
-          }
-          // accepted: events inside the sub-step? 0 none, 1 end, 2 contact, 3 lock
-          int event = 0;
-          double g_n = 0.0;
-          if (next.theta > high || next.theta < low) {
-            event = 1;
-          } else if (T.with_contact) {
-            g_n = gap(T, next.theta, next.v);
-            if (T.rigid) {
-              if (g_n > 0.0 && R.g_prev <= 0.0) event = 3;
-            } else if ((g_n > 0.0) != (R.regime == 1)) {
-              event = 2;
-            }
+      while (R.bp_index < bp.size() && bp[R.bp_index] <= R.t + near) ++R.bp_index;
+      // sub-steps end exactly at breakpoints and at the run's end, not at the grid
+      const double hard =
+          R.bp_index < bp.size() && bp[R.bp_index] < t_end - near ? bp[R.bp_index] : t_end;
+      if (R.locked) {
+        const double seg_end = std::min(hard, t_next);
+        if (push(T, R.theta, seg_end) >= 0.0) {
+          R.t = seg_end;
+          continue;
+        }
+        const double p_start = push(T, R.theta, R.t);
+        const double theta = R.theta;
+        R.t = illinois([&](double s) { return push(T, theta, s); }, R.t, seg_end,
+                       p_start != 0.0 ? p_start : 1e-300, push(T, R.theta, seg_end),
+                       1e-13 * dt);
+        R.locked = false;
+        R.v = 0.0;
+        R.g_prev = 0.0;
+        R.events += 1;
+        const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
+        R.a = k.a;
+        R.p = k.p;
+        continue;
+      }
+      R.attempts += 1;
+      if (R.attempts > T.max_substeps) return fail(kSubsteps, NAN);
+      if (R.evaluations > T.max_evaluations) return fail(kEvaluations, NAN);
+      const double remaining = hard - R.t;
+      const double rung = step_rung(R.h, dt);
+      bool clipped = rung >= remaining;
+      double h = clipped ? remaining : rung;
+      Step next;
+      try {
+        next = dp5(T, R.t, R.theta, R.v, R.work, h, R.a, R.p, R.regime);
+      } catch (const OutOfTable& error) {
+        const double bad = error.theta;
+        const bool at_end = bad >= high - kStopZone || bad <= low + kStopZone;
+        if (at_end && (std::min(high - R.theta, R.theta - low) <= kStopReach || h <= h_min)) {
+          info[4] = R.t;
+          info[5] = R.theta;
+          status = kEndStop;
+          break;
+        }
+        if (h <= h_min) return fail(kModelFailed, bad);
+        R.h = 0.25 * h;
+        R.rejected += 1;
+        continue;
+      }
+      const double scale = T.tolerance * h;
+      const double err =
+          std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) /
+          scale;
+      if (!std::isfinite(err) || !(std::isfinite(next.theta) && std::isfinite(next.v))) {
+        if (h <= h_min) {
+          info[6] = R.t;
+          return finish(kNonFinite);
+        }
+        R.h = 0.25 * h;
+        R.rejected += 1;
+        continue;
+      }
+      if (err > 1.0) {
+        if (h > h_min) {
+          R.h = h * std::max(0.1, 0.9 * std::pow(err, -0.25));
+          R.rejected += 1;
+          continue;
+        }
+        // a vanishing sub-step over a jump of τ_m(t): passed within one output step's
+        // tolerance (the knot profiles declare their kinks, so this is rare here)
+        if (std::max(std::fabs(next.e_theta), std::fabs(next.e_v) / std::max(1.0, std::fabs(R.v))) >
+            T.tolerance * dt)
+          return fail(kShortStep, NAN);
+      }
+      // accepted. Grid rows inside the sub-step come from its continuous extension, each
+      // checked for an event before it is written, then the sub-step's end; an event is
+      // located between the last state without one (start or row) and the first with one.
+      // event: 0 none, 1 end, 2 contact, 3 lock
+      double t_new = clipped ? hard : R.t + h;
+      bool sampled = t_new < t_next - near;  // no grid row in the sub-step
+      int event = 0;
+      double base = 0.0, end_offset = h, f_end = 0.0, bound = high;
+      double last_theta = R.theta, last_v = R.v;
+      double g_n = 0.0;
+      while (R.n < steps && static_cast<double>(R.n + 1) * dt < t_new - near) {
+        const double t_row = static_cast<double>(R.n + 1) * dt;
+        const double sigma = (t_row - R.t) / h;
+        const double th_r = dense(R.theta, next.theta, next.k_theta, h, sigma);
+        const double v_r = dense(R.v, next.v, next.k_v, h, sigma);
+        if (th_r > high || th_r < low) {
+          event = 1;
+          end_offset = t_row - R.t;
+          bound = th_r > high ? high : low;
+          f_end = th_r - bound;
+        } else if (T.with_contact) {
+          const double g_r = gap(T, th_r, v_r);
+          if (T.rigid) {
+            if (g_r > 0.0 && R.g_prev <= 0.0) event = 3;
+          } else if ((g_r > 0.0) != (R.regime == 1)) {
+            event = 2;
           }
           if (event != 0) {
-            const double t0 = R.t, th0 = R.theta, v0 = R.v, w0 = R.work, a0 = R.a, p0 = R.p;
-            const int regime = R.regime;
-            const double bound = next.theta > high ? high : low;
-            auto probe = [&](double s) { return dp5(T, t0, th0, v0, w0, s, a0, p0, regime); };
-            auto measure = [&](double s) {
-              const Step q = probe(s);
-              if (event == 1) return q.theta - bound;
-              return gap(T, q.theta, q.v);
-            };
-            double f_low = event == 1 ? th0 - bound : gap(T, th0, v0);
-            const double f_high = event == 1 ? next.theta - bound : gap(T, next.theta, next.v);
-            if (f_low == 0.0 || (f_low > 0.0) == (f_high > 0.0))
-              f_low = f_high != 0.0 ? -f_high : -1e-300;
-            const double s = illinois(measure, 0.0, h, f_low, f_high, 1e-12 * dt);
-            next = probe(s);
-            h = s;
-            clipped = false;
+            end_offset = t_row - R.t;
+            f_end = g_r;
           }
-          R.max_error = std::max(R.max_error, std::fabs(next.e_theta));
-          R.substeps += 1;
-          R.t = R.t + h;
-          R.theta = next.theta;
-          R.v = next.v;
-          R.work = next.work;
-          R.a = next.a;
-          R.p = next.p;
-          if (event != 0 || seg_end != t_next || !clipped) {
-            if (T.track) track();
-            if (R.samples < T.capacity) {
-              T.samples[3 * R.samples] = R.t;
-              T.samples[3 * R.samples + 1] = R.theta;
-              T.samples[3 * R.samples + 2] = R.v;
-            }
-            R.samples += 1;
-          }
-          if (event == 0) {
-            if (T.with_contact) R.g_prev = g_n;
-            const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
-            R.h = clipped ? std::max(R.h, grown) : grown;
-            continue;
-          }
-          R.events += 1;
-          if (event == 1) {
-            info[4] = R.t;
-            info[5] = R.theta;
-            stopped = true;
-            status = kEndStop;
-            break;
-          }
-          if (event == 2) {
-            R.regime = R.regime == 1 ? 0 : 1;
-            R.g_prev = 0.0;
-            const Eval k = stage(T, R.theta, R.v, profile(T, R.t), R.regime);
-            R.a = k.a;
-            R.p = k.p;
-          } else {
-            const double energy = 0.5 * inertia_at(T, R.theta) * R.v * R.v;
-            R.impact_total += energy;
-            info[10] += 1.0;
-            R.v = 0.0;
-            R.g_prev = 0.0;
-            R.locked = push(T, R.theta, R.t) >= 0.0;
-            const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
-            R.a = k.a;
-            R.p = k.p;
-          }
-          R.h = std::max(std::max(R.h, h), 1e-3 * dt);
         }
-        if (stopped) break;
+        if (event != 0) break;
+        R.n += 1;
+        R.attempts = 0;
+        record(th_r, v_r, dense(R.work, next.work, next.k_work, h, sigma));
+        base = t_row - R.t;
+        last_theta = th_r;
+        last_v = v_r;
       }
-      if (stopped) return finish(status);
-      R.t = t_next;
-      R.n += 1;
-      record();
+      if (event == 0) {
+        if (next.theta > high || next.theta < low) {
+          event = 1;
+          end_offset = h;
+          bound = next.theta > high ? high : low;
+          f_end = next.theta - bound;
+        } else if (T.with_contact) {
+          g_n = gap(T, next.theta, next.v);
+          if (T.rigid) {
+            if (g_n > 0.0 && R.g_prev <= 0.0) event = 3;
+          } else if ((g_n > 0.0) != (R.regime == 1)) {
+            event = 2;
+          }
+          end_offset = h;
+          f_end = g_n;
+        }
+      }
+      if (event != 0) {
+        const double t0 = R.t, th0 = R.theta, v0 = R.v, w0 = R.work, a0 = R.a, p0 = R.p;
+        const int regime = R.regime;
+        auto probe = [&](double s) { return dp5(T, t0, th0, v0, w0, s, a0, p0, regime); };
+        auto measure = [&](double s) {
+          const Step q = probe(s);
+          if (event == 1) return q.theta - bound;
+          return gap(T, q.theta, q.v);
+        };
+        double f_base = event == 1 ? last_theta - bound : gap(T, last_theta, last_v);
+        if (f_base == 0.0 || (f_base > 0.0) == (f_end > 0.0))
+          f_base = f_end != 0.0 ? -f_end : -1e-300;
+        const double s = illinois(measure, base, end_offset, f_base, f_end, 1e-12 * dt);
+        next = probe(s);
+        h = s;
+        clipped = false;
+        t_new = R.t + h;
+        sampled = true;
+      }
+      R.max_error = std::max(R.max_error, std::fabs(next.e_theta));
+      R.substeps += 1;
+      R.t = t_new;
+      R.theta = next.theta;
+      R.v = next.v;
+      R.work = next.work;
+      R.a = next.a;
+      R.p = next.p;
+      if (sampled) {
+        if (T.track) track(R.t, R.theta, R.v);
+        if (R.samples < T.capacity) {
+          T.samples[3 * R.samples] = R.t;
+          T.samples[3 * R.samples + 1] = R.theta;
+          T.samples[3 * R.samples + 2] = R.v;
+        }
+        R.samples += 1;
+      }
+      if (event == 0) {
+        if (T.with_contact) R.g_prev = g_n;
+        const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
+        R.h = std::min(clipped ? std::max(R.h, grown) : grown, h_max);
+        continue;
+      }
+      R.events += 1;
+      if (event == 1) {
+        info[4] = R.t;
+        info[5] = R.theta;
+        status = kEndStop;
+        break;
+      }
+      if (event == 2) {
+        R.regime = R.regime == 1 ? 0 : 1;
+        R.g_prev = 0.0;
+        const Eval k = stage(T, R.theta, R.v, profile(T, R.t), R.regime);
+        R.a = k.a;
+        R.p = k.p;
+      } else {
+        const double energy = 0.5 * inertia_at(T, R.theta) * R.v * R.v;
+        R.impact_total += energy;
+        info[10] += 1.0;
+        R.v = 0.0;
+        R.g_prev = 0.0;
+        R.locked = push(T, R.theta, R.t) >= 0.0;
+        const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
+        R.a = k.a;
+        R.p = k.p;
+      }
+      R.h = std::min(std::max(std::max(R.h, h), 1e-3 * dt), h_max);
     }
+    if (status != kDone) return finish(status);
   } catch (const OutOfTable& error) {
     info[6] = R.t;
     info[7] = R.theta;
