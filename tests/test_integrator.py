@@ -32,6 +32,7 @@ from twin import (
     healthy_index_passive,
     simulate,
 )
+from twin.integrator import H_MAX
 
 client, auth, settings = support.client, support.auth, support.settings
 
@@ -96,7 +97,8 @@ def test_one_ms_agrees_with_a_fifth_of_it_for_every_contact(planner, hand_mm, ma
             a, b = coarse[key], fine[key]
             assert abs(a - b) <= 0.02 * max(abs(b), 1e-3), (kind, key, a, b)
         accuracy = coarse["accuracy"]
-        assert accuracy["max_local_error_rad"] <= 1e-8 * 1e-3  # tolerance × largest sub-step
+        # tolerance × largest sub-step (dense output: up to H_MAX output steps)
+        assert accuracy["max_local_error_rad"] <= 1e-8 * H_MAX * 1e-3
         if accuracy["energy_balance_relative"] is not None:
             assert accuracy["energy_balance_relative"] <= 1e-6, kind
         if kind == "isometric" and coarse["peak_fingertip_force_n"] > 0.0:

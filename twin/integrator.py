@@ -529,11 +529,11 @@ def integrate(
 
             def measure(s, probe=probe, event=event, bound=bound):
                 th_s, v_s = probe(s)[:2]
-                if event == "end":
+                if event == "end" or gap is None:  # without a gap the end is the only event
                     return th_s - bound
                 return gap(th_s, v_s)
 
-            f_base = (last_th - bound) if event == "end" else gap(last_th, last_v)
+            f_base = last_th - bound if event == "end" or gap is None else gap(last_th, last_v)
             if f_base == 0.0 or (f_base > 0.0) == (f_end > 0.0):
                 f_base = -f_end if f_end != 0.0 else -1e-300
             s = _illinois(measure, base, end_offset, f_base, f_end, 1e-12 * dt)
