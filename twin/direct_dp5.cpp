@@ -3,7 +3,9 @@
 //
 // The same algorithm as twin/integrator.py, statement for statement (and as
 // twin/tabulated_rk4.cpp): Dormand–Prince 5(4) with FSAL on (θ, θ̇, W), adaptive sub-steps
-// inside each output step (local error below tolerance · h), sub-steps ending exactly at
+// not tied to the output grid (local error below tolerance · h; grid rows from the
+// continuous extension of dp5_core.hpp, each row one whole evaluation at its dense-output
+// angle that also serves the row's event check), sub-steps ending exactly at
 // torque-profile breakpoints, penalty-contact events located by Illinois regula falsi (each
 // side integrated in its own regime), the rigid stop of an isometric hold (plastic impact,
 // lock, release located on τ_m(t)), end stops as events at the reachable range, and a work

@@ -2,8 +2,10 @@
 // twin/native.py, driven by twin/tabulated_compiled.py).
 //
 // The same algorithm as twin/integrator.py, statement for statement: Dormand–Prince 5(4)
-// with FSAL on (θ, θ̇, W), adaptive sub-steps inside each output step (local error below
-// tolerance · h), sub-steps ending exactly at torque-profile breakpoints, penalty-contact
+// with FSAL on (θ, θ̇, W), adaptive sub-steps not tied to the output grid (local error below
+// tolerance · h, at most kHMax output steps, from the ladder of dp5_core.hpp) with the grid
+// rows from the continuous extension (dense output, dp5_core.hpp) and events checked at every
+// row, sub-steps ending exactly at torque-profile breakpoints, penalty-contact
 // events located by Illinois regula falsi (each side integrated in its own regime), the
 // rigid stop of an isometric hold (plastic impact, lock, release located on τ_m(t)), end
 // stops as events at the table's range, and a work limit. The right-hand side is
