@@ -126,7 +126,11 @@ def test_identical_samples_equal_simulate_with_contact(contact_table):
     assert serial.fingertip_force_norm.max() > 0.3  # the object is really pressed
     # contact onset and release located per sample, as the serial run does
     np.testing.assert_allclose(run.crank_angle[:, 0], serial.crank_angle, atol=1e-11)
-    np.testing.assert_allclose(run.crank_velocity[:, 0], serial.crank_velocity, atol=1e-9)
+    # θ̇ within the integration tolerance (1e-8 rad/s per second): where the crank sticks in
+    # the object (θ̇ ≈ 1e-10 rad/s, Coulomb friction's tanh at its steepest) the batch's
+    # recovered passive cubics and the serial table's baked P(θ) differ at round-off, and
+    # that round-off moves θ̇ by ~1e-9 rad/s, while θ agrees to 3e-12 rad
+    np.testing.assert_allclose(run.crank_velocity[:, 0], serial.crank_velocity, atol=1e-8)
     # the peak over the sub-steps (the serial run's), from the tabulated depth channel
     assert run.peak_fingertip_force[0] == pytest.approx(serial.peak_fingertip_force, rel=1e-7)
     assert run.peak_speed[0] == pytest.approx(serial.peak_crank_speed, rel=1e-10)
