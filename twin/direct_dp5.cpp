@@ -28,6 +28,7 @@
 #include <vector>
 
 #include "dp5_core.hpp"
+#include "fast_tanh.hpp"
 
 extern "C" {
 int exo_chain_terms(void* handle, double theta, const double* guess, double tolerance,
@@ -230,7 +231,7 @@ void elastic_kinematics(const Direct& D, const double* o, double* depth, double*
 // ReducedDynamics.acceleration_from_terms; regime −1 decide from the state, 0 off, 1 on.
 double acceleration(const Direct& D, const double* o, double v, double tau, int regime) {
   const double* B = o + D.off_b;
-  double load = D.viscous * v + D.coulomb * std::tanh(v / D.epsilon);
+  double load = D.viscous * v + D.coulomb * exo_tanh(v / D.epsilon);
   if (D.has_joint_damping) {
     double damping = 0.0;
     for (int j = 0; j < D.nv; ++j) damping += D.joint_damping[j] * (B[j] * B[j]);
@@ -240,7 +241,7 @@ double acceleration(const Direct& D, const double* o, double v, double tau, int 
     const double scale = D.inverse_epsilon * v;
     for (std::size_t k = 0; k < D.friction_index.size(); ++k) {
       const double b = B[D.friction_index[k]];
-      load += b * D.friction_coulomb[k] * std::tanh(b * scale);
+      load += b * D.friction_coulomb[k] * exo_tanh(b * scale);
     }
   }
   for (const Passive& model : D.passive) {

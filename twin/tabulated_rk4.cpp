@@ -29,6 +29,7 @@
 #include <vector>
 
 #include "dp5_core.hpp"
+#include "fast_tanh.hpp"
 
 namespace {
 
@@ -124,7 +125,7 @@ Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
   }
   const double s = theta - (T.low + index * T.step);
   const double* c = T.coefficients + 4 * T.channels * index;
-  double load = T.viscous * v + (T.coulomb != 0.0 ? T.coulomb * std::tanh(v / T.epsilon) : 0.0) +
+  double load = T.viscous * v + (T.coulomb != 0.0 ? T.coulomb * exo_tanh(v / T.epsilon) : 0.0) +
                 c[12] + s * (c[13] + s * (c[14] + s * c[15])) +
                 (c[16] + s * (c[17] + s * (c[18] + s * c[19]))) * v;
   if (T.with_contact && regime != 0) {
@@ -138,7 +139,7 @@ Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
   for (std::size_t j = 0; j < T.friction_offsets.size(); ++j) {
     const double* f = c + T.friction_offsets[j];
     const double b = f[0] + s * (f[1] + s * (f[2] + s * f[3]));
-    load += b * T.friction_coulomb[j] * std::tanh(b * v * (1.0 / T.epsilon));
+    load += b * T.friction_coulomb[j] * exo_tanh(b * v * (1.0 / T.epsilon));
   }
   const double net = tau - load;
   const double conservative =
