@@ -380,3 +380,100 @@ def test_the_batch_holds_the_rigid_hold_like_simulate(nominal_mechanism):
     tip = run.outputs(np.arange(steps))["fingertip_force"][:, 0]
     np.testing.assert_allclose(tip, serial.fingertip_force_norm, rtol=1e-7, atol=1e-9)
     assert run.crank_angle.max() <= 0.7 + 1e-9  # never through the hold
+
+
+# ---------------------------------------------------------------- release on the stop
+#: Sample 253 of ``prior_samples(table, 300, seed=1)`` around bench/bench_analysis.py's
+#: healthy passive models (stiffness scales per joint, a common rest shift, friction): with
+#: ``IsometricHold(0.9)`` and the bench's 5 s plan it failed with "more than 20000 sub-steps"
+#: at t = 3.36 s — the lock released on τ_m(t) with the crank on the stop, its tabulated gap
+#: +2.7e-20 m of rounding, and the lock test re-locked it where it stood, again and again.
+_SAMPLE_253 = {
+    "scale": (1.0663315, 0.82194236, 0.85906358),
+    "shift_deg": math.degrees(-0.22381661),
+    "friction": (0.00115206, 0.00322578),
+}
+_BENCH_PASSIVE = {
+    "mcp": (1.01, 0.05, 3.39, 0.05, 70.96, 13.68),
+    "pip": (0.6992, 0.05, 2.3469, 0.05, 36.30, 23.31),
+    "dip": (0.3496, 0.05, 1.17345, 0.05, 29.30, 16.31),
+}
+
+
+class _PlainProfile:
+    """A plan as a plain callable with breakpoints: the batch runs it in the Python loop."""
+
+    def __init__(self, profile):
+        self.profile = profile
+        self.duration = profile.duration
+
+    def __call__(self, time: float) -> float:
+        return self.profile(time)
+
+    def breakpoints(self):
+        return self.profile.breakpoints()
+
+
+def test_a_hold_released_on_the_stop_runs_on_and_its_forces_are_statics(nominal_mechanism):
+    from twin import DoubleExponentialPassive
+    from twin.analysis.batch import BatchParameters, simulate_batch
+    from twin.analysis.inverse import rest_crank_angle
+
+    hold = 0.9
+    shift = _SAMPLE_253["shift_deg"]
+    passive = [
+        DoubleExponentialPassive.from_published(j, A * s, B, C * s, D, E + shift, F + shift, 5e-3)
+        for (j, (A, B, C, D, E, F)), s in zip(
+            _BENCH_PASSIVE.items(), _SAMPLE_253["scale"], strict=True
+        )
+    ]
+    dyn = ReducedDynamics(
+        nominal_mechanism,
+        friction=CrankFriction(*_SAMPLE_253["friction"], 0.05),
+        passive=passive,
+        contact=IsometricHold(hold),
+    )
+    table = dyn.tabulate((-0.44, 1.84))
+    plan = RampHoldRelease(0.06, 1.0, 2.0, 1.0, rest=1.0)
+    rest = rest_crank_angle(table)
+    assert rest < hold - 0.2  # the rest pose is well outside the hold: a plain situation
+    # statics at the hold: F(t) = (τ_m(t) − τ_pass − G − τ_fric(0)) / (dδ/dθ); τ_m falls
+    # linearly from 0.06 N·m at 3 s to 0 at 4 s, so the lock releases where it reaches
+    # τ_pass + G (by hand: t_r = 4 s − (τ_pass + G) / 0.06 N·m/s)
+    terms = dyn.theta_terms(hold)
+    joint = dyn.human_joint_torques(terms.human_angles, terms.human_directions, 0.0)
+    balance = float(terms.human_directions @ joint) + terms.gravity_torque
+    assert dyn.friction.torque(0.0) == 0.0
+    release = 4.0 - balance / 0.06
+    assert 3.3 < release < 3.4  # the failing sample released at ≈ 3.36 s
+    serial = {}
+    for name, model in (("tabulated", table), ("direct", dyn)):
+        run = simulate(model, plan, plan.duration, theta0=rest)
+        assert run.termination is None, name
+        held = np.flatnonzero(run.locked)
+        assert len(held) > 1500, name  # locked from the arrival through the hold
+        assert np.abs(run.crank_angle[held] - hold).max() <= 1e-9, name
+        assert np.all(run.crank_velocity[held] == 0.0), name
+        # released once, at the statics root, and gone: the crank leaves the stop
+        assert np.all(np.diff(held) == 1), name
+        assert run.time[held[-1]] <= release < run.time[held[-1] + 1], name
+        assert run.crank_angle[-1] < hold - 0.05, name
+        assert run.crank_angle.max() <= hold + 1e-9, name
+        for i in held[::100]:
+            force = (run.motor_torque[i] - balance) / float(
+                np.asarray(dyn.contact.normal) @ dyn.theta_terms(hold).fingertip_lever
+            )
+            assert abs(run.fingertip_force_norm[i] - force) <= 0.01 * abs(force) + 1e-9, name
+        serial[name] = run
+    assert np.abs(serial["direct"].crank_angle - serial["tabulated"].crank_angle).max() < 1e-4
+    # in a batch: the compiled loop and the Python loop run it, as the serial twin does
+    params = BatchParameters.nominal(table, 1)
+    for profile in (plan, _PlainProfile(plan)):
+        batch = simulate_batch(table, profile, plan.duration, params, theta0=rest)
+        assert batch.compiled == (profile is plan)
+        np.testing.assert_allclose(
+            batch.crank_angle[:, 0], serial["tabulated"].crank_angle, atol=1e-10
+        )
+        assert batch.peak_fingertip_force[0] == pytest.approx(
+            serial["tabulated"].peak_fingertip_force, rel=1e-6
+        )

@@ -599,7 +599,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
             }
             R.v = 0.0;
             R.locked = push(D, R.theta, 0.0) >= 0.0;
-            R.g_prev = 0.0;
+            R.g_prev = gap(D, R.theta, 0.0);  // the real gap: see the lock test
           }
         } else {
           R.regime = R.g_prev > 0.0 ? 1 : 0;
@@ -643,7 +643,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
                        1e-13 * dt);
         R.locked = false;
         R.v = 0.0;
-        R.g_prev = 0.0;
+        R.g_prev = gap(D, R.theta, 0.0);
         R.events += 1;
         const Eval k = stage(D, R.theta, 0.0, profile(D, R.t), R.regime);
         R.a = k.a;
@@ -734,7 +734,10 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
           full_terms(D, th_r);  // the row's evaluation, cached for the gap and the row
           const double g_r = gap(D, th_r, v_r);
           if (rigid) {
-            if (g_r > 0.0 && R.g_prev <= 0.0) event = 3;
+            // an impact moves the crank deeper than the stop and than where the sub-step
+            // started: a crank released on the stop (θ̇ = 0, its gap ±1e-20 m of
+            // rounding) is not re-locked where it stands
+            if (g_r > 0.0 && g_r > R.g_prev) event = 3;
           } else if ((g_r > 0.0) != (R.regime == 1)) {
             event = 2;
           }
@@ -760,7 +763,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
         } else if (with_contact) {
           g_n = gap(D, next.theta, next.v);
           if (rigid) {
-            if (g_n > 0.0 && R.g_prev <= 0.0) event = 3;
+            if (g_n > 0.0 && g_n > R.g_prev) event = 3;  // (as at the rows above)
           } else if ((g_n > 0.0) != (R.regime == 1)) {
             event = 2;
           }
@@ -821,7 +824,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
         R.impact_total += energy;
         R.impacts += 1;
         R.v = 0.0;
-        R.g_prev = 0.0;
+        R.g_prev = gap(D, R.theta, 0.0);
         R.locked = push(D, R.theta, R.t) >= 0.0;
         const Eval k = stage(D, R.theta, 0.0, profile(D, R.t), R.regime);
         R.a = k.a;

@@ -361,7 +361,7 @@ def integrate(
                     impact_total += energy
                 theta_dot = 0.0
                 locked = push(theta, 0.0) >= 0.0
-                g_prev = 0.0
+                g_prev = gap(theta, 0.0)  # the real gap: see the lock test
         else:
             regime = g_prev > 0.0
     work = 0.0
@@ -419,7 +419,7 @@ def integrate(
                 push(theta, seg_end),
                 1e-13 * dt,
             )
-            locked, theta_dot, g_prev = False, 0.0, 0.0
+            locked, theta_dot, g_prev = False, 0.0, gap(theta, 0.0)
             out.events += 1
             a, p = rhs(theta, 0.0, profile(t), regime)
             continue
@@ -491,7 +491,10 @@ def integrate(
             elif gap is not None:
                 g_r = gap(th_r, v_r)
                 if rigid:
-                    if g_r > 0.0 and g_prev <= 0.0:
+                    # an impact moves the crank deeper than the stop and than where
+                    # the sub-step started: a crank released on the stop (θ̇ = 0, its
+                    # gap ±1e-20 m of rounding) is not re-locked where it stands
+                    if g_r > 0.0 and g_r > g_prev:
                         event = "lock"
                 elif (g_r > 0.0) != regime:
                     event = "contact"
@@ -512,7 +515,7 @@ def integrate(
             elif gap is not None:
                 g_n = gap(th_n, v_n)
                 if rigid:
-                    if g_n > 0.0 and g_prev <= 0.0:
+                    if g_n > 0.0 and g_n > g_prev:  # (as at the rows above)
                         event = "lock"
                 elif (g_n > 0.0) != regime:
                     event = "contact"
@@ -565,7 +568,7 @@ def integrate(
             energy = 0.5 * inertia(theta) * theta_dot**2 if inertia is not None else 0.0
             out.impacts.append((t, theta, energy))
             impact_total += energy
-            theta_dot, g_prev = 0.0, 0.0
+            theta_dot, g_prev = 0.0, gap(theta, 0.0)
             locked = push(theta, t) >= 0.0
             a, p = rhs(theta, 0.0, profile(t), regime)
         h = min(max(h, step, 1e-3 * dt), h_max)

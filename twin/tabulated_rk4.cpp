@@ -398,7 +398,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
             }
             R.v = 0.0;
             R.locked = push(T, R.theta, 0.0) >= 0.0;
-            R.g_prev = 0.0;
+            R.g_prev = gap(T, R.theta, 0.0);  // the real gap: see the lock test
           }
         } else {
           R.regime = R.g_prev > 0.0 ? 1 : 0;
@@ -441,7 +441,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
                        1e-13 * dt);
         R.locked = false;
         R.v = 0.0;
-        R.g_prev = 0.0;
+        R.g_prev = gap(T, R.theta, 0.0);
         R.events += 1;
         const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
         R.a = k.a;
@@ -520,7 +520,10 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
         } else if (T.with_contact) {
           const double g_r = gap(T, th_r, v_r);
           if (T.rigid) {
-            if (g_r > 0.0 && R.g_prev <= 0.0) event = 3;
+            // an impact moves the crank deeper than the stop and than where the sub-step
+            // started: a crank released on the stop (θ̇ = 0, its gap ±1e-20 m of
+            // rounding) is not re-locked where it stands
+            if (g_r > 0.0 && g_r > R.g_prev) event = 3;
           } else if ((g_r > 0.0) != (R.regime == 1)) {
             event = 2;
           }
@@ -546,7 +549,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
         } else if (T.with_contact) {
           g_n = gap(T, next.theta, next.v);
           if (T.rigid) {
-            if (g_n > 0.0 && R.g_prev <= 0.0) event = 3;
+            if (g_n > 0.0 && g_n > R.g_prev) event = 3;  // (as at the rows above)
           } else if ((g_n > 0.0) != (R.regime == 1)) {
             event = 2;
           }
@@ -614,7 +617,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
         R.impact_total += energy;
         info[10] += 1.0;
         R.v = 0.0;
-        R.g_prev = 0.0;
+        R.g_prev = gap(T, R.theta, 0.0);
         R.locked = push(T, R.theta, R.t) >= 0.0;
         const Eval k = stage(T, R.theta, 0.0, profile(T, R.t), R.regime);
         R.a = k.a;
