@@ -752,7 +752,7 @@ def _sample_stage(table: TabulatedDynamics, passive, k: int, row: np.ndarray):
     clone = copy.copy(table)
     dyn = copy.copy(table.dynamics)
     dyn.friction = dataclasses.replace(dyn.friction, viscous=float(row[0]), coulomb=float(row[1]))
-    if dyn.has_contact:
+    if dyn.has_contact and not dyn.contact.rigid:  # a rigid hold has no k, c to replace
         dyn.contact = dataclasses.replace(
             cast(Any, dyn.contact), stiffness=float(row[2]), damping=float(row[3])
         )
