@@ -419,7 +419,8 @@ def integrate(
                 push(theta, seg_end),
                 1e-13 * dt,
             )
-            locked, theta_dot, g_prev = False, 0.0, gap(theta, 0.0)
+            locked, theta_dot = False, 0.0
+            g_prev = gap(theta, 0.0) if gap is not None else 0.0
             out.events += 1
             a, p = rhs(theta, 0.0, profile(t), regime)
             continue
@@ -568,7 +569,8 @@ def integrate(
             energy = 0.5 * inertia(theta) * theta_dot**2 if inertia is not None else 0.0
             out.impacts.append((t, theta, energy))
             impact_total += energy
-            theta_dot, g_prev = 0.0, gap(theta, 0.0)
+            theta_dot = 0.0
+            g_prev = gap(theta, 0.0) if gap is not None else 0.0
             locked = push(theta, t) >= 0.0
             a, p = rhs(theta, 0.0, profile(t), regime)
         h = min(max(h, step, 1e-3 * dt), h_max)
