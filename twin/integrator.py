@@ -32,7 +32,9 @@ smooth field:
 * a rigid stop (isometric hold): reaching it (gap 0 → > 0) is a plastic impact — θ locks,
   θ̇ → 0 and the kinetic energy lost is recorded; the lock releases when the free crank
   acceleration would point away from the stop (the contact force would turn negative);
-  that instant is located on τ_m(t);
+  that instant is located on τ_m(t). A lock needs the crank deeper than the stop and
+  than where the sub-step started, so a crank released on the stop (its gap of rounding
+  size) is not re-locked where it stands;
 * end stops (the crank reaching the model's range, checked at rows and sub-step ends): a
   sub-step whose stages leave the range is shortened until the crank sits on the boundary,
   and the run ends there.
