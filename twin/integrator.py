@@ -32,7 +32,9 @@ smooth field:
 * a rigid stop (isometric hold): reaching it (gap 0 → > 0) is a plastic impact — θ locks,
   θ̇ → 0 and the kinetic energy lost is recorded; the lock releases when the free crank
   acceleration would point away from the stop (the contact force would turn negative);
-  that instant is located on τ_m(t);
+  that instant is located on τ_m(t). A lock needs the crank deeper than the stop and
+  than where the sub-step started, so a crank released on the stop (its gap of rounding
+  size) is not re-locked where it stands;
 * end stops (the crank reaching the model's range, checked at rows and sub-step ends): a
   sub-step whose stages leave the range is shortened until the crank sits on the boundary,
   and the run ends there.
@@ -361,7 +363,7 @@ def integrate(
                     impact_total += energy
                 theta_dot = 0.0
                 locked = push(theta, 0.0) >= 0.0
-                g_prev = 0.0
+                g_prev = gap(theta, 0.0)  # the real gap: see the lock test
         else:
             regime = g_prev > 0.0
     work = 0.0
@@ -419,7 +421,8 @@ def integrate(
                 push(theta, seg_end),
                 1e-13 * dt,
             )
-            locked, theta_dot, g_prev = False, 0.0, 0.0
+            locked, theta_dot = False, 0.0
+            g_prev = gap(theta, 0.0) if gap is not None else 0.0
             out.events += 1
             a, p = rhs(theta, 0.0, profile(t), regime)
             continue
@@ -491,7 +494,10 @@ def integrate(
             elif gap is not None:
                 g_r = gap(th_r, v_r)
                 if rigid:
-                    if g_r > 0.0 and g_prev <= 0.0:
+                    # an impact moves the crank deeper than the stop and than where
+                    # the sub-step started: a crank released on the stop (θ̇ = 0, its
+                    # gap ±1e-20 m of rounding) is not re-locked where it stands
+                    if g_r > 0.0 and g_r > g_prev:
                         event = "lock"
                 elif (g_r > 0.0) != regime:
                     event = "contact"
@@ -512,7 +518,7 @@ def integrate(
             elif gap is not None:
                 g_n = gap(th_n, v_n)
                 if rigid:
-                    if g_n > 0.0 and g_prev <= 0.0:
+                    if g_n > 0.0 and g_n > g_prev:  # (as at the rows above)
                         event = "lock"
                 elif (g_n > 0.0) != regime:
                     event = "contact"
@@ -565,7 +571,8 @@ def integrate(
             energy = 0.5 * inertia(theta) * theta_dot**2 if inertia is not None else 0.0
             out.impacts.append((t, theta, energy))
             impact_total += energy
-            theta_dot, g_prev = 0.0, 0.0
+            theta_dot = 0.0
+            g_prev = gap(theta, 0.0) if gap is not None else 0.0
             locked = push(theta, t) >= 0.0
             a, p = rhs(theta, 0.0, profile(t), regime)
         h = min(max(h, step, 1e-3 * dt), h_max)
