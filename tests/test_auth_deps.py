@@ -5,12 +5,15 @@
 
 from __future__ import annotations
 
+import threading
 from datetime import UTC, datetime, timedelta, timezone
 
 import _service_support as support
 import pytest
-from _service_support import PASSWORD, PLAN, login_headers
+from _service_support import PASSWORD, PATIENT, PLAN, login_headers
 from fastapi import HTTPException
+from fastapi.testclient import TestClient
+from sqlalchemy import event
 from sqlmodel import Session, select
 from starlette.requests import Request
 
@@ -21,6 +24,7 @@ from app.api.deps import (
     get_current_writer,
     is_admin,
 )
+from app.main import create_app
 from app.models import AuthSession, User
 
 client, settings = support.client, support.settings
@@ -127,3 +131,44 @@ def test_client_ip_is_the_peer_or_unknown():
     scope = {"type": "http", "method": "GET", "path": "/", "headers": [], "query_string": b""}
     assert client_ip(Request({**scope, "client": ("203.0.113.7", 5151)})) == "203.0.113.7"
     assert client_ip(Request({**scope, "client": None})) == "unknown"
+
+
+def test_a_cookie_session_reads_a_patient_on_the_one_thread_route(client):
+    """GET /patients/{id} authenticates in its worker thread (``authenticate_reader``): the
+    session cookie alone signs the read in, as on every other route."""
+    created = client.post(f"{API}/patients/", json=PATIENT, headers=login_headers(client, "bob"))
+    assert created.status_code == 201, created.text
+    patient_id = created.json()["id"]
+    assert client.get(f"{API}/patients/{patient_id}").status_code == 401  # no cookie yet
+    r = client.post(f"{API}/login", json={"username": "bob", "password": PASSWORD})
+    assert r.status_code == 200 and client.cookies.get("exotwin_session")
+    read = client.get(f"{API}/patients/{patient_id}")  # cookie only, no bearer header
+    assert read.status_code == 200, read.text
+    assert read.json()["id"] == patient_id and read.json()["code"] == PATIENT["code"]
+
+
+def test_a_patient_read_on_postgresql_is_one_transaction(tmp_path):
+    """On PostgreSQL the sign-in check and the read of GET /patients/{id} share one
+    transaction: one COMMIT from the request (the audit entry is committed by the audit
+    thread, not counted). Ending the sign-in check's transaction early would make it two."""
+    with (
+        support.pg_database("exotwin_deps") as url,
+        TestClient(create_app(support.make_settings(tmp_path, database_url=url))) as c,
+    ):
+        support.add_users(c.app)
+        headers = login_headers(c, "bob")
+        created = c.post(f"{API}/patients/", json=PATIENT, headers=headers)
+        assert created.status_code == 201, created.text
+        commits: list[str] = []
+
+        def count(conn) -> None:
+            if threading.current_thread().name != "exotwin-audit":
+                commits.append(threading.current_thread().name)
+
+        event.listen(c.app.state.engine, "commit", count)
+        try:
+            read = c.get(f"{API}/patients/{created.json()['id']}", headers=headers)
+        finally:
+            event.remove(c.app.state.engine, "commit", count)
+        assert read.status_code == 200, read.text
+        assert len(commits) == 1, commits
