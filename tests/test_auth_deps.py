@@ -12,6 +12,7 @@ import _service_support as support
 import pytest
 from _service_support import PASSWORD, PATIENT, PLAN, login_headers
 from fastapi import HTTPException
+from fastapi.security import HTTPAuthorizationCredentials
 from fastapi.testclient import TestClient
 from sqlalchemy import event
 from sqlmodel import Session, select
@@ -20,6 +21,7 @@ from starlette.requests import Request
 from app.api.deps import (
     as_utc,
     client_ip,
+    get_current_auth,
     get_current_superuser,
     get_current_writer,
     is_admin,
@@ -172,3 +174,20 @@ def test_a_patient_read_on_postgresql_is_one_transaction(tmp_path):
             event.remove(c.app.state.engine, "commit", count)
         assert read.status_code == 200, read.text
         assert len(commits) == 1, commits
+
+
+def test_the_auth_context_says_how_the_request_signed_in(client):
+    """get_current_auth on a real request and session: the user, the session row of the
+    token, and ``via_cookie`` True for the cookie, False for the bearer header."""
+    token = client.post(f"{API}/login", json={"username": "bob", "password": PASSWORD}).json()[
+        "access_token"
+    ]
+    scope = {"type": "http", "method": "GET", "path": "/", "headers": [], "query_string": b""}
+    bearer = HTTPAuthorizationCredentials(scheme="Bearer", credentials=token)
+    with Session(client.app.state.engine, expire_on_commit=False) as session:
+        by_cookie = get_current_auth(Request(dict(scope)), session, None, token)
+        by_bearer = get_current_auth(Request(dict(scope)), session, bearer, None)
+        (row,) = session.exec(select(AuthSession)).all()
+    assert by_cookie.via_cookie is True and by_bearer.via_cookie is False
+    for context in (by_cookie, by_bearer):
+        assert context.user.username == "bob" and context.auth_session.id == row.id
