@@ -604,3 +604,12 @@ def test_rest_angle_is_only_searched_down_to_minus_90_degrees():
     )
     with pytest.raises(ValueError):
         shifted.rest_angle()
+
+
+def test_double_exponential_torque_of_one_angle_at_a_list_of_velocities():
+    """A float angle with array-like speeds: one torque per speed. A = B = C = D = 1,
+    E = F = 0, d = 0.5 at q = ln 2: M = (1/2 − 1) − (2 − 1) = −1.5 N·m, so the resisting
+    torque is 1.5 + 0.5 q̇ = 1.5 and 2.5 N·m at q̇ = 0 and 2 rad/s."""
+    model = DoubleExponentialPassive("pip", A=1.0, B=1.0, C=1.0, D=1.0, E=0.0, F=0.0, damping=0.5)
+    assert np.allclose(model.torque(math.log(2.0), [0.0, 2.0]), [1.5, 2.5], rtol=1e-14)
+    assert model.torque(math.log(2.0), 2.0) == pytest.approx(2.5, rel=1e-14)
