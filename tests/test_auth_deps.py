@@ -20,6 +20,7 @@ from starlette.requests import Request
 
 from app.api.deps import (
     as_utc,
+    authenticate_reader,
     client_ip,
     get_current_auth,
     get_current_superuser,
@@ -149,16 +150,31 @@ def test_a_cookie_session_reads_a_patient_on_the_one_thread_route(client):
     assert read.json()["id"] == patient_id and read.json()["code"] == PATIENT["code"]
 
 
-def test_a_patient_read_on_postgresql_is_one_transaction(tmp_path):
-    """On PostgreSQL the sign-in check and the read of GET /patients/{id} share one
-    transaction: one COMMIT from the request (the audit entry is committed by the audit
-    thread, not counted). Ending the sign-in check's transaction early would make it two."""
+def test_sign_in_transactions_on_postgresql(tmp_path):
+    """On PostgreSQL the dependency ends its read transaction (the route runs on another
+    thread: no connection is held across the switch, issue 11), while the one-thread
+    reader keeps it: the sign-in check and the read of GET /patients/{id} are one
+    transaction, one COMMIT from the request (the audit thread's own commit not counted)."""
     with (
         support.pg_database("exotwin_deps") as url,
         TestClient(create_app(support.make_settings(tmp_path, database_url=url))) as c,
     ):
         support.add_users(c.app)
         headers = login_headers(c, "bob")
+        token = headers["Authorization"].removeprefix("Bearer ")
+        bearer = HTTPAuthorizationCredentials(scheme="Bearer", credentials=token)
+        scope = {"type": "http", "method": "GET", "path": "/", "headers": [], "query_string": b""}
+        engine = c.app.state.engine
+        with Session(engine, expire_on_commit=False) as session:
+            assert get_current_auth(Request(dict(scope)), session, bearer, None).user.username == (
+                "bob"
+            )
+            assert not session.in_transaction()
+        with Session(engine, expire_on_commit=False) as session:
+            assert authenticate_reader(Request(dict(scope)), session, bearer, None).username == (
+                "bob"
+            )
+            assert session.in_transaction()
         created = c.post(f"{API}/patients/", json=PATIENT, headers=headers)
         assert created.status_code == 201, created.text
         commits: list[str] = []
@@ -167,11 +183,11 @@ def test_a_patient_read_on_postgresql_is_one_transaction(tmp_path):
             if threading.current_thread().name != "exotwin-audit":
                 commits.append(threading.current_thread().name)
 
-        event.listen(c.app.state.engine, "commit", count)
+        event.listen(engine, "commit", count)
         try:
             read = c.get(f"{API}/patients/{created.json()['id']}", headers=headers)
         finally:
-            event.remove(c.app.state.engine, "commit", count)
+            event.remove(engine, "commit", count)
         assert read.status_code == 200, read.text
         assert len(commits) == 1, commits
 
