@@ -9,12 +9,13 @@ import threading
 from datetime import UTC, datetime, timedelta, timezone
 
 import _service_support as support
+import anyio
 import pytest
 from _service_support import PASSWORD, PATIENT, PLAN, login_headers
-from fastapi import HTTPException
+from fastapi import FastAPI, HTTPException
 from fastapi.security import HTTPAuthorizationCredentials
 from fastapi.testclient import TestClient
-from sqlalchemy import event
+from sqlalchemy import create_engine, event
 from sqlmodel import Session, select
 from starlette.requests import Request
 
@@ -25,6 +26,7 @@ from app.api.deps import (
     get_current_auth,
     get_current_superuser,
     get_current_writer,
+    get_db,
     is_admin,
 )
 from app.main import create_app
@@ -207,3 +209,33 @@ def test_the_auth_context_says_how_the_request_signed_in(client):
     assert by_cookie.via_cookie is True and by_bearer.via_cookie is False
     for context in (by_cookie, by_bearer):
         assert context.user.username == "bob" and context.auth_session.id == row.id
+
+
+def test_request_sessions_close_even_when_every_handler_thread_is_busy(tmp_path):
+    """get_db closes its session on a thread pool of its own: with every token of anyio's
+    default thread limiter taken (every handler thread waiting, issue 11), the close
+    still finishes (on the default pool it would wait forever; a 30 s bound)."""
+    app = FastAPI()
+    app.state.engine = create_engine(
+        f"sqlite:///{tmp_path / 'close.db'}", connect_args={"check_same_thread": False}
+    )
+    request = Request({"type": "http", "app": app, "method": "GET", "path": "/", "headers": []})
+
+    async def main() -> bool:
+        default = anyio.to_thread.current_default_thread_limiter()
+        holders = [object() for _ in range(int(default.total_tokens))]
+        for holder in holders:
+            await default.acquire_on_behalf_of(holder)
+        try:
+            dependency = get_db(request)
+            session = await dependency.__anext__()
+            session.connection()  # a connection checked out, to be given back by the close
+            with anyio.move_on_after(30) as scope:  # a liveness bound, not a timing check
+                await dependency.aclose()
+            return not scope.cancelled_caught
+        finally:
+            for holder in holders:
+                default.release_on_behalf_of(holder)
+
+    assert anyio.run(main) is True
+    assert app.state.engine.pool.checkedout() == 0
