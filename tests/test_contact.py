@@ -61,5 +61,21 @@ def test_only_a_rigid_stop_has_a_crank_angle_gap(nominal_mechanism):
     assert hold.crank_depth(0.8) == 0.0 and hold.crank_depth(0.9) > 0.0
     for penalty in (ElasticObject(), FreeMotion()):
         assert not penalty.rigid and np.isnan(penalty.crank_angle)
-        with pytest.raises(SpecError, match="IsometricHold"):
+        with pytest.raises(SpecError) as info:
             penalty.crank_depth(0.8)
+        assert str(info.value) == (
+            f"{type(penalty).__name__} is a penalty contact (rigid = False): only a rigid "
+            "stop such as IsometricHold has a crank-angle gap"
+        )
+
+
+def test_single_precision_positions_give_the_double_precision_penetration():
+    """Float32 fingertip positions (…, 3) are computed in float64. Cylinder axis at
+    (x, z) = (0.65, −0.05), radius 0.1 m; the tip (1.25, 0, 0.75) (exact in float32) is
+    (0.6, 0.8) from the axis, 1 m: δ = 0.1 − 1 = −0.9 m, inward normal (−0.6, 0, −0.8)
+    (a float32 subtraction would be off by ~1e-8 relative)."""
+    cylinder = ElasticObject(center=(0.65, -0.05), radius=0.1)
+    depth, normal = cylinder.penetration(np.array([[1.25, 0.0, 0.75]], dtype=np.float32))
+    assert depth.dtype == np.float64 and normal.dtype == np.float64
+    assert depth == pytest.approx([-0.9], rel=1e-12)
+    assert normal == pytest.approx(np.array([[-0.6, 0.0, -0.8]]), rel=1e-12)
