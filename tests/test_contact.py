@@ -79,3 +79,30 @@ def test_single_precision_positions_give_the_double_precision_penetration():
     assert depth.dtype == np.float64 and normal.dtype == np.float64
     assert depth == pytest.approx([-0.9], rel=1e-12)
     assert normal == pytest.approx(np.array([[-0.6, 0.0, -0.8]]), rel=1e-12)
+
+
+def test_the_crank_depth_of_a_hold_is_the_angle_past_it_times_the_reach():
+    """(θ − θ_hold)·|J_ce B|: θ_hold = 1 rad, reach 0.05 m/rad, θ = 1.2 rad → 0.01 m; a
+    float32 θ = 1.25 rad (exact) → 0.0125 m in float64. Unbound, it is refused in words."""
+    hold = IsometricHold(1.0, point=(0.0, 0.0, 0.0), normal=(1.0, 0.0, 0.0), reach=0.05)
+    assert hold.crank_depth(1.2) == pytest.approx(0.2 * 0.05, rel=1e-12)
+    assert hold.crank_depth(np.array([0.8, 1.0])) == pytest.approx([-0.01, 0.0], abs=1e-15)
+    single = hold.crank_depth(np.float32(1.25))
+    assert single.dtype == np.float64 and float(single) == pytest.approx(0.0125, rel=1e-12)
+    with pytest.raises(SpecError) as info:
+        IsometricHold(1.0).crank_depth(1.2)
+    assert str(info.value) == (
+        "IsometricHold must be bound to a mechanism (ReducedDynamics does it)"
+    )
+
+
+def test_single_precision_depths_give_the_double_precision_force():
+    """F = k δ + c δ̇ for δ > 0, else 0, in float64 for float32 inputs: k = 2000.3 N/m,
+    c = 0.3 N·s/m, δ = 2⁻¹⁰ m, δ̇ = 0.125 m/s (both exact in float32) → k·2⁻¹⁰ + 0.0375 N;
+    δ = −2⁻¹⁰ m → 0."""
+    contact = ElasticObject(stiffness=2000.3, damping=0.3)
+    depth = np.array([2.0**-10, -(2.0**-10)], dtype=np.float32)
+    rate = np.array([0.125, 0.125], dtype=np.float32)
+    force = contact.force_magnitude(depth, rate)
+    assert force.dtype == np.float64
+    assert force == pytest.approx([2000.3 * 2.0**-10 + 0.3 * 0.125, 0.0], rel=1e-12)
