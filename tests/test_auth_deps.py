@@ -209,6 +209,12 @@ def test_the_auth_context_says_how_the_request_signed_in(client):
     assert by_cookie.via_cookie is True and by_bearer.via_cookie is False
     for context in (by_cookie, by_bearer):
         assert context.user.username == "bob" and context.auth_session.id == row.id
+    # on SQLite both end the read transaction (no stale snapshot for a later write)
+    with Session(client.app.state.engine, expire_on_commit=False) as session:
+        assert authenticate_reader(Request(dict(scope)), session, bearer, None).username == "bob"
+        assert not session.in_transaction()
+        get_current_auth(Request(dict(scope)), session, bearer, None)
+        assert not session.in_transaction()
 
 
 def test_request_sessions_close_even_when_every_handler_thread_is_busy(tmp_path):

@@ -32,7 +32,8 @@ def test_inactive_user_token_is_refused(client):
         user.is_active = False
         session.add(user)
         session.commit()
-    assert client.get(f"{API}/users/me", headers=bob).status_code == 401
+    refused = client.get(f"{API}/users/me", headers=bob)
+    assert refused.status_code == 401 and refused.json()["detail"] == "User inactive"
 
 
 def test_password_change_needs_current_and_revokes_other_sessions(client):
