@@ -149,8 +149,9 @@ def authenticate_reader(
     cookie: str | None,
 ) -> User:
     """Authenticate inside the caller's thread and session, for a read that goes on in the
-    same transaction (on PostgreSQL the transaction is kept open: auth, read and audit
-    entry are one pool checkout and one commit).
+    same transaction (on PostgreSQL the transaction is kept open: auth and read are one pool
+    checkout and one commit; the read's audit entry is committed by
+    :class:`app.core.audit.ReadAuditBatcher` before the read is answered).
 
     Call it from the one worker-thread function that does the whole request (an ``async``
     route hands that function to the thread pool once, with :data:`BearerCredentials` and
