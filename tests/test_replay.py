@@ -362,3 +362,32 @@ def test_damaged_and_empty_bags_exit_2_with_one_line_and_no_traceback(session, t
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("exotwin replay: "), result.stderr
         assert _DAMAGE_WORDS[name][0] in lines[0]
+
+
+def test_a_held_torque_declares_its_changes_and_costs_a_few_substeps_per_sample():
+    """Issue 13: a recorded torque changing at every sample is integrated in about two
+    sub-steps per sample (it took ≈ 60 when the changes were undeclared jumps), and the
+    angle is that of the exact zero-order hold within the integration tolerance."""
+    from app.live.replay import HeldTorque
+
+    t = np.arange(31) * 1e-3
+    tau = 0.02 + 0.005 * np.sin(np.arange(31) / 3.0)
+    tau[10] = tau[9]  # an unchanged sample: no kink
+    held = HeldTorque(t, tau)
+    assert [held(float(x)) for x in t] == tau.tolist()  # the recorded value at each sample
+    assert held(0.0105) == tau[10] and held(-1.0) == tau[0] and held(1.0) == tau[-1]
+    assert held(0.002 - 0.5e-9) == pytest.approx(0.5 * (tau[1] + tau[2]), abs=1e-12)
+    assert len(held.breakpoints()) == 2 * 29 and 0.0095 not in held.breakpoints()
+    np.testing.assert_allclose(held.sample(t + 4e-4), tau, atol=0)
+    mech = Mechanism.from_urdf(URDF)
+    dyn = patient_dynamics(mech)
+    run = simulate(dyn, held, 0.03, dt=1e-3, theta0=0.4)
+    assert run.substeps <= 4 * 30  # the two sides of each change (and the start)
+
+    def jumping(now: float) -> float:  # the exact hold, changes undeclared
+        return float(tau[min(max(int(np.searchsorted(t, now, side="right")) - 1, 0), 30)])
+
+    exact = simulate(dyn, jumping, 0.03, dt=1e-3, theta0=0.4)
+    assert exact.substeps > 5 * run.substeps, exact.substeps  # the undeclared jumps
+    # within the tolerance (1e-8 rad per second simulated): the edges shift ½ Δτ · 1 ns each
+    np.testing.assert_allclose(run.crank_angle, exact.crank_angle, rtol=0, atol=1e-10)

@@ -25,6 +25,7 @@ bags) raise :class:`BagError` with one line saying what is wrong and what to try
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import itertools
 import math
@@ -48,6 +49,7 @@ __all__ = [
     "JOINT_STATE_TYPE",
     "BagError",
     "BagTooLarge",
+    "HeldTorque",
     "HorizonPrediction",
     "JointStateRecord",
     "ReplayReport",
@@ -426,6 +428,66 @@ def _mirror_pairs(
     return pairs
 
 
+class HeldTorque:
+    """Recorded motor torques held between samples, with every change declared as a kink.
+
+    The motor driver holds each command until the next sample (zero-order hold). A held
+    torque that jumps at every sample without saying so costs the error-controlled
+    integrator a collapse of its sub-step at each jump (≈ 60 sub-steps per 1 ms sample,
+    issue 13); here each change is a linear ramp over the last ``edge`` seconds before the
+    next sample, both ends declared in :meth:`breakpoints`, so a sub-step ends on each side
+    of it and the hold is integrated in one or two sub-steps. τ equals the recorded value at
+    every sample time and on all of its interval but the ``edge`` before the next sample
+    (the impulse differs from the exact hold by ½ · Δτ · ``edge`` per change).
+
+    Args:
+        times: Sample times [s], increasing.
+        torques: Motor torque at each sample [N·m], same length.
+        edge: Width of each change [s] (capped at 1 % of the shortest sample interval).
+    """
+
+    def __init__(self, times: np.ndarray, torques: np.ndarray, edge: float = 1e-9):
+        t = np.asarray(times, dtype=float)
+        tau = np.asarray(torques, dtype=float)
+        if t.ndim != 1 or t.shape != tau.shape or not len(t):
+            raise ValueError("held torque: times and torques must be equal-length 1-D arrays")
+        if len(t) > 1 and not np.all(np.diff(t) > 0):
+            raise ValueError("held torque: sample times must be increasing")
+        if len(t) > 1:
+            edge = min(edge, 0.01 * float(np.min(np.diff(t))))
+        changes = np.flatnonzero(tau[1:] != tau[:-1]) + 1  # samples where the command changes
+        knots_t = np.empty(1 + 2 * len(changes))
+        knots_tau = np.empty_like(knots_t)
+        knots_t[0], knots_tau[0] = t[0], tau[0]
+        knots_t[1::2], knots_tau[1::2] = t[changes] - edge, tau[changes - 1]
+        knots_t[2::2], knots_tau[2::2] = t[changes], tau[changes]
+        self._t, self._tau = knots_t, knots_tau
+        self._t_list, self._tau_list = knots_t.tolist(), knots_tau.tolist()
+        self._kinks = knots_t[1:].tolist()
+
+    def breakpoints(self) -> list[float]:
+        """Times where the torque's slope changes [s] (both ends of every change)."""
+        return list(self._kinks)
+
+    def __call__(self, time: float) -> float:
+        """Motor torque [N·m] at ``time`` [s] (the first value before, the last after)."""
+        ts, taus = self._t_list, self._tau_list
+        k = bisect.bisect_right(ts, time)
+        if k == 0:
+            return taus[0]
+        if k == len(ts):
+            return taus[-1]
+        t0, t1 = ts[k - 1], ts[k]
+        v0, v1 = taus[k - 1], taus[k]
+        if v0 == v1:
+            return v0
+        return v0 + (v1 - v0) * (time - t0) / (t1 - t0)
+
+    def sample(self, times: np.ndarray) -> np.ndarray:
+        """Motor torque [N·m] at each of ``times`` [s] (vectorised :meth:`__call__`)."""
+        return np.interp(np.asarray(times, dtype=float), self._t, self._tau)
+
+
 def predict_crank_angle(
     dyn: ReducedDynamics,
     times: Sequence[float] | np.ndarray,
@@ -452,12 +514,7 @@ def predict_crank_angle(
     from twin import SimulationDiverged, simulate
 
     t = np.asarray(times, dtype=float)
-    tau = np.asarray(torques, dtype=float)
-
-    def profile(now: float) -> float:
-        index = int(np.searchsorted(t, now, side="right")) - 1
-        return float(tau[min(max(index, 0), len(tau) - 1)])
-
+    profile = HeldTorque(t, np.asarray(torques, dtype=float))
     duration = float(t[-1])
     try:
         trajectory = simulate(dyn, profile, duration, dt=dt, theta0=theta0, theta_dot0=theta_dot0)
