@@ -498,6 +498,9 @@ def predict_crank_angle(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Simulate the twin forward under recorded motor torques (zero-order hold).
 
+    The torques are held by :class:`HeldTorque` (each change declared to the integrator),
+    so the cost grows with the session's length at a few sub-steps per sample.
+
     Args:
         dyn: Reduced dynamics.
         times: Sample times from the first sample [s], increasing, ``times[0] == 0``.
