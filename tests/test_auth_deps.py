@@ -155,8 +155,9 @@ def test_a_cookie_session_reads_a_patient_on_the_one_thread_route(client):
 def test_sign_in_transactions_on_postgresql(tmp_path):
     """On PostgreSQL the dependency ends its read transaction (the route runs on another
     thread: no connection is held across the switch, issue 11), while the one-thread
-    reader keeps it: the sign-in check and the read of GET /patients/{id} are one
-    transaction, one COMMIT from the request (the audit thread's own commit not counted)."""
+    reader keeps it. GET /patients/{id} itself reads on an AUTOCOMMIT connection (the
+    sign-in check and the version pointer in one statement): no BEGIN/COMMIT from the
+    request at all (the audit thread's own commit not counted)."""
     with (
         support.pg_database("exotwin_deps") as url,
         TestClient(create_app(support.make_settings(tmp_path, database_url=url))) as c,
@@ -191,7 +192,7 @@ def test_sign_in_transactions_on_postgresql(tmp_path):
         finally:
             event.remove(engine, "commit", count)
         assert read.status_code == 200, read.text
-        assert len(commits) == 1, commits
+        assert commits == [], commits
 
 
 def test_the_auth_context_says_how_the_request_signed_in(client):
