@@ -107,13 +107,24 @@ def test_history_compare_and_reconciled_verdict(server, browser):
     pg.fill(f"{row} input[data-k=ramp_s]", "2")
     pg.fill(f"{row} input[data-k=hold_s]", "3")
 
-    # 1 · the reconciled verdict: progress while the 500 samples run, then one sentence
+    # 1 · the reconciled verdict: progress while the 500 samples run, then one sentence.
+    # The check takes well under a second, so the progress lines are recorded as they are
+    # written (a MutationObserver) instead of being caught on screen in passing.
+    pg.evaluate(
+        """() => {
+        window.__progress = [];
+        const el = document.getElementById("unc-progress-text");
+        new MutationObserver(() => window.__progress.push(el.textContent))
+            .observe(el, {childList: true, characterData: true, subtree: true});
+    }"""
+    )
     _run(pg, 1)
-    expect(pg.locator("#unc-progress")).to_be_visible()
-    expect(pg.locator("#unc-progress-text")).to_contain_text("Checking the plan over 500 samples")
     _verdict(pg)
-    expect(pg.locator("#unc-progress-text")).to_contain_text("Finding how much lower the PIP")
     expect(pg.locator("#unc-progress-text")).to_contain_text("Lower target checked")
+    progress = pg.evaluate("window.__progress")
+    first = next(i for i, t in enumerate(progress) if "Checking the plan over 500 samples" in t)
+    search = next(i for i, t in enumerate(progress) if "Finding how much lower the PIP" in t)
+    assert first < search, progress
     verdict = pg.locator("#verdict-text").inner_text()
     unc = pg.evaluate("state.unc.unc.exceedance['rom:pip']")
     assert unc["probability"] >= 0.05, unc  # a softer finger overshoots 75°
