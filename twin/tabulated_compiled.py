@@ -105,31 +105,40 @@ def cuff_forces(table, theta, theta_dot, theta_ddot, motor_torque, fingertip_for
     if library is None or type(table) is not TabulatedDynamics or theta.ndim != 1:
         return table.cuff_forces(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
     _declare(library)
-    spline = table._folded_operators
     cached = table._compiled_operators
     if cached is None:
-        c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
-        ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
-        cached = (ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3])
-        table._compiled_operators = cached
-    coefficients, breakpoints, rows, cols = cached
+        cached = table._compiled_operators = _cells(table._folded_operators)
     weights = np.ascontiguousarray(
         table.cuff_loads(theta, theta_dot, theta_ddot, motor_torque, fingertip_force)
     )
-    wrapped = np.ascontiguousarray(table._wrap(theta))
-    out = np.empty((len(theta), rows))
+    out = _products(library, cached, np.ascontiguousarray(table._wrap(theta)), weights)
+    return -out.reshape(len(theta), -1, 3)
+
+
+def _cells(spline) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """A matrix-valued cubic spline's cells for ``exo_tab_products``: (coefficients
+    (cells, 4, m·k) in ascending powers, breakpoints, m, k)."""
+    c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
+    ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
+    return ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3]
+
+
+def _products(library, cells, wrapped: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Σ_k A_k(θ_i) w_ik (n, m) for the spline ``cells`` at wrapped crank angles (n,) [rad]."""
+    coefficients, breakpoints, rows, cols = cells
+    out = np.empty((len(wrapped), rows))
     library.exo_tab_products(
         coefficients.ctypes.data,
         breakpoints.ctypes.data,
         len(breakpoints) - 1,
         rows,
         cols,
-        len(theta),
+        len(wrapped),
         wrapped.ctypes.data,
         weights.ctypes.data,
         out.ctypes.data,
     )
-    return -out.reshape(len(theta), -1, 3)
+    return out
 
 
 def multiplier_products(table, theta, weights) -> np.ndarray:
@@ -149,28 +158,13 @@ def multiplier_products(table, theta, weights) -> np.ndarray:
     _declare(library)
     cached = getattr(table, "_compiled_multiplier_operators", None)
     if cached is None:
-        spline = table._operators
-        c = np.asarray(spline.c)  # (4, cells, m, k), highest power first
-        ascending = np.ascontiguousarray(c[::-1].transpose(1, 0, 2, 3).reshape(c.shape[1], 4, -1))
-        cached = (ascending, np.ascontiguousarray(spline.x, dtype=float), c.shape[2], c.shape[3])
-        table._compiled_multiplier_operators = cached
-    coefficients, breakpoints, rows, cols = cached
+        cached = table._compiled_multiplier_operators = _cells(table._operators)
+    cols = cached[3]
     if weights.shape != (len(theta), cols):
         raise ValueError(f"weights must be ({len(theta)}, {cols})")
-    wrapped = np.ascontiguousarray(table._wrap(theta), dtype=float)
-    out = np.empty((len(theta), rows))
-    library.exo_tab_products(
-        coefficients.ctypes.data,
-        breakpoints.ctypes.data,
-        len(breakpoints) - 1,
-        rows,
-        cols,
-        len(theta),
-        wrapped.ctypes.data,
-        weights.ctypes.data,
-        out.ctypes.data,
+    return _products(
+        library, cached, np.ascontiguousarray(table._wrap(theta), dtype=float), weights
     )
-    return out
 
 
 class TabulatedRK4:
