@@ -73,6 +73,10 @@ def assert_same_steps(fast, slow, theta_atol=1e-11, velocity_atol=1e-8):
     # the same adaptive step sequence: a step-size decision that sits on the acceptance
     # threshold may fall either way at round-off (fast runs: a few sub-steps in hundreds)
     slack = max(5, slow.substeps // 50)
+    if fast.end_stop:
+        # the last approach differs with the stop's kind (an event located by Illinois, or
+        # a stage failure near the boundary that quarters the sub-step until h_min)
+        slack += 10
     assert abs(fast.substeps - slow.substeps) <= slack
     # (locating the boundary as an event costs Illinois probes of 6 evaluations each)
     probes = 6 * 20 if fast.end_stop else 0

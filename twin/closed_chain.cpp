@@ -21,11 +21,11 @@
 #include <pinocchio/algorithm/kinematics.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
-#include <Eigen/Cholesky>
 
 #include <chrono>
 #include <cmath>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -78,12 +78,27 @@ struct Chain {
   std::vector<std::vector<int>> point_support;  // per point: velocity indices of its support
   // work buffers (sized at load: an evaluation allocates nothing)
   Data::Matrix6x J6;
-  MatrixXd A, A_dep, normal;
+  MatrixXd A, normal;
+  // A's dependent columns on its rows that are not identically zero (a planar linkage's
+  // out-of-plane rows are exact zeros), column-major active × n_dep, and those rows
+  std::vector<double> A_dep;
+  std::vector<int> active_rows;
+  int active = 0;
   VectorXd phi, q, q_try, start, step, B, dB, drift, rhs_dep;
   std::vector<Eigen::Vector3d> point_position;  // world positions of the loop points at q
   // world-frame spatial velocities v_i at q̇ = B, accelerations c_i at q̈ = 0, a_i at q̈ = dB/dθ
   std::vector<pinocchio::Motion> world_v, world_c, world_a;
-  Eigen::LLT<MatrixXd> llt;
+  // whole evaluations (world_terms): world-frame composite inertias and bias forces of each
+  // subtree, M, g(q), rnea(q, B, dB/dθ) − g(q)
+  using Vector6 = Eigen::Matrix<double, 6, 1>;
+  std::vector<pinocchio::Inertia> subtree_inertia;
+  std::vector<pinocchio::Force> subtree_bias;
+  MatrixXd mass;
+  VectorXd gravity, bias;
+  // gravity's potential energy [J] at potential_q (the last whole evaluation's pose)
+  bool has_potential = false;
+  double potential = 0.0;
+  VectorXd potential_q;
 
   Chain(const Model& m) : model(m), data(m) {}
 };
@@ -154,24 +169,212 @@ Eigen::Vector3d point_drift(const Chain& c, int k) {
   return a.linear() + a.angular().cross(p) + v.angular().cross(velocity);
 }
 
+// c.A_dep and c.active_rows from c.A. Leaving out rows that are zero in every dependent
+// column changes no sum of the normal equations (they only add 0·x terms).
 void gather_dependent(Chain& c) {
-  for (std::size_t j = 0; j < c.dependent.size(); ++j) c.A_dep.col(j) = c.A.col(c.dependent[j]);
+  const int r = static_cast<int>(c.A.rows()), n = static_cast<int>(c.dependent.size());
+  int active = 0;
+  for (int k = 0; k < r; ++k) {
+    for (int j = 0; j < n; ++j) {
+      if (c.A(k, c.dependent[j]) != 0.0) {
+        c.active_rows[active++] = k;
+        break;
+      }
+    }
+  }
+  c.active = active;
+  for (int j = 0; j < n; ++j) {
+    const double* column = c.A.col(c.dependent[j]).data();
+    for (int a = 0; a < active; ++a) c.A_dep[a * n + j] = column[c.active_rows[a]];
+  }
 }
 
+// The normal matrix N = AᵀA of a row-major r × n matrix A and its Cholesky factor L
+// (N = L Lᵀ, the lower triangle of the row-major n × n L), written out for the small sizes of
+// a linkage: N accumulated row by row (rank-one updates), the factor column by column.
+// Eigen's dynamic-size product and LLT cost several times this arithmetic; the sizes up to
+// kFixed are compiled with n known (loops unrolled), larger ones take the same code with n
+// at run time. False when N is not positive definite (a pivot ≤ 0 or not a number: a
+// singular pose).
+constexpr int kFixed = 12;
+
+template <int Fixed>
+bool normal_cholesky_n(const double* A, int r, int n_runtime, double* L) {
+  const int n = Fixed > 0 ? Fixed : n_runtime;
+  constexpr int capacity = Fixed > 0 ? Fixed * Fixed : 1;
+  double local[capacity];  // a fixed size accumulates in registers
+  double* S = Fixed > 0 ? local : L;
+#pragma GCC unroll 16
+  for (int i = 0; i < n; ++i)
+#pragma GCC unroll 16
+    for (int j = 0; j <= i; ++j) S[i * n + j] = 0.0;
+  for (int k = 0; k < r; ++k) {
+    const double* row = A + k * n;
+#pragma GCC unroll 16
+    for (int i = 0; i < n; ++i) {
+      const double a_i = row[i];
+#pragma GCC unroll 16
+      for (int j = 0; j <= i; ++j) S[i * n + j] += a_i * row[j];
+    }
+  }
+#pragma GCC unroll 16
+  for (int j = 0; j < n; ++j) {
+    double pivot = S[j * n + j];
+#pragma GCC unroll 16
+    for (int k = 0; k < j; ++k) pivot -= S[j * n + k] * S[j * n + k];
+    if (!(pivot > 0.0)) return false;
+    pivot = std::sqrt(pivot);
+    S[j * n + j] = pivot;
+    const double inverse = 1.0 / pivot;
+#pragma GCC unroll 16
+    for (int i = j + 1; i < n; ++i) {
+      double sum = S[i * n + j];
+#pragma GCC unroll 16
+      for (int k = 0; k < j; ++k) sum -= S[i * n + k] * S[j * n + k];
+      S[i * n + j] = sum * inverse;
+    }
+  }
+  if (Fixed > 0) {
+#pragma GCC unroll 16
+    for (int i = 0; i < n; ++i)
+#pragma GCC unroll 16
+      for (int j = 0; j <= i; ++j) L[i * n + j] = S[i * n + j];
+  }
+  return true;
+}
+
+// x ← N⁻¹ x (n) with the factor of normal_cholesky (forward then backward substitution).
+template <int Fixed>
+void cholesky_solve_n(const double* L, int n_runtime, double* x) {
+  const int n = Fixed > 0 ? Fixed : n_runtime;
+  constexpr int capacity = Fixed > 0 ? Fixed : 1;
+  double local[capacity];
+  double* y = Fixed > 0 ? local : x;
+  if (Fixed > 0) {
+#pragma GCC unroll 16
+    for (int i = 0; i < n; ++i) y[i] = x[i];
+  }
+#pragma GCC unroll 16
+  for (int i = 0; i < n; ++i) {
+    double sum = y[i];
+#pragma GCC unroll 16
+    for (int k = 0; k < i; ++k) sum -= L[i * n + k] * y[k];
+    y[i] = sum / L[i * n + i];
+  }
+#pragma GCC unroll 16
+  for (int i = n - 1; i >= 0; --i) {
+    double sum = y[i];
+#pragma GCC unroll 16
+    for (int k = i + 1; k < n; ++k) sum -= L[k * n + i] * y[k];
+    y[i] = sum / L[i * n + i];
+  }
+  if (Fixed > 0) {
+#pragma GCC unroll 16
+    for (int i = 0; i < n; ++i) x[i] = y[i];
+  }
+}
+
+template <int... Sizes>
+bool normal_cholesky_dispatch(std::integer_sequence<int, Sizes...>, const double* A, int r,
+                              int n, double* L) {
+  bool done = false, ok = false;
+  ((n == Sizes + 1 && !done ? (ok = normal_cholesky_n<Sizes + 1>(A, r, n, L), done = true)
+                            : false),
+   ...);
+  return done ? ok : normal_cholesky_n<0>(A, r, n, L);
+}
+
+template <int... Sizes>
+void cholesky_solve_dispatch(std::integer_sequence<int, Sizes...>, const double* L, int n,
+                             double* x) {
+  bool done = false;
+  ((n == Sizes + 1 && !done ? (cholesky_solve_n<Sizes + 1>(L, n, x), done = true) : false),
+   ...);
+  if (!done) cholesky_solve_n<0>(L, n, x);
+}
+
+bool normal_cholesky(const double* A, int r, int n, double* L) {
+  return normal_cholesky_dispatch(std::make_integer_sequence<int, kFixed>{}, A, r, n, L);
+}
+
+void cholesky_solve(const double* L, int n, double* x) {
+  cholesky_solve_dispatch(std::make_integer_sequence<int, kFixed>{}, L, n, x);
+}
+
+// A_dep and the factor of its normal matrix (c.normal) at the pose of c.A.
 bool factor(Chain& c) {
   gather_dependent(c);
-  // coefficient-wise product: the matrices are small (GEMM's blocking costs more)
-  c.normal.noalias() = c.A_dep.transpose().lazyProduct(c.A_dep);
-  c.llt.compute(c.normal);
-  return c.llt.info() == Eigen::Success;
+  return normal_cholesky(c.A_dep.data(), c.active, static_cast<int>(c.dependent.size()),
+                         c.normal.data());
 }
 
 // x_dep = argmin ‖A_dep x − rhs‖ (normal equations), scattered into a velocity vector.
 template <typename Rhs>
 void solve_dependent(Chain& c, const Eigen::MatrixBase<Rhs>& rhs, VectorXd& out) {
-  c.rhs_dep.noalias() = c.A_dep.transpose().lazyProduct(rhs);
-  c.llt.solveInPlace(c.rhs_dep);
+  const int n = static_cast<int>(c.dependent.size()), r = c.active;
+  const double* A = c.A_dep.data();
+  for (int j = 0; j < n; ++j) c.rhs_dep[j] = 0.0;
+  for (int a = 0; a < r; ++a) {
+    const double value = rhs[c.active_rows[a]];
+    const double* row = A + a * n;
+    for (int j = 0; j < n; ++j) c.rhs_dep[j] += row[j] * value;
+  }
+  cholesky_solve(c.normal.data(), n, c.rhs_dep.data());
   for (std::size_t j = 0; j < c.dependent.size(); ++j) out[c.dependent[j]] = c.rhs_dep[j];
+}
+
+// The rigid-body terms of a whole evaluation on the kinematics of evaluate() at q (data.oMi,
+// the world-frame joint columns S_j in data.J) and velocity_pass() at q̇ = B (world_v,
+// world_c), without another kinematics pass: with Y_i the world-frame spatial inertia of body
+// i and Yc_i that of its subtree, M_kj = S_kᵀ Yc_j S_j for k on the support of j (CRBA),
+// g_j = S_jᵀ Yc_j a_g with the base acceleration a_g = (−g, 0) (RNEA at rest), and the bias
+// of q̇ = B, q̈ = dB/dθ: f_i = Y_i a_i + v_i ×* Y_i v_i summed over the subtree, projected on
+// S_j (a_i = world_c_i + Σ_support S_k dB_k, Ṡ = v × S in world axes), plus the armature's
+// share of M (its diagonal, and armature·dB/dθ in the bias, as Pinocchio's crba and rnea).
+// Also gravity's potential energy −Σ m_i g·c_i [J] (as pinocchio::computePotentialEnergy).
+void world_terms(Chain& c) {
+  const Model& model = c.model;
+  const Data& data = c.data;
+  const int njoints = model.njoints;
+  const Eigen::Vector3d g = model.gravity.linear();
+  c.world_a[0].setZero();
+  double potential = 0.0;
+  for (int i = 1; i < njoints; ++i) {
+    const int j = c.joint_v[i];
+    c.world_a[i] = c.world_a[c.parent[i]] +
+                   pinocchio::Motion(Eigen::Matrix<double, 6, 1>(data.J.col(j) * c.dB[j]));
+    const pinocchio::Inertia Y = data.oMi[i].act(model.inertias[i]);
+    potential -= Y.mass() * g.dot(Y.lever());
+    const pinocchio::Motion& v = c.world_v[i];
+    c.subtree_inertia[i] = Y;
+    c.subtree_bias[i] = Y * (c.world_a[i] + c.world_c[i]) + v.cross(Y * v);
+  }
+  c.potential = potential;
+  c.potential_q = c.q;
+  c.has_potential = true;
+  for (int i = njoints - 1; i > 1; --i) {  // Pinocchio orders a parent before its children
+    const JointIndex p = c.parent[i];
+    if (p == 0) continue;
+    c.subtree_inertia[p] += c.subtree_inertia[i];
+    c.subtree_bias[p] += c.subtree_bias[i];
+  }
+  for (int i = 1; i < njoints; ++i) {
+    const int j = c.joint_v[i];
+    const auto S = data.J.col(j);
+    const pinocchio::Motion motion{Chain::Vector6(S)};
+    c.bias[j] = S.dot(c.subtree_bias[i].toVector()) + model.armature[j] * c.dB[j];
+    const pinocchio::Force force = c.subtree_inertia[i] * motion;
+    // g_j = S_jᵀ Yc_j a_g = (Yc_j S_j)ᵀ a_g (Yc symmetric), a_g = (−g, 0)
+    c.gravity[j] = -force.linear().dot(g);
+    const Chain::Vector6 wrench = force.toVector();
+    for (JointIndex k = static_cast<JointIndex>(i); k != 0; k = c.parent[k]) {
+      const int m = c.joint_v[k];
+      const double entry = data.J.col(m).dot(wrench);
+      c.mass(m, j) = entry;
+      c.mass(j, m) = entry;
+    }
+    c.mass(j, j) += model.armature[j];
+  }
 }
 
 }  // namespace
@@ -252,7 +455,8 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
     const int rows = 3 * n_loops;
     c->J6 = Data::Matrix6x::Zero(6, nv);
     c->A = MatrixXd::Zero(rows, nv);
-    c->A_dep = MatrixXd::Zero(rows, nv - 1);
+    c->A_dep.assign(static_cast<std::size_t>(rows) * (nv - 1), 0.0);
+    c->active_rows.assign(rows, 0);
     c->phi = VectorXd::Zero(rows);
     c->drift = VectorXd::Zero(rows);
     c->step = VectorXd::Zero(nv);
@@ -266,7 +470,6 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
     c->last_dB = VectorXd::Zero(nv);
     c->rhs_dep = VectorXd::Zero(nv - 1);
     c->normal = MatrixXd::Zero(nv - 1, nv - 1);
-    c->llt = Eigen::LLT<MatrixXd>(nv - 1);
     const int njoints = c->model.njoints;
     c->parent.assign(njoints, 0);
     c->joint_v.assign(njoints, 0);
@@ -288,6 +491,12 @@ void* exo_chain_create(int n_joints, const int* types, const int* parents,
     c->world_v.assign(njoints, pinocchio::Motion::Zero());
     c->world_c.assign(njoints, pinocchio::Motion::Zero());
     c->world_a.assign(njoints, pinocchio::Motion::Zero());
+    c->subtree_inertia.assign(njoints, pinocchio::Inertia::Zero());
+    c->subtree_bias.assign(njoints, pinocchio::Force::Zero());
+    c->mass = MatrixXd::Zero(nv, nv);
+    c->gravity = VectorXd::Zero(nv);
+    c->bias = VectorXd::Zero(nv);
+    c->potential_q = VectorXd::Zero(c->model.nq);
     return c;
   } catch (...) {
     return nullptr;
@@ -475,14 +684,14 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
     pinocchio::getFrameJacobian(model, data, c.point_joint[k], c.point_placement[k],
                                 pinocchio::LOCAL_WORLD_ALIGNED, c.J6);
   }
-  // rigid-body terms
-  pinocchio::crba(model, data, c.q);
-  data.M.triangularView<Eigen::StrictlyLower>() = data.M.transpose().triangularView<Eigen::StrictlyLower>();
-  const double inertia = c.B.dot(data.M * c.B);
-  const VectorXd gravity = pinocchio::computeGeneralizedGravity(model, data, c.q);
+  // rigid-body terms: M (CRBA), g(q) and the velocity bias rnea(q, B, dB/dθ) − g(q), on the
+  // kinematics already at q (world_terms)
+  world_terms(c);
+  const MatrixXd& mass = c.mass;
+  const double inertia = c.B.dot(mass * c.B);
+  const VectorXd& gravity = c.gravity;
   const double gravity_torque = c.B.dot(gravity);
-  const VectorXd bias = pinocchio::rnea(model, data, c.q, c.B, c.dB);
-  const double velocity_coefficient = c.B.dot(bias - gravity);
+  const double velocity_coefficient = c.B.dot(c.bias);
   mark(4);
   // out
   double* o = out;
@@ -491,7 +700,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   Eigen::Map<VectorXd>(o, nv) = c.dB; o += nv;
   Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(o, rows, nv) = c.A;
   o += rows * nv;
-  Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(o, nv, nv) = data.M;
+  Eigen::Map<Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>(o, nv, nv) = mass;
   o += nv * nv;
   o[0] = residual; o[1] = inertia; o[2] = velocity_coefficient; o[3] = gravity_torque; o += 4;
   Eigen::Map<Eigen::Vector3d>{o} = tip;
@@ -500,7 +709,7 @@ int exo_chain_terms(void* handle, double theta, const double* guess, double tole
   o += 3;
   Eigen::Map<VectorXd>(o, nv) = gravity;
   o += nv;
-  Eigen::Map<VectorXd>(o, nv) = bias - gravity;
+  Eigen::Map<VectorXd>(o, nv) = c.bias;
   o += nv;
   Eigen::Map<Eigen::Matrix<double, 3, Eigen::Dynamic, Eigen::RowMajor>>(o, 3, nv) = c.J6.topRows<3>();
   mark(5);
@@ -521,7 +730,9 @@ extern "C" {
 // twin's energy balance), for the compiled direct loop (twin/direct_dp5.cpp).
 double exo_chain_potential(void* handle, const double* q) {
   Chain& c = *static_cast<Chain*>(handle);
-  const VectorXd config = Eigen::Map<const VectorXd>(q, c.model.nq);
+  const Eigen::Map<const VectorXd> config(q, c.model.nq);
+  // a grid row's pose is the last whole evaluation's: its potential was computed there
+  if (c.has_potential && config == c.potential_q) return c.potential;
   return pinocchio::computePotentialEnergy(c.model, c.data, config);
 }
 
@@ -543,7 +754,13 @@ void exo_chain_multipliers(void* handle, const double* f, double* out) {
   const int n_dep = static_cast<int>(c.dependent.size());
   VectorXd f_dep(n_dep);
   for (int j = 0; j < n_dep; ++j) f_dep[j] = f[c.dependent[j]];
-  Eigen::Map<VectorXd>(out, rows) = c.A_dep * c.llt.solve(f_dep);
+  cholesky_solve(c.normal.data(), n_dep, f_dep.data());
+  for (int k = 0; k < rows; ++k) out[k] = 0.0;
+  for (int a = 0; a < c.active; ++a) {
+    double sum = 0.0;
+    for (int j = 0; j < n_dep; ++j) sum += c.A_dep[a * n_dep + j] * f_dep[j];
+    out[c.active_rows[a]] = sum;
+  }
   using Rotation = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
   double* o = out + rows;
   for (int i = 0; i < c.n_loops; ++i, o += 9) {
@@ -556,6 +773,54 @@ void exo_chain_multipliers(void* handle, const double* f, double* out) {
     Eigen::Map<Rotation>{o} =
         c.data.oMi[c.point_joint[k]].rotation() * c.point_placement[k].rotation();
   }
+}
+
+}  // extern "C"
+
+extern "C" {
+
+// Minimum-norm loop multipliers of n states at once (ReducedDynamics.loads_and_cuff_forces_
+// stacked): for each state, λ = A_dep N⁻¹ f_dep with N = A_depᵀ A_dep, the solution of
+// A_depᵀ λ = f_dep in the range of A_dep (as Mechanism.loop_multipliers).
+// jacobian: n × rows × nv (row-major: A of each state); rhs: n × nv generalized forces
+// [N·m]; dependent: n_dep velocity indices of the dependent joints; out: n × rows [N].
+// Returns the number of states whose normal matrix was not positive definite (their rows
+// of out are NaN).
+long exo_least_norm_multipliers(long n, int rows, int nv, int n_dep, const int* dependent,
+                                const double* jacobian, const double* rhs, double* out) {
+  std::vector<double> A(static_cast<std::size_t>(rows) * n_dep), L(n_dep * n_dep), x(n_dep);
+  std::vector<int> active_rows(rows);
+  long failed = 0;
+  for (long s = 0; s < n; ++s) {
+    const double* J = jacobian + s * rows * nv;
+    const double* f = rhs + s * nv;
+    double* lambda = out + s * rows;
+    int active = 0;  // rows zero in every dependent column add nothing (gather_dependent)
+    for (int k = 0; k < rows; ++k) {
+      lambda[k] = 0.0;
+      for (int j = 0; j < n_dep; ++j) {
+        if (J[k * nv + dependent[j]] != 0.0) {
+          active_rows[active++] = k;
+          break;
+        }
+      }
+    }
+    for (int j = 0; j < n_dep; ++j)
+      for (int a = 0; a < active; ++a) A[a * n_dep + j] = J[active_rows[a] * nv + dependent[j]];
+    if (!normal_cholesky(A.data(), active, n_dep, L.data())) {
+      for (int k = 0; k < rows; ++k) lambda[k] = NAN;
+      failed += 1;
+      continue;
+    }
+    for (int j = 0; j < n_dep; ++j) x[j] = f[dependent[j]];
+    cholesky_solve(L.data(), n_dep, x.data());
+    for (int a = 0; a < active; ++a) {
+      double sum = 0.0;
+      for (int j = 0; j < n_dep; ++j) sum += A[a * n_dep + j] * x[j];
+      lambda[active_rows[a]] = sum;
+    }
+  }
+  return failed;
 }
 
 }  // extern "C"

@@ -796,12 +796,21 @@ class ReducedDynamics:
             + gravity
             - generalized
         )
-        dependent = mech.dependent_indices
+        multipliers = self._least_norm_multipliers(jacobian, rhs)
+        return fingertip_force, -multipliers.reshape(n, mech.n_loops, 3)
+
+    def _least_norm_multipliers(self, jacobian: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """λ = A_dep (A_depᵀ A_dep)⁻¹ rhs_dep per state (n, 3·n_loops) [N]: compiled when the
+        native stage is in use (one C call), else numpy's batched solve."""
+        dependent = self.mechanism.dependent_indices
+        if self._native is not None and len(jacobian):
+            multipliers = native_stage.least_norm_multipliers(jacobian, rhs, dependent)
+            if multipliers is not None:
+                return multipliers
         jac_dep = jacobian[:, :, dependent]
         normal = np.einsum("nri,nrj->nij", jac_dep, jac_dep)
         solution = np.linalg.solve(normal, rhs[:, dependent, None])[..., 0]
-        multipliers = np.einsum("nri,ni->nr", jac_dep, solution)
-        return fingertip_force, -multipliers.reshape(n, mech.n_loops, 3)
+        return np.einsum("nri,ni->nr", jac_dep, solution)
 
     def contact_gap(self, theta: float, theta_dot: float) -> float:
         """Contact gap g = min(δ, δ + (c/k) δ̇) [m]: the contact force acts iff g > 0."""

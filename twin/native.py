@@ -241,6 +241,14 @@ def declare_signatures(library: ctypes.CDLL) -> None:
     library.exo_chain_profile.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
     library.exo_chain_multipliers.restype = None
     library.exo_chain_multipliers.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+    library.exo_least_norm_multipliers.restype = ctypes.c_long
+    library.exo_least_norm_multipliers.argtypes = [
+        ctypes.c_long,
+        ctypes.c_int,
+        ctypes.c_int,
+        ctypes.c_int,
+        *[ctypes.c_void_p] * 4,
+    ]
     library.exo_chain_terms.restype = ctypes.c_int
     library.exo_chain_terms.argtypes = [
         ctypes.c_void_p,
@@ -285,6 +293,45 @@ def declare_signatures(library: ctypes.CDLL) -> None:
         ctypes.c_double,
         double_p,
     ]
+
+
+def least_norm_multipliers(
+    jacobian: np.ndarray, generalized_force: np.ndarray, dependent: np.ndarray
+) -> np.ndarray | None:
+    """Loop multipliers λ = A_dep (A_depᵀ A_dep)⁻¹ f_dep of n states, compiled.
+
+    The batched form of :meth:`~twin.mechanism.Mechanism.loop_multipliers` that
+    :meth:`~twin.dynamics.ReducedDynamics.loads_and_cuff_forces_stacked` uses for a run's
+    cuff forces (one C call instead of numpy's per-matrix solves).
+
+    Args:
+        jacobian: Constraint Jacobians A (n, 3·n_loops, nv).
+        generalized_force: f (n, nv) [N·m].
+        dependent: Velocity indices of the dependent joints (n_dep,).
+
+    Returns:
+        λ (n, 3·n_loops) [N], or ``None`` when the library is not loaded or a normal matrix
+        is not positive definite (the caller's numpy path then decides).
+    """
+    library = load()
+    if library is None or not hasattr(library, "exo_least_norm_multipliers"):
+        return None
+    jacobian = np.ascontiguousarray(jacobian, dtype=float)
+    force = np.ascontiguousarray(generalized_force, dtype=float)
+    n, rows, nv = jacobian.shape
+    index = np.ascontiguousarray(dependent, dtype=np.intc)
+    out = np.empty((n, rows))
+    failed = library.exo_least_norm_multipliers(
+        n,
+        rows,
+        nv,
+        len(index),
+        index.ctypes.data,
+        jacobian.ctypes.data,
+        force.ctypes.data,
+        out.ctypes.data,
+    )
+    return None if failed else out
 
 
 def status() -> str:
