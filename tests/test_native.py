@@ -423,3 +423,52 @@ def test_compiled_cuff_force_products_equal_the_tables(object_table):
         rtol=0,
         atol=1e-12 * np.abs(want).max(),
     )
+
+
+def test_compiled_multipliers_equal_numpy_least_norm_solutions(nominal_mechanism):
+    """exo_least_norm_multipliers (a run's cuff forces) equals numpy's normal equations at
+    real poses, leaves identically zero rows out without changing the result (λ = 0 there),
+    and hands a singular normal matrix back to numpy (None)."""
+    dyn = ReducedDynamics(nominal_mechanism)
+    low, high = nominal_mechanism.reachable_range()
+    thetas = np.random.default_rng(11).uniform(low, high, 40)
+    jacobian = np.array([dyn.theta_terms(t).constraint_jacobian for t in thetas])
+    rhs = np.random.default_rng(12).normal(size=(len(thetas), dyn.model.nv))
+    dependent = np.asarray(nominal_mechanism.dependent_indices)
+    zero_rows = np.flatnonzero(~jacobian[0][:, dependent].any(axis=1))
+    assert len(zero_rows) == 3  # the planar device's out-of-plane rows
+    got = native_stage.least_norm_multipliers(jacobian, rhs, dependent)
+    jac_dep = jacobian[:, :, dependent]
+    normal = np.einsum("nri,nrj->nij", jac_dep, jac_dep)
+    solution = np.linalg.solve(normal, rhs[:, dependent, None])[..., 0]
+    want = np.einsum("nri,ni->nr", jac_dep, solution)
+    assert got is not None
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.abs(want).max())
+    assert np.all(got[:, zero_rows] == 0.0)
+    singular = jacobian.copy()
+    singular[5, :, dependent[0]] = 0.0  # a dependent joint that no loop sees
+    assert native_stage.least_norm_multipliers(singular, rhs, dependent) is None
+
+
+def test_geared_joints_mass_matrix_and_bias_match_python():
+    """The whole evaluation's world-frame passes (M, g, bias) carry a rotor's armature on
+    any joint as Pinocchio's crba and rnea do: on M's diagonal and as armature·dB/dθ."""
+    armature = np.array([2e-4, 5e-5, 1e-3])
+    geared = Mechanism.from_urdf(TEST_URDF / "slider_crank.urdf")
+    geared.model.armature[:] = armature
+    plain = ReducedDynamics(
+        Mechanism.from_urdf(TEST_URDF / "slider_crank.urdf"), gravity=(0.0, -9.81, 0.0)
+    )
+    native, python = pair(geared, gravity=(0.0, -9.81, 0.0))
+    assert native.uses_native and np.array_equal(native.model.armature, armature)
+    low, high = geared.reachable_range()
+    for theta in np.random.default_rng(13).uniform(low, high, 10):
+        for dyn in (native, python, plain):
+            dyn.reset()
+        terms = native.theta_terms(theta)
+        assert_terms_equal(terms, python.theta_terms(theta))
+        bare = plain.theta_terms(theta)
+        B = terms.motion_direction
+        assert terms.effective_inertia - bare.effective_inertia == pytest.approx(
+            float(armature @ (B * B)), rel=1e-9
+        )

@@ -357,10 +357,11 @@ class DirectDP5:
         library.exo_direct_counts(
             handle, ctypes.byref(rows), ctypes.byref(samples), ctypes.byref(size)
         )
-        row_state = np.zeros((rows.value, _ROW_COLUMNS))
-        row_terms = np.zeros((rows.value, size.value))
-        sample_state = np.zeros((samples.value, _SAMPLE_COLUMNS))
-        sample_terms = np.zeros((samples.value, size.value))
+        # filled whole by exo_direct_copy
+        row_state = np.empty((rows.value, _ROW_COLUMNS))
+        row_terms = np.empty((rows.value, size.value))
+        sample_state = np.empty((samples.value, _SAMPLE_COLUMNS))
+        sample_terms = np.empty((samples.value, size.value))
         library.exo_direct_copy(
             handle,
             row_state.ctypes.data,
