@@ -48,6 +48,27 @@ __all__ = ["API_PREFIX", "STATIC_DIR", "api_router", "create_app", "plotly_js_pa
 
 log = logging.getLogger("exotwin.app")
 
+
+def warn_if_twin_uncompiled() -> bool:
+    """Log a warning when the twin's compiled stage is not in use (the operator's cue).
+
+    Simulations are then still exact (the Python path runs the same algorithm) but several
+    times slower, so plans and their checks take seconds instead of milliseconds.
+
+    Returns:
+        True when the warning was logged.
+    """
+    from twin import native
+
+    if native.load() is not None:
+        return False
+    log.warning(
+        "the twin's compiled stage is not in use (%s): simulations run the Python path, "
+        "several times slower; build it with 'exotwin native build'",
+        native.status(),
+    )
+    return True
+
 API_PREFIX = "/api/v1"
 STATIC_DIR = REPO_ROOT / "static"
 
@@ -245,6 +266,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.login_hash_concurrency, settings.login_queue_max
         )
         app.state.planner = Planner(settings)
+        warn_if_twin_uncompiled()
         from app.session_records import purge_expired_recordings
 
         await anyio.to_thread.run_sync(

@@ -99,3 +99,21 @@ def test_demo_fills_a_server_and_its_recording_replays(tmp_path: Path, capsys, m
     assert main(["demo"]) == 0
     out = capsys.readouterr().out
     assert f"patient {DEMO_CODE} reused" in out and "demo-session.mcap" in out
+
+
+def test_the_server_warns_when_the_twin_is_not_compiled(monkeypatch, caplog):
+    """A missing compiled stage is named at start-up with the command that fixes it (the
+    simulations stay exact on the Python path, only slower)."""
+    import logging
+
+    from app.main import warn_if_twin_uncompiled
+    from twin import native
+
+    assert not warn_if_twin_uncompiled()  # the test command builds it
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native, "_reason", "disabled by EXOTWIN_NATIVE=0")
+    monkeypatch.setattr(native, "load", lambda build_if_missing=False: None)
+    with caplog.at_level(logging.WARNING, logger="exotwin.app"):
+        assert warn_if_twin_uncompiled()
+    assert "EXOTWIN_NATIVE=0" in caplog.text
+    assert "exotwin native build" in caplog.text
