@@ -69,6 +69,7 @@ def warn_if_twin_uncompiled() -> bool:
     )
     return True
 
+
 API_PREFIX = "/api/v1"
 STATIC_DIR = REPO_ROOT / "static"
 
