@@ -109,7 +109,8 @@ def test_reach_report_ends_are_the_twin_joint_angles_at_the_range_ends() -> None
             math.degrees(at_hi[joint]), abs=1e-4
         )
         lo_deg, hi_deg = fitted.reach.joint_ranges_deg[joint]
-        assert lo_deg <= math.degrees(at_hi[joint]) <= hi_deg
+        # the sweep's warm-started closure and this fresh one agree to round-off (1 ulp here)
+        assert lo_deg - 1e-9 <= math.degrees(at_hi[joint]) <= hi_deg + 1e-9
 
 
 def test_measured_lengths_override_the_ratios() -> None:
