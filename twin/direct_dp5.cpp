@@ -802,7 +802,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
       if (sampled) sample();
       if (event == 0) {
         if (with_contact) R.g_prev = g_n;
-        const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
+        const double grown = h * step_growth(err);
         R.h = std::min(clipped ? std::max(R.h, grown) : grown, h_max);
         continue;
       }

@@ -10,7 +10,10 @@
 // with Δ = y1 − y0.
 #pragma once
 
+#include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 
 namespace exo_dp5 {
 
@@ -34,11 +37,59 @@ constexpr double kHMax = 16.0;       // longest sub-step relative to dt (integra
 constexpr double kStopReach = 1e-9;  // "on" a range boundary [rad]
 constexpr double kStopZone = 1e-5;   // a stage failure this close to a boundary is the stop
 
+// The ladder's rungs 2^(j/16) for j in [kLowRung, kHighRung], each std::pow(2.0, j / 16.0)
+// (the value the formula of step_rung takes), computed once.
+constexpr int kLowRung = -16 * 40, kHighRung = 16 * 6;
+struct Ladder {
+  double rung[kHighRung - kLowRung + 1];
+  Ladder() {
+    for (int j = kLowRung; j <= kHighRung; ++j) rung[j - kLowRung] = std::pow(2.0, j / 16.0);
+  }
+};
+inline const Ladder& ladder() {
+  static const Ladder table;
+  return table;
+}
+
 // The sub-step taken for the controller's proposal h [s]: the largest of the geometric
 // ladder dt·2^(j/16) not above it (integrator._rung). Round-off differences between the
 // loops (Python, compiled, batch) then leave the step sequence unchanged.
+//
+// The result is dt · 2^(floor(16 log2(h/dt))/16) with libm's log2 and pow, as the formula
+// of the last line; the rung is looked up instead: j is found by comparing r = h/dt with
+// the tabulated rungs (a first guess from r's binary exponent and mantissa bits), and the
+// formula decides only when r is within 1e-12 relative of a rung (there log2's rounding
+// could move the floor; elsewhere 16 log2 r is ≥ 1e-11 from an integer, far beyond log2's
+// error of a few 1e-15). tests/test_dp5_core.py checks it against the formula.
 inline double step_rung(double h, double dt) {
+  const double r = h / dt;
+  std::uint64_t bits;
+  std::memcpy(&bits, &r, sizeof bits);
+  const int exponent = static_cast<int>((bits >> 52) & 0x7ff) - 1023;  // r = m · 2^exponent
+  if (exponent > -40 && exponent < 6 && !(bits >> 63)) {               // normal, positive
+    const std::uint64_t one = 0x3ff0000000000000ULL;
+    double mantissa;  // m ∈ [1, 2)
+    const std::uint64_t fraction = (bits & 0x000fffffffffffffULL) | one;
+    std::memcpy(&mantissa, &fraction, sizeof mantissa);
+    int j = 16 * exponent + static_cast<int>(16.0 * (mantissa - 1.0));  // at most 2 low
+    if (j < kLowRung) j = kLowRung;
+    const double* rung = ladder().rung - kLowRung;
+    while (j < kHighRung && rung[j + 1] <= r) ++j;
+    while (j > kLowRung && rung[j] > r) --j;
+    if (j < kHighRung && rung[j] <= r && r < rung[j + 1] && r - rung[j] > 1e-12 * r &&
+        rung[j + 1] - r > 1e-12 * r)
+      return dt * rung[j];
+  }
   return dt * std::pow(2.0, std::floor(16.0 * std::log2(h / dt)) / 16.0);
+}
+
+// min(5, 0.9 err^(−1/4)): the controller's growth of an accepted sub-step (integrator's
+// grown), err its error relative to the tolerance (floored at 1e-10 as there). The cap
+// binds for err ≤ (0.9/5)^4 = 1.0498e-3; below 1e-3 (0.9 err^(−1/4) ≥ 5.06) the pow is not
+// needed for the same result.
+inline double step_growth(double err) {
+  if (err < 1e-3) return 5.0;
+  return std::min(5.0, 0.9 * std::pow(err, -0.25));
 }
 
 // The stage derivatives of one component (k1, k3, k4, k5, k6, k7).
