@@ -273,10 +273,14 @@ def test_uncertainty_sample_step_limit_is_published_and_exact(client, auth):
     assert "allowed samples are 20–300" in detail["msg"]
 
 
-def test_a_check_whose_client_leaves_is_stopped_and_frees_the_pool(live_server):
+def test_a_check_whose_client_leaves_is_stopped_and_frees_the_pool(live_server, monkeypatch):
     # the page aborts a superseded check; the server stops its batch between sample blocks
     # (Planner.run_background, cancellable) instead of computing it for nobody
     import httpx
+
+    # the 2000-sample check must outlast the client's 0.5 s: on one thread (≈ 1.2 s), as
+    # the batch's 2 threads finish it in about the time the client takes to leave
+    monkeypatch.setenv("EXOTWIN_BATCH_WORKERS", "1")
 
     url, headers = f"{live_server.url}{API}", support.http_login(live_server.url)
     patient = httpx.post(f"{url}/patients/", json=PATIENT, headers=headers, timeout=60).json()

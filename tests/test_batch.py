@@ -385,6 +385,65 @@ def test_a_cancellable_batch_runs_in_blocks_equal_to_one_call_and_stops_when_ask
     assert f"after {CANCEL_BLOCK} of {samples} samples" in str(stopped.value)
 
 
+def test_the_threads_of_the_compiled_batch_give_the_same_result_as_one(contact_table):
+    # every sample runs alone on its thread's copy of the table (its own P, D cells), taken
+    # in whatever order the threads get to it: the result does not depend on the threads
+    samples = 23
+    rng = np.random.default_rng(8)
+    params = BatchParameters.nominal(contact_table, samples).replace(
+        stiffness_scale=rng.uniform(0.6, 1.6, (samples, 3)),
+        rest_shift=rng.uniform(-0.1, 0.1, (samples, 3)),
+        coulomb=rng.uniform(1e-3, 5e-3, samples),
+        contact_stiffness=rng.uniform(1500.0, 3500.0, samples),
+    )
+    batch = BatchDynamics(contact_table)
+    theta0 = batch.contact_start(batch.rest_angles(params))
+    runs = [
+        simulate_batch(
+            contact_table, PROFILE, 1.2, params, theta0=theta0, dynamics=batch, workers=workers
+        )
+        for workers in (1, 2, 5)
+    ]
+    assert all(run.compiled for run in runs)
+    assert runs[0].peak_fingertip_force.max() > 0.0  # the contact is reached
+    for run in runs[1:]:
+        for name in (
+            "crank_angle",
+            "crank_velocity",
+            "peak_speed",
+            "peak_fingertip_force",
+            "evaluations",
+            "max_local_error",
+            "joint_min",
+            "joint_max",
+        ):
+            np.testing.assert_array_equal(getattr(run, name), getattr(runs[0], name))
+    # and each sample is still the serial run of its inputs
+    k = 3
+    one = simulate_batch(
+        contact_table, PROFILE, 1.2, params.take([k]), theta0=theta0[k], dynamics=batch
+    )
+    np.testing.assert_array_equal(one.crank_angle[:, 0], runs[2].crank_angle[:, k])
+
+
+def test_the_batch_threads_default_to_the_cores_and_can_be_set(monkeypatch):
+    from twin.analysis.batch import _workers, default_workers
+
+    monkeypatch.delenv("EXOTWIN_BATCH_WORKERS", raising=False)
+    assert default_workers() >= 1
+    monkeypatch.setenv("EXOTWIN_BATCH_WORKERS", "3")
+    assert default_workers() == 3
+    assert _workers(None, 500) == 3
+    assert _workers(None, 5) == 1  # at most one thread per 4 samples
+    assert _workers(2, 500) == 2
+    monkeypatch.setenv("EXOTWIN_BATCH_WORKERS", "many")
+    with pytest.raises(SpecError, match="EXOTWIN_BATCH_WORKERS"):
+        default_workers()
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(SpecError, match="workers"):
+            _workers(bad, 500)
+
+
 def test_the_rhs_of_many_rows_equals_each_row_bit_for_bit(contact_table):
     # outputs() and rest_angles() evaluate every row × sample at once
     samples = 9

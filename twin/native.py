@@ -90,7 +90,7 @@ _DEFINES = (
     "-DBOOST_MPL_LIMIT_VECTOR_SIZE=30",
     "-DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
 )
-_FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-DNDEBUG")
+_FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-pthread", "-DNDEBUG")
 
 
 class NativeUnavailable(TwinError):

@@ -58,10 +58,13 @@ def _declare(library) -> None:
         ctypes.c_void_p,
         ctypes.c_void_p,
         ctypes.c_void_p,
+        ctypes.c_long,
         ctypes.c_void_p,
         ctypes.c_void_p,
         ctypes.c_void_p,
         ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_long,
     ]
     library.exo_tab_products.restype = None
     library.exo_tab_products.argtypes = [
@@ -372,28 +375,35 @@ class TabulatedRK4:
         self,
         dt: float,
         steps: int,
-        passive: tuple[np.ndarray, np.ndarray] | None,
+        passive: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
         params: np.ndarray,
         tolerance: float = DEFAULT_TOLERANCE,
         max_substeps: int = MAX_SUBSTEPS,
         max_evaluations: int = MAX_EVALUATIONS,
         out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        workers: int = 1,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The loop for many parameter samples of this table (``exo_tab_batch``).
 
         Args:
             dt: Output step [s].
             steps: Output steps.
-            passive: ``None`` (the table's P(θ), D(θ)) or per-sample (values, slopes), each
-                (2·S, grid points): P [N·m] (row 2s) and D [N·m·s/rad] (row 2s + 1) at the
-                table's grid and their spline slopes; each cell's cubic is built from them
-                as :class:`scipy.interpolate.CubicHermiteSpline` does.
+            passive: ``None`` (the table's P(θ), D(θ)) or per sample ``(weights, values,
+                slopes)``: weights (2·S, b) of P [N·m] (row 2s) and D [N·m·s/rad] (row
+                2s + 1) on b basis functions whose values at the table's grid and spline
+                slopes are ``values`` and ``slopes`` (b, grid points); a sample's P and D
+                at the grid are those combinations (computed per sample by the loop), each
+                cell's cubic built from them as
+                :class:`scipy.interpolate.CubicHermiteSpline` does.
             params: (S, 7): crank viscous b [N·m·s/rad], Coulomb f_c [N·m], contact k [N/m],
                 contact c [N·s/m], motor-torque scale, θ0 [rad], θ̇0 [rad/s].
             tolerance, max_substeps, max_evaluations: As :meth:`integrate`.
             out: Arrays to write θ (S, steps + 1), θ̇ (S, steps + 1) and the summary
                 (S, 12) into (C-contiguous float64, e.g. row blocks of a larger batch's
                 arrays); new arrays by default.
+            workers: Threads that share the samples (the calling one included; the GIL is
+                released). Each runs its samples on its own copy of the table, so the
+                result does not depend on it.
 
         Returns:
             θ (S, steps + 1) [rad], θ̇ (S, steps + 1) [rad/s] and the summary (S, 12):
@@ -406,14 +416,28 @@ class TabulatedRK4:
         samples = params.shape[0]
         coefficients = self._keep[0].copy()  # the samples overwrite its P, D channels
         cells = coefficients.shape[0]
-        pointers: list[int | None] = [None, None, None]
+        pointers: list[int | None] = [None, None, None, 0, None]
         if passive is not None:
-            values, slopes = (np.ascontiguousarray(a, dtype=float) for a in passive)
-            if values.shape != (2 * samples, cells + 1) or slopes.shape != values.shape:
-                raise ValueError(f"passive values and slopes must be ({2 * samples}, {cells + 1})")
+            weights, values, slopes = (np.ascontiguousarray(a, dtype=float) for a in passive)
+            basis = weights.shape[1] if weights.ndim == 2 else -1
+            if (
+                weights.shape != (2 * samples, basis)
+                or values.shape != (basis, cells + 1)
+                or slopes.shape != values.shape
+            ):
+                raise ValueError(
+                    f"passive weights must be ({2 * samples}, b), values and slopes "
+                    f"(b, {cells + 1})"
+                )
             dx = np.ascontiguousarray(np.diff(self.table.grid), dtype=float)
-            self._batch_passive = (values, slopes, dx)
-            pointers = [values.ctypes.data, slopes.ctypes.data, dx.ctypes.data]
+            self._batch_passive = (weights, values, slopes, dx)
+            pointers = [
+                weights.ctypes.data,
+                values.ctypes.data,
+                slopes.ctypes.data,
+                basis,
+                dx.ctypes.data,
+            ]
         self._batch_keep = coefficients  # the handle points at it from now on
         rigid = bool(self.table.dynamics.has_contact and self.table.dynamics.contact.rigid)
         if out is None:
@@ -447,5 +471,6 @@ class TabulatedRK4:
             theta.ctypes.data,
             velocity.ctypes.data,
             summary.ctypes.data,
+            max(1, int(workers)),
         )
         return theta, velocity, summary

@@ -16,16 +16,20 @@
 // Periodic tables (a fully rotating crank) wrap θ into the tabulated turn as
 // TabulatedDynamics does and have no end stops; URDF joint Coulomb friction adds
 // f_j B_j tanh(B_j θ̇ / ε) per tabulated B_j channel. exo_tab_batch runs the same loop for
-// many parameter samples of one table (twin/analysis/batch.py): per sample the passive
-// channels P(θ), D(θ), crank friction, contact k and c, a motor-torque scale and the initial
-// state change, and the peaks (|θ̇|, fingertip force) and θ extremes are tracked over every
-// grid point and sub-step end.
+// many parameter samples of one table (twin/analysis/batch.py), on several threads (each
+// with its own copy of the table): per sample the passive channels P(θ), D(θ), crank
+// friction, contact k and c, a motor-torque scale and the initial state change, and the
+// peaks (|θ̇|, fingertip force) and θ extremes are tracked over every grid point and
+// sub-step end.
 //
 // Units: SI throughout (rad, rad/s, s, N·m, m, J).
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <functional>
+#include <system_error>
+#include <thread>
 #include <vector>
 
 #include "dp5_core.hpp"
@@ -86,6 +90,10 @@ struct Tabulated {
   double torque_scale = 1.0;             // multiplier on τ_m(t) (batch samples)
   long knot_hint = 0;                    // last knot segment used by profile()
   bool track = false;                    // track peaks and θ extremes (exo_tab_batch)
+  bool grid_work = true;                 // write W at the grid rows (exo_tab_batch: not)
+  // per cell: its δ(θ) cubic is negative on the whole cell by a safe bound (mark_apart),
+  // so there the gap is < 0 and the fingertip force 0 (empty: not known, e.g. periodic)
+  std::vector<unsigned char> apart;
   Run run;
 };
 
@@ -147,12 +155,41 @@ Eval stage(Tabulated& T, double theta, double v, double tau, int regime) {
   return {(net - conservative) / (c[0] + s * (c[1] + s * (c[2] + s * c[3]))), net * v};
 }
 
+// The cell of θ [rad] (θ wrapped into a periodic table's turn; clipped to the table).
+inline long cell_index(const Tabulated& T, double theta) {
+  const long index = static_cast<long>((theta - T.low) / T.step);
+  return std::min(std::max(index, 0L), T.cells - 1);
+}
+
 const double* cell(const Tabulated& T, double theta, double* s) {
   theta = wrap(T, theta);
-  long index = static_cast<long>((theta - T.low) / T.step);
-  index = std::min(std::max(index, 0L), T.cells - 1);
+  const long index = cell_index(T, theta);
   *s = theta - (T.low + index * T.step);
   return T.coefficients + 4 * T.channels * index;
+}
+
+// Whether θ [rad] is in a cell where δ < 0 throughout (T.apart; a non-periodic table): the
+// gap min(δ, δ + (c/k) δ̇) ≤ δ is negative and the contact pushes nothing, whatever θ̇ is.
+inline bool surely_apart(const Tabulated& T, double theta) {
+  return !T.apart.empty() && T.apart[cell_index(T, theta)] != 0;
+}
+
+// T.apart from the δ(θ) channel (power coefficients 20–23): a cell is apart when
+// δ_k + |δ'_k| h + |δ''_k| h² + |δ'''_k| h³ (≥ δ anywhere in the cell, h the cell width with
+// a margin for θ's rounding) is below zero by more than 1e-9 of its terms' magnitude, far
+// beyond the rounding of the cubic's evaluation. Periodic tables are not marked.
+void mark_apart(Tabulated& T) {
+  T.apart.clear();
+  if (!T.with_contact || T.period > 0.0) return;
+  const double h = T.step * (1.0 + 1e-6);
+  T.apart.resize(static_cast<std::size_t>(T.cells));
+  for (long i = 0; i < T.cells; ++i) {
+    const double* c = T.coefficients + 4 * T.channels * i + 20;
+    const double spread =
+        std::fabs(c[1]) * h + std::fabs(c[2]) * h * h + std::fabs(c[3]) * h * h * h;
+    const double bound = c[0] + spread;
+    T.apart[i] = bound + 1e-9 * (std::fabs(c[0]) + spread) < 0.0 ? 1 : 0;
+  }
 }
 
 // Contact gap g = min(δ, δ + (c/k) δ̇) [m] (ContactModel.gap); −1 without contact.
@@ -346,8 +383,8 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
       force = inertia_at(T, theta) * stage(T, theta, 0.0, profile(T, t), 0).a /
               slope_at(T, theta);
       R.evaluations = evaluations;
-    } else if (!T.rigid) {  // ContactModel.force_magnitude on the tabulated δ, dδ/dθ
-      double s;
+    } else if (!T.rigid && !surely_apart(T, theta)) {  // ContactModel.force_magnitude
+      double s;                                         // on the tabulated δ, dδ/dθ
       const double* c = cell(T, theta, &s);
       const double depth = c[20] + s * (c[21] + s * (c[22] + s * c[23]));
       if (depth > 0.0) {
@@ -518,7 +555,8 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
           end_offset = t_row - R.t;
           bound = th_r > high ? high : low;
           f_end = th_r - bound;
-        } else if (T.with_contact) {
+        } else if (T.with_contact && !((T.rigid || R.regime == 0) && surely_apart(T, th_r))) {
+          // (a row where the crank is surely apart from the object, off it: no event)
           const double g_r = gap(T, th_r, v_r);
           if (T.rigid) {
             // an impact moves the crank deeper than the stop and than where the sub-step
@@ -536,7 +574,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
         if (event != 0) break;
         R.n += 1;
         R.attempts = 0;
-        record(th_r, v_r, dense(R.work, next.work, next.k_work, h, sigma));
+        record(th_r, v_r, T.grid_work ? dense(R.work, next.work, next.k_work, h, sigma) : 0.0);
         base = t_row - R.t;
         last_theta = th_r;
         last_v = v_r;
@@ -596,7 +634,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
       }
       if (event == 0) {
         if (T.with_contact) R.g_prev = g_n;
-        const double grown = h * std::min(5.0, 0.9 * std::pow(std::max(err, 1e-10), -0.25));
+        const double grown = h * step_growth(err);
         R.h = std::min(clipped ? std::max(R.h, grown) : grown, h_max);
         continue;
       }
@@ -682,15 +720,157 @@ void exo_tab_extend(void* handle, int with_contact, double period, const long* f
     T.friction_offsets.push_back(4 * friction_channels[j]);
     T.friction_coulomb.push_back(friction_coulomb[j]);
   }
+  mark_apart(T);
 }
 
-// The loop for `samples` parameter samples of one table, one after the other.
+}  // extern "C"
+
+namespace {
+
+// What every sample of exo_tab_batch shares (read only while the workers run); the
+// arrays are those of exo_tab_batch.
+struct BatchJob {
+  long samples;
+  bool rigid;
+  double tolerance;
+  long max_substeps, max_evaluations;
+  double dt;  // output step [s]
+  long steps;
+  const double* weights;  // (2·samples, basis) or null
+  const double* basis_values;  // (basis, cells + 1)
+  const double* basis_slopes;  // (basis, cells + 1)
+  long basis;
+  const double* dx;
+  const double* params;
+  double* out_theta;
+  double* out_v;
+  double* summary;
+};
+
+// Per-worker scratch rows: those of exo_tab_run that the batch does not return, and one
+// passive channel's grid values and slopes.
+struct Scratch {
+  std::vector<double> work, impact, locked, y, m;
+  Scratch(long width, long points)
+      : work(width), impact(width), locked(width), y(points), m(points) {}
+};
+
+// out[i] = Σ_b w_b basis[b][i] over the grid points i (basis rows with w_b = 0 skipped).
+void combine(const double* w, const double* basis, long count, long points, double* out) {
+  std::fill(out, out + points, 0.0);
+  for (long b = 0; b < count; ++b) {
+    const double weight = w[b];
+    if (weight == 0.0) continue;
+    const double* row = basis + b * points;
+    for (long i = 0; i < points; ++i) out[i] += weight * row[i];
+  }
+}
+
+// Sample k's P(θ) and D(θ) cells into `coefficients` (T's table: channels 3 and 4): the
+// grid values and spline slopes are the sample's weights on the basis functions'
+// (twin/analysis/batch.py, _passive_basis), each cell's cubic built from them as scipy's
+// CubicHermiteSpline does (the same operations).
+void load_passive(const Tabulated& T, double* coefficients, const BatchJob& job, long k,
+                  Scratch& scratch) {
+  const long points = T.cells + 1;
+  double* y = scratch.y.data();
+  double* m = scratch.m.data();
+  for (int channel = 0; channel < 2; ++channel) {  // P → channel 3, D → channel 4
+    const double* w = job.weights + (2 * k + channel) * job.basis;
+    combine(w, job.basis_values, job.basis, points, y);
+    combine(w, job.basis_slopes, job.basis, points, m);
+    for (long i = 0; i < T.cells; ++i) {
+      double* c = coefficients + 4 * (T.channels * i) + 4 * (3 + channel);
+      const double slope = (y[i + 1] - y[i]) / job.dx[i];
+      const double t = (m[i] + m[i + 1] - 2 * slope) / job.dx[i];
+      c[0] = y[i];
+      c[1] = m[i];
+      c[2] = (slope - m[i]) / job.dx[i] - t;
+      c[3] = t / job.dx[i];
+    }
+  }
+}
+
+// Sample k of the batch on T (the worker's own table, whose writable coefficients are
+// `coefficients`): its grid rows and summary row. Returns whether it failed (non-finite
+// state or tolerance not met).
+bool run_sample(Tabulated& T, double* coefficients, const BatchJob& job, long k,
+                Scratch& scratch) {
+  const double* p = job.params + 7 * k;
+  if (job.weights != nullptr) load_passive(T, coefficients, job, k, scratch);
+  T.viscous = p[0];
+  T.coulomb = p[1];
+  T.stiffness = p[2];
+  T.damping = p[3];
+  T.torque_scale = p[4];
+  T.samples = nullptr;
+  T.capacity = 0;
+  T.rigid = job.rigid;
+  T.tolerance = job.tolerance;
+  T.max_substeps = job.max_substeps;
+  T.max_evaluations = job.max_evaluations;
+  T.run = Run();
+  T.run.theta = p[5];
+  T.run.v = p[6];
+  T.knot_hint = 0;
+  const long width = job.steps + 1;
+  double* theta_row = job.out_theta + width * k;
+  double* v_row = job.out_v + width * k;
+  long completed = -1, events = 0;
+  double info[12] = {0.0};
+  const int code = exo_tab_run(&T, job.dt, job.steps, job.steps, theta_row, v_row,
+                               scratch.work.data(), scratch.impact.data(),
+                               scratch.locked.data(), &completed, &events, info);
+  const Run& R = T.run;
+  for (long n = std::max(completed + 1, 0L); n < width; ++n) {
+    theta_row[n] = completed >= 0 ? theta_row[completed] : p[5];
+    v_row[n] = 0.0;
+  }
+  double* out = job.summary + 12 * k;
+  out[0] = code;
+  out[1] = static_cast<double>(completed);
+  out[2] = code == kEndStop ? info[4] : info[6];
+  out[3] = code == kEndStop ? info[5] : info[7];
+  out[4] = R.peak_speed;
+  out[5] = R.peak_force;
+  out[6] = R.theta_min;
+  out[7] = R.theta_max;
+  out[8] = R.max_error;
+  out[9] = static_cast<double>(R.evaluations);
+  out[10] = static_cast<double>(R.substeps);
+  out[11] = info[8];
+  return code == kNonFinite || code == kToleranceNotMet;
+}
+
+// One worker: the next sample not yet taken (`next`), until none is left. A sample's result
+// does not depend on the worker or the order (each starts from a fresh run state).
+// Returns the worker's failed samples.
+long batch_worker(Tabulated& T, double* coefficients, const BatchJob& job,
+                  std::atomic<long>& next) {
+  T.coefficients = coefficients;
+  Scratch scratch(job.steps + 1, T.cells + 1);
+  long failed = 0;
+  for (long k = next.fetch_add(1); k < job.samples; k = next.fetch_add(1))
+    failed += run_sample(T, coefficients, job, k, scratch) ? 1 : 0;
+  return failed;
+}
+
+}  // namespace
+
+extern "C" {
+
+// The loop for `samples` parameter samples of one table, on `workers` threads (the calling
+// thread included; ≤ 1: one after the other on it). Each worker takes the next sample not
+// yet run and runs it on its own copy of the table, so the results do not depend on the
+// number of workers.
 //
 // coefficients: the (cells, channels, 4) table the handle runs on, writable (its P and D
 //   channels are overwritten per sample when `passive` is given; the handle is pointed at it).
-// values, slopes: null, or (2·samples, cells + 1) grid values and spline slopes of P(θ)
-//   (row 2s) and D(θ) (row 2s + 1) per sample; each cell's cubic is built from them as
-//   scipy's CubicHermiteSpline does (the same operations), with dx (cells) the grid steps.
+// weights: null (the table's own P, D), or (2·samples, basis): the weights of P(θ) (row 2s)
+//   and D(θ) (row 2s + 1) of each sample on `basis` functions whose grid values and spline
+//   slopes are basis_values and basis_slopes, (basis, cells + 1) each; a sample's values and
+//   slopes are those combinations, each cell's cubic built from them as scipy's
+//   CubicHermiteSpline does (the same operations), with dx (cells) the grid steps.
 // params: (samples, 7): crank viscous b, Coulomb f_c, contact k, contact c, motor-torque
 //   scale, θ0, θ̇0.
 // out_theta, out_v: (samples, steps + 1) grid states; after an end stop the last grid state
@@ -701,74 +881,39 @@ void exo_tab_extend(void* handle, int with_contact, double period, const long* f
 // Returns the number of samples that failed (status kNonFinite or kToleranceNotMet).
 long exo_tab_batch(void* handle, double* coefficients, long samples, int rigid, double tolerance,
                    long max_substeps, long max_evaluations, double dt, long steps,
-                   const double* values, const double* slopes, const double* dx,
-                   const double* params, double* out_theta,
-                   double* out_v, double* summary) {
+                   const double* weights, const double* basis_values,
+                   const double* basis_slopes, long basis, const double* dx,
+                   const double* params, double* out_theta, double* out_v, double* summary,
+                   long workers) {
   Tabulated& T = *static_cast<Tabulated*>(handle);
-  T.coefficients = coefficients;
   T.track = true;
-  const long width = steps + 1;
-  std::vector<double> work(width), impact(width), locked(width);
-  long failed = 0;
-  for (long k = 0; k < samples; ++k) {
-    const double* p = params + 7 * k;
-    if (values != nullptr) {
-      for (int channel = 0; channel < 2; ++channel) {  // P → channel 3, D → channel 4
-        const double* y = values + (2 * k + channel) * (T.cells + 1);
-        const double* m = slopes + (2 * k + channel) * (T.cells + 1);
-        for (long i = 0; i < T.cells; ++i) {
-          double* c = coefficients + 4 * (T.channels * i) + 4 * (3 + channel);
-          const double slope = (y[i + 1] - y[i]) / dx[i];
-          const double t = (m[i] + m[i + 1] - 2 * slope) / dx[i];
-          c[0] = y[i];
-          c[1] = m[i];
-          c[2] = (slope - m[i]) / dx[i] - t;
-          c[3] = t / dx[i];
-        }
-      }
+  T.grid_work = false;  // the batch returns θ and θ̇ only
+  const BatchJob job{samples, rigid != 0, tolerance,    max_substeps, max_evaluations,
+                     dt,      steps,      weights,      basis_values, basis_slopes,
+                     basis,   dx,         params,       out_theta,    out_v,
+                     summary};
+  std::atomic<long> next{0};
+  const long helpers = std::max(0L, std::min(workers, samples) - 1);
+  const std::size_t size = static_cast<std::size_t>(4 * T.channels * T.cells);
+  // every helper: a copy of the table with its own coefficients (P, D rewritten per sample)
+  std::vector<std::vector<double>> tables(helpers,
+                                          std::vector<double>(coefficients, coefficients + size));
+  std::vector<Tabulated> copies(helpers, T);
+  std::vector<long> failures(helpers, 0);
+  std::vector<std::thread> threads;
+  for (long i = 0; i < helpers; ++i) {
+    try {
+      threads.emplace_back(
+          [&, i] { failures[i] = batch_worker(copies[i], tables[i].data(), job, next); });
+    } catch (const std::system_error&) {
+      break;  // no more threads: the others (and this one) take the remaining samples
     }
-    T.viscous = p[0];
-    T.coulomb = p[1];
-    T.stiffness = p[2];
-    T.damping = p[3];
-    T.torque_scale = p[4];
-    T.samples = nullptr;
-    T.capacity = 0;
-    T.rigid = rigid != 0;
-    T.tolerance = tolerance;
-    T.max_substeps = max_substeps;
-    T.max_evaluations = max_evaluations;
-    T.run = Run();
-    T.run.theta = p[5];
-    T.run.v = p[6];
-    T.knot_hint = 0;
-    double* theta_row = out_theta + width * k;
-    double* v_row = out_v + width * k;
-    long completed = -1, events = 0;
-    double info[12] = {0.0};
-    const int code = exo_tab_run(handle, dt, steps, steps, theta_row, v_row, work.data(),
-                                 impact.data(), locked.data(), &completed, &events, info);
-    const Run& R = T.run;
-    for (long n = std::max(completed + 1, 0L); n < width; ++n) {
-      theta_row[n] = completed >= 0 ? theta_row[completed] : p[5];
-      v_row[n] = 0.0;
-    }
-    double* out = summary + 12 * k;
-    out[0] = code;
-    out[1] = static_cast<double>(completed);
-    out[2] = code == kEndStop ? info[4] : info[6];
-    out[3] = code == kEndStop ? info[5] : info[7];
-    out[4] = R.peak_speed;
-    out[5] = R.peak_force;
-    out[6] = R.theta_min;
-    out[7] = R.theta_max;
-    out[8] = R.max_error;
-    out[9] = static_cast<double>(R.evaluations);
-    out[10] = static_cast<double>(R.substeps);
-    out[11] = info[8];
-    if (code == kNonFinite || code == kToleranceNotMet) ++failed;
   }
+  long failed = batch_worker(T, coefficients, job, next);
+  for (std::thread& thread : threads) thread.join();
+  for (long count : failures) failed += count;
   T.track = false;
+  T.grid_work = true;
   T.torque_scale = 1.0;
   return failed;
 }

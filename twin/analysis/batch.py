@@ -17,9 +17,11 @@ build: the passive channels P(θ) = Σ B_i τ_i(q_i) and D(θ) = Σ d_i B_i² + 
 joint damping) are the sample's, splined like :class:`~twin.tabulated.TabulatedDynamics`
 does, and every other channel (URDF joint Coulomb friction, a periodic crank's wrap) is the
 table's. Ramp–hold–release profiles and sequences run in the compiled loop
-(``exo_tab_batch`` in ``twin/tabulated_rk4.cpp``, one sample after the other, no Python per
-sample); other profiles run :func:`~twin.integrator.integrate` per sample. A sample
-therefore equals the serial run of the same inputs to round-off (tests/test_batch.py).
+(``exo_tab_batch`` in ``twin/tabulated_rk4.cpp``, no Python per sample, the samples shared
+by :func:`default_workers` threads, each running its samples on its own copy of the table,
+so the result does not depend on the threads); other profiles run
+:func:`~twin.integrator.integrate` per sample. A sample therefore equals the serial run of
+the same inputs to round-off (tests/test_batch.py).
 
 The peaks (|θ̇|, fingertip force) are taken over every grid point and sub-step end, as the
 serial run's; the fingertip force of a locked rigid hold is its statics. A sample that
@@ -34,6 +36,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -61,7 +64,13 @@ from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_
 from ..tabulated import OutOfTable, TabulatedDynamics
 from ..tabulated_compiled import TabulatedRK4, multiplier_products
 
-__all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
+__all__ = [
+    "BatchDynamics",
+    "BatchParameters",
+    "BatchTrajectory",
+    "default_workers",
+    "simulate_batch",
+]
 
 #: Refusal of a subclassed law: the batch evaluates the built-in laws from per-sample
 #: parameters, so it cannot honour another law.
@@ -79,8 +88,40 @@ CANCEL_BLOCK = 64
 #: fastest: 11 ms for the rest angles against 18 ms row by row and 24 ms all at once).
 _BLOCK_STATES = 8192
 
+#: Fewest samples per thread of the compiled batch worth a thread of its own (a thread
+#: costs ≈ 0.1 ms to start; a 5 s sample ≈ 1 ms of CPU).
+_SAMPLES_PER_WORKER = 4
+
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
+
+
+def default_workers() -> int:
+    """Threads the compiled batch uses by default: the cores this process may run on.
+
+    ``EXOTWIN_BATCH_WORKERS`` (an integer ≥ 1) overrides it, e.g. 1 on a server whose
+    other requests should keep a core.
+    """
+    setting = os.environ.get("EXOTWIN_BATCH_WORKERS", "").strip()
+    if setting:
+        try:
+            return max(1, int(setting))
+        except ValueError as error:
+            raise SpecError(
+                f"EXOTWIN_BATCH_WORKERS must be an integer ≥ 1, got {setting!r}"
+            ) from error
+    affinity = getattr(os, "sched_getaffinity", None)
+    return max(1, len(affinity(0)) if affinity is not None else (os.cpu_count() or 1))
+
+
+def _workers(workers: int | None, samples: int) -> int:
+    """Threads for ``samples`` samples: ``workers`` (default :func:`default_workers`),
+    at most one per :data:`_SAMPLES_PER_WORKER` samples."""
+    if workers is None:
+        workers = default_workers()
+    elif not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise SpecError(f"workers must be an integer ≥ 1, got {workers!r}")
+    return max(1, min(workers, samples // _SAMPLES_PER_WORKER))
 
 
 def _column(value, samples: int, name: str) -> np.ndarray:
@@ -256,7 +297,7 @@ class BatchDynamics:
         self._friction_pairs = list(dyn._friction_pairs)
         n_h = len(self.human_joints)
         after = 3 + 2 * n_h + (2 if self.has_contact else 0)
-        self._basis_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._basis_cache: tuple[np.ndarray, np.ndarray] | None = None  # (b, points) each
         self._slices: dict[str, Any] = {
             "inertia": 0,
             "gamma": 1,
@@ -691,7 +732,8 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     sample's spline is the same combination of the functions' splines.
 
     Returns:
-        (values, slopes), each (grid points, 4 n_h + 1): P's columns, then D's.
+        (values, slopes), each (4 n_h + 1, grid points) C-contiguous: P's functions, then
+        D's.
     """
     if dyn._basis_cache is not None:
         return dyn._basis_cache
@@ -708,7 +750,8 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     columns += [B[:, j] ** 2 for j in range(len(dyn.human_joints))]
     columns.append((direction**2) @ dyn._joint_damping)
     values = np.stack(columns, axis=1)
-    cache = (values, _spline_slopes(grid, values))
+    slopes = _spline_slopes(grid, values)
+    cache = (np.ascontiguousarray(values.T), np.ascontiguousarray(slopes.T))
     dyn._basis_cache = cache
     return cache
 
@@ -720,24 +763,41 @@ def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
     and D = Σ_i d_i B_i² + Σ_j d_j B_j² (URDF), with the not-a-knot spline slopes of
     :class:`~twin.tabulated.TabulatedDynamics`: a sample runs on the table a serial twin
     with that sample's models would build (equal to round-off; :func:`_passive_basis`).
+    They are given as weights on the basis functions; the compiled loop forms each
+    sample's combination itself (on the thread that runs it), the Python loop with
+    :func:`_sample_passive`.
 
     Returns:
-        (values, slopes), each (2·S, grid points): row 2s is P, 2s + 1 is D.
+        (weights (2·S, b), basis values (b, grid points), basis slopes (b, grid points)):
+        weight row 2s is sample s's P, 2s + 1 its D.
     """
     basis_values, basis_slopes = _passive_basis(dyn)
     t = dyn.template(params)
     S, n_h = params.samples, len(dyn.human_joints)
-    weights = np.zeros((S, 2, basis_values.shape[1]))  # (sample, P|D, basis)
+    weights = np.zeros((S, 2, basis_values.shape[0]))  # (sample, P|D, basis)
     weights[:, 0, 0 : 3 * n_h : 3] = t.c
     weights[:, 0, 1 : 3 * n_h : 3] = -t.a
     weights[:, 0, 2 : 3 * n_h : 3] = t.kappa
     weights[:, 1, 3 * n_h : 4 * n_h] = params.joint_damping
     weights[:, 1, 4 * n_h] = 1.0
-    rows = weights.reshape(2 * S, -1)
-    # C-contiguous right operands: with the transposed views the product's median CPU time
-    # was 10× its minimum on the shared 2-core machine (BLAS threads), 1.2 ms this way
-    values_t, slopes_t = (np.ascontiguousarray(b.T) for b in (basis_values, basis_slopes))
-    return rows @ values_t, rows @ slopes_t
+    return weights.reshape(2 * S, -1), basis_values, basis_slopes
+
+
+def _sample_passive(passive, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sample ``k``'s P and D grid values and slopes, (2, grid points) each (row 0: P).
+
+    Σ_b w_b f_b over the basis functions in ascending b, as the compiled loop forms them
+    (``combine`` in twin/tabulated_rk4.cpp).
+    """
+    weights, basis_values, basis_slopes = passive
+    values = np.zeros((2, basis_values.shape[1]))
+    slopes = np.zeros((2, basis_values.shape[1]))
+    for row in range(2):
+        for b, weight in enumerate(weights[2 * k + row]):
+            if weight != 0.0:
+                values[row] += weight * basis_values[b]
+                slopes[row] += weight * basis_slopes[b]
+    return values, slopes
 
 
 def _hermite(y: np.ndarray, m: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -757,11 +817,11 @@ def _sample_stage(table: TabulatedDynamics, passive, k: int, row: np.ndarray):
             cast(Any, dyn.contact), stiffness=float(row[2]), damping=float(row[3])
         )
     clone.dynamics = dyn
-    values, slopes = passive
+    values, slopes = _sample_passive(passive, k)
     dx = np.diff(np.asarray(table.grid, dtype=float))
     rhs = table._rhs_coefficients.copy()  # (cells, 4, channels)
-    rhs[:, :, 3] = _hermite(values[2 * k], slopes[2 * k], dx)
-    rhs[:, :, 4] = _hermite(values[2 * k + 1], slopes[2 * k + 1], dx)
+    rhs[:, :, 3] = _hermite(values[0], slopes[0], dx)
+    rhs[:, :, 4] = _hermite(values[1], slopes[1], dx)
     clone._rhs_coefficients = rhs
     clone._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in rhs]
     clone._stage = clone._make_stage()
@@ -887,6 +947,7 @@ def simulate_batch(
     max_substeps: int = MAX_SUBSTEPS,
     max_evaluations: int = MAX_EVALUATIONS,
     cancelled: Callable[[], bool] | None = None,
+    workers: int | None = None,
 ) -> BatchTrajectory:
     """Integrate every sample of ``params`` under one motor-torque profile.
 
@@ -912,6 +973,9 @@ def simulate_batch(
             answers true the run stops with :class:`~twin.exceptions.Cancelled` (a service
             stops a check nobody waits for). The samples are independent, so the blocks
             give the same result as one call.
+        workers: Threads of the compiled loop sharing the samples (default
+            :func:`default_workers`; at most one per 4 samples). The result does not
+            depend on it (each sample runs alone on its thread's copy of the table).
 
     Returns:
         The batch trajectory.
@@ -974,12 +1038,15 @@ def simulate_batch(
     compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     limits = (float(tolerance), int(max_substeps), int(max_evaluations))
     block = S if cancelled is None else CANCEL_BLOCK
+    threads = _workers(workers, min(block, S))
     if compiled is not None and block >= S:
-        angles, velocities, summary = compiled.batch(dt, steps, passive_channels, rows, *limits)
+        angles, velocities, summary = compiled.batch(
+            dt, steps, passive_channels, rows, *limits, workers=threads
+        )
     elif compiled is not None:  # blocks of samples, written in place, asked between blocks
         angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))
         summary = np.zeros((S, 12))
-        values, slopes = passive_channels
+        weights, basis_values, basis_slopes = passive_channels
         for first in range(0, S, block):
             if cancelled is not None and cancelled():
                 raise Cancelled(first, S)
@@ -987,10 +1054,11 @@ def simulate_batch(
             compiled.batch(
                 dt,
                 steps,
-                (values[2 * part.start : 2 * part.stop], slopes[2 * part.start : 2 * part.stop]),
+                (weights[2 * part.start : 2 * part.stop], basis_values, basis_slopes),
                 rows[part],
                 *limits,
                 out=(angles[part], velocities[part], summary[part]),
+                workers=threads,
             )
     else:
         angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))

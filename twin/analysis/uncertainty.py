@@ -216,6 +216,7 @@ def run_uncertainty(
     passive: Sequence | None = None,
     dynamics: BatchDynamics | None = None,
     cancelled: Callable[[], bool] | None = None,
+    workers: int | None = None,
 ) -> UncertaintyResult:
     """Run ``profile`` for every sample of ``params`` and summarise.
 
@@ -237,6 +238,8 @@ def run_uncertainty(
         dynamics: A prebuilt batch model.
         cancelled: Asked between blocks of samples (:func:`~twin.analysis.batch.simulate_batch`);
             true stops the run with :class:`~twin.exceptions.Cancelled`.
+        workers: Threads of the compiled batch (default
+            :func:`~twin.analysis.batch.default_workers`); the result does not depend on it.
 
     Raises:
         SpecError: Bad arguments.
@@ -259,7 +262,15 @@ def run_uncertainty(
     else:
         start = float(theta0)
     run = simulate_batch(
-        table, profile, duration, params, dt, start, dynamics=dynamics, cancelled=cancelled
+        table,
+        profile,
+        duration,
+        params,
+        dt,
+        start,
+        dynamics=dynamics,
+        cancelled=cancelled,
+        workers=workers,
     )
     integrated = time.perf_counter() - started
     steps = len(run.time)
