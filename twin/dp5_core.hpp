@@ -97,15 +97,27 @@ struct Stages {
   double k1, k3, k4, k5, k6, k7;
 };
 
+// The continuous extension of a component over one sub-step (integrator._dense): its terms
+// that do not depend on σ, computed once for all the grid rows inside the sub-step.
+struct Dense {
+  double y0 = 0.0, difference = 0.0, spline = 0.0, fourth = 0.0, fifth = 0.0;
+  Dense() = default;
+  Dense(double y0_, double y1, const Stages& k, double h)
+      : y0(y0_),
+        difference(y1 - y0_),
+        spline(h * k.k1 - difference),
+        fourth(difference - h * k.k7 - spline),
+        fifth(h * (kD1 * k.k1 + kD3 * k.k3 + kD4 * k.k4 + kD5 * k.k5 + kD6 * k.k6 + kD7 * k.k7)) {}
+  // y at σ = (t − t0)/h (the same operations as dense below)
+  double at(double sigma) const {
+    const double rest = 1.0 - sigma;
+    return y0 + sigma * (difference + rest * (spline + sigma * (fourth + rest * fifth)));
+  }
+};
+
 // The continuous extension at σ of a component (integrator._dense).
 inline double dense(double y0, double y1, const Stages& k, double h, double sigma) {
-  const double difference = y1 - y0;
-  const double spline = h * k.k1 - difference;
-  const double fourth = difference - h * k.k7 - spline;
-  const double fifth =
-      h * (kD1 * k.k1 + kD3 * k.k3 + kD4 * k.k4 + kD5 * k.k5 + kD6 * k.k6 + kD7 * k.k7);
-  const double rest = 1.0 - sigma;
-  return y0 + sigma * (difference + rest * (spline + sigma * (fourth + rest * fifth)));
+  return Dense(y0, y1, k, h).at(sigma);
 }
 
 }  // namespace exo_dp5

@@ -545,11 +545,19 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
       double base = 0.0, end_offset = h, f_end = 0.0, bound = high;
       double last_theta = R.theta, last_v = R.v;
       double g_n = 0.0;
+      bool extended = false;  // d_theta, d_v, d_work built (at the first row)
+      Dense d_theta, d_v, d_work;
       while (R.n < steps && static_cast<double>(R.n + 1) * dt < t_new - near) {
         const double t_row = static_cast<double>(R.n + 1) * dt;
         const double sigma = (t_row - R.t) / h;
-        const double th_r = dense(R.theta, next.theta, next.k_theta, h, sigma);
-        const double v_r = dense(R.v, next.v, next.k_v, h, sigma);
+        if (!extended) {  // the sub-step's continuous extension, once for its rows
+          d_theta = Dense(R.theta, next.theta, next.k_theta, h);
+          d_v = Dense(R.v, next.v, next.k_v, h);
+          if (T.grid_work) d_work = Dense(R.work, next.work, next.k_work, h);
+          extended = true;
+        }
+        const double th_r = d_theta.at(sigma);
+        const double v_r = d_v.at(sigma);
         if (th_r > high || th_r < low) {
           event = 1;
           end_offset = t_row - R.t;
@@ -574,7 +582,7 @@ int exo_tab_run(void* handle, double dt, long steps, long n_end, double* out_the
         if (event != 0) break;
         R.n += 1;
         R.attempts = 0;
-        record(th_r, v_r, T.grid_work ? dense(R.work, next.work, next.k_work, h, sigma) : 0.0);
+        record(th_r, v_r, T.grid_work ? d_work.at(sigma) : 0.0);
         base = t_row - R.t;
         last_theta = th_r;
         last_v = v_r;
