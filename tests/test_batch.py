@@ -444,6 +444,46 @@ def test_the_batch_threads_default_to_the_cores_and_can_be_set(monkeypatch):
             _workers(bad, 500)
 
 
+def test_outputs_and_rest_angles_on_threads_equal_one_thread(contact_table):
+    samples = 40
+    rng = np.random.default_rng(9)
+    params = BatchParameters.nominal(contact_table, samples).replace(
+        stiffness_scale=rng.uniform(0.6, 1.6, (samples, 3)),
+        contact_stiffness=rng.uniform(1500.0, 3500.0, samples),
+    )
+    batch = BatchDynamics(contact_table)
+    rest = [batch.rest_angles(params, workers=w) for w in (1, 3)]
+    np.testing.assert_array_equal(rest[0], rest[1])
+    run = simulate_batch(
+        contact_table, PROFILE, 1.2, params, theta0=batch.contact_start(rest[0]), dynamics=batch
+    )
+    rows = np.arange(0, len(run.time), 3)  # several blocks of rows
+    one, many = run.outputs(rows, workers=1), run.outputs(rows, workers=3)
+    assert one["fingertip_force"].max() > 0.0
+    for name in one:
+        np.testing.assert_array_equal(many[name], one[name])
+
+
+def test_range_extremes_equal_the_slices_they_stand_for():
+    from twin.analysis.batch import _range_extremes
+
+    rng = np.random.default_rng(4)
+    for points in (1, 2, 3, 8, 9, 257):
+        nodes = rng.normal(size=(points, 3))
+        a, b = rng.integers(-1, points + 1, (2, 300))
+        first = np.clip(np.minimum(a, b), 0, points)
+        last = np.clip(np.maximum(a, b), -1, points - 1)
+        first[::5], last[::5] = 2, 1  # empty ranges
+        big, small = _range_extremes(nodes, first, last)
+        for s in range(300):
+            window = nodes[first[s] : last[s] + 1]
+            if len(window):
+                np.testing.assert_array_equal(big[s], window.min(axis=0))
+                np.testing.assert_array_equal(small[s], window.max(axis=0))
+            else:
+                assert np.all(big[s] == np.inf) and np.all(small[s] == -np.inf)
+
+
 def test_the_rhs_of_many_rows_equals_each_row_bit_for_bit(contact_table):
     # outputs() and rest_angles() evaluate every row × sample at once
     samples = 9

@@ -38,6 +38,7 @@ import dataclasses
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -114,14 +115,31 @@ def default_workers() -> int:
     return max(1, len(affinity(0)) if affinity is not None else (os.cpu_count() or 1))
 
 
+def _requested(workers: int | None) -> int:
+    """``workers`` checked (an integer ≥ 1), or :func:`default_workers` for ``None``."""
+    if workers is None:
+        return default_workers()
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise SpecError(f"workers must be an integer ≥ 1, got {workers!r}")
+    return workers
+
+
 def _workers(workers: int | None, samples: int) -> int:
     """Threads for ``samples`` samples: ``workers`` (default :func:`default_workers`),
     at most one per :data:`_SAMPLES_PER_WORKER` samples."""
-    if workers is None:
-        workers = default_workers()
-    elif not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise SpecError(f"workers must be an integer ≥ 1, got {workers!r}")
-    return max(1, min(workers, samples // _SAMPLES_PER_WORKER))
+    return max(1, min(_requested(workers), samples // _SAMPLES_PER_WORKER))
+
+
+def _each_block(fill: Callable[[slice], None], parts: list[slice], workers: int | None) -> None:
+    """``fill(part)`` for every block, on up to ``workers`` threads (default
+    :func:`default_workers`); numpy's loops and the compiled calls release the GIL."""
+    threads = min(len(parts), _requested(workers))
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(fill, parts))
+    else:
+        for part in parts:
+            fill(part)
 
 
 def _column(value, samples: int, name: str) -> np.ndarray:
@@ -310,6 +328,7 @@ class BatchDynamics:
             "friction": slice(after + 1, after + 1 + len(self._friction_pairs)),
         }
         self._coefficients = self._recover(grid)
+        self._column_cache: dict[tuple, list[np.ndarray]] = {}
 
     # ------------------------------------------------------------------ tables
     def _channels(self, theta: np.ndarray) -> np.ndarray:
@@ -354,19 +373,20 @@ class BatchDynamics:
         local = local.reshape(4, self.cells, -1)
         return [np.ascontiguousarray(local[m] / h**m) for m in range(4)]
 
-    def channels(self, theta: np.ndarray) -> np.ndarray:
+    def channels(self, theta: np.ndarray, columns: slice | None = None) -> np.ndarray:
         """Interpolated channels at crank angles (n,) [rad] → (n, K) (θ clipped to the table).
 
         Columns: I_eff [kg·m²], Γ [kg·m²/rad], G [N·m], q_i [rad] per human joint, B_i per
         human joint, then (with contact) δ [m] and dδ/dθ [m/rad], the URDF joint damping
         Σ d_j B_j² [N·m·s/rad] and B_j of each joint with URDF Coulomb friction. A periodic
-        table wraps θ into its turn (q_i are then those of the wrapped angle).
+        table wraps θ into its turn (q_i are then those of the wrapped angle). ``columns``
+        (a slice of them) evaluates only those, with the same operations per column.
         """
         theta = self.wrap(theta)[0]
         index = ((theta - self.low) * (1.0 / self.step)).astype(np.intp)
         np.minimum(index, self.cells - 1, out=index)
         s = (theta - (self.low + index * self.step))[:, None]
-        c0, c1, c2, c3 = self._coefficients
+        c0, c1, c2, c3 = self._coefficients if columns is None else self._columns(columns)
         out = c3.take(index, axis=0)
         out *= s
         out += c2.take(index, axis=0)
@@ -375,6 +395,15 @@ class BatchDynamics:
         out *= s
         out += c0.take(index, axis=0)
         return out
+
+    def _columns(self, columns: slice) -> list[np.ndarray]:
+        """The per-cell cubics of a slice of the channels (C-contiguous, cached)."""
+        key = (columns.start, columns.stop, columns.step)
+        cached = self._column_cache.get(key)
+        if cached is None:
+            cached = [np.ascontiguousarray(c[:, columns]) for c in self._coefficients]
+            self._column_cache[key] = cached
+        return cached
 
     # ------------------------------------------------------------------ passive
     def template(self, params: BatchParameters) -> _Template:
@@ -501,11 +530,14 @@ class BatchDynamics:
 
         return rhs
 
-    def rest_angles(self, params: BatchParameters, points: int = 257) -> np.ndarray:
+    def rest_angles(
+        self, params: BatchParameters, points: int = 257, workers: int | None = None
+    ) -> np.ndarray:
         """Stable rest crank angle at zero motor torque per sample (S,) [rad].
 
-        θ̈(θ, 0, 0) is evaluated on ``points`` crank angles for every sample; the + to −
-        sign change nearest the straight finger is refined by Newton steps (the straight finger,
+        θ̈(θ, 0, 0) is evaluated on ``points`` crank angles for every sample (in blocks, on
+        up to ``workers`` threads, default :func:`default_workers`); the + to − sign change
+        nearest the straight finger is refined by Newton steps (the straight finger,
         clipped to the table, when a sample has none).
         """
         rhs = self.make_rhs(params)
@@ -514,10 +546,13 @@ class BatchDynamics:
         zero = np.zeros(S)
         acc = np.empty((points, S))
         block = max(1, _BLOCK_STATES // S)
-        for first in range(0, points, block):  # blocks of grid angles × every sample
-            last = min(points, first + block)
-            states = np.repeat(grid[first:last, None], S, axis=1)
-            acc[first:last] = rhs(states, np.zeros((last - first, S)), 0.0)[0]
+
+        def fill(part: slice) -> None:  # a block of grid angles × every sample
+            states = np.repeat(grid[part, None], S, axis=1)
+            acc[part] = rhs(states, np.zeros(states.shape), 0.0)[0]
+
+        parts = [slice(first, min(points, first + block)) for first in range(0, points, block)]
+        _each_block(fill, parts, workers)
         crossing = (acc[:-1] > 0.0) & (acc[1:] <= 0.0)
         distance = np.where(crossing, np.abs(grid[:-1])[:, None], np.inf)
         k = np.argmin(distance, axis=0)
@@ -619,8 +654,14 @@ class BatchTrajectory:
         """Number of samples."""
         return self.crank_angle.shape[1]
 
-    def outputs(self, steps: np.ndarray) -> dict[str, np.ndarray]:
+    def outputs(self, steps: np.ndarray, workers: int | None = None) -> dict[str, np.ndarray]:
         """Derived outputs at the step indices ``steps`` (n,), for every sample.
+
+        Args:
+            steps: Step indices (n,).
+            workers: Threads sharing the blocks of rows (default :func:`default_workers`;
+                numpy and the compiled products release the GIL). Each block is computed
+                the same way on any thread, so the result does not depend on it.
 
         Returns:
             ``joint_angles`` (n, S, n_h) [rad], ``fingertip_force`` (n, S) [N] (the statics
@@ -630,69 +671,80 @@ class BatchTrajectory:
             [rad/s²].
         """
         steps = np.asarray(steps, dtype=int)
-        dyn, table, params = self.dynamics, self.dynamics.table, self.params
-        S, n_h, n_loops = self.samples, len(self.human_joints), table.mechanism.n_loops
-        rhs = dyn.make_rhs(params)
-        template = dyn.template(params)
-        contact = table.dynamics.contact if table.dynamics.has_contact else None
-        rigid = contact is not None and contact.rigid
-        dissipative = list(table._dissipative_joints)
-        n = len(steps)
-        joints = np.empty((n, S, n_h))
-        tip = np.zeros((n, S))
-        accel = np.empty((n, S))
-        cuffs = np.empty((n, S, n_loops))
-        b_slice, slope_row = dyn._slices["B"], dyn._slices["slope"]
+        table, params = self.dynamics.table, self.params
+        S, n_h, n_loops, n = (
+            self.samples,
+            len(self.human_joints),
+            table.mechanism.n_loops,
+            len(steps),
+        )
+        out = {
+            "joint_angles": np.empty((n, S, n_h)),
+            "fingertip_force": np.zeros((n, S)),
+            "cuff_forces": np.empty((n, S, n_loops)),
+            "crank_acceleration": np.empty((n, S)),
+        }
+        laws = (self.dynamics.make_rhs(params), self.dynamics.template(params))
         # blocks of output rows × every sample (element-wise: each row equals the per-row
         # evaluation), _BLOCK_STATES states at a time
         chunk = max(1, _BLOCK_STATES // max(S, 1))
-        for first in range(0, n, chunk):
-            part = slice(first, min(n, first + chunk))
-            theta = self.crank_angle[steps[part]]  # (r, S)
-            theta_dot = self.crank_velocity[steps[part]]
-            r = theta.shape[0]
-            flat = theta.ravel()
-            torque = self.motor_torque[steps[part]][:, None]  # (r, 1)
-            acc, force, q = rhs(theta, theta_dot, torque)
-            channels = dyn.channels(flat).reshape(r, S, -1)
-            if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
-                hold_angle = float(cast(Any, contact).crank_angle)
-                held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
-                if held.any():
-                    free = rhs(theta, np.zeros((r, S)), torque)[0]
-                    inertia = channels[..., 0]
-                    slope = channels[..., slope_row]
-                    statics = np.where(held, inertia * free / slope, 0.0)
-                    force = np.where(held, statics, 0.0 if force is None else force)
-                    acc = np.where(held, 0.0, acc)
-            accel[part], joints[part] = acc, q
-            B = channels[..., b_slice]
-            taus = dyn.joint_torques(q, B * theta_dot[..., None], params, template)
-            friction = params.viscous * theta_dot + params.coulomb * np.tanh(
-                theta_dot / dyn.epsilon
-            )
-            motor = params.torque_scale * torque
-            loads = [acc, theta_dot**2, np.ones((r, S)), -(motor - friction)]
-            loads += [taus[..., i] for i in range(n_h)]
-            if dissipative:
-                dissipation = table.dynamics.joint_dissipation(
-                    table.motion_direction(flat), theta_dot.ravel()
-                ).reshape(r, S, -1)
-                loads += [dissipation[..., j] for j in dissipative]
-            if contact is not None:
-                force = np.zeros((r, S)) if force is None else force
-                tip[part] = force
-                _, gradient = contact.penetration(table.fingertip_position(flat))
-                loads += list(np.moveaxis(force[..., None] * gradient.reshape(r, S, 3), -1, 0))
-            weights = np.stack(loads, axis=-1).reshape(r * S, -1)  # (r·S, k)
-            multipliers = multiplier_products(table, flat, weights)  # (r·S, m)
-            cuffs[part] = np.linalg.norm(multipliers.reshape(r, S, n_loops, 3), axis=-1)
-        return {
-            "joint_angles": joints,
-            "fingertip_force": tip,
-            "cuff_forces": cuffs,
-            "crank_acceleration": accel,
-        }
+        parts = [slice(first, min(n, first + chunk)) for first in range(0, n, chunk)]
+
+        def fill(part: slice) -> None:
+            self._output_rows(steps[part], laws, {name: a[part] for name, a in out.items()})
+
+        _each_block(fill, parts, workers)
+        return out
+
+    def _output_rows(self, rows: np.ndarray, laws, into: dict[str, np.ndarray]) -> None:
+        """:meth:`outputs` at the step indices ``rows`` (r,), written into ``into``'s views."""
+        dyn, table, params = self.dynamics, self.dynamics.table, self.params
+        rhs, template = laws
+        S, n_h, n_loops = self.samples, len(self.human_joints), table.mechanism.n_loops
+        contact = table.dynamics.contact if table.dynamics.has_contact else None
+        dissipative = list(table._dissipative_joints)
+        theta = self.crank_angle[rows]  # (r, S)
+        theta_dot = self.crank_velocity[rows]
+        r = theta.shape[0]
+        flat = theta.ravel()
+        torque = self.motor_torque[rows][:, None]  # (r, 1)
+        acc, force, q = rhs(theta, theta_dot, torque)
+        B = dyn.channels(flat, dyn._slices["B"]).reshape(r, S, n_h)
+        if contact is not None and contact.rigid:  # locked on the hold: θ̇ = 0 exactly on
+            hold_angle = float(cast(Any, contact).crank_angle)  # the stop; statics force
+            held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
+            if held.any():
+                free = rhs(theta, np.zeros((r, S)), torque)[0]
+                channels = dyn.channels(flat).reshape(r, S, -1)
+                inertia = channels[..., 0]
+                slope = channels[..., dyn._slices["slope"]]
+                statics = np.where(held, inertia * free / slope, 0.0)
+                force = np.where(held, statics, 0.0 if force is None else force)
+                acc = np.where(held, 0.0, acc)
+        into["crank_acceleration"][...], into["joint_angles"][...] = acc, q
+        taus = dyn.joint_torques(q, B * theta_dot[..., None], params, template)
+        friction = params.viscous * theta_dot + params.coulomb * np.tanh(theta_dot / dyn.epsilon)
+        motor = params.torque_scale * torque
+        loads = [acc, theta_dot**2, np.ones((r, S)), -(motor - friction)]
+        loads += [taus[..., i] for i in range(n_h)]
+        if dissipative:
+            dissipation = table.dynamics.joint_dissipation(
+                table.motion_direction(flat), theta_dot.ravel()
+            ).reshape(r, S, -1)
+            loads += [dissipation[..., j] for j in dissipative]
+        if contact is not None:
+            force = np.zeros((r, S)) if force is None else force
+            into["fingertip_force"][...] = force
+            _, gradient = contact.penetration(table.fingertip_position(flat))
+            loads += list(np.moveaxis(force[..., None] * gradient.reshape(r, S, 3), -1, 0))
+        weights = np.stack(loads, axis=-1).reshape(r * S, -1)  # (r·S, k)
+        multipliers = multiplier_products(table, flat, weights)  # (r·S, m)
+        # |λ| per loop: the operations of np.linalg.norm(…, axis=-1) ((x² + y²) + z², √),
+        # on the three components' columns instead of a reduction over a length-3 axis
+        squares = np.square(multipliers.reshape(r, S, n_loops, 3))
+        length = squares[..., 0] + squares[..., 1]
+        length += squares[..., 2]
+        into["cuff_forces"][...] = np.sqrt(length)
 
 
 def _spline_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -903,6 +955,29 @@ def _python_sample(clone, profile, scale, times, theta, theta_dot, limits):
     )
 
 
+def _range_extremes(nodes: np.ndarray, first: np.ndarray, last: np.ndarray):
+    """Column minima and maxima of ``nodes[first_s : last_s + 1]`` per s, (S, m) each
+    (±inf for an empty range), from a sparse table of the minima and maxima over the
+    power-of-two windows: two windows cover any range (min and max are exact)."""
+    levels_min, levels_max = [nodes], [nodes]
+    while 2 ** len(levels_min) <= len(nodes):
+        half = 2 ** (len(levels_min) - 1)
+        levels_min.append(np.minimum(levels_min[-1][:-half], levels_min[-1][half:]))
+        levels_max.append(np.maximum(levels_max[-1][:-half], levels_max[-1][half:]))
+    empty = last < first
+    length = np.where(empty, 1, last - first + 1)
+    level = np.frexp(length)[1] - 1  # ⌊log2 length⌋, exact for integers
+    start, end = np.where(empty, 0, first), np.where(empty, 0, last - 2**level + 1)
+    big = np.empty((len(first), nodes.shape[1]))
+    small = np.empty_like(big)
+    for k in np.unique(level):
+        rows = np.flatnonzero(level == k)
+        big[rows] = np.minimum(levels_min[k][start[rows]], levels_min[k][end[rows]])
+        small[rows] = np.maximum(levels_max[k][start[rows]], levels_max[k][end[rows]])
+    big[empty], small[empty] = np.inf, -np.inf
+    return big, small
+
+
 def _joint_extremes(dyn: BatchDynamics, low: np.ndarray, high: np.ndarray):
     """Human joint angle extremes (S, n_h) over each sample's visited crank interval [rad].
 
@@ -918,9 +993,9 @@ def _joint_extremes(dyn: BatchDynamics, low: np.ndarray, high: np.ndarray):
     grid = np.asarray(table.grid, dtype=float)
     if not dyn.period:
         nodes = table.configuration(grid)[:, dyn._q_index]  # (points, n_h)
-        inside = (grid[None, :] >= low[:, None]) & (grid[None, :] <= high[:, None])  # (S, p)
-        big = np.where(inside[:, :, None], nodes[None], np.inf).min(axis=1)
-        small = np.where(inside[:, :, None], nodes[None], -np.inf).max(axis=1)
+        first = np.searchsorted(grid, low, side="left")  # the nodes with low ≤ θ_k ≤ high
+        last = np.searchsorted(grid, high, side="right") - 1
+        big, small = _range_extremes(nodes, first, last)
         return np.minimum(lowest, big), np.maximum(highest, small)
     step = grid[1] - grid[0]
     for k in range(S):  # a rotating crank: the nodes of every turn it covers

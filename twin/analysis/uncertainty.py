@@ -288,16 +288,15 @@ def run_uncertainty(
     angles = run.crank_angle[index].ravel()
     edges = np.linspace(angles.min(), angles.max() + 1e-12, bins + 1)
     which = np.clip(np.searchsorted(edges, angles, side="right") - 1, 0, bins - 1)
-    tip_flat, cuff_flat = out["fingertip_force"].ravel(), cuff.ravel()
+    forces = np.stack([out["fingertip_force"].ravel(), cuff.ravel()])  # (2, n·S)
     fa_tip = np.full((3, bins), np.nan)
     fa_cuff = np.full((3, bins), np.nan)
     counts = np.bincount(which, minlength=bins)
     order = np.argsort(which, kind="stable")
     splits = np.split(order, np.cumsum(counts)[:-1])
     for b, members in enumerate(splits):
-        if len(members):
-            fa_tip[:, b] = np.percentile(tip_flat[members], PERCENTILES)
-            fa_cuff[:, b] = np.percentile(cuff_flat[members], PERCENTILES)
+        if len(members):  # both forces in one call (row by row: the same percentiles)
+            fa_tip[:, b], fa_cuff[:, b] = np.percentile(forces[:, members], PERCENTILES, axis=1).T
     checks = {
         "max_fingertip_force": (
             run.peak_fingertip_force > limits.max_fingertip_force,
