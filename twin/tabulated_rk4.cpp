@@ -68,7 +68,9 @@ struct Run {
   double peak_speed = 0.0, peak_force = 0.0, theta_min = 0.0, theta_max = 0.0;
 };
 
-struct Tabulated {
+// (alignas: the copies of a threaded batch sit side by side and count into their run
+// state all the time; a cache line of their own each)
+struct alignas(64) Tabulated {
   const double* coefficients;  // (cells, channels, 4) power coefficients in s = θ − θ_k
   long cells;
   int channels;
