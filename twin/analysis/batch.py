@@ -131,7 +131,7 @@ def _workers(workers: int | None, samples: int) -> int:
 
 
 def _each_block(fill: Callable[[slice], None], parts: list[slice], workers: int | None) -> None:
-    """``fill(part)`` for every block, on up to ``workers`` threads (default
+    """``fill(part)`` for every block, on up to ``workers`` threads (``None``:
     :func:`default_workers`); numpy's loops and the compiled calls release the GIL."""
     threads = min(len(parts), _requested(workers))
     if threads > 1:
@@ -531,14 +531,15 @@ class BatchDynamics:
         return rhs
 
     def rest_angles(
-        self, params: BatchParameters, points: int = 257, workers: int | None = None
+        self, params: BatchParameters, points: int = 257, workers: int | None = 1
     ) -> np.ndarray:
         """Stable rest crank angle at zero motor torque per sample (S,) [rad].
 
         θ̈(θ, 0, 0) is evaluated on ``points`` crank angles for every sample (in blocks, on
-        up to ``workers`` threads, default :func:`default_workers`); the + to − sign change
-        nearest the straight finger is refined by Newton steps (the straight finger,
-        clipped to the table, when a sample has none).
+        up to ``workers`` threads, ``None`` for :func:`default_workers`; the result does not
+        depend on it); the + to − sign change nearest the straight finger is refined by
+        Newton steps (the straight finger, clipped to the table, when a sample has none).
+        One thread by default: see :meth:`BatchTrajectory.outputs`.
         """
         rhs = self.make_rhs(params)
         S = params.samples
@@ -654,14 +655,17 @@ class BatchTrajectory:
         """Number of samples."""
         return self.crank_angle.shape[1]
 
-    def outputs(self, steps: np.ndarray, workers: int | None = None) -> dict[str, np.ndarray]:
+    def outputs(self, steps: np.ndarray, workers: int | None = 1) -> dict[str, np.ndarray]:
         """Derived outputs at the step indices ``steps`` (n,), for every sample.
 
         Args:
             steps: Step indices (n,).
-            workers: Threads sharing the blocks of rows (default :func:`default_workers`;
-                numpy and the compiled products release the GIL). Each block is computed
-                the same way on any thread, so the result does not depend on it.
+            workers: Threads sharing the blocks of rows (``None``: :func:`default_workers`).
+                Each block is computed the same way on any thread, so the result does not
+                depend on it. One by default: between its numpy calls a block holds the
+                GIL, so two threads gained ≈ 25 % of the outputs' wall time on two free
+                cores but cost ≈ 75 % more CPU and some wall time when another process
+                held a core, and they would take the GIL from a service's request threads.
 
         Returns:
             ``joint_angles`` (n, S, n_h) [rad], ``fingertip_force`` (n, S) [N] (the statics
