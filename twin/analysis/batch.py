@@ -17,9 +17,11 @@ build: the passive channels P(θ) = Σ B_i τ_i(q_i) and D(θ) = Σ d_i B_i² + 
 joint damping) are the sample's, splined like :class:`~twin.tabulated.TabulatedDynamics`
 does, and every other channel (URDF joint Coulomb friction, a periodic crank's wrap) is the
 table's. Ramp–hold–release profiles and sequences run in the compiled loop
-(``exo_tab_batch`` in ``twin/tabulated_rk4.cpp``, one sample after the other, no Python per
-sample); other profiles run :func:`~twin.integrator.integrate` per sample. A sample
-therefore equals the serial run of the same inputs to round-off (tests/test_batch.py).
+(``exo_tab_batch`` in ``twin/tabulated_rk4.cpp``, no Python per sample, the samples shared
+by :func:`default_workers` threads, each running its samples on its own copy of the table,
+so the result does not depend on the threads); other profiles run
+:func:`~twin.integrator.integrate` per sample. A sample therefore equals the serial run of
+the same inputs to round-off (tests/test_batch.py).
 
 The peaks (|θ̇|, fingertip force) are taken over every grid point and sub-step end, as the
 serial run's; the fingertip force of a locked rigid hold is its statics. A sample that
@@ -34,7 +36,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -61,7 +65,13 @@ from ..passive import DoubleExponentialPassive, ExponentialPassive, has_builtin_
 from ..tabulated import OutOfTable, TabulatedDynamics
 from ..tabulated_compiled import TabulatedRK4, multiplier_products
 
-__all__ = ["BatchDynamics", "BatchParameters", "BatchTrajectory", "simulate_batch"]
+__all__ = [
+    "BatchDynamics",
+    "BatchParameters",
+    "BatchTrajectory",
+    "default_workers",
+    "simulate_batch",
+]
 
 #: Refusal of a subclassed law: the batch evaluates the built-in laws from per-sample
 #: parameters, so it cannot honour another law.
@@ -79,8 +89,57 @@ CANCEL_BLOCK = 64
 #: fastest: 11 ms for the rest angles against 18 ms row by row and 24 ms all at once).
 _BLOCK_STATES = 8192
 
+#: Fewest samples per thread of the compiled batch worth a thread of its own (a thread
+#: costs ≈ 0.1 ms to start; a 5 s sample ≈ 1 ms of CPU).
+_SAMPLES_PER_WORKER = 4
+
 #: Interior points of a cell at which the interpolants are sampled to recover the cubics.
 _NODES = np.array([0.125, 0.375, 0.625, 0.875])
+
+
+def default_workers() -> int:
+    """Threads the compiled batch uses by default: the cores this process may run on.
+
+    ``EXOTWIN_BATCH_WORKERS`` (an integer ≥ 1) overrides it, e.g. 1 on a server whose
+    other requests should keep a core.
+    """
+    setting = os.environ.get("EXOTWIN_BATCH_WORKERS", "").strip()
+    if setting:
+        try:
+            return max(1, int(setting))
+        except ValueError as error:
+            raise SpecError(
+                f"EXOTWIN_BATCH_WORKERS must be an integer ≥ 1, got {setting!r}"
+            ) from error
+    affinity = getattr(os, "sched_getaffinity", None)
+    return max(1, len(affinity(0)) if affinity is not None else (os.cpu_count() or 1))
+
+
+def _requested(workers: int | None) -> int:
+    """``workers`` checked (an integer ≥ 1), or :func:`default_workers` for ``None``."""
+    if workers is None:
+        return default_workers()
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise SpecError(f"workers must be an integer ≥ 1, got {workers!r}")
+    return workers
+
+
+def _workers(workers: int | None, samples: int) -> int:
+    """Threads for ``samples`` samples: ``workers`` (default :func:`default_workers`),
+    at most one per :data:`_SAMPLES_PER_WORKER` samples."""
+    return max(1, min(_requested(workers), samples // _SAMPLES_PER_WORKER))
+
+
+def _each_block(fill: Callable[[slice], None], parts: list[slice], workers: int | None) -> None:
+    """``fill(part)`` for every block, on up to ``workers`` threads (``None``:
+    :func:`default_workers`); numpy's loops and the compiled calls release the GIL."""
+    threads = min(len(parts), _requested(workers))
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(fill, parts))
+    else:
+        for part in parts:
+            fill(part)
 
 
 def _column(value, samples: int, name: str) -> np.ndarray:
@@ -256,7 +315,7 @@ class BatchDynamics:
         self._friction_pairs = list(dyn._friction_pairs)
         n_h = len(self.human_joints)
         after = 3 + 2 * n_h + (2 if self.has_contact else 0)
-        self._basis_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._basis_cache: tuple[np.ndarray, np.ndarray] | None = None  # (b, points) each
         self._slices: dict[str, Any] = {
             "inertia": 0,
             "gamma": 1,
@@ -269,6 +328,7 @@ class BatchDynamics:
             "friction": slice(after + 1, after + 1 + len(self._friction_pairs)),
         }
         self._coefficients = self._recover(grid)
+        self._column_cache: dict[tuple, list[np.ndarray]] = {}
 
     # ------------------------------------------------------------------ tables
     def _channels(self, theta: np.ndarray) -> np.ndarray:
@@ -313,19 +373,20 @@ class BatchDynamics:
         local = local.reshape(4, self.cells, -1)
         return [np.ascontiguousarray(local[m] / h**m) for m in range(4)]
 
-    def channels(self, theta: np.ndarray) -> np.ndarray:
+    def channels(self, theta: np.ndarray, columns: slice | None = None) -> np.ndarray:
         """Interpolated channels at crank angles (n,) [rad] → (n, K) (θ clipped to the table).
 
         Columns: I_eff [kg·m²], Γ [kg·m²/rad], G [N·m], q_i [rad] per human joint, B_i per
         human joint, then (with contact) δ [m] and dδ/dθ [m/rad], the URDF joint damping
         Σ d_j B_j² [N·m·s/rad] and B_j of each joint with URDF Coulomb friction. A periodic
-        table wraps θ into its turn (q_i are then those of the wrapped angle).
+        table wraps θ into its turn (q_i are then those of the wrapped angle). ``columns``
+        (a slice of them) evaluates only those, with the same operations per column.
         """
         theta = self.wrap(theta)[0]
         index = ((theta - self.low) * (1.0 / self.step)).astype(np.intp)
         np.minimum(index, self.cells - 1, out=index)
         s = (theta - (self.low + index * self.step))[:, None]
-        c0, c1, c2, c3 = self._coefficients
+        c0, c1, c2, c3 = self._coefficients if columns is None else self._columns(columns)
         out = c3.take(index, axis=0)
         out *= s
         out += c2.take(index, axis=0)
@@ -334,6 +395,15 @@ class BatchDynamics:
         out *= s
         out += c0.take(index, axis=0)
         return out
+
+    def _columns(self, columns: slice) -> list[np.ndarray]:
+        """The per-cell cubics of a slice of the channels (C-contiguous, cached)."""
+        key = (columns.start, columns.stop, columns.step)
+        cached = self._column_cache.get(key)
+        if cached is None:
+            cached = [np.ascontiguousarray(c[:, columns]) for c in self._coefficients]
+            self._column_cache[key] = cached
+        return cached
 
     # ------------------------------------------------------------------ passive
     def template(self, params: BatchParameters) -> _Template:
@@ -460,12 +530,16 @@ class BatchDynamics:
 
         return rhs
 
-    def rest_angles(self, params: BatchParameters, points: int = 257) -> np.ndarray:
+    def rest_angles(
+        self, params: BatchParameters, points: int = 257, workers: int | None = 1
+    ) -> np.ndarray:
         """Stable rest crank angle at zero motor torque per sample (S,) [rad].
 
-        θ̈(θ, 0, 0) is evaluated on ``points`` crank angles for every sample; the + to −
-        sign change nearest the straight finger is refined by Newton steps (the straight finger,
-        clipped to the table, when a sample has none).
+        θ̈(θ, 0, 0) is evaluated on ``points`` crank angles for every sample (in blocks, on
+        up to ``workers`` threads, ``None`` for :func:`default_workers`; the result does not
+        depend on it); the + to − sign change nearest the straight finger is refined by
+        Newton steps (the straight finger, clipped to the table, when a sample has none).
+        One thread by default: see :meth:`BatchTrajectory.outputs`.
         """
         rhs = self.make_rhs(params)
         S = params.samples
@@ -473,10 +547,13 @@ class BatchDynamics:
         zero = np.zeros(S)
         acc = np.empty((points, S))
         block = max(1, _BLOCK_STATES // S)
-        for first in range(0, points, block):  # blocks of grid angles × every sample
-            last = min(points, first + block)
-            states = np.repeat(grid[first:last, None], S, axis=1)
-            acc[first:last] = rhs(states, np.zeros((last - first, S)), 0.0)[0]
+
+        def fill(part: slice) -> None:  # a block of grid angles × every sample
+            states = np.repeat(grid[part, None], S, axis=1)
+            acc[part] = rhs(states, np.zeros(states.shape), 0.0)[0]
+
+        parts = [slice(first, min(points, first + block)) for first in range(0, points, block)]
+        _each_block(fill, parts, workers)
         crossing = (acc[:-1] > 0.0) & (acc[1:] <= 0.0)
         distance = np.where(crossing, np.abs(grid[:-1])[:, None], np.inf)
         k = np.argmin(distance, axis=0)
@@ -578,8 +655,17 @@ class BatchTrajectory:
         """Number of samples."""
         return self.crank_angle.shape[1]
 
-    def outputs(self, steps: np.ndarray) -> dict[str, np.ndarray]:
+    def outputs(self, steps: np.ndarray, workers: int | None = 1) -> dict[str, np.ndarray]:
         """Derived outputs at the step indices ``steps`` (n,), for every sample.
+
+        Args:
+            steps: Step indices (n,).
+            workers: Threads sharing the blocks of rows (``None``: :func:`default_workers`).
+                Each block is computed the same way on any thread, so the result does not
+                depend on it. One by default: between its numpy calls a block holds the
+                GIL, so two threads gained ≈ 25 % of the outputs' wall time on two free
+                cores but cost ≈ 75 % more CPU and some wall time when another process
+                held a core, and they would take the GIL from a service's request threads.
 
         Returns:
             ``joint_angles`` (n, S, n_h) [rad], ``fingertip_force`` (n, S) [N] (the statics
@@ -589,69 +675,80 @@ class BatchTrajectory:
             [rad/s²].
         """
         steps = np.asarray(steps, dtype=int)
-        dyn, table, params = self.dynamics, self.dynamics.table, self.params
-        S, n_h, n_loops = self.samples, len(self.human_joints), table.mechanism.n_loops
-        rhs = dyn.make_rhs(params)
-        template = dyn.template(params)
-        contact = table.dynamics.contact if table.dynamics.has_contact else None
-        rigid = contact is not None and contact.rigid
-        dissipative = list(table._dissipative_joints)
-        n = len(steps)
-        joints = np.empty((n, S, n_h))
-        tip = np.zeros((n, S))
-        accel = np.empty((n, S))
-        cuffs = np.empty((n, S, n_loops))
-        b_slice, slope_row = dyn._slices["B"], dyn._slices["slope"]
+        table, params = self.dynamics.table, self.params
+        S, n_h, n_loops, n = (
+            self.samples,
+            len(self.human_joints),
+            table.mechanism.n_loops,
+            len(steps),
+        )
+        out = {
+            "joint_angles": np.empty((n, S, n_h)),
+            "fingertip_force": np.zeros((n, S)),
+            "cuff_forces": np.empty((n, S, n_loops)),
+            "crank_acceleration": np.empty((n, S)),
+        }
+        laws = (self.dynamics.make_rhs(params), self.dynamics.template(params))
         # blocks of output rows × every sample (element-wise: each row equals the per-row
         # evaluation), _BLOCK_STATES states at a time
         chunk = max(1, _BLOCK_STATES // max(S, 1))
-        for first in range(0, n, chunk):
-            part = slice(first, min(n, first + chunk))
-            theta = self.crank_angle[steps[part]]  # (r, S)
-            theta_dot = self.crank_velocity[steps[part]]
-            r = theta.shape[0]
-            flat = theta.ravel()
-            torque = self.motor_torque[steps[part]][:, None]  # (r, 1)
-            acc, force, q = rhs(theta, theta_dot, torque)
-            channels = dyn.channels(flat).reshape(r, S, -1)
-            if rigid:  # locked on the hold: θ̇ = 0 exactly on the stop; statics force
-                hold_angle = float(cast(Any, contact).crank_angle)
-                held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
-                if held.any():
-                    free = rhs(theta, np.zeros((r, S)), torque)[0]
-                    inertia = channels[..., 0]
-                    slope = channels[..., slope_row]
-                    statics = np.where(held, inertia * free / slope, 0.0)
-                    force = np.where(held, statics, 0.0 if force is None else force)
-                    acc = np.where(held, 0.0, acc)
-            accel[part], joints[part] = acc, q
-            B = channels[..., b_slice]
-            taus = dyn.joint_torques(q, B * theta_dot[..., None], params, template)
-            friction = params.viscous * theta_dot + params.coulomb * np.tanh(
-                theta_dot / dyn.epsilon
-            )
-            motor = params.torque_scale * torque
-            loads = [acc, theta_dot**2, np.ones((r, S)), -(motor - friction)]
-            loads += [taus[..., i] for i in range(n_h)]
-            if dissipative:
-                dissipation = table.dynamics.joint_dissipation(
-                    table.motion_direction(flat), theta_dot.ravel()
-                ).reshape(r, S, -1)
-                loads += [dissipation[..., j] for j in dissipative]
-            if contact is not None:
-                force = np.zeros((r, S)) if force is None else force
-                tip[part] = force
-                _, gradient = contact.penetration(table.fingertip_position(flat))
-                loads += list(np.moveaxis(force[..., None] * gradient.reshape(r, S, 3), -1, 0))
-            weights = np.stack(loads, axis=-1).reshape(r * S, -1)  # (r·S, k)
-            multipliers = multiplier_products(table, flat, weights)  # (r·S, m)
-            cuffs[part] = np.linalg.norm(multipliers.reshape(r, S, n_loops, 3), axis=-1)
-        return {
-            "joint_angles": joints,
-            "fingertip_force": tip,
-            "cuff_forces": cuffs,
-            "crank_acceleration": accel,
-        }
+        parts = [slice(first, min(n, first + chunk)) for first in range(0, n, chunk)]
+
+        def fill(part: slice) -> None:
+            self._output_rows(steps[part], laws, {name: a[part] for name, a in out.items()})
+
+        _each_block(fill, parts, workers)
+        return out
+
+    def _output_rows(self, rows: np.ndarray, laws, into: dict[str, np.ndarray]) -> None:
+        """:meth:`outputs` at the step indices ``rows`` (r,), written into ``into``'s views."""
+        dyn, table, params = self.dynamics, self.dynamics.table, self.params
+        rhs, template = laws
+        S, n_h, n_loops = self.samples, len(self.human_joints), table.mechanism.n_loops
+        contact = table.dynamics.contact if table.dynamics.has_contact else None
+        dissipative = list(table._dissipative_joints)
+        theta = self.crank_angle[rows]  # (r, S)
+        theta_dot = self.crank_velocity[rows]
+        r = theta.shape[0]
+        flat = theta.ravel()
+        torque = self.motor_torque[rows][:, None]  # (r, 1)
+        acc, force, q = rhs(theta, theta_dot, torque)
+        B = dyn.channels(flat, dyn._slices["B"]).reshape(r, S, n_h)
+        if contact is not None and contact.rigid:  # locked on the hold: θ̇ = 0 exactly on
+            hold_angle = float(cast(Any, contact).crank_angle)  # the stop; statics force
+            held = (theta_dot == 0.0) & (theta >= hold_angle - 1e-9)
+            if held.any():
+                free = rhs(theta, np.zeros((r, S)), torque)[0]
+                channels = dyn.channels(flat).reshape(r, S, -1)
+                inertia = channels[..., 0]
+                slope = channels[..., dyn._slices["slope"]]
+                statics = np.where(held, inertia * free / slope, 0.0)
+                force = np.where(held, statics, 0.0 if force is None else force)
+                acc = np.where(held, 0.0, acc)
+        into["crank_acceleration"][...], into["joint_angles"][...] = acc, q
+        taus = dyn.joint_torques(q, B * theta_dot[..., None], params, template)
+        friction = params.viscous * theta_dot + params.coulomb * np.tanh(theta_dot / dyn.epsilon)
+        motor = params.torque_scale * torque
+        loads = [acc, theta_dot**2, np.ones((r, S)), -(motor - friction)]
+        loads += [taus[..., i] for i in range(n_h)]
+        if dissipative:
+            dissipation = table.dynamics.joint_dissipation(
+                table.motion_direction(flat), theta_dot.ravel()
+            ).reshape(r, S, -1)
+            loads += [dissipation[..., j] for j in dissipative]
+        if contact is not None:
+            force = np.zeros((r, S)) if force is None else force
+            into["fingertip_force"][...] = force
+            _, gradient = contact.penetration(table.fingertip_position(flat))
+            loads += list(np.moveaxis(force[..., None] * gradient.reshape(r, S, 3), -1, 0))
+        weights = np.stack(loads, axis=-1).reshape(r * S, -1)  # (r·S, k)
+        multipliers = multiplier_products(table, flat, weights)  # (r·S, m)
+        # |λ| per loop: the operations of np.linalg.norm(…, axis=-1) ((x² + y²) + z², √),
+        # on the three components' columns instead of a reduction over a length-3 axis
+        squares = np.square(multipliers.reshape(r, S, n_loops, 3))
+        length = squares[..., 0] + squares[..., 1]
+        length += squares[..., 2]
+        into["cuff_forces"][...] = np.sqrt(length)
 
 
 def _spline_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -691,7 +788,8 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     sample's spline is the same combination of the functions' splines.
 
     Returns:
-        (values, slopes), each (grid points, 4 n_h + 1): P's columns, then D's.
+        (values, slopes), each (4 n_h + 1, grid points) C-contiguous: P's functions, then
+        D's.
     """
     if dyn._basis_cache is not None:
         return dyn._basis_cache
@@ -708,7 +806,8 @@ def _passive_basis(dyn: BatchDynamics) -> tuple[np.ndarray, np.ndarray]:
     columns += [B[:, j] ** 2 for j in range(len(dyn.human_joints))]
     columns.append((direction**2) @ dyn._joint_damping)
     values = np.stack(columns, axis=1)
-    cache = (values, _spline_slopes(grid, values))
+    slopes = _spline_slopes(grid, values)
+    cache = (np.ascontiguousarray(values.T), np.ascontiguousarray(slopes.T))
     dyn._basis_cache = cache
     return cache
 
@@ -720,24 +819,41 @@ def _passive_channels(dyn: BatchDynamics, params: BatchParameters):
     and D = Σ_i d_i B_i² + Σ_j d_j B_j² (URDF), with the not-a-knot spline slopes of
     :class:`~twin.tabulated.TabulatedDynamics`: a sample runs on the table a serial twin
     with that sample's models would build (equal to round-off; :func:`_passive_basis`).
+    They are given as weights on the basis functions; the compiled loop forms each
+    sample's combination itself (on the thread that runs it), the Python loop with
+    :func:`_sample_passive`.
 
     Returns:
-        (values, slopes), each (2·S, grid points): row 2s is P, 2s + 1 is D.
+        (weights (2·S, b), basis values (b, grid points), basis slopes (b, grid points)):
+        weight row 2s is sample s's P, 2s + 1 its D.
     """
     basis_values, basis_slopes = _passive_basis(dyn)
     t = dyn.template(params)
     S, n_h = params.samples, len(dyn.human_joints)
-    weights = np.zeros((S, 2, basis_values.shape[1]))  # (sample, P|D, basis)
+    weights = np.zeros((S, 2, basis_values.shape[0]))  # (sample, P|D, basis)
     weights[:, 0, 0 : 3 * n_h : 3] = t.c
     weights[:, 0, 1 : 3 * n_h : 3] = -t.a
     weights[:, 0, 2 : 3 * n_h : 3] = t.kappa
     weights[:, 1, 3 * n_h : 4 * n_h] = params.joint_damping
     weights[:, 1, 4 * n_h] = 1.0
-    rows = weights.reshape(2 * S, -1)
-    # C-contiguous right operands: with the transposed views the product's median CPU time
-    # was 10× its minimum on the shared 2-core machine (BLAS threads), 1.2 ms this way
-    values_t, slopes_t = (np.ascontiguousarray(b.T) for b in (basis_values, basis_slopes))
-    return rows @ values_t, rows @ slopes_t
+    return weights.reshape(2 * S, -1), basis_values, basis_slopes
+
+
+def _sample_passive(passive, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sample ``k``'s P and D grid values and slopes, (2, grid points) each (row 0: P).
+
+    Σ_b w_b f_b over the basis functions in ascending b, as the compiled loop forms them
+    (``combine`` in twin/tabulated_rk4.cpp).
+    """
+    weights, basis_values, basis_slopes = passive
+    values = np.zeros((2, basis_values.shape[1]))
+    slopes = np.zeros((2, basis_values.shape[1]))
+    for row in range(2):
+        for b, weight in enumerate(weights[2 * k + row]):
+            if weight != 0.0:
+                values[row] += weight * basis_values[b]
+                slopes[row] += weight * basis_slopes[b]
+    return values, slopes
 
 
 def _hermite(y: np.ndarray, m: np.ndarray, dx: np.ndarray) -> np.ndarray:
@@ -757,11 +873,11 @@ def _sample_stage(table: TabulatedDynamics, passive, k: int, row: np.ndarray):
             cast(Any, dyn.contact), stiffness=float(row[2]), damping=float(row[3])
         )
     clone.dynamics = dyn
-    values, slopes = passive
+    values, slopes = _sample_passive(passive, k)
     dx = np.diff(np.asarray(table.grid, dtype=float))
     rhs = table._rhs_coefficients.copy()  # (cells, 4, channels)
-    rhs[:, :, 3] = _hermite(values[2 * k], slopes[2 * k], dx)
-    rhs[:, :, 4] = _hermite(values[2 * k + 1], slopes[2 * k + 1], dx)
+    rhs[:, :, 3] = _hermite(values[0], slopes[0], dx)
+    rhs[:, :, 4] = _hermite(values[1], slopes[1], dx)
     clone._rhs_coefficients = rhs
     clone._rhs_table = [tuple(cell.T.ravel().tolist()) for cell in rhs]
     clone._stage = clone._make_stage()
@@ -843,6 +959,29 @@ def _python_sample(clone, profile, scale, times, theta, theta_dot, limits):
     )
 
 
+def _range_extremes(nodes: np.ndarray, first: np.ndarray, last: np.ndarray):
+    """Column minima and maxima of ``nodes[first_s : last_s + 1]`` per s, (S, m) each
+    (±inf for an empty range), from a sparse table of the minima and maxima over the
+    power-of-two windows: two windows cover any range (min and max are exact)."""
+    levels_min, levels_max = [nodes], [nodes]
+    while 2 ** len(levels_min) <= len(nodes):
+        half = 2 ** (len(levels_min) - 1)
+        levels_min.append(np.minimum(levels_min[-1][:-half], levels_min[-1][half:]))
+        levels_max.append(np.maximum(levels_max[-1][:-half], levels_max[-1][half:]))
+    empty = last < first
+    length = np.where(empty, 1, last - first + 1)
+    level = np.frexp(length)[1] - 1  # ⌊log2 length⌋, exact for integers
+    start, end = np.where(empty, 0, first), np.where(empty, 0, last - 2**level + 1)
+    big = np.empty((len(first), nodes.shape[1]))
+    small = np.empty_like(big)
+    for k in np.unique(level):
+        rows = np.flatnonzero(level == k)
+        big[rows] = np.minimum(levels_min[k][start[rows]], levels_min[k][end[rows]])
+        small[rows] = np.maximum(levels_max[k][start[rows]], levels_max[k][end[rows]])
+    big[empty], small[empty] = np.inf, -np.inf
+    return big, small
+
+
 def _joint_extremes(dyn: BatchDynamics, low: np.ndarray, high: np.ndarray):
     """Human joint angle extremes (S, n_h) over each sample's visited crank interval [rad].
 
@@ -858,9 +997,9 @@ def _joint_extremes(dyn: BatchDynamics, low: np.ndarray, high: np.ndarray):
     grid = np.asarray(table.grid, dtype=float)
     if not dyn.period:
         nodes = table.configuration(grid)[:, dyn._q_index]  # (points, n_h)
-        inside = (grid[None, :] >= low[:, None]) & (grid[None, :] <= high[:, None])  # (S, p)
-        big = np.where(inside[:, :, None], nodes[None], np.inf).min(axis=1)
-        small = np.where(inside[:, :, None], nodes[None], -np.inf).max(axis=1)
+        first = np.searchsorted(grid, low, side="left")  # the nodes with low ≤ θ_k ≤ high
+        last = np.searchsorted(grid, high, side="right") - 1
+        big, small = _range_extremes(nodes, first, last)
         return np.minimum(lowest, big), np.maximum(highest, small)
     step = grid[1] - grid[0]
     for k in range(S):  # a rotating crank: the nodes of every turn it covers
@@ -887,6 +1026,7 @@ def simulate_batch(
     max_substeps: int = MAX_SUBSTEPS,
     max_evaluations: int = MAX_EVALUATIONS,
     cancelled: Callable[[], bool] | None = None,
+    workers: int | None = None,
 ) -> BatchTrajectory:
     """Integrate every sample of ``params`` under one motor-torque profile.
 
@@ -912,6 +1052,9 @@ def simulate_batch(
             answers true the run stops with :class:`~twin.exceptions.Cancelled` (a service
             stops a check nobody waits for). The samples are independent, so the blocks
             give the same result as one call.
+        workers: Threads of the compiled loop sharing the samples (default
+            :func:`default_workers`; at most one per 4 samples). The result does not
+            depend on it (each sample runs alone on its thread's copy of the table).
 
     Returns:
         The batch trajectory.
@@ -974,12 +1117,15 @@ def simulate_batch(
     compiled = TabulatedRK4.for_run(table, profile, dt, breakpoints, float(times[-1]))
     limits = (float(tolerance), int(max_substeps), int(max_evaluations))
     block = S if cancelled is None else CANCEL_BLOCK
+    threads = _workers(workers, min(block, S))
     if compiled is not None and block >= S:
-        angles, velocities, summary = compiled.batch(dt, steps, passive_channels, rows, *limits)
+        angles, velocities, summary = compiled.batch(
+            dt, steps, passive_channels, rows, *limits, workers=threads
+        )
     elif compiled is not None:  # blocks of samples, written in place, asked between blocks
         angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))
         summary = np.zeros((S, 12))
-        values, slopes = passive_channels
+        weights, basis_values, basis_slopes = passive_channels
         for first in range(0, S, block):
             if cancelled is not None and cancelled():
                 raise Cancelled(first, S)
@@ -987,10 +1133,11 @@ def simulate_batch(
             compiled.batch(
                 dt,
                 steps,
-                (values[2 * part.start : 2 * part.stop], slopes[2 * part.start : 2 * part.stop]),
+                (weights[2 * part.start : 2 * part.stop], basis_values, basis_slopes),
                 rows[part],
                 *limits,
                 out=(angles[part], velocities[part], summary[part]),
+                workers=threads,
             )
     else:
         angles, velocities = np.empty((S, steps + 1)), np.empty((S, steps + 1))

@@ -216,6 +216,7 @@ def run_uncertainty(
     passive: Sequence | None = None,
     dynamics: BatchDynamics | None = None,
     cancelled: Callable[[], bool] | None = None,
+    workers: int | None = None,
 ) -> UncertaintyResult:
     """Run ``profile`` for every sample of ``params`` and summarise.
 
@@ -237,6 +238,8 @@ def run_uncertainty(
         dynamics: A prebuilt batch model.
         cancelled: Asked between blocks of samples (:func:`~twin.analysis.batch.simulate_batch`);
             true stops the run with :class:`~twin.exceptions.Cancelled`.
+        workers: Threads of the compiled batch (default
+            :func:`~twin.analysis.batch.default_workers`); the result does not depend on it.
 
     Raises:
         SpecError: Bad arguments.
@@ -259,7 +262,15 @@ def run_uncertainty(
     else:
         start = float(theta0)
     run = simulate_batch(
-        table, profile, duration, params, dt, start, dynamics=dynamics, cancelled=cancelled
+        table,
+        profile,
+        duration,
+        params,
+        dt,
+        start,
+        dynamics=dynamics,
+        cancelled=cancelled,
+        workers=workers,
     )
     integrated = time.perf_counter() - started
     steps = len(run.time)
@@ -277,16 +288,15 @@ def run_uncertainty(
     angles = run.crank_angle[index].ravel()
     edges = np.linspace(angles.min(), angles.max() + 1e-12, bins + 1)
     which = np.clip(np.searchsorted(edges, angles, side="right") - 1, 0, bins - 1)
-    tip_flat, cuff_flat = out["fingertip_force"].ravel(), cuff.ravel()
+    forces = np.stack([out["fingertip_force"].ravel(), cuff.ravel()])  # (2, n·S)
     fa_tip = np.full((3, bins), np.nan)
     fa_cuff = np.full((3, bins), np.nan)
     counts = np.bincount(which, minlength=bins)
     order = np.argsort(which, kind="stable")
     splits = np.split(order, np.cumsum(counts)[:-1])
     for b, members in enumerate(splits):
-        if len(members):
-            fa_tip[:, b] = np.percentile(tip_flat[members], PERCENTILES)
-            fa_cuff[:, b] = np.percentile(cuff_flat[members], PERCENTILES)
+        if len(members):  # both forces in one call (row by row: the same percentiles)
+            fa_tip[:, b], fa_cuff[:, b] = np.percentile(forces[:, members], PERCENTILES, axis=1).T
     checks = {
         "max_fingertip_force": (
             run.peak_fingertip_force > limits.max_fingertip_force,
