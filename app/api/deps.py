@@ -225,7 +225,7 @@ def authenticate_read_row(
     conn: sa.Connection,
     statement: sa.Select[Any],
     params: dict[str, Any],
-) -> tuple[Reader, sa.Row[Any]] | None:
+) -> tuple[Reader, Any] | None:
     """The sign-in check of a ``GET`` in one Core query (:func:`reader_statement`), no ORM,
     with the credentials of :func:`read_credentials`.
 
@@ -243,7 +243,8 @@ def authenticate_read_row(
     token = bearer.credentials if bearer is not None else cookie
     if not token or len(token) > 256:
         raise _unauthorized()
-    row = conn.execute(statement, {"token_hash": hash_token(token), **params}).first()
+    # a Core row of the statement's columns (Any: SQLAlchemy 2.1 types Row[Any] as one column)
+    row: Any = conn.execute(statement, {"token_hash": hash_token(token), **params}).first()
     if row is None:
         raise _unauthorized("Session not found or signed out")
     if as_utc(row[0]) <= datetime.now(UTC) or not row[5]:
