@@ -1,18 +1,26 @@
-"""Driver for callgrind: the bench_mujoco.py scenario's direct simulate at Δt = 1 ms, once.
+"""Driver for callgrind: the bench_mujoco.py scenario's direct simulate at Δt = 1 ms.
 
-Run under valgrind, collecting only inside the compiled direct loop::
+One warm-up run (the library loaded, the continuation table built), then ``--runs`` measured
+runs with callgrind's instrumentation switched on around them only (``callgrind_control``),
+so the count is that of whole ``simulate`` calls — the compiled loop and the Python that
+builds the outputs — without the imports::
 
-    valgrind --tool=callgrind --toggle-collect=exo_direct_run \
-        --callgrind-out-file=/tmp/cg.out .venv/bin/python bench/profile_stage.py
-    callgrind_annotate --inclusive=yes /tmp/cg.out | head -40
+    valgrind --tool=callgrind --trace-children=yes --instr-atstart=no \
+        --trace-children-skip='*callgrind_control*,*vgdb*,*perl*' \
+        --callgrind-out-file=/tmp/cg.%p.out .venv/bin/python bench/profile_stage.py --runs 3
+    callgrind_annotate --inclusive=yes "$(ls -S /tmp/cg.*.out | head -1)" | head -40
 
-It prints the stage evaluations and closures of the run, so instructions per stage
-evaluation = the total of ``exo_direct_run`` / evaluations.
+(``--trace-children=yes`` and ``%p``: the venv's interpreter is started through a child
+process, and valgrind writes nothing for the first one.) Outside valgrind it just runs. It
+prints the stage evaluations of one run, so instructions per step = total / (runs · steps).
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import os
+import shutil
+import subprocess
 from pathlib import Path
 
 from twin import CrankFriction, Mechanism, RampHoldRelease, ReducedDynamics, native, simulate
@@ -30,10 +38,28 @@ def our_dynamics() -> ReducedDynamics:
     return ReducedDynamics(mech, gravity=GRAVITY, friction=CrankFriction(viscous=CRANK_DAMPING))
 
 
+def _instrument(on: bool) -> None:
+    """Switch callgrind's instrumentation of this process on or off (no-op outside it)."""
+    if shutil.which("callgrind_control") is None:
+        return
+    state = "on" if on else "off"
+    subprocess.run(
+        ["callgrind_control", "-i", state, str(os.getpid())], capture_output=True, check=False
+    )
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dt", type=float, default=1e-3, help="output step [s]")
+    parser.add_argument("--runs", type=int, default=1, help="measured simulate calls")
+    args = parser.parse_args()
     dyn = our_dynamics()
-    dt = float(sys.argv[1]) if len(sys.argv) > 1 else 1e-3
-    trajectory = simulate(dyn, PROFILE, DURATION, dt)
+    dt = args.dt
+    trajectory = simulate(dyn, PROFILE, DURATION, dt)  # warm-up
+    _instrument(True)
+    for _ in range(args.runs):
+        trajectory = simulate(dyn, PROFILE, DURATION, dt)
+    _instrument(False)
     steps = round(DURATION / dt)
     print(f"native: {native.status()}")
     print(
