@@ -8,7 +8,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from twin import native
+from _cpp_probe import compile_probe
 
 PROGRAM = r"""
 #include "dp5_core.hpp"
@@ -51,23 +51,7 @@ int main() {
 
 
 def test_step_rung_and_growth_equal_their_formulas(tmp_path: Path):
-    source = tmp_path / "ladder.cpp"
-    source.write_text(PROGRAM)
-    binary = tmp_path / "ladder"
-    header_dir = native.HEADERS[0].parent
-    subprocess.run(
-        [
-            *native._compiler(),
-            "-O2",
-            "-std=c++17",
-            f"-I{header_dir}",
-            str(source),
-            "-o",
-            str(binary),
-        ],
-        check=True,
-        capture_output=True,
-    )
+    binary = compile_probe(PROGRAM, tmp_path, "ladder")
     run = subprocess.run([str(binary)], capture_output=True, text=True, check=True)
     checked, wrong = (int(word) for word in run.stdout.split())
     assert checked > 1_000_000 and wrong == 0

@@ -9,8 +9,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-
-from twin import native
+from _cpp_probe import compile_probe
 
 PROGRAM = r"""
 #include "fast_tanh.hpp"
@@ -23,23 +22,7 @@ int main() {
 
 
 def test_exo_tanh_equals_tanh_on_every_branch(tmp_path: Path):
-    source = tmp_path / "probe.cpp"
-    source.write_text(PROGRAM)
-    binary = tmp_path / "probe"
-    header_dir = native.HEADERS[0].parent
-    subprocess.run(
-        [
-            *native._compiler(),
-            "-O2",
-            "-std=c++17",
-            f"-I{header_dir}",
-            str(source),
-            "-o",
-            str(binary),
-        ],
-        check=True,
-        capture_output=True,
-    )
+    binary = compile_probe(PROGRAM, tmp_path, "probe")
     rng = np.random.default_rng(7)
     x = np.concatenate(
         [
