@@ -1114,32 +1114,20 @@ class Mirror:
             cuffs_local = np.empty_like(cuffs)
             for k, frame_id in enumerate(self._cuff_ids[:n_loops]):
                 cuffs_local[k] = oMf[frame_id].rotation.T @ cuffs[k]
-        if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
-            raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
-        return MirrorState(
-            stamp=s.stamp,
-            crank_angle=theta,
-            crank_velocity=theta_dot,
-            motor_torque=tau,
-            crank_acceleration=measured_acc,
-            model_acceleration=model_acc,
-            predicted_torque=predicted,
-            torque_error=predicted - tau,
-            effective_inertia=inertia,
-            joint_names=self.joint_names,
-            joint_positions=positions,
-            joint_velocities=velocities,
-            q=q,
-            fingertip_frame=self.fingertip_frame,
-            fingertip_force=tip,
-            fingertip_force_local=tip_local,
-            loop_names=self.loop_names,
-            cuff_frames=self.cuff_frames,
-            cuff_forces=cuffs,
-            cuff_forces_local=cuffs_local,
-            closure_residual=terms.closure_residual,
-            gap_before=gap,
-            compute_time=time.perf_counter() - started,
+        return self._state(
+            s,
+            theta,
+            theta_dot,
+            tau,
+            (measured_acc, model_acc, predicted),
+            inertia,
+            (positions, velocities),
+            q,
+            (tip, tip_local),
+            (cuffs, cuffs_local),
+            terms.closure_residual,
+            gap,
+            started,
         )
 
     def _evaluate(
@@ -1208,9 +1196,66 @@ class Mirror:
         for k, frame in enumerate(self.cuff_frames[: len(cuffs)]):
             rot = self._data.oMf[self._frame_ids[frame]].rotation
             cuffs_local[k] = rot.T @ cuffs[k]
-        # one finiteness test for all of them (a NaN or ±inf anywhere makes the sum non-finite)
-        if not math.isfinite(float(q.sum()) + float(tip.sum()) + float(cuffs.sum())):
+        return self._state(
+            s,
+            theta,
+            theta_dot,
+            tau,
+            (measured_acc, model_acc, predicted),
+            inertia,
+            (positions, velocities),
+            q,
+            (tip, tip_local),
+            (cuffs, cuffs_local),
+            residual,
+            gap,
+            started,
+        )
+
+    def _state(
+        self,
+        s: DeviceSample,
+        theta: float,
+        theta_dot: float,
+        tau: float,
+        accelerations: tuple[float, float, float],
+        inertia: float,
+        joints: tuple[np.ndarray, np.ndarray],
+        q: np.ndarray,
+        tip: tuple[np.ndarray, np.ndarray],
+        cuffs: tuple[np.ndarray, np.ndarray],
+        residual: float,
+        gap: bool,
+        started: float,
+    ) -> MirrorState:
+        """The mirrored state of one device sample (both evaluation paths end here).
+
+        Args:
+            s: The device sample.
+            theta: Crank angle [rad].
+            theta_dot: Crank velocity [rad/s].
+            tau: Measured motor torque [N·m].
+            accelerations: (measured, model) crank accelerations [rad/s²] and the torque the
+                model predicts [N·m].
+            inertia: Effective inertia at the crank [kg·m²].
+            joints: Human joint positions [rad] and velocities [rad/s].
+            q: The closed configuration.
+            tip: Fingertip force in world axes and in the fingertip frame [N].
+            cuffs: Cuff forces in world axes and in each cuff frame (n_loops, 3) [N].
+            residual: Loop closure residual [m].
+            gap: Whether a stamp gap preceded this sample.
+            started: ``time.perf_counter()`` when the sample's evaluation began [s].
+
+        Raises:
+            SampleError: A non-finite pose or force (one finiteness test for all of them: a
+                NaN or ±inf anywhere makes the sum non-finite).
+        """
+        tip_world, tip_local = tip
+        cuffs_world, cuffs_local = cuffs
+        total = float(q.sum()) + float(tip_world.sum()) + float(cuffs_world.sum())
+        if not math.isfinite(total):
             raise SampleError(RejectReason.TWIN_ERROR, "twin returned non-finite values")
+        measured_acc, model_acc, predicted = accelerations
         return MirrorState(
             stamp=s.stamp,
             crank_angle=theta,
@@ -1222,15 +1267,15 @@ class Mirror:
             torque_error=predicted - tau,
             effective_inertia=inertia,
             joint_names=self.joint_names,
-            joint_positions=positions,
-            joint_velocities=velocities,
+            joint_positions=joints[0],
+            joint_velocities=joints[1],
             q=q,
             fingertip_frame=self.fingertip_frame,
-            fingertip_force=tip,
+            fingertip_force=tip_world,
             fingertip_force_local=tip_local,
             loop_names=self.loop_names,
             cuff_frames=self.cuff_frames,
-            cuff_forces=cuffs,
+            cuff_forces=cuffs_world,
             cuff_forces_local=cuffs_local,
             closure_residual=residual,
             gap_before=gap,
