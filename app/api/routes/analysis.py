@@ -77,6 +77,24 @@ def _unprocessable(field: list[str], msg: str, kind: str = "value_error", **ctx:
     )
 
 
+def _initial_crank_angle(angle_deg: float | None, theta_range: tuple[float, float]) -> float | None:
+    """A request's ``initial_crank_angle_deg`` [°] as a crank angle [rad] (``None``: the
+    plan's rest pose), refused with 422 naming the fitted device's crank range [°]."""
+    if angle_deg is None:
+        return None
+    theta0 = angle_deg / DEG
+    low, high = theta_range
+    if not low <= theta0 <= high:
+        raise _unprocessable(
+            ["body", "initial_crank_angle_deg"],
+            f"{angle_deg:g}° is outside the fitted device's crank "
+            f"range {low * DEG:.1f}° to {high * DEG:.1f}°",
+            ge=low * DEG,
+            le=high * DEG,
+        )
+    return theta0
+
+
 def _limits(patient: PatientPublic, fitted: FittedPatient):
     from twin.analysis.inverse import PlanLimits
 
@@ -330,18 +348,7 @@ def _run_inverse(request: Request, body: InverseRequest, user: User) -> dict[str
     limits = _limits(patient, fitted)
     with fitted.lock:
         table, _ = planner.tabulated(fitted, contact)
-        theta0 = None
-        if body.initial_crank_angle_deg is not None:
-            theta0 = body.initial_crank_angle_deg / DEG
-            low, high = table.theta_range
-            if not low <= theta0 <= high:
-                raise _unprocessable(
-                    ["body", "initial_crank_angle_deg"],
-                    f"{body.initial_crank_angle_deg:g}° is outside the fitted device's crank "
-                    f"range {low * DEG:.1f}° to {high * DEG:.1f}°",
-                    ge=low * DEG,
-                    le=high * DEG,
-                )
+        theta0 = _initial_crank_angle(body.initial_crank_angle_deg, table.theta_range)
         try:
             plan = plan_inverse(table, target, limits, theta0, hold=body.hold_s, rest=body.rest_s)
         except Infeasible as exc:
@@ -532,18 +539,7 @@ def _run_uncertainty(
             friction_rel_sd=body.friction_sd_pct / 100.0,
         )
         params = prior_samples(table, body.samples, spread, body.seed)
-    theta0 = None
-    if body.initial_crank_angle_deg is not None:
-        theta0 = body.initial_crank_angle_deg / DEG
-        low, high = table.theta_range
-        if not low <= theta0 <= high:
-            raise _unprocessable(
-                ["body", "initial_crank_angle_deg"],
-                f"{body.initial_crank_angle_deg:g}° is outside the fitted device's crank "
-                f"range {low * DEG:.1f}° to {high * DEG:.1f}°",
-                ge=low * DEG,
-                le=high * DEG,
-            )
+    theta0 = _initial_crank_angle(body.initial_crank_angle_deg, table.theta_range)
     try:
         result = run_uncertainty(
             table,
