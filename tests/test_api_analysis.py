@@ -210,6 +210,32 @@ def test_inverse_plan_infeasible_and_out_of_range(client, auth):
     assert detail["loc"][-1] == "angle_deg" and "130" in detail["msg"]
 
 
+def test_an_initial_crank_angle_outside_the_fitted_range_is_named(client, auth):
+    """Inverse planning and the uncertainty check refuse a start outside the fitted device's
+    crank range with 422 naming the field and the range in degrees (one check for both; the
+    schema allows −30° to 110°, the fitted device reaches about −26° to 106°)."""
+    patient = _patient(client, auth)
+    requests = (
+        (
+            "plans/inverse",
+            {"target": {"kind": "joint_angle", "joint": "mcp", "angle_deg": 50.0}},
+        ),
+        (
+            "simulations/uncertainty",
+            {"segments": [{"peak_torque_nm": 0.05, "ramp_up_s": 1, "hold_s": 1, "ramp_down_s": 1}]},
+        ),
+    )
+    for path, body in requests:
+        body = {**body, "patient_id": patient["id"], "initial_crank_angle_deg": -29.9}
+        r = client.post(f"{API}/{path}", json=body, headers=auth)
+        assert r.status_code == 422, (path, r.text)
+        detail = r.json()["detail"][0]
+        assert detail["loc"] == ["body", "initial_crank_angle_deg"]
+        assert "-29.9° is outside the fitted device's crank range" in detail["msg"]
+        low, high = detail["ctx"]["ge"], detail["ctx"]["le"]
+        assert -29.9 < low < 0.0 < high
+
+
 def test_uncertainty_bands_and_exceedance(client, auth):
     patient = _patient(client, auth)
     body = {
