@@ -21,7 +21,7 @@
 #include <pinocchio/algorithm/kinematics.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 
-
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <string>
@@ -80,7 +80,7 @@ struct Chain {
   Data::Matrix6x J6;
   MatrixXd A, normal;
   // A's dependent columns on its rows that are not identically zero (a planar linkage's
-  // out-of-plane rows are exact zeros), column-major active × n_dep, and those rows
+  // out-of-plane rows are exact zeros), row-major active × n_dep, and those rows
   std::vector<double> A_dep;
   std::vector<int> active_rows;
   int active = 0;
@@ -169,24 +169,44 @@ Eigen::Vector3d point_drift(const Chain& c, int k) {
   return a.linear() + a.angular().cross(p) + v.angular().cross(velocity);
 }
 
-// c.A_dep and c.active_rows from c.A. Leaving out rows that are zero in every dependent
-// column changes no sum of the normal equations (they only add 0·x terms).
-void gather_dependent(Chain& c) {
-  const int r = static_cast<int>(c.A.rows()), n = static_cast<int>(c.dependent.size());
+// The rows of A (r × nv, element (k, v) at A[k·row_stride + v·column_stride]) that are not
+// zero in every dependent column, into `rows`, and A's dependent columns on them into
+// `out` (row-major active × n_dep); returns how many. Leaving out such rows changes no sum
+// of the normal equations (they only add 0·x terms).
+int gather_active(const double* A, int r, long row_stride, long column_stride,
+                  const int* dependent, int n, int* rows, double* out) {
   int active = 0;
   for (int k = 0; k < r; ++k) {
     for (int j = 0; j < n; ++j) {
-      if (c.A(k, c.dependent[j]) != 0.0) {
-        c.active_rows[active++] = k;
+      if (A[k * row_stride + dependent[j] * column_stride] != 0.0) {
+        rows[active++] = k;
         break;
       }
     }
   }
-  c.active = active;
-  for (int j = 0; j < n; ++j) {
-    const double* column = c.A.col(c.dependent[j]).data();
-    for (int a = 0; a < active; ++a) c.A_dep[a * n + j] = column[c.active_rows[a]];
+  for (int a = 0; a < active; ++a) {
+    const double* row = A + rows[a] * row_stride;
+    for (int j = 0; j < n; ++j) out[a * n + j] = row[dependent[j] * column_stride];
   }
+  return active;
+}
+
+// λ = A_dep x on all r rows (zero on the rows gather_active left out) [N].
+void active_product(const double* A_dep, const int* rows, int active, int n, const double* x,
+                    int r, double* lambda) {
+  std::fill(lambda, lambda + r, 0.0);
+  for (int a = 0; a < active; ++a) {
+    double sum = 0.0;
+    for (int j = 0; j < n; ++j) sum += A_dep[a * n + j] * x[j];
+    lambda[rows[a]] = sum;
+  }
+}
+
+// c.A_dep and c.active_rows from c.A (column-major).
+void gather_dependent(Chain& c) {
+  const int r = static_cast<int>(c.A.rows()), n = static_cast<int>(c.dependent.size());
+  c.active = gather_active(c.A.data(), r, 1, r, c.dependent.data(), n, c.active_rows.data(),
+                           c.A_dep.data());
 }
 
 // The normal matrix N = AᵀA of a row-major r × n matrix A and its Cholesky factor L
@@ -755,12 +775,7 @@ void exo_chain_multipliers(void* handle, const double* f, double* out) {
   VectorXd f_dep(n_dep);
   for (int j = 0; j < n_dep; ++j) f_dep[j] = f[c.dependent[j]];
   cholesky_solve(c.normal.data(), n_dep, f_dep.data());
-  for (int k = 0; k < rows; ++k) out[k] = 0.0;
-  for (int a = 0; a < c.active; ++a) {
-    double sum = 0.0;
-    for (int j = 0; j < n_dep; ++j) sum += c.A_dep[a * n_dep + j] * f_dep[j];
-    out[c.active_rows[a]] = sum;
-  }
+  active_product(c.A_dep.data(), c.active_rows.data(), c.active, n_dep, f_dep.data(), rows, out);
   using Rotation = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
   double* o = out + rows;
   for (int i = 0; i < c.n_loops; ++i, o += 9) {
@@ -795,18 +810,9 @@ long exo_least_norm_multipliers(long n, int rows, int nv, int n_dep, const int* 
     const double* J = jacobian + s * rows * nv;
     const double* f = rhs + s * nv;
     double* lambda = out + s * rows;
-    int active = 0;  // rows zero in every dependent column add nothing (gather_dependent)
-    for (int k = 0; k < rows; ++k) {
-      lambda[k] = 0.0;
-      for (int j = 0; j < n_dep; ++j) {
-        if (J[k * nv + dependent[j]] != 0.0) {
-          active_rows[active++] = k;
-          break;
-        }
-      }
-    }
-    for (int j = 0; j < n_dep; ++j)
-      for (int a = 0; a < active; ++a) A[a * n_dep + j] = J[active_rows[a] * nv + dependent[j]];
+    // rows zero in every dependent column add nothing (as gather_dependent)
+    const int active =
+        gather_active(J, rows, nv, 1, dependent, n_dep, active_rows.data(), A.data());
     if (!normal_cholesky(A.data(), active, n_dep, L.data())) {
       for (int k = 0; k < rows; ++k) lambda[k] = NAN;
       failed += 1;
@@ -814,11 +820,7 @@ long exo_least_norm_multipliers(long n, int rows, int nv, int n_dep, const int* 
     }
     for (int j = 0; j < n_dep; ++j) x[j] = f[dependent[j]];
     cholesky_solve(L.data(), n_dep, x.data());
-    for (int a = 0; a < active; ++a) {
-      double sum = 0.0;
-      for (int j = 0; j < n_dep; ++j) sum += A[a * n_dep + j] * x[j];
-      lambda[active_rows[a]] = sum;
-    }
+    active_product(A.data(), active_rows.data(), active, n_dep, x.data(), rows, lambda);
   }
   return failed;
 }

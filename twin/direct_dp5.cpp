@@ -721,11 +721,15 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
       double base = 0.0, end_offset = h, f_end = 0.0, bound = high;
       double last_theta = R.theta, last_v = R.v;
       double g_n = 0.0;
+      // the sub-step's continuous extension (dp5_core.hpp), built once for its grid rows
+      const Dense d_theta(R.theta, next.theta, next.k_theta, h);
+      const Dense d_v(R.v, next.v, next.k_v, h);
+      const Dense d_work(R.work, next.work, next.k_work, h);
       while (R.n < steps && static_cast<double>(R.n + 1) * dt < t_new - near) {
         const double t_row = static_cast<double>(R.n + 1) * dt;
         const double sigma = (t_row - R.t) / h;
-        const double th_r = dense(R.theta, next.theta, next.k_theta, h, sigma);
-        const double v_r = dense(R.v, next.v, next.k_v, h, sigma);
+        const double th_r = d_theta.at(sigma);
+        const double v_r = d_v.at(sigma);
         if (th_r > high || th_r < low) {
           event = 1;
           end_offset = t_row - R.t;
@@ -750,7 +754,7 @@ int exo_direct_run(void* handle, double dt, long steps, long n_end, long* comple
         if (event != 0) break;
         R.n += 1;
         R.attempts = 0;
-        record(th_r, v_r, dense(R.work, next.work, next.k_work, h, sigma));
+        record(th_r, v_r, d_work.at(sigma));
         base = t_row - R.t;
         last_theta = th_r;
         last_v = v_r;

@@ -108,16 +108,11 @@ struct Dense {
         spline(h * k.k1 - difference),
         fourth(difference - h * k.k7 - spline),
         fifth(h * (kD1 * k.k1 + kD3 * k.k3 + kD4 * k.k4 + kD5 * k.k5 + kD6 * k.k6 + kD7 * k.k7)) {}
-  // y at σ = (t − t0)/h (the same operations as dense below)
+  // y at σ = (t − t0)/h (integrator._dense, the same operations)
   double at(double sigma) const {
     const double rest = 1.0 - sigma;
     return y0 + sigma * (difference + rest * (spline + sigma * (fourth + rest * fifth)));
   }
 };
-
-// The continuous extension at σ of a component (integrator._dense).
-inline double dense(double y0, double y1, const Stages& k, double h, double sigma) {
-  return Dense(y0, y1, k, h).at(sigma);
-}
 
 }  // namespace exo_dp5
